@@ -1,0 +1,203 @@
+/* Shared by every phase: sampling, the transfer function, opacity, ray
+ * clipping and sample ownership.  The numbers they produce are defined in
+ * MODEL.md; the comments cite its sections.
+ *
+ * Arithmetic choices (docs/numerics.md):
+ *  - opacity enters as an optical depth tau = -(ds/unit) * log1p(-a), exact at
+ *    a = 0 (tau = 0) and a = 1 (tau = inf), accurate for tiny a and for any
+ *    ds/unit; the corrected opacity is a' = -expm1(-tau)  (MODEL.md 2);
+ *  - transmittance along a ray is exp(-sum tau), the sum compensated (Kahan),
+ *    so 10^4 samples of a = 1e-6 and a few of a = 0.999999 both stay right in
+ *    float32; it is never negative, above one or NaN  (MODEL.md 4);
+ *  - NaN data are transparent: a trilinear sample that gives a NaN vertex
+ *    non-zero weight has opacity 0; +-Inf map to u = 1 / 0  (MODEL.md 5).
+ */
+#ifndef MINIAPP_COMMON_H
+#define MINIAPP_COMMON_H
+
+/* Early ray termination: stop once the optical depth passes ERT_TAU
+ * (transmittance below exp(-ERT_TAU)); what is left changes a colour by less
+ * than that.  The default, 13.8155, is a transmittance of 1e-6. */
+#ifndef ERT_TAU
+#define ERT_TAU 13.8155106f
+#endif
+
+/* The part of the volume one rank holds, and the part it owns. */
+typedef struct {
+    int4 dim;        /* vertices held (x, y, z), ghosts included          */
+    int4 off;        /* global index of the first vertex held             */
+    int4 own_lo;     /* first owned vertex (global index)                 */
+    int4 own_hi;     /* last owned vertex (global index)                  */
+    int4 closed;     /* 1 where own_hi is a global bound (kept inclusive) */
+    float4 origin;   /* world position of global vertex 0                 */
+    float4 inv_spacing;
+} volume_t;
+
+/* The transfer function (MODEL.md 2): n points of (u, r, g, b, a). */
+typedef struct {
+    float smin;
+    float inv_srange;   /* 1 / (smax - smin) */
+    int n;
+    float pad;
+} tf_t;
+
+inline float3 world_to_index(const volume_t *v, float3 p)
+{
+    return (p - v->origin.xyz) * v->inv_spacing.xyz;
+}
+
+/* Sample ownership in global index space (MODEL.md 3): lower faces belong to
+ * the block, upper faces to the next one, except at the global bound.  Every
+ * rank evaluates the same float position, so a sample has exactly one owner. */
+inline int owns(const volume_t *v, float3 g)
+{
+    int in = 1;
+    in &= (g.x >= (float)v->own_lo.x) & (g.y >= (float)v->own_lo.y) & (g.z >= (float)v->own_lo.z);
+    in &= v->closed.x ? (g.x <= (float)v->own_hi.x) : (g.x < (float)v->own_hi.x);
+    in &= v->closed.y ? (g.y <= (float)v->own_hi.y) : (g.y < (float)v->own_hi.y);
+    in &= v->closed.z ? (g.z <= (float)v->own_hi.z) : (g.z < (float)v->own_hi.z);
+    return in;
+}
+
+/* Trilinear value at global index g (MODEL.md 1), NaN if a NaN vertex has
+ * non-zero weight (MODEL.md 5).  Zero weights are skipped, so 0 * NaN and
+ * 0 * Inf never enter the sum. */
+inline float sample_volume(__global const float *vol, const volume_t *v, float3 g)
+{
+    float3 l = g - convert_float3(v->off.xyz);
+    int3 hi = v->dim.xyz - 2;
+    int3 i0 = clamp(convert_int3(floor(l)), (int3)(0), max(hi, (int3)(0)));
+    float3 f = clamp(l - convert_float3(i0), 0.0f, 1.0f);
+    float wx[2] = {1.0f - f.x, f.x}, wy[2] = {1.0f - f.y, f.y}, wz[2] = {1.0f - f.z, f.z};
+    size_t sx = 1, sy = (size_t)v->dim.x, sz = (size_t)v->dim.x * (size_t)v->dim.y;
+    size_t base = (size_t)i0.x + sy * (size_t)i0.y + sz * (size_t)i0.z;
+    float acc = 0.0f;
+    for (int c = 0; c < 8; ++c) {
+        int dx = c & 1, dy = (c >> 1) & 1, dz = c >> 2;
+        float w = wx[dx] * wy[dy] * wz[dz];
+        if (w != 0.0f) {
+            float s = vol[base + dx * sx + dy * sy + dz * sz];
+            if (isnan(s)) return NAN;
+            acc += w * s;
+        }
+    }
+    return acc;
+}
+
+/* Piecewise-linear lookup (MODEL.md 2): end values held; at a repeated u the
+ * later point applies.  Returns (r, g, b, a); NaN maps to opacity 0. */
+inline float4 tf_lookup(__constant const float *pts, const tf_t *tf, float s)
+{
+    if (isnan(s)) return (float4)(0.0f);
+    float u = clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f);
+    int n = tf->n;
+    if (u < pts[0]) return vload4(0, pts + 1);
+    int k = 0;
+    while (k + 1 < n && pts[5 * (k + 1)] <= u) ++k;      /* last point with u_k <= u */
+    if (k == n - 1) return vload4(0, pts + 5 * k + 1);
+    float u0 = pts[5 * k], u1 = pts[5 * (k + 1)];
+    float t = (u - u0) / (u1 - u0);                      /* u1 > u >= u0 here */
+    return mix(vload4(0, pts + 5 * k + 1), vload4(0, pts + 5 * (k + 1) + 1), t);
+}
+
+/* Optical depth of one step: a' = 1 - (1 - a)^r = -expm1(-tau), r = ds/unit. */
+inline float optical_depth(float a, float r)
+{
+    return (a >= 1.0f) ? INFINITY : -r * log1p(-a);
+}
+
+/* Compensated running sum (Kahan): sum[0] value, sum[1] compensation. */
+inline void kahan_add(float *sum, float *comp, float x)
+{
+    if (isinf(x)) { *sum = INFINITY; return; }
+    float y = x - *comp;
+    float t = *sum + y;
+    *comp = (t - *sum) - y;
+    *sum = t;
+}
+
+/* Ray-box clipping with the slab method: returns 1 and [t0, t1] (t1 >= t0)
+ * if the ray o + t d meets the closed box [lo, hi].  A zero direction
+ * component (either sign) never divides: the ray is inside that slab or not. */
+inline int clip_ray(float3 o, float3 d, float3 lo, float3 hi, float *t0, float *t1)
+{
+    float a = -INFINITY, b = INFINITY;
+    float oo[3] = {o.x, o.y, o.z}, dd[3] = {d.x, d.y, d.z};
+    float ll[3] = {lo.x, lo.y, lo.z}, hh[3] = {hi.x, hi.y, hi.z};
+    for (int i = 0; i < 3; ++i) {
+        if (dd[i] == 0.0f) {
+            if (oo[i] < ll[i] || oo[i] > hh[i]) return 0;
+        } else {
+            float inv = 1.0f / dd[i];
+            float ta = (ll[i] - oo[i]) * inv, tb = (hh[i] - oo[i]) * inv;
+            a = fmax(a, fmin(ta, tb));
+            b = fmin(b, fmax(ta, tb));
+        }
+    }
+    *t0 = a; *t1 = b;
+    return b >= a;
+}
+
+/* World box of the owned domain. */
+inline void owned_box(const volume_t *v, float3 *lo, float3 *hi)
+{
+    float3 sp = 1.0f / v->inv_spacing.xyz;
+    *lo = v->origin.xyz + convert_float3(v->own_lo.xyz) * sp;
+    *hi = v->origin.xyz + convert_float3(v->own_hi.xyz) * sp;
+}
+
+/* Optical depth along the light ray from `light` to `x` through the owned
+ * domain only (MODEL.md 4): samples s_k = k * step from the light, s_k < |x -
+ * light|, owned by this block.  The clip only bounds the loop (one step of
+ * slack each side); ownership is decided per sample.  Stops past ERT_TAU. */
+inline float light_depth(__global const float *vol, const volume_t *v,
+                         __constant const float *pts, const tf_t *tf,
+                         float3 light, float3 x, float step, float r)
+{
+    float3 dvec = x - light;
+    float dist = length(dvec);
+    if (!(dist > 0.0f)) return 0.0f;
+    float3 dir = dvec / dist;
+    float3 lo, hi, sp = 1.0f / v->inv_spacing.xyz;
+    owned_box(v, &lo, &hi);
+    float t0, t1;
+    /* Widen by half a cell so that float rounding in the clip never drops an
+     * owned sample; ownership is decided exactly below. */
+    if (!clip_ray(light, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)) return 0.0f;
+    t1 = fmin(t1, dist);
+    if (t1 < 0.0f) return 0.0f;
+    int k0 = max(0, (int)floor(t0 / step) - 1);
+    int k1 = (int)ceil(t1 / step) + 1;
+    float tau = 0.0f, comp = 0.0f;
+    for (int k = k0; k <= k1; ++k) {
+        float s = (float)k * step;
+        if (!(s < dist)) break;
+        float3 p = light + s * dir;
+        float3 g = world_to_index(v, p);
+        if (!owns(v, g)) continue;
+        float a = tf_lookup(pts, tf, sample_volume(vol, v, g)).w;
+        if (a > 0.0f) {
+            kahan_add(&tau, &comp, optical_depth(a, r));
+            if (tau > ERT_TAU) break;
+        }
+    }
+    return tau;
+}
+
+/* Trilinear interpolation in a shadow grid of res vertices spanning [lo, hi]
+ * (MODEL.md 6); layout x fastest: index i + L (j + W k). */
+inline float shadow_lookup(__global const float *grid, int4 res, float3 lo, float3 hi, float3 p)
+{
+    float3 q = (p - lo) / (hi - lo) * convert_float3(res.xyz - 1);
+    int3 i0 = clamp(convert_int3(floor(q)), (int3)(0), res.xyz - 2);
+    float3 f = clamp(q - convert_float3(i0), 0.0f, 1.0f);
+    size_t L = (size_t)res.x, LW = (size_t)res.x * (size_t)res.y;
+    size_t b = (size_t)i0.x + L * (size_t)i0.y + LW * (size_t)i0.z;
+    float c00 = mix(grid[b], grid[b + 1], f.x);
+    float c10 = mix(grid[b + L], grid[b + L + 1], f.x);
+    float c01 = mix(grid[b + LW], grid[b + LW + 1], f.x);
+    float c11 = mix(grid[b + LW + L], grid[b + LW + L + 1], f.x);
+    return mix(mix(c00, c10, f.y), mix(c01, c11, f.y), f.z);
+}
+
+#endif

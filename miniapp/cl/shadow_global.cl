@@ -1,0 +1,116 @@
+/* Global shadow volume generation (paper 3.2.3, MODEL.md 6): every vertex of
+ * this rank's shadow grid takes, for each other domain its light ray
+ * crosses, that domain's local transmittance interpolated on the face where
+ * the ray leaves it towards the vertex.  Transmittances along one ray
+ * multiply, so the order of the factors does not matter.
+ *
+ * TRAVERSAL 0 (all-domains, the paper): test the ray against every domain.
+ * TRAVERSAL 1 (block-walk): step through the block grid from the vertex
+ * towards the light, visiting only the domains on the ray (about P^(1/3)).
+ *
+ * Per domain d: bounds[6d .. 6d+5] = lo.xyz, hi.xyz; face_off[6d + f] the
+ * offset of face f in `faces` (-1: not sent); faces f = 2 axis + side
+ * (side 1: the upper face).  A face normal to x is W x H values (y fastest),
+ * normal to y L x H (x fastest), normal to z L x W (x fastest). */
+#include "common.h"
+
+#ifndef TRAVERSAL
+#define TRAVERSAL 0
+#endif
+
+/* Where the segment light -> light + dist dir leaves box d; 1.0f if it does not
+ * cross the box over a positive length (or the face was not sent). */
+inline float domain_factor(__global const float *bounds, __global const int *face_off,
+                           __global const float *faces, int4 sres, int d,
+                           float3 light, float3 dir, float dist)
+{
+    float3 lo = vload3(0, bounds + 6 * d), hi = vload3(0, bounds + 6 * d + 3);
+    float t0, t1;
+    if (!clip_ray(light, dir, lo, hi, &t0, &t1)) return 1.0f;
+    float a0 = fmax(t0, 0.0f), a1 = fmin(t1, dist);
+    if (!(a1 > a0)) return 1.0f;
+    /* The exit axis: the slab whose far plane is reached at t1. */
+    float oo[3] = {light.x, light.y, light.z}, dd[3] = {dir.x, dir.y, dir.z};
+    float ll[3] = {lo.x, lo.y, lo.z}, hh[3] = {hi.x, hi.y, hi.z};
+    int axis = -1;
+    for (int a = 0; a < 3 && axis < 0; ++a) {
+        if (dd[a] == 0.0f) continue;
+        /* Same arithmetic as clip_ray, so the comparison below is exact. */
+        float tf = ((dd[a] > 0.0f ? hh[a] : ll[a]) - oo[a]) * (1.0f / dd[a]);
+        if (tf == t1) axis = a;
+    }
+    if (axis < 0) return 1.0f;
+    int side = dd[axis] > 0.0f;
+    int off = face_off[6 * d + 2 * axis + side];
+    if (off < 0) return 1.0f;
+    float3 q = light + t1 * dir;
+    float3 f = clamp((q - lo) / (hi - lo), 0.0f, 1.0f);
+    float ff[3] = {f.x, f.y, f.z};
+    int rr[3] = {sres.x, sres.y, sres.z};
+    int u = axis == 0 ? 1 : 0, v = axis == 2 ? 1 : 2;   /* the face's two axes */
+    int nu = rr[u], nv = rr[v];
+    float pu = ff[u] * (float)(nu - 1), pv = ff[v] * (float)(nv - 1);
+    int iu = clamp((int)floor(pu), 0, nu - 2), iv = clamp((int)floor(pv), 0, nv - 2);
+    float fu = clamp(pu - (float)iu, 0.0f, 1.0f), fv = clamp(pv - (float)iv, 0.0f, 1.0f);
+    __global const float *F = faces + off;
+    float c0 = mix(F[iu + nu * iv], F[iu + 1 + nu * iv], fu);
+    float c1 = mix(F[iu + nu * (iv + 1)], F[iu + 1 + nu * (iv + 1)], fu);
+    return mix(c0, c1, fv);
+}
+
+__kernel void shadow_global(
+    __global float *transmittance, int4 sres, float4 slo, float4 shi,
+    float4 light, int me, int ndomains,
+    __global const float *bounds, __global const int *face_off, __global const float *faces,
+    /* block-walk: the block grid */
+    int4 blocks, int4 me_index, __global const int *rank_of, __global const float *planes)
+{
+    int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    if (i >= sres.x || j >= sres.y || k >= sres.z) return;
+    float3 f = (float3)((float)i, (float)j, (float)k) / convert_float3(sres.xyz - 1);
+    float3 x = mix(slo.xyz, shi.xyz, f);
+    if (i == sres.x - 1) x.x = shi.x;
+    if (j == sres.y - 1) x.y = shi.y;
+    if (k == sres.z - 1) x.z = shi.z;
+    size_t idx = i + sres.x * (j + sres.y * (size_t)k);
+    float3 dvec = x - light.xyz;
+    float dist = length(dvec);
+    if (!(dist > 0.0f)) return;                 /* the vertex is the light: T = 1 */
+    float3 dir = dvec / dist;
+    float T = transmittance[idx];
+#if TRAVERSAL == 0
+    for (int d = 0; d < ndomains && T > 0.0f; ++d)
+        if (d != me) T *= domain_factor(bounds, face_off, faces, sres, d, light.xyz, dir, dist);
+#else
+    /* Walk back from the vertex's block towards the light (Amanatides-Woo
+     * over the block grid).  Axes that reach their plane at the same t step
+     * together, so a ray through an edge or corner skips the blocks it only
+     * touches, as the all-domains test does. */
+    int c[3] = {me_index.x, me_index.y, me_index.z};
+    int nb[3] = {blocks.x, blocks.y, blocks.z};
+    float bd[3] = {-dir.x, -dir.y, -dir.z}, xo[3] = {x.x, x.y, x.z};
+    int poff[3] = {0, blocks.x + 1, blocks.x + blocks.y + 2};
+    for (int guard = 0; guard < nb[0] + nb[1] + nb[2] + 3 && T > 0.0f; ++guard) {
+        float texit = INFINITY;
+        for (int a = 0; a < 3; ++a) {
+            if (bd[a] == 0.0f) continue;
+            float plane = planes[poff[a] + c[a] + (bd[a] > 0.0f)];
+            texit = fmin(texit, (plane - xo[a]) / bd[a]);
+        }
+        if (!(texit < dist)) break;             /* the light is in this block */
+        int out = 0;
+        for (int a = 0; a < 3; ++a) {
+            if (bd[a] == 0.0f) continue;
+            float plane = planes[poff[a] + c[a] + (bd[a] > 0.0f)];
+            if ((plane - xo[a]) / bd[a] == texit) {
+                c[a] += bd[a] > 0.0f ? 1 : -1;
+                out |= c[a] < 0 || c[a] >= nb[a];
+            }
+        }
+        if (out) break;                         /* left the volume */
+        int d = rank_of[c[0] + nb[0] * (c[1] + nb[1] * c[2])];
+        T *= domain_factor(bounds, face_off, faces, sres, d, light.xyz, dir, dist);
+    }
+#endif
+    transmittance[idx] = T;
+}

@@ -1,0 +1,148 @@
+"""Block decomposition of the global vertex grid (paper section 3.2).
+
+The volume's cells are split into a BX x BY x BZ grid of axis-aligned blocks.
+A block that owns cells [c0, c1) along an axis holds the vertices c0..c1
+(inclusive), so neighbouring blocks share one vertex plane and trilinear
+sampling inside a block needs nothing beyond it; central differences (phong)
+need one ghost vertex more on each side that is not a global bound.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import DecompositionError
+
+
+def split_axis(n_vertices: int, nblocks: int) -> list[tuple[int, int]]:
+    """Cells [0, n_vertices-1) split into nblocks near-equal runs (c0, c1)."""
+    ncells = n_vertices - 1
+    if nblocks < 1:
+        raise DecompositionError(f"need at least 1 block per axis, got {nblocks}")
+    if nblocks > ncells:
+        raise DecompositionError(
+            f"{nblocks} blocks along an axis of {n_vertices} vertices ({ncells} cells): "
+            "each block needs at least one cell")
+    edges = [(ncells * i) // nblocks for i in range(nblocks + 1)]
+    return [(edges[i], edges[i + 1]) for i in range(nblocks)]
+
+
+def factor_blocks(nranks: int, dims: tuple[int, int, int]) -> tuple[int, int, int]:
+    """Near-cubic blocks: the factorisation bx*by*bz = nranks whose blocks are
+    closest to cubes (smallest largest-to-smallest cell-count ratio), that fits."""
+    if nranks < 1:
+        raise DecompositionError(f"need at least one rank, got {nranks}")
+    cells = [d - 1 for d in dims]
+    best = None
+    for bx in range(1, nranks + 1):
+        if nranks % bx:
+            continue
+        for by in range(1, nranks // bx + 1):
+            if (nranks // bx) % by:
+                continue
+            bz = nranks // (bx * by)
+            b = (bx, by, bz)
+            if any(n > c for n, c in zip(b, cells)):
+                continue
+            sizes = [c / n for c, n in zip(cells, b)]
+            # Ties: the lexicographically smallest tuple, so the choice is stable.
+            score = (round(max(sizes) / min(sizes), 9), b)
+            if best is None or score < best[0]:
+                best = (score, b)
+    if best is None:
+        raise DecompositionError(
+            f"{nranks} ranks cannot be arranged as blocks of at least one cell "
+            f"in a {dims[0]}x{dims[1]}x{dims[2]} volume")
+    return best[1]
+
+
+@dataclass(frozen=True)
+class Block:
+    rank: int
+    index: tuple[int, int, int]          # position in the block grid
+    lo: tuple[int, int, int]             # first owned vertex (x, y, z)
+    hi: tuple[int, int, int]             # last owned vertex, inclusive
+    ghost_lo: tuple[int, int, int]       # first vertex read (with the ghost layer)
+    ghost_hi: tuple[int, int, int]       # last vertex read, inclusive
+
+    @property
+    def read_shape(self) -> tuple[int, int, int]:
+        """numpy shape (nz, ny, nx) of the block as read, ghosts included."""
+        return tuple(self.ghost_hi[a] - self.ghost_lo[a] + 1 for a in (2, 1, 0))
+
+
+@dataclass(frozen=True)
+class Decomposition:
+    dims: tuple[int, int, int]
+    blocks_per_axis: tuple[int, int, int]
+    blocks: tuple[Block, ...]            # indexed by rank
+    origin: tuple[float, float, float]
+    spacing: tuple[float, float, float]
+
+    @property
+    def nblocks(self) -> int:
+        return len(self.blocks)
+
+    def bounds(self, rank: int) -> tuple[np.ndarray, np.ndarray]:
+        """World-space box [lo, hi] of a rank's domain."""
+        b = self.blocks[rank]
+        o, s = np.asarray(self.origin), np.asarray(self.spacing)
+        return o + np.asarray(b.lo) * s, o + np.asarray(b.hi) * s
+
+    def upper_closed(self, rank: int) -> tuple[bool, bool, bool]:
+        """Whether the block's upper face is a global bound (samples on it are kept)."""
+        b = self.blocks[rank]
+        return tuple(b.hi[a] == self.dims[a] - 1 for a in range(3))
+
+    def visibility_order(self, eye) -> list[int]:
+        """Front-to-back order of the blocks for a camera at `eye`.
+
+        Exact for a grid of boxes, camera inside or outside: along any ray the
+        block index on each axis moves monotonically away from the camera's
+        slab, so the sum over axes of |block index - camera slab| strictly
+        grows along the ray; sorting by it never puts an occluder behind.
+        """
+        eye = np.asarray(eye, dtype=float)
+        o, s = np.asarray(self.origin), np.asarray(self.spacing)
+        g = (eye - o) / s           # camera in global vertex-index units
+        slab = []
+        for a in range(3):
+            starts = sorted({b.lo[a] for b in self.blocks})
+            slab.append(int(np.searchsorted(starts, g[a], side="right")) - 1)
+        def key(r):
+            b = self.blocks[r]
+            idx = b.index
+            return (sum(abs(idx[a] - min(max(slab[a], 0), self.blocks_per_axis[a] - 1))
+                        for a in range(3)), r)
+        return sorted(range(self.nblocks), key=key)
+
+
+def decompose(dims, nranks: int, origin, spacing, blocks=None, ghost: int = 1) -> Decomposition:
+    """Split a volume of `dims` (nx, ny, nz) vertices among `nranks` ranks."""
+    dims = tuple(int(d) for d in dims)
+    if blocks is None:
+        blocks = factor_blocks(nranks, dims)
+    blocks = tuple(int(b) for b in blocks)
+    if int(np.prod(blocks)) != nranks:
+        raise DecompositionError(
+            f"--blocks {blocks[0]} {blocks[1]} {blocks[2]} makes {int(np.prod(blocks))} blocks "
+            f"for {nranks} ranks")
+    runs = []
+    for a in range(3):
+        try:
+            runs.append(split_axis(dims[a], blocks[a]))
+        except DecompositionError as e:
+            raise DecompositionError(f"axis {'xyz'[a]}: {e}") from None
+    out = []
+    for rank, (k, j, i) in enumerate(itertools.product(*(range(b) for b in blocks[::-1]))):
+        idx = (i, j, k)
+        lo = tuple(runs[a][idx[a]][0] for a in range(3))
+        hi = tuple(runs[a][idx[a]][1] for a in range(3))
+        glo = tuple(max(lo[a] - ghost, 0) for a in range(3))
+        ghi = tuple(min(hi[a] + ghost, dims[a] - 1) for a in range(3))
+        out.append(Block(rank, idx, lo, hi, glo, ghi))
+    return Decomposition(dims, blocks, tuple(out), tuple(map(float, origin)),
+                         tuple(map(float, spacing)))

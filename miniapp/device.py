@@ -1,0 +1,136 @@
+"""OpenCL devices, contexts and programs (built once per context, kernels kept).
+
+Device choice, first match wins: an explicit selection (``--device`` or the
+scene's ``[device] select``), then ``PYOPENCL_CTX``, then the embedded
+default, a PoCL CPU device, then any CPU, then the first device.  A
+selection is ``P:D`` (platform and device indices, as PYOPENCL_CTX), ``P``,
+or a case-insensitive substring of the platform or device name.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+
+import numpy as np
+import pyopencl as cl
+
+from .errors import DeviceError
+
+CL_DIR = resources.files("miniapp") / "cl"
+
+
+def list_devices() -> list[tuple[str, cl.Device]]:
+    """All OpenCL devices as ("P:D", device)."""
+    out = []
+    try:
+        platforms = cl.get_platforms()
+    except cl.Error:
+        return out
+    for p_i, p in enumerate(platforms):
+        try:
+            devs = p.get_devices()
+        except cl.Error:
+            continue
+        for d_i, d in enumerate(devs):
+            out.append((f"{p_i}:{d_i}", d))
+    return out
+
+
+def describe(dev: cl.Device) -> str:
+    return f"{dev.name.strip()} ({dev.platform.name.strip()}, {dev.version.strip()})"
+
+
+def pick_device(select: str | None = None, node_rank: int = 0) -> cl.Device:
+    devs = list_devices()
+    if not devs:
+        raise DeviceError("no OpenCL device found (install the PoCL wheel: pip install 'pyopencl[pocl]')")
+    if select is None:
+        select = os.environ.get("PYOPENCL_CTX") or None
+    if select is not None:
+        s = select.strip()
+        if ":" in s and all(x.strip().isdigit() for x in s.split(":", 1)):
+            hits = [d for key, d in devs if key == f"{int(s.split(':')[0])}:{int(s.split(':')[1])}"]
+        elif s.isdigit():
+            hits = [d for key, d in devs if key.split(":")[0] == s]
+        else:
+            low = s.lower()
+            hits = [d for _, d in devs if low in d.name.lower() or low in d.platform.name.lower()]
+        if not hits:
+            known = "; ".join(f"{k} {describe(d)}" for k, d in devs)
+            raise DeviceError(f"no OpenCL device matches {select!r} (devices: {known})")
+        return hits[node_rank % len(hits)]
+    gpus = [d for _, d in devs if d.type & cl.device_type.GPU]
+    if gpus:
+        # Several GPUs on a node: each rank takes one by its rank within the node.
+        return gpus[node_rank % len(gpus)]
+    pocl = [d for _, d in devs if "portable computing language" in d.platform.name.lower()
+            and d.type & cl.device_type.CPU]
+    cpus = pocl or [d for _, d in devs if d.type & cl.device_type.CPU]
+    return (cpus or [devs[0][1]])[0]
+
+
+@dataclass
+class Device:
+    """A context, a profiling queue and the programs built on them."""
+    device: cl.Device
+    context: cl.Context
+    queue: cl.CommandQueue
+    build_seconds: float = 0.0
+    _programs: dict = field(default_factory=dict)
+    _kernels: dict = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return self.device.name.strip()
+
+    def kernel(self, source: str, name: str, defines: dict | None = None) -> cl.Kernel:
+        """Kernel `name` of cl/`source`, built once per (source, defines)."""
+        opts = tuple(sorted((defines or {}).items()))
+        key = (source, opts)
+        prg = self._programs.get(key)
+        if prg is None:
+            text = (CL_DIR / source).read_text()
+            header = (CL_DIR / "common.h").read_text()
+            # The header is inlined rather than found through -I, so that a
+            # path with spaces or an installed zip never breaks the build.
+            text = text.replace('#include "common.h"', header)
+            options = [f"-D{k}={v}" for k, v in opts]
+            t0 = time.perf_counter()
+            try:
+                prg = cl.Program(self.context, text).build(options=options)
+            except cl.RuntimeError as e:
+                raise DeviceError(f"building cl/{source} failed on {self.name}: {e}") from None
+            self.build_seconds += time.perf_counter() - t0
+            self._programs[key] = prg
+        kkey = (key, name)
+        k = self._kernels.get(kkey)
+        if k is None:
+            k = self._kernels[kkey] = getattr(prg, name)
+        return k
+
+    def buffer(self, array: np.ndarray) -> cl.Buffer:
+        mf = cl.mem_flags
+        a = np.ascontiguousarray(array)
+        if a.nbytes == 0:
+            a = np.zeros(1, dtype=a.dtype)
+        return cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)
+
+    def empty(self, nbytes: int) -> cl.Buffer:
+        if nbytes > self.device.max_mem_alloc_size:
+            raise DeviceError(
+                f"{nbytes / 2**20:.1f} MiB is more than {self.name} can allocate at once "
+                f"({self.device.max_mem_alloc_size / 2**20:.0f} MiB)")
+        return cl.Buffer(self.context, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
+
+
+def open_device(select: str | None = None, node_rank: int = 0) -> Device:
+    dev = pick_device(select, node_rank)
+    try:
+        ctx = cl.Context([dev])
+        q = cl.CommandQueue(ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
+    except cl.Error as e:
+        raise DeviceError(f"cannot open {describe(dev)}: {e}") from None
+    return Device(dev, ctx, q)

@@ -1,0 +1,21 @@
+"""Exceptions the library raises; drivers turn them into one clear line."""
+
+
+class MiniappError(Exception):
+    """Base class: the message is meant for the user, as it is."""
+
+
+class SceneError(MiniappError):
+    """A scene file (or a --set override) is invalid."""
+
+
+class InputError(MiniappError):
+    """A volume file cannot be read as asked."""
+
+
+class DeviceError(MiniappError):
+    """No usable OpenCL device, or a device-side failure."""
+
+
+class DecompositionError(MiniappError):
+    """The volume cannot be split into the requested blocks."""
