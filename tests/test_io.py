@@ -323,3 +323,32 @@ def test_block_files_errors(tmp_path, layouts):
         io.volume_info(pattern, ds)
     with _raises(first, "no dataset '/other'"):
         io.volume_info(pattern, "/other")
+
+
+@pytest.mark.parametrize("blocks", [(1, 1, 1), (3, 2, 4), (5, 1, 2), (2, 6, 1)])
+def test_coverage_of_decompositions(blocks):
+    from miniapp.decomposition import decompose
+    dims = (11, 9, 7)
+    dec = decompose(dims, int(np.prod(blocks)), (0, 0, 0), (1, 1, 1), blocks=blocks, ghost=0)
+    pieces = [io._Piece("f.h5", f"b{b.rank}", b.lo, b.hi) for b in dec.blocks]
+    io._check_coverage("f.h5", dims, pieces, True)
+    if len(pieces) > 1:
+        with pytest.raises(InputError, match="gap"):
+            io._check_coverage("f.h5", dims, pieces[1:], True)
+        b = dec.blocks[0]
+        grown = io._Piece("f.h5", "b0", b.lo, tuple(min(h + 1, n - 1) for h, n in zip(b.hi, dims)))
+        with pytest.raises(InputError, match="b0.*overlap|overlap.*b0"):
+            io._check_coverage("f.h5", dims, [grown] + pieces[1:], True)
+
+
+def test_raw_file_read_in_place_matches_fromfile():
+    """A .raw path in the Open SciVis naming is read through a memory map."""
+    from conftest import SHARED_DATA
+    raw = SHARED_DATA / "nucleon_41x41x41_uint8.raw"
+    if not raw.exists():
+        pytest.skip(f"shared data folder {SHARED_DATA} is absent")
+    info = io.volume_info(raw, "ignored")
+    assert info.dims == (41, 41, 41) and info.layout == "raw"
+    full = np.fromfile(raw, dtype=np.uint8).reshape(41, 41, 41).astype(np.float32)
+    part = io.read_extent(raw, "ignored", (3, 5, 7), (20, 30, 40))
+    np.testing.assert_array_equal(part, full[7:41, 5:31, 3:21])
