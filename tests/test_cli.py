@@ -1,0 +1,112 @@
+"""miniapp-render as a user runs it: the default scene, outputs, timings, and
+bad scenes refused with one clear line and no output."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from miniapp.output import read_image
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT = ROOT / "inputs" / "default.toml"
+RENDER = Path(sys.executable).parent / "miniapp-render"
+SMALL = ["--set", "camera.width=64", "--set", "camera.height=56"]
+
+
+def run_cli(*args, timeout=300):
+    return subprocess.run([str(RENDER), *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_default_scene_renders_all_formats(tmp_path):
+    outs = [tmp_path / "a.png", tmp_path / "a.exr", tmp_path / "a.npy"]
+    csvp = tmp_path / "t.csv"
+    p = run_cli(DEFAULT, *SMALL, *sum((["--output", o] for o in outs), []), "--timings", csvp)
+    assert p.returncode == 0, p.stderr
+    for o in outs:
+        assert f"image: {o}" in p.stdout
+    assert "VERIFY" in p.stdout and "RESULT" in p.stdout
+    npy = np.load(outs[2])
+    assert npy.shape == (56, 64, 4) and npy.dtype == np.float32
+    assert npy[..., 3].max() > 0.5, "the default scene shows something"
+    exr = read_image(outs[1])
+    np.testing.assert_array_equal(exr, npy)
+    png = read_image(outs[0])
+    # MODEL.md 7: the PNG is the premultiplied RGB over black, clamped, 8-bit.
+    assert png.shape == (56, 64, 3)
+    np.testing.assert_allclose(png, np.clip(npy[..., :3], 0, 1), atol=0.5 / 255 + 1e-6)
+    rows = list(csv.DictReader(csvp.open()))
+    phases = {r["phase"] for r in rows}
+    assert phases == {"build", "load", "shadow.local", "shadow.exchange", "shadow.global",
+                      "render", "composite", "write", "total"}
+    assert all(r["shading"] == "shadow" and r["ranks"] == "1" for r in rows)
+    assert float(next(r for r in rows if r["phase"] == "render")["seconds"]) > 0
+    # Appending a second run keeps one header.
+    p = run_cli(DEFAULT, *SMALL, "--set", "render.shading=none", "--timings", csvp)
+    assert p.returncode == 0, p.stderr
+    text = csvp.read_text().splitlines()
+    assert sum(1 for line in text if line.startswith("dataset,")) == 1
+    assert {r["shading"] for r in csv.DictReader(csvp.open())} == {"shadow", "none"}
+
+
+def test_list_devices():
+    p = run_cli("--list-devices")
+    assert p.returncode == 0 and ":" in p.stdout
+
+
+BAD = [
+    ("render.step=-0.5", "render.step"),
+    ("camera.fov=180", "camera.fov"),
+    ("camera.fov=0", "camera.fov"),
+    ("camera.up=[-1.185, -0.785, -1.385]", "camera.up"),       # parallel to look_at - position
+    ("transfer_function.points=[[0.5,0,0,0,0],[0.2,1,1,1,1]]", "transfer_function.points[1]"),
+    ("transfer_function.points=[[0.0,0,0,0,0],[1.5,1,1,1,1]]", "transfer_function.points[1][0]"),
+    ("shadow.resolution=[0, 32, 32]", "shadow.resolution[0]"),
+    ("shadow.resolution=[32, -4, 32]", "shadow.resolution[1]"),
+    ("camera.width=\"wide\"", "camera.width"),
+    ("render.shadows=true", "render.shadows"),
+]
+
+
+@pytest.mark.parametrize("override,field", BAD)
+def test_bad_scene_one_line_no_output(tmp_path, override, field):
+    """The driver exits 1 and prints one line naming the field and the file;
+    nothing is written."""
+    out = tmp_path / "x.png"
+    proc = subprocess.run([sys.executable, "-c",
+                           "import sys; from miniapp.drivers.render import main; "
+                           "sys.exit(main(sys.argv[1:]))",
+                           str(DEFAULT), "--set", override, "--output", str(out),
+                           "--timings", str(tmp_path / "t.csv")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert field in lines[0] and "default.toml" in lines[0], lines[0]
+    assert "Traceback" not in proc.stderr
+    assert not out.exists() and not (tmp_path / "t.csv").exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_scene_file_via_console_script(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(DEFAULT.read_text().replace("fov = 35.0", "fov = 200.0"))
+    out = tmp_path / "x.npy"
+    p = run_cli(bad, "--output", out)
+    assert p.returncode == 1
+    assert p.stderr.strip().count("\n") == 0 and "camera.fov" in p.stderr and "bad.toml" in p.stderr
+    assert not out.exists()
+
+
+def test_missing_volume_is_one_line(tmp_path):
+    sc = tmp_path / "s.toml"
+    sc.write_text(DEFAULT.read_text().replace('"perlin-64.h5"', '"nowhere.h5"'))
+    p = run_cli(sc, "--output", tmp_path / "x.png")
+    assert p.returncode == 1 and "nowhere.h5" in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "x.png").exists()

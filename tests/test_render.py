@@ -1,0 +1,187 @@
+"""The kernels against the float64 reference (tests/reference.py, written from
+MODEL.md) and against closed forms, on one rank."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import reference as ref
+from miniapp.render import BlockData, Renderer
+
+POINTS = ((0.0, 0.0, 0.0, 0.0, 0.0),
+          (0.3, 0.9, 0.5, 0.1, 0.05),
+          (0.6, 0.2, 0.8, 0.4, 0.35),
+          (1.0, 1.0, 1.0, 1.0, 0.8))
+
+
+def blob_volume(n=(20, 18, 22), seed=3):
+    """A smooth field of a few Gaussian blobs, numpy shape (nz, ny, nx)."""
+    rng = np.random.default_rng(seed)
+    z, y, x = np.meshgrid(*(np.arange(k, dtype=np.float64) for k in n[::-1]), indexing="ij")
+    v = np.zeros_like(x)
+    for _ in range(5):
+        c = rng.uniform(0.2, 0.8, 3) * np.asarray(n)
+        r = rng.uniform(2.0, 5.0)
+        v += np.exp(-((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2) / (2 * r * r))
+    return v / v.max()
+
+
+def kernel_render(device, scene, vol, origin=(0.0, 0.0, 0.0), spacing=(1.0, 1.0, 1.0)):
+    """One-rank image from the OpenCL kernels (shadow volume first if asked)."""
+    n = tuple(vol.shape[::-1])
+    b = BlockData(vol.astype(np.float32), (0, 0, 0), (0, 0, 0), tuple(d - 1 for d in n), n,
+                  tuple(origin), tuple(spacing))
+    rng = scene.transfer_function.range or (float(np.nanmin(vol)), float(np.nanmax(vol)))
+    r = Renderer(device, scene, b, rng)
+    if scene.render.shading == "shadow":
+        r.shadow_local()
+    (x, y, w, h), part = r.render()
+    img = np.zeros((scene.camera.height, scene.camera.width, 4), dtype=np.float32)
+    img[y:y + h, x:x + w] = part
+    return img, r
+
+
+def scene_for(shading, **kw):
+    args = dict(points=POINTS, position=(52.0, 35.0, 60.0), look_at=(9.5, 8.5, 10.5),
+                width=40, height=36, fov=32.0, shading=shading, step=0.5,
+                light=(-15.0, 40.0, 5.0), light_step=0.7, resolution=(12, 12, 12),
+                origin=(0.0, 0.0, 0.0), spacing=(1.0, 1.0, 1.0))
+    args.update(kw)
+    return ref.make_scene(**args)
+
+
+# Tolerances: float32 kernels against the float64 model (measured: PSNR about
+# 143 dB, largest difference 1.3e-6).  A sample within float rounding of the
+# volume's bounds could be taken by one and not the other; these scenes have
+# none, so the bounds are tight: a wrong sample, weight or shading term fails.
+PSNR_MIN = 100.0
+MAX_ABS = 2e-5
+
+
+@pytest.mark.parametrize("shading", ["none", "exact", "shadow", "phong"])
+def test_modes_match_reference(device, shading):
+    vol = blob_volume()
+    sc = scene_for(shading)
+    img, _ = kernel_render(device, sc, vol)
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    m = ref.metrics(img, want)
+    assert want[..., 3].max() > 0.3, "the scene must show something"
+    assert m["psnr"] >= PSNR_MIN, m
+    assert np.abs(img - want).max() <= MAX_ABS, m
+    assert np.isfinite(img).all()
+
+
+@pytest.mark.parametrize("shading", ["none", "shadow", "phong"])
+def test_modes_match_reference_anisotropic_spacing(device, shading):
+    """Non-unit origin and spacing, unit distance defaulting to min(spacing)."""
+    vol = blob_volume((16, 20, 14), seed=5)
+    o, s = (-3.0, 2.0, 1.0), (1.2, 0.8, 1.5)
+    c = [o[a] + 0.5 * (vol.shape[2 - a] - 1) * s[a] for a in range(3)]
+    sc = scene_for(shading, look_at=c, position=(c[0] + 40, c[1] + 25, c[2] + 45),
+                   origin=o, spacing=s, light=(c[0] - 30, c[1] + 30, c[2]))
+    img, _ = kernel_render(device, sc, vol, o, s)
+    want = ref.render(sc, vol, o, s)
+    m = ref.metrics(img, want)
+    assert m["psnr"] >= PSNR_MIN, m
+    assert np.abs(img - want).max() <= MAX_ABS, m
+
+
+def _count_samples(t0, t1, step):
+    """Integers k >= 0 with t0 <= k step <= t1 (float64), and whether that is
+    robust (no k step within 1e-4 step of a bound)."""
+    a, b = max(t0, 0.0) / step, t1 / step
+    robust = min(abs(a - round(a)), abs(b - round(b))) > 1e-4
+    return max(0, math.floor(b) - math.ceil(a) + 1), robust
+
+
+def test_homogeneous_cube_head_on_closed_form(device):
+    """alpha = 1 - (1 - a')^n, n the samples inside the cube (MODEL.md 2, 3)."""
+    n = 11
+    vol = np.full((n, n, n), 0.5)
+    a, step = 0.3, 0.37
+    pts = ((0.0, 1.0, 1.0, 1.0, a), (1.0, 1.0, 1.0, 1.0, a))
+    sc = scene_for("none", points=pts, position=(5.0, 5.0, 40.0), look_at=(5.0, 5.0, 0.0),
+                   fov=10.0, width=25, height=25, step=step)
+    img, _ = kernel_render(device, sc, vol)
+    eye, dirs = ref.camera_rays(sc.camera)
+    ap = 1.0 - (1.0 - a) ** step
+    checked = 0
+    for j in range(25):
+        for i in range(25):
+            d = dirs[j, i]
+            lo, hi = np.zeros(3), np.full(3, n - 1.0)
+            with np.errstate(divide="ignore"):
+                ta, tb = (lo - eye) / d, (hi - eye) / d
+            t0, t1 = np.minimum(ta, tb).max(), np.maximum(ta, tb).min()
+            if t1 < t0:
+                assert img[j, i, 3] == 0.0
+                continue
+            k, robust = _count_samples(t0, t1, step)
+            if not robust:
+                continue
+            want = 1.0 - (1.0 - ap) ** k
+            assert img[j, i, 3] == pytest.approx(want, abs=2e-6), (i, j, k)
+            assert img[j, i, :3] == pytest.approx([want] * 3, abs=2e-6)
+            checked += 1
+    assert checked > 300
+
+
+def test_light_through_homogeneous_slab_closed_form(device):
+    """Shadow-grid vertices behind a slab: T = (1 - a')^m (MODEL.md 4)."""
+    nx, ny, nz = 9, 6, 6
+    vol = np.full((nz, ny, nx), 0.5)
+    a, lstep = 0.2, 0.45
+    pts = ((0.0, 1.0, 1.0, 1.0, a), (1.0, 1.0, 1.0, 1.0, a))
+    light = np.array([-3.3, 2.2, 2.6])
+    res = (9, 6, 6)
+    sc = scene_for("shadow", points=pts, light=tuple(light), light_step=lstep, resolution=res)
+    _, r = kernel_render(device, sc, vol)
+    grid = r.read_shadow()
+    ap = 1.0 - (1.0 - a) ** lstep
+    checked = 0
+    for k in range(res[2]):
+        for j in range(res[1]):
+            for i in range(res[0]):
+                x = np.array([i * (nx - 1) / (res[0] - 1), j * (ny - 1) / (res[1] - 1),
+                              k * (nz - 1) / (res[2] - 1)])
+                dvec = x - light
+                dist = np.linalg.norm(dvec)
+                d = dvec / dist
+                lo, hi = np.zeros(3), np.array([nx - 1.0, ny - 1.0, nz - 1.0])
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ta, tb = (lo - light) / d, (hi - light) / d
+                t0 = np.nanmax(np.minimum(ta, tb))
+                # Samples inside the box before the vertex: s_k < dist.
+                m, robust = _count_samples(t0, dist - 1e-9, lstep)
+                if not robust or abs(dist / lstep - round(dist / lstep)) < 1e-4:
+                    continue
+                assert grid[k, j, i] == pytest.approx((1.0 - ap) ** m, rel=1e-5, abs=1e-7), (i, j, k, m)
+                checked += 1
+    assert checked > 100
+
+
+@pytest.mark.parametrize("shading", ["none", "exact", "shadow", "phong"])
+def test_transparent_volume_is_all_zero(device, shading):
+    vol = blob_volume()
+    pts = ((0.0, 1.0, 0.5, 0.2, 0.0), (1.0, 0.3, 0.5, 1.0, 0.0))
+    img, _ = kernel_render(device, scene_for(shading, points=pts), vol)
+    assert not img.any()
+
+
+def test_shadow_converges_to_exact(device):
+    """Error against exact falls monotonically over shadow resolutions 4..32."""
+    vol = blob_volume((24, 24, 24), seed=11)
+    pts = ((0.0, 0.0, 0.0, 0.0, 0.0), (0.25, 0.8, 0.8, 0.8, 0.0),
+           (0.5, 0.9, 0.7, 0.4, 0.6), (1.0, 1.0, 1.0, 1.0, 0.9))
+    base = dict(points=pts, position=(60.0, 40.0, 70.0), look_at=(11.5, 11.5, 11.5),
+                light=(11.5, 60.0, 11.5), width=48, height=48)
+    exact, _ = kernel_render(device, scene_for("exact", **base), vol)
+    errs = []
+    for r in (4, 8, 16, 32):
+        img, _ = kernel_render(device, scene_for("shadow", resolution=(r, r, r), **base), vol)
+        errs.append(ref.metrics(img, exact)["rmse"])
+    assert all(b < a for a, b in zip(errs, errs[1:])), errs
+    assert errs[-1] < 0.25 * errs[0], errs
