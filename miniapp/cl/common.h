@@ -106,10 +106,13 @@ inline float optical_depth(float a, float r)
     return (a >= 1.0f) ? INFINITY : -r * log1p(-a);
 }
 
-/* Compensated running sum (Kahan): sum[0] value, sum[1] compensation. */
+/* Compensated running sum (Kahan): sum[0] value, sum[1] compensation.  An
+ * infinite depth (a = 1) is absorbing: once the sum is infinite it stays so
+ * and the compensation is cleared, else the next finite x would make
+ * comp = (inf - inf) - y = NaN and the sum NaN after it. */
 inline void kahan_add(float *sum, float *comp, float x)
 {
-    if (isinf(x)) { *sum = INFINITY; return; }
+    if (isinf(x) || isinf(*sum)) { *sum = INFINITY; *comp = 0.0f; return; }
     float y = x - *comp;
     float t = *sum + y;
     *comp = (t - *sum) - y;
@@ -118,7 +121,11 @@ inline void kahan_add(float *sum, float *comp, float x)
 
 /* Ray-box clipping with the slab method: returns 1 and [t0, t1] (t1 >= t0)
  * if the ray o + t d meets the closed box [lo, hi].  A zero direction
- * component (either sign) never divides: the ray is inside that slab or not. */
+ * component (either sign) never divides: the ray is inside that slab or not.
+ * The slab distances are quotients, not products with 1 / d: a subnormal d
+ * has 1 / d = inf, and (lo - o) * inf is NaN for an origin on the face
+ * (0 * inf), which fmin/fmax then drop, losing the slab; (lo - o) / d is
+ * +-0 there and +-inf beyond, never NaN, and rounded once. */
 inline int clip_ray(float3 o, float3 d, float3 lo, float3 hi, float *t0, float *t1)
 {
     float a = -INFINITY, b = INFINITY;
@@ -128,8 +135,7 @@ inline int clip_ray(float3 o, float3 d, float3 lo, float3 hi, float *t0, float *
         if (dd[i] == 0.0f) {
             if (oo[i] < ll[i] || oo[i] > hh[i]) return 0;
         } else {
-            float inv = 1.0f / dd[i];
-            float ta = (ll[i] - oo[i]) * inv, tb = (hh[i] - oo[i]) * inv;
+            float ta = (ll[i] - oo[i]) / dd[i], tb = (hh[i] - oo[i]) / dd[i];
             a = fmax(a, fmin(ta, tb));
             b = fmin(b, fmax(ta, tb));
         }
