@@ -157,6 +157,7 @@ def run(scene: Scene, comm=None, options: RunOptions | None = None) -> RunResult
     # -- build: device, programs, buffers ------------------------------------
     t0 = time.perf_counter()
     dev: Device = agree(comm, open_device, opt.device or scene.device, _node_rank(comm))
+    agree(comm, _check_image_fits, dev, scene.camera)
     renderer: Renderer = agree(comm, Renderer, dev, scene, block, tf_range, whole)
     if shading == "shadow" and P > 1:
         agree(comm, dev.kernel, "shadow_global.cl", "shadow_global",
@@ -228,6 +229,18 @@ def run(scene: Scene, comm=None, options: RunOptions | None = None) -> RunResult
     flat = [r for rank_rows in records for r in rank_rows] if me == 0 else []
     return RunResult(image if me == 0 else None, flat, run_info, describe(dev.device),
                      written, nonfinite, shadow_grids)
+
+
+def _check_image_fits(dev: Device, cam: Camera) -> None:
+    """A float RGBA image of width x height must fit one device allocation
+    (the partial image of a block can be the whole screen)."""
+    nbytes = 16 * cam.width * cam.height
+    limit = int(dev.device.max_mem_alloc_size)
+    if nbytes > limit:
+        raise MiniappError(
+            f"camera.width x camera.height = {cam.width} x {cam.height} needs "
+            f"{nbytes / 2**20:.0f} MiB of float RGBA, more than {dev.name} can allocate "
+            f"at once ({limit / 2**20:.0f} MiB)")
 
 
 def _raise(msg: str):

@@ -1,0 +1,86 @@
+"""Run several configurations of one scene under mpiexec, save them at the root.
+
+    mpiexec -n 8 python tests/mpi_job.py SCENE.toml --out out.npz \\
+        [--set KEY=VALUE ...] [--blocks BX BY BZ] --configs configs.json
+
+configs.json is a list of {"name": str, "set": [KEY=VALUE, ...]} (optional
+"blocks": [BX, BY, BZ]); each one is the scene with the base --set overrides
+and then its own, run by miniapp.pipeline.run with keep_shadow=True.  The root
+saves with numpy.savez, for every configuration NAME:
+
+    NAME/image          the composited image (H, W, 4)
+    NAME/grid<r>        rank r's shadow grid (H, W, L), where shading = "shadow"
+    NAME/bounds<r>      rank r's domain, lo.xyz and hi.xyz
+    NAME/blocks         the block grid (BX, BY, BZ)
+
+and "__configs__" (the names, in order).  One launch runs them all, so that
+the tests pay for MPI start-up and device set-up once.  Any failure prints one
+line on the root and exits 1 on every rank.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("scene")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--blocks", nargs=3, type=int)
+    ap.add_argument("--configs", required=True, help="a JSON file, or JSON text")
+    args = ap.parse_args(argv)
+
+    from mpi4py import MPI
+    from miniapp.errors import MiniappError
+    from miniapp.pipeline import RunOptions, run
+    from miniapp.scene import load_scene
+
+    comm = MPI.COMM_WORLD
+    root = comm.rank == 0
+    text = args.configs
+    if not text.lstrip().startswith("["):
+        with open(text) as f:
+            text = f.read()
+    configs = json.loads(text)
+    out: dict[str, np.ndarray] = {}
+    try:
+        for cfg in configs:
+            name = cfg["name"]
+            scene = load_scene(args.scene, list(args.overrides) + list(cfg.get("set", [])))
+            blocks = cfg.get("blocks", args.blocks)
+            opts = RunOptions(blocks=tuple(blocks) if blocks else None, keep_shadow=True)
+            res = run(scene, comm, opts)
+            if root:
+                out[f"{name}/image"] = res.image
+                out[f"{name}/blocks"] = np.array([int(v) for v in res.run["blocks"].split("x")])
+                if res.shadow_grids is not None:
+                    for r, g in enumerate(res.shadow_grids):
+                        out[f"{name}/grid{r}"] = g
+            # Every rank's domain, for the caller's checks.
+            from miniapp import io
+            from miniapp.decomposition import decompose
+            info = io.volume_info(scene.volume.file, scene.volume.dataset)
+            d = decompose(info.dims, comm.size, scene.volume.origin or info.origin,
+                          scene.volume.spacing or info.spacing,
+                          tuple(blocks) if blocks else None)
+            if root:
+                for r in range(comm.size):
+                    out[f"{name}/bounds{r}"] = np.concatenate(d.bounds(r))
+    except MiniappError as e:
+        if root:
+            print(f"mpi_job: error: {e}", file=sys.stderr)
+        return 1
+    if root:
+        out["__configs__"] = np.array([c["name"] for c in configs])
+        np.savez(args.out, **out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

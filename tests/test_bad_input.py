@@ -1,0 +1,97 @@
+"""Bad input under MPI: one clear message (from the root only), a non-zero
+exit from every rank, no rank left hanging, and nothing half-written."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT = ROOT / "inputs" / "default.toml"
+BIN = Path(sys.executable).parent
+
+
+def scene_with(tmp_path, volume_line: str, dataset: str = "/data", extra: str = "") -> Path:
+    text = DEFAULT.read_text()
+    text = text.replace('file = "perlin-64.h5"', volume_line)
+    text = text.replace('dataset = "/data"', f'dataset = "{dataset}"')
+    p = tmp_path / "scene.toml"
+    p.write_text(text + extra)
+    return p
+
+
+def make_case(tmp_path, case):
+    """(scene, extra CLI args, text the message must contain)."""
+    small = ["--set", "camera.width=32", "--set", "camera.height=32"]
+    if case == "missing file":
+        return scene_with(tmp_path, 'file = "absent.h5"'), small, "absent.h5"
+    if case == "not hdf5":
+        (tmp_path / "text.h5").write_text("hello")
+        return scene_with(tmp_path, 'file = "text.h5"'), small, "text.h5"
+    with h5py.File(tmp_path / "v.h5", "w") as f:
+        f["/data"] = np.random.default_rng(0).random((6, 7, 8), dtype=np.float32)
+        f["/flat"] = np.zeros((6, 7), dtype=np.float32)
+        f["/flags"] = np.zeros((6, 7, 8), dtype=bool)
+        f["/const"] = np.full((6, 7, 8), 0.25, dtype=np.float32)
+        f["/tiny"] = np.zeros((3, 2, 2), dtype=np.float32)
+    vol = 'file = "v.h5"'
+    if case == "no dataset":
+        return scene_with(tmp_path, vol, "/nothing"), small, "/nothing"
+    if case == "wrong rank":
+        return scene_with(tmp_path, vol, "/flat"), small, "3"
+    if case == "wrong dtype":
+        return scene_with(tmp_path, vol, "/flags"), small, "bool"
+    if case == "vtkhdf other type":
+        with h5py.File(tmp_path / "u.vtkhdf", "w") as f:
+            g = f.create_group("VTKHDF")
+            g.attrs["Type"] = np.bytes_("UnstructuredGrid")
+            g.attrs["Version"] = [2, 0]
+        return scene_with(tmp_path, 'file = "u.vtkhdf"', "data"), small, "UnstructuredGrid"
+    if case == "block gap":
+        with h5py.File(tmp_path / "b.h5", "w") as f:
+            g = f.create_group("blocks")
+            g.attrs["dims"] = [8, 7, 6]
+            d = g.create_dataset("b0", data=np.zeros((6, 7, 4), dtype=np.float32))
+            d.attrs["extent"] = [0, 3, 0, 6, 0, 5]
+            d = g.create_dataset("b1", data=np.zeros((6, 7, 2), dtype=np.float32))
+            d.attrs["extent"] = [6, 7, 0, 6, 0, 5]           # x = 4, 5 missing
+        return scene_with(tmp_path, 'file = "b.h5"', "blocks"), small, "gap"
+    if case == "constant auto range":
+        return (scene_with(tmp_path, vol, "/const"),
+                small + ["--set", 'transfer_function.range="auto"'], "constant")
+    if case == "image too large":
+        return (scene_with(tmp_path, vol),
+                ["--set", "camera.width=200000", "--set", "camera.height=200000"], "allocate")
+    if case == "no such device":
+        return scene_with(tmp_path, vol), small + ["--device", "no-such-device"], "no-such-device"
+    if case == "more ranks than cells":
+        return scene_with(tmp_path, vol, "/tiny"), small, "block"
+    raise AssertionError(case)
+
+
+CASES = ["missing file", "not hdf5", "no dataset", "wrong rank", "wrong dtype",
+         "vtkhdf other type", "block gap", "constant auto range", "image too large",
+         "no such device", "more ranks than cells"]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("case", CASES)
+def test_bad_input_under_mpi(tmp_path, case):
+    scene, args, needle = make_case(tmp_path, case)
+    ranks = "3" if case == "more ranks than cells" else "2"
+    before = set(tmp_path.iterdir())
+    out, csvp = tmp_path / "out.png", tmp_path / "t.csv"
+    p = subprocess.run([str(BIN / "mpiexec"), "-n", ranks, str(BIN / "miniapp-render"), str(scene),
+                        *args, "--output", str(out), "--timings", str(csvp)],
+                       capture_output=True, text=True, timeout=240)
+    assert p.returncode != 0
+    lines = [line for line in p.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, p.stderr                   # the root's line, no storm
+    assert "error" in lines[0] and needle.lower() in lines[0].lower(), lines[0]
+    assert "Traceback" not in p.stderr + p.stdout
+    assert set(tmp_path.iterdir()) == before           # no output, no CSV, no temp file
