@@ -207,7 +207,8 @@ def _save_atomic(path: Path, writer) -> None:
         raise
 
 
-def exact_image(scene: Scene, comm=None, cache_dir=None, device: str | None = None) -> ExactImage:
+def exact_image(scene: Scene, comm=None, cache_dir=None, device: str | None = None,
+                warmup: bool = True) -> ExactImage:
     """The scene's `exact` image, from the cache if it holds it, else rendered
     on every rank of comm and stored by the root.  cache_dir None: the default;
     False: no cache."""
@@ -228,6 +229,8 @@ def exact_image(scene: Scene, comm=None, cache_dir=None, device: str | None = No
         info = comm.bcast(info, root=0)
         return ExactImage(img, float(info["seconds"]), info["device"], info["dims"], True, npy)
 
+    if warmup:
+        warm_up(ex, comm, device)
     result = pipeline.run(ex, comm, pipeline.RunOptions(device=device))
     seconds = phase_seconds(result.records, RENDER_PHASES) if me == 0 else 0.0
     seconds = comm.bcast(seconds, root=0)
@@ -266,9 +269,25 @@ def _comm(comm):
     return comm
 
 
-def _timed(scene: Scene, comm, repeat: int, device):
+def warm_up(scene: Scene, comm=None, device: str | None = None) -> None:
+    """One untimed run of the scene's kernels at the same sizes (image, shadow
+    grid) but with steps so long that almost no sample is taken: the first
+    launch in a process, and a kernel the OpenCL compiler has not seen
+    before, cost more than later ones and would bias the first timing."""
+    far = 1e6
+    table = copy.deepcopy(scene.table)
+    table.setdefault("render", {})["step"] = far
+    table.setdefault("light", {})["step"] = far
+    sc = replace(scene, render=replace(scene.render, step=far),
+                 light=replace(scene.light, step=far), table=table)
+    pipeline.run(sc, _comm(comm), pipeline.RunOptions(device=device))
+
+
+def _timed(scene: Scene, comm, repeat: int, device, warmup: bool = True):
     """Run `repeat` times; the last image (root) and the median phase times."""
     shadow_s, render_s, image, result = [], [], None, None
+    if warmup:
+        warm_up(scene, comm, device)
     for _ in range(repeat):
         result = pipeline.run(scene, comm, pipeline.RunOptions(device=device))
         shadow_s.append(phase_seconds(result.records, SHADOW_PHASES))
@@ -299,15 +318,17 @@ def check_sweep_args(resolutions, light_steps, repeat) -> tuple[list, list]:
 
 def sweep(scene: Scene, resolutions, light_steps, comm=None, repeat: int = 3,
           cache_dir=None, device: str | None = None, context: bool = True,
-          progress=None) -> list[dict]:
+          progress=None, warmup: bool = True) -> list[dict]:
     """One row (COLUMNS) per configuration: `exact` (the reference, its own
     time; also "cached" and "cache_file", which are not CSV columns), then, with context, `none` and `phong`, then `shadow` for every
     (resolution, light step).  Same rows on every rank.  progress, if given,
-    is called on the root as progress(row) after each row (drivers print)."""
+    is called on the root as progress(row) after each row (drivers print).
+    warmup: one untimed, nearly empty run before each configuration's timed
+    runs (see warm_up)."""
     comm = _comm(comm)
     me = comm.rank
     res_list, steps = check_sweep_args(resolutions, light_steps, repeat)
-    ex = exact_image(scene, comm, cache_dir, device)
+    ex = exact_image(scene, comm, cache_dir, device, warmup)
     name = Path(scene.path).stem
     rows: list[dict] = []
 
@@ -325,7 +346,7 @@ def sweep(scene: Scene, resolutions, light_steps, comm=None, repeat: int = 3,
           "cached": ex.cached, "cache_file": str(ex.path) if ex.path else ""})
 
     def measure(sc: Scene, res, step):
-        img, s_sec, r_sec, result = _timed(sc, comm, repeat, device)
+        img, s_sec, r_sec, result = _timed(sc, comm, repeat, device, warmup)
         err = pipeline.agree(comm, lambda: image_error(img, ex.image) if me == 0 else None)
         err = comm.bcast(err, root=0)
         emit({**base, "device": result.device, "shading": sc.render.shading,

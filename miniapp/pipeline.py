@@ -46,6 +46,7 @@ class RunOptions:
     frames: int = 1                    # camera positions on an orbit about look_at
     outputs: tuple[str, ...] = ()      # written by the root; "{frame}" expands per frame
     keep_shadow: bool = False          # gather every rank's shadow grid at the root
+    opened: Device | None = None       # reuse an open device (programs stay built)
 
 
 @dataclass
@@ -57,6 +58,7 @@ class RunResult:
     written: list[str] = field(default_factory=list)
     nonfinite: int = 0
     shadow_grids: list | None = None   # per rank (H, W, L), with keep_shadow
+    opened: Device | None = None       # the device used, to pass to the next run
 
 
 def agree(comm, fn, *args, **kwargs):
@@ -156,7 +158,8 @@ def run(scene: Scene, comm=None, options: RunOptions | None = None) -> RunResult
 
     # -- build: device, programs, buffers ------------------------------------
     t0 = time.perf_counter()
-    dev: Device = agree(comm, open_device, opt.device or scene.device, _node_rank(comm))
+    dev: Device = opt.opened or agree(comm, open_device, opt.device or scene.device,
+                                      _node_rank(comm))
     agree(comm, _check_image_fits, dev, scene.camera)
     renderer: Renderer = agree(comm, Renderer, dev, scene, block, tf_range, whole)
     if shading == "shadow" and P > 1:
@@ -228,7 +231,7 @@ def run(scene: Scene, comm=None, options: RunOptions | None = None) -> RunResult
     }
     flat = [r for rank_rows in records for r in rank_rows] if me == 0 else []
     return RunResult(image if me == 0 else None, flat, run_info, describe(dev.device),
-                     written, nonfinite, shadow_grids)
+                     written, nonfinite, shadow_grids, dev)
 
 
 def _check_image_fits(dev: Device, cam: Camera) -> None:

@@ -122,20 +122,24 @@ inline void kahan_add(float *sum, float *comp, float x)
 /* Ray-box clipping with the slab method: returns 1 and [t0, t1] (t1 >= t0)
  * if the ray o + t d meets the closed box [lo, hi].  A zero direction
  * component (either sign) never divides: the ray is inside that slab or not.
- * The slab distances are quotients, not products with 1 / d: a subnormal d
- * has 1 / d = inf, and (lo - o) * inf is NaN for an origin on the face
- * (0 * inf), which fmin/fmax then drop, losing the slab; (lo - o) / d is
- * +-0 there and +-inf beyond, never NaN, and rounded once. */
+ * So is a subnormal one (|d| < FLT_MIN): its 1 / d is inf, and (lo - o) * inf
+ * is NaN for an origin on the face, which fmin/fmax would drop, losing the
+ * slab and missing the box; such a ray moves less than 1e-38 per unit t, so
+ * it is parallel for every t that matters.  For a normal d, 1 / d is finite
+ * and the slab distances are never NaN.  shadow_global.cl recomputes
+ * (plane - o) * (1.0f / d) and compares it with t1 for equality: keep this
+ * arithmetic as it is. */
 inline int clip_ray(float3 o, float3 d, float3 lo, float3 hi, float *t0, float *t1)
 {
     float a = -INFINITY, b = INFINITY;
     float oo[3] = {o.x, o.y, o.z}, dd[3] = {d.x, d.y, d.z};
     float ll[3] = {lo.x, lo.y, lo.z}, hh[3] = {hi.x, hi.y, hi.z};
     for (int i = 0; i < 3; ++i) {
-        if (dd[i] == 0.0f) {
+        if (fabs(dd[i]) < FLT_MIN) {
             if (oo[i] < ll[i] || oo[i] > hh[i]) return 0;
         } else {
-            float ta = (ll[i] - oo[i]) / dd[i], tb = (hh[i] - oo[i]) / dd[i];
+            float inv = 1.0f / dd[i];
+            float ta = (ll[i] - oo[i]) * inv, tb = (hh[i] - oo[i]) * inv;
             a = fmax(a, fmin(ta, tb));
             b = fmin(b, fmax(ta, tb));
         }
