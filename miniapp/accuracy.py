@@ -198,6 +198,9 @@ def _save_atomic(path: Path, writer) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)          # mkstemp's 0600 is for secrets
         with os.fdopen(fd, "wb") as f:
             writer(f)
         os.replace(tmp, path)
@@ -476,6 +479,8 @@ def plot(rows: Sequence[dict], path, title: str | None = None) -> Path:
             ax2.axhline(max(float(r["rmse"]), tiny), ls=":", lw=1,
                         color="tab:red" if r["shading"] == "none" else "tab:orange",
                         label=r["shading"])
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullLocator
+    plain = FuncFormatter(lambda v, _: f"{v:g}")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("RMSE against exact (premultiplied RGB)")
@@ -483,11 +488,20 @@ def plot(rows: Sequence[dict], path, title: str | None = None) -> Path:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     ax2.set_xscale("log", base=2)
+    ticks = sorted({round(res_n(r) ** (1 / 3)) for r in shadow})
+    if ticks:
+        ax2.set_xticks(ticks)
+        ax2.set_xticklabels([str(t) for t in ticks])
+        ax2.xaxis.set_minor_locator(NullLocator())
     ax2.set_yscale("log")
     ax2.set_xlabel("shadow resolution (vertices per axis, per rank)")
     ax2.set_ylabel("RMSE against exact")
     ax2.grid(True, which="both", alpha=0.3)
     ax2.legend(fontsize=8)
+    for axis in (ax.xaxis, ax.yaxis, ax2.yaxis):
+        axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        axis.set_major_formatter(plain)
+        axis.set_minor_formatter(FuncFormatter(lambda v, _: ""))
     if title is None and rows:
         r0 = rows[0]
         title = f"{r0['scene']}: {r0['dims']} volume, {r0['ranks']} rank(s)"

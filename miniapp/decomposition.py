@@ -105,12 +105,19 @@ class Decomposition:
         slab, so the sum over axes of |block index - camera slab| strictly
         grows along the ray; sorting by it never puts an occluder behind.
         """
-        eye = np.asarray(eye, dtype=float)
-        o, s = np.asarray(self.origin), np.asarray(self.spacing)
-        g = (eye - o) / s           # camera in global vertex-index units
+        # The camera in global vertex-index units, with the kernels' own float32
+        # arithmetic (cl/common.h world_to_index and owns(): lower faces belong
+        # to the block): a camera on a block face then puts first the block
+        # that holds the sample at the eye (t = 0), which every ray starts with.
+        # Either block would be a valid order for the boxes themselves; only
+        # the owner of that sample keeps the image equal to one rank's.
+        eye = np.asarray(eye, dtype=np.float64).astype(np.float32)
+        o = np.asarray(self.origin, dtype=np.float32)
+        inv = (1.0 / np.asarray(self.spacing, dtype=np.float64)).astype(np.float32)
+        g = (eye - o) * inv
         slab = []
         for a in range(3):
-            starts = sorted({b.lo[a] for b in self.blocks})
+            starts = np.array(sorted({b.lo[a] for b in self.blocks}), dtype=np.float32)
             slab.append(int(np.searchsorted(starts, g[a], side="right")) - 1)
         def key(r):
             b = self.blocks[r]

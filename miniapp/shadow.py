@@ -10,7 +10,8 @@ N = 2 (LW + WH + HL) values (paper equation 2).  Three ways to share them:
 - ``allgather`` (the paper's reviewer): each rank's N values and its bounds,
   gathered, no zero padding, no positions;
 - ``exit-faces``: only the faces through which light leaves a domain towards
-  the rest (the light strictly on the inner side of the face's plane, and
+  the rest (the light strictly on the inner side of the face's plane, or on
+  the plane of a lower face, whose samples the domain owns, MODEL.md 3; and
   the face not on the volume's bound), no positions (they follow from the
   bounds and the resolution): every rank can tell every other rank's faces
   from the decomposition and the light, so only values travel (Allgatherv).
@@ -37,12 +38,16 @@ def face_sizes(res) -> list[int]:
 
 
 def exit_faces(decomp: Decomposition, rank: int, light) -> list[int]:
-    """Faces of `rank`'s domain through which light can leave towards another domain."""
+    """Faces of `rank`'s domain through which light can leave towards another domain.
+
+    A lower face whose plane holds the light is one too: light rays in that
+    plane run along the face, their samples are this domain's (lower faces
+    belong to the block), and the domain on the other side reads them there."""
     lo, hi = decomp.bounds(rank)
     b = decomp.blocks[rank]
     out = []
     for a in range(3):
-        if b.lo[a] > 0 and light[a] > lo[a]:
+        if b.lo[a] > 0 and light[a] >= lo[a]:
             out.append(2 * a)
         if b.hi[a] < decomp.dims[a] - 1 and light[a] < hi[a]:
             out.append(2 * a + 1)

@@ -49,13 +49,16 @@ def main(argv=None) -> int:
             text = f.read()
     configs = json.loads(text)
     out: dict[str, np.ndarray] = {}
+    opened = None                    # the device, reused from run to run
     try:
         for cfg in configs:
             name = cfg["name"]
             scene = load_scene(args.scene, list(args.overrides) + list(cfg.get("set", [])))
             blocks = cfg.get("blocks", args.blocks)
-            opts = RunOptions(blocks=tuple(blocks) if blocks else None, keep_shadow=True)
+            opts = RunOptions(blocks=tuple(blocks) if blocks else None, keep_shadow=True,
+                              opened=opened)
             res = run(scene, comm, opts)
+            opened = res.opened
             if root:
                 out[f"{name}/image"] = res.image
                 out[f"{name}/blocks"] = np.array([int(v) for v in res.run["blocks"].split("x")])

@@ -18,32 +18,11 @@
 #define TRAVERSAL 0
 #endif
 
-/* Where the segment light -> light + dist dir leaves box d; 1.0f if it does not
- * cross the box over a positive length (or the face was not sent). */
-inline float domain_factor(__global const float *bounds, __global const int *face_off,
-                           __global const float *faces, int4 sres, int d,
-                           float3 light, float3 dir, float dist)
+/* Face `axis` of a domain [lo, hi] (its values at faces + off, layout as
+ * above), bilinearly interpolated at the point q on it. */
+inline float face_value(__global const float *faces, int off, int4 sres, int axis,
+                        float3 lo, float3 hi, float3 q)
 {
-    float3 lo = vload3(0, bounds + 6 * d), hi = vload3(0, bounds + 6 * d + 3);
-    float t0, t1;
-    if (!clip_ray(light, dir, lo, hi, &t0, &t1)) return 1.0f;
-    float a0 = fmax(t0, 0.0f), a1 = fmin(t1, dist);
-    if (!(a1 > a0)) return 1.0f;
-    /* The exit axis: the slab whose far plane is reached at t1. */
-    float oo[3] = {light.x, light.y, light.z}, dd[3] = {dir.x, dir.y, dir.z};
-    float ll[3] = {lo.x, lo.y, lo.z}, hh[3] = {hi.x, hi.y, hi.z};
-    int axis = -1;
-    for (int a = 0; a < 3 && axis < 0; ++a) {
-        if (dd[a] == 0.0f) continue;
-        /* Same arithmetic as clip_ray, so the comparison below is exact. */
-        float tf = ((dd[a] > 0.0f ? hh[a] : ll[a]) - oo[a]) * (1.0f / dd[a]);
-        if (tf == t1) axis = a;
-    }
-    if (axis < 0) return 1.0f;
-    int side = dd[axis] > 0.0f;
-    int off = face_off[6 * d + 2 * axis + side];
-    if (off < 0) return 1.0f;
-    float3 q = light + t1 * dir;
     float3 f = clamp((q - lo) / (hi - lo), 0.0f, 1.0f);
     float ff[3] = {f.x, f.y, f.z};
     int rr[3] = {sres.x, sres.y, sres.z};
@@ -56,6 +35,59 @@ inline float domain_factor(__global const float *bounds, __global const int *fac
     float c0 = mix(F[iu + nu * iv], F[iu + 1 + nu * iv], fu);
     float c1 = mix(F[iu + nu * (iv + 1)], F[iu + 1 + nu * (iv + 1)], fu);
     return mix(c0, c1, fv);
+}
+
+/* Domain d's factor for the segment light -> x (= light + dist dir): d's
+ * local transmittance where the segment leaves d, read on that exit face;
+ * 1.0f if the segment does not cross d over a positive length, or if no
+ * face it needs was sent (then d holds none of the segment's samples).
+ *
+ * Where x lies on d's boundary (d and this domain share a face, edge or
+ * corner there) the exit is x itself or lies beyond it:
+ *  - the ray crosses into d at x: d is behind x, factor 1;
+ *  - the ray runs in a plane of d's faces (dir[a] == 0, the light in that
+ *    plane too): the plane's samples belong to d only if it is d's lower
+ *    face (MODEL.md 3: lower faces belong to the block), and then d's
+ *    samples before x are d's local T at x, read on that face, at x. */
+inline float domain_factor(__global const float *bounds, __global const int *face_off,
+                           __global const float *faces, int4 sres, int d,
+                           float3 light, float3 dir, float dist, float3 x)
+{
+    float3 lo = vload3(0, bounds + 6 * d), hi = vload3(0, bounds + 6 * d + 3);
+    float t0, t1;
+    if (!clip_ray(light, dir, lo, hi, &t0, &t1)) return 1.0f;
+    float a0 = fmax(t0, 0.0f), a1 = fmin(t1, dist);
+    if (!(a1 > a0)) return 1.0f;
+    /* Rounding slack on the t's (a few ulps of the distances involved). */
+    float tol = 1e-5f * (dist + length(hi - lo));
+    float oo[3] = {light.x, light.y, light.z}, dd[3] = {dir.x, dir.y, dir.z};
+    float ll[3] = {lo.x, lo.y, lo.z}, hh[3] = {hi.x, hi.y, hi.z};
+    if (t1 <= dist + tol) {
+        /* The exit axis: the slab whose far plane is reached at t1.  Through
+         * an edge or a corner several are (up to rounding), and their faces
+         * hold the same values there: take one whose face was sent
+         * (exit-faces sends no face on the volume's bound). */
+        int axis = -1, off = -1;
+        float best = INFINITY;
+        for (int a = 0; a < 3; ++a) {
+            if (fabs(dd[a]) < FLT_MIN) continue;          /* as clip_ray: parallel */
+            int s = dd[a] > 0.0f;
+            int o = face_off[6 * d + 2 * a + s];
+            if (o < 0) continue;
+            /* Same arithmetic as clip_ray: the true exit axis gives t1 exactly. */
+            float gap = fabs(((s ? hh[a] : ll[a]) - oo[a]) * (1.0f / dd[a]) - t1);
+            if (gap <= tol && gap < best) { best = gap; axis = a; off = o; }
+        }
+        if (axis >= 0) return face_value(faces, off, sres, axis, lo, hi, light + t1 * dir);
+        if (t1 < dist - tol) return 1.0f;
+    }
+    /* x on d's boundary: only a ray in d's own (lower) face plane has d's samples. */
+    for (int a = 0; a < 3; ++a) {
+        if (!(fabs(dd[a]) < FLT_MIN) || oo[a] != ll[a]) continue;
+        int o = face_off[6 * d + 2 * a];
+        if (o >= 0) return face_value(faces, o, sres, a, lo, hi, x);
+    }
+    return 1.0f;
 }
 
 __kernel void shadow_global(
@@ -80,7 +112,7 @@ __kernel void shadow_global(
     float T = transmittance[idx];
 #if TRAVERSAL == 0
     for (int d = 0; d < ndomains && T > 0.0f; ++d)
-        if (d != me) T *= domain_factor(bounds, face_off, faces, sres, d, light.xyz, dir, dist);
+        if (d != me) T *= domain_factor(bounds, face_off, faces, sres, d, light.xyz, dir, dist, x);
 #else
     /* Walk back from the vertex's block towards the light (Amanatides-Woo
      * over the block grid).  Axes that reach their plane at the same t step
@@ -90,17 +122,29 @@ __kernel void shadow_global(
     int nb[3] = {blocks.x, blocks.y, blocks.z};
     float bd[3] = {-dir.x, -dir.y, -dir.z}, xo[3] = {x.x, x.y, x.z};
     int poff[3] = {0, blocks.x + 1, blocks.x + blocks.y + 2};
+    /* A ray in the plane of this block's upper face (dir[a] == 0, the light
+     * in that plane too): the plane's samples belong to the block above
+     * (MODEL.md 3), this block holds none of them, so walk that column. */
+    int shifted = 0;
+    for (int a = 0; a < 3; ++a)
+        if (fabs(bd[a]) < FLT_MIN && c[a] + 1 < nb[a] && xo[a] == planes[poff[a] + c[a] + 1]) {
+            ++c[a];
+            shifted = 1;
+        }
+    if (shifted)
+        T *= domain_factor(bounds, face_off, faces, sres, rank_of[c[0] + nb[0] * (c[1] + nb[1] * c[2])],
+                           light.xyz, dir, dist, x);
     for (int guard = 0; guard < nb[0] + nb[1] + nb[2] + 3 && T > 0.0f; ++guard) {
         float texit = INFINITY;
         for (int a = 0; a < 3; ++a) {
-            if (bd[a] == 0.0f) continue;
+            if (fabs(bd[a]) < FLT_MIN) continue;
             float plane = planes[poff[a] + c[a] + (bd[a] > 0.0f)];
             texit = fmin(texit, (plane - xo[a]) / bd[a]);
         }
         if (!(texit < dist)) break;             /* the light is in this block */
         int out = 0;
         for (int a = 0; a < 3; ++a) {
-            if (bd[a] == 0.0f) continue;
+            if (fabs(bd[a]) < FLT_MIN) continue;
             float plane = planes[poff[a] + c[a] + (bd[a] > 0.0f)];
             if ((plane - xo[a]) / bd[a] == texit) {
                 c[a] += bd[a] > 0.0f ? 1 : -1;
@@ -109,7 +153,7 @@ __kernel void shadow_global(
         }
         if (out) break;                         /* left the volume */
         int d = rank_of[c[0] + nb[0] * (c[1] + nb[1] * c[2])];
-        T *= domain_factor(bounds, face_off, faces, sres, d, light.xyz, dir, dist);
+        T *= domain_factor(bounds, face_off, faces, sres, d, light.xyz, dir, dist, x);
     }
 #endif
     transmittance[idx] = T;

@@ -20,11 +20,12 @@ __kernel void p_opacity(__global const float *a, __global const float *r,
     ap[i] = -expm1(-t);
 }
 
-/* Transmittance after n equal samples: Kahan sum of optical depths, exp(-).
- * ert != 0 stops as the kernels do (once tau > ERT_TAU); used = samples taken. */
+/* Transmittance after n equal samples: Kahan sum of optical depths, exp(-),
+ * and the accumulated opacity -expm1(-tau) as render.cl writes it.  ert != 0
+ * stops as the kernels do (once tau > ERT_TAU); used = samples taken. */
 __kernel void p_accumulate(__global const float *a, __global const float *r,
-                           __global const int *n, int ert,
-                           __global float *tau_out, __global float *T, __global int *used)
+                           __global const int *n, int ert, __global float *tau_out,
+                           __global float *T, __global float *A, __global int *used)
 {
     int i = get_global_id(0);
     float tau = 0.0f, comp = 0.0f;
@@ -36,6 +37,7 @@ __kernel void p_accumulate(__global const float *a, __global const float *r,
     }
     tau_out[i] = tau;
     T[i] = exp(-tau);
+    A[i] = -expm1(-tau);
     used[i] = k;
 }
 

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# The paper's study (section 4): shadow-volume resolution x ranks, strong
+# scaling on a fixed volume, every sub-phase of every rank appended to one CSV.
+#
+#   scaling/sweep.sh SCENE.toml OUT.csv            # on a workstation (mpiexec)
+#   sbatch -N 4 --ntasks-per-node=8 scaling/sweep.sh SCENE.toml OUT.csv   # under Slurm (srun)
+#
+# Environment: RANKS (default "1 2 4 8"), RESOLUTIONS ("32 64 128 256"),
+# EXCHANGES ("allreduce allgather exit-faces"), REPEAT (3), LAUNCH (srun when
+# SLURM_JOB_ID is set, else mpiexec from the virtual environment).
+#SBATCH --job-name=miniapp-sweep
+#SBATCH --time=01:00:00
+set -euo pipefail
+scene=${1:?usage: sweep.sh SCENE.toml OUT.csv [--set k=v ...]}
+out=${2:?usage: sweep.sh SCENE.toml OUT.csv [--set k=v ...]}
+shift 2
+here=$(cd "$(dirname "$0")/.." && pwd)
+render=${RENDER:-$here/.venv/bin/miniapp-render}
+if [ -n "${SLURM_JOB_ID:-}" ]; then launch=${LAUNCH:-srun}; nflag=-n
+else launch=${LAUNCH:-$here/.venv/bin/mpiexec}; nflag=-n; fi
+for p in ${RANKS:-1 2 4 8}; do
+  for r in ${RESOLUTIONS:-32 64 128 256}; do
+    for x in ${EXCHANGES:-allreduce allgather exit-faces}; do
+      [ "$p" = 1 ] && [ "$x" != allreduce ] && continue   # one rank exchanges nothing
+      echo "ranks=$p resolution=$r exchange=$x" >&2
+      $launch $nflag "$p" "$render" "$scene" "$@" \
+        --set "shadow.resolution=[$r,$r,$r]" --set "shadow.exchange=$x" \
+        --repeat "${REPEAT:-3}" --timings "$out" > /dev/null
+    done
+  done
+done
+echo "wrote $out" >&2

@@ -1,0 +1,238 @@
+"""miniapp-accuracy (MODEL.md 7): the sweep's CSV and plot, error falling with
+the shadow resolution, the exact-image cache, --max-rmse, and the metrics.
+
+Small on purpose: a 24^3 volume, 48x48 images, resolutions 4 8 16.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from miniapp import accuracy as acc
+from miniapp.drivers import accuracy as driver
+from miniapp.errors import MiniappError
+from miniapp.scene import load_scene
+
+BIN = Path(sys.executable).parent
+RES = ["4", "8", "16"]
+STEPS = [0.5, 2.0]
+
+
+def write_volume(path: Path, n: int = 24) -> None:
+    z, y, x = np.meshgrid(*(np.linspace(-1.0, 1.0, n),) * 3, indexing="ij")
+    blob = np.exp(-3.0 * (x * x + y * y + z * z))
+    ripple = 0.15 * np.sin(5.0 * x) * np.cos(4.0 * y + 1.0) * np.sin(3.0 * z + 0.5)
+    with h5py.File(path, "w") as f:
+        f["data"] = (blob + ripple).astype(np.float32)
+
+
+SCENE = textwrap.dedent("""\
+    [volume]
+    file = "vol.h5"
+    dataset = "/data"
+
+    [transfer_function]
+    range = [0.0, 1.0]
+    points = [[0.0, 0.0, 0.0, 0.0, 0.0],
+              [0.3, 0.9, 0.6, 0.3, 0.05],
+              [1.0, 1.0, 1.0, 1.0, 0.5]]
+
+    [camera]
+    position = [60.0, 40.0, 70.0]
+    look_at = [11.5, 11.5, 11.5]
+    up = [0.0, 1.0, 0.0]
+    fov = 35.0
+    width = 48
+    height = 48
+
+    [render]
+    shading = "shadow"
+    step = 0.5
+    ambient = 0.2
+
+    [light]
+    position = [-20.0, 50.0, 10.0]
+
+    [shadow]
+    resolution = [8, 8, 8]
+    """)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    """One driver run: the scene, its out dir, the cache dir, the rows."""
+    d = tmp_path_factory.mktemp("acc")
+    write_volume(d / "vol.h5")
+    (d / "small.toml").write_text(SCENE)
+    out, cache = d / "out", d / "cache"
+    rc = driver.main([str(d / "small.toml"), "--resolutions", *RES, "--light-steps",
+                      *map(str, STEPS), "--repeat", "1", "--out-dir", str(out),
+                      "--cache-dir", str(cache)])
+    assert rc == 0
+    return d, out, cache, acc.read_csv(out / "accuracy.csv")
+
+
+def test_csv_has_the_rows_and_columns(study):
+    d, out, cache, rows = study
+    with open(out / "accuracy.csv", newline="") as f:
+        header = next(csv.reader(f))
+    assert header == list(acc.COLUMNS)
+    assert [r["shading"] for r in rows[:3]] == ["exact", "none", "phong"]
+    shadow = [r for r in rows if r["shading"] == "shadow"]
+    assert len(rows) == 3 + len(RES) * len(STEPS)
+    assert {(r["shadow_resolution"], r["light_step"]) for r in shadow} == \
+        {(f"{n}x{n}x{n}", s) for n in RES for s in STEPS}
+    for r in rows:
+        assert r["scene"] == "small" and r["dims"] == "24x24x24" and r["ranks"] == 1
+        assert r["device"]
+        assert r["total_seconds"] == pytest.approx(r["shadow_seconds"] + r["render_seconds"])
+        assert r["render_seconds"] > 0
+    for r in shadow:
+        assert r["shadow_seconds"] > 0
+        assert 0 < r["rmse"] < 1 and 0 < r["ssim"] <= 1 and math.isfinite(r["psnr"])
+        assert r["max_alpha_diff"] < 1e-4          # the light changes colour, not opacity
+    assert rows[0]["rmse"] == 0 and rows[0]["psnr"] == math.inf
+    # The plot is a PNG; nothing half-written is left behind.
+    assert (out / "accuracy.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in out.iterdir()) == ["accuracy.csv", "accuracy.png"]
+
+
+def test_error_falls_as_resolution_grows(study):
+    rows = study[3]
+    none = next(r for r in rows if r["shading"] == "none")
+    for step in STEPS:
+        errs = [next(r["rmse"] for r in rows if r["shading"] == "shadow"
+                     and r["light_step"] == step and r["shadow_resolution"] == f"{n}x{n}x{n}")
+                for n in RES]
+        assert errs[0] > errs[1] > errs[2], (step, errs)
+        assert errs[-1] < 0.5 * none["rmse"]          # shadows are what the picture is about
+
+
+def test_exact_is_cached(study, monkeypatch):
+    d, out, cache, rows = study
+    assert len(list(cache.glob("*.npy"))) == 1
+    scene = load_scene(d / "small.toml")
+    calls = []
+    real = acc.pipeline.run
+
+    def counting(sc, comm=None, options=None):
+        calls.append(sc.render.shading)
+        return real(sc, comm, options)
+
+    monkeypatch.setattr(acc.pipeline, "run", counting)
+    t0 = time.perf_counter()
+    ex = acc.exact_image(scene, None, cache)
+    assert ex.cached and calls == [] and time.perf_counter() - t0 < 1.0
+    assert ex.seconds == pytest.approx(rows[0]["render_seconds"])
+    again = acc.sweep(scene, ["4"], [1.0], repeat=1, cache_dir=cache, context=False)
+    assert "exact" not in calls and again[0]["cached"]
+    assert [r["shading"] for r in again] == ["exact", "shadow"]
+    # The key follows what makes the exact image, and nothing else.
+    key = acc.exact_cache_key(scene, 1)
+    assert acc.exact_cache_key(acc.variant(scene, "shadow", (4, 4, 4)), 1) == key
+    assert acc.exact_cache_key(acc.variant(scene, "exact"), 1) == key
+    assert acc.exact_cache_key(scene, 2) != key
+    assert acc.exact_cache_key(load_scene(d / "small.toml", ["camera.fov=30.0"]), 1) != key
+    assert acc.exact_cache_key(load_scene(d / "small.toml", ["light.step=0.25"]), 1) != key
+    st = (d / "vol.h5").stat()
+    os.utime(d / "vol.h5", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert acc.exact_cache_key(scene, 1) != key
+    os.utime(d / "vol.h5", ns=(st.st_atime_ns, st.st_mtime_ns))
+
+
+def test_cheapest(study):
+    rows = study[3]
+    shadow = [r for r in rows if r["shading"] == "shadow"]
+    limit = sorted(r["rmse"] for r in shadow)[len(shadow) // 2]
+    best = acc.cheapest(rows, limit)
+    ok = [r for r in shadow if r["rmse"] <= limit]
+    assert best in ok and best["total_seconds"] == min(r["total_seconds"] for r in ok)
+    assert acc.cheapest(rows, 0.0) is None
+    fake = [dict(shading="shadow", rmse=0.1, total_seconds=1.0),
+            dict(shading="shadow", rmse=0.01, total_seconds=3.0),
+            dict(shading="shadow", rmse=0.02, total_seconds=2.0),
+            dict(shading="none", rmse=0.001, total_seconds=0.1)]
+    assert acc.cheapest(fake, 0.05) is fake[2]
+    assert acc.cheapest(fake, 0.5) is fake[0]
+    assert acc.cheapest(fake, 0.005) is None
+    with pytest.raises(acc.AccuracyError):
+        acc.cheapest(fake, -1)
+
+
+def test_max_rmse_driver(study, capsys):
+    d, out, cache, rows = study
+    base = [str(d / "small.toml"), "--resolutions", "4", "16", "--light-steps", "1",
+            "--repeat", "1", "--cache-dir", str(cache), "--no-context"]
+    r16 = next(r["rmse"] for r in rows if r["shading"] == "shadow"
+               and r["shadow_resolution"] == "16x16x16" and r["light_step"] == 0.5)
+    capsys.readouterr()
+    rc = driver.main(base + ["--out-dir", str(d / "pick"), "--max-rmse", str(1.5 * r16)])
+    text = capsys.readouterr().out
+    assert rc == 0
+    picked = acc.read_csv(d / "pick" / "accuracy.csv")
+    best = acc.cheapest(picked, 1.5 * r16)
+    assert best is not None
+    assert f"cheapest with RMSE <= {1.5 * r16:g}: resolution {best['shadow_resolution']}" in text
+    rc = driver.main(base + ["--out-dir", str(d / "none"), "--max-rmse", "1e-9"])
+    text = capsys.readouterr().out
+    assert rc == 2 and "no shadow configuration has RMSE <= 1e-09" in text
+    assert (d / "none" / "accuracy.csv").exists()
+
+
+def test_driver_bad_arguments(study, capsys):
+    d = study[0]
+    for args in (["--resolutions", "1"], ["--light-steps", "0"], ["--repeat", "0"],
+                 ["--max-rmse", "-1"], ["--set", "camera.fov=200"]):
+        rc = driver.main([str(d / "small.toml"), "--out-dir", str(d / "bad"), *args])
+        err = capsys.readouterr().err
+        assert rc == 1 and err.startswith("miniapp-accuracy: error:") and len(err.splitlines()) == 1
+    assert not (d / "bad").exists()
+
+
+def test_metrics_match_numpy():
+    rng = np.random.default_rng(3)
+    ref = rng.random((32, 40, 4)).astype(np.float32)
+    img = np.clip(ref + rng.normal(0.0, 0.05, ref.shape), 0, 1).astype(np.float32)
+    e = acc.image_error(img, ref)
+    d = img.astype(np.float64)[..., :3] - ref.astype(np.float64)[..., :3]
+    rmse = math.sqrt(np.mean(d * d))
+    assert e["rmse"] == pytest.approx(rmse, rel=1e-12)
+    assert e["psnr"] == pytest.approx(20 * math.log10(1.0 / rmse), rel=1e-12)
+    assert e["max_alpha_diff"] == pytest.approx(
+        np.max(np.abs(img[..., 3].astype(np.float64) - ref[..., 3])), rel=1e-12)
+    assert 0 < e["ssim"] < 1
+    y, px = acc.luminance(ref), ref[5, 7].astype(np.float64)
+    assert y[5, 7] == pytest.approx(0.2125 * px[0] + 0.7154 * px[1] + 0.0721 * px[2], rel=1e-12)
+    same = acc.image_error(ref, ref)
+    assert same["rmse"] == 0 and same["psnr"] == math.inf and same["ssim"] == pytest.approx(1.0)
+    with pytest.raises(acc.AccuracyError):
+        acc.image_error(ref[..., :3], ref[..., :3])
+    with pytest.raises(MiniappError):
+        acc.parse_resolution("8x8")
+    assert acc.parse_resolution("8") == (8, 8, 8) and acc.parse_resolution("8x4x2") == (8, 4, 2)
+
+
+@pytest.mark.mpi
+def test_accuracy_under_mpi(study, tmp_path):
+    d = study[0]
+    p = subprocess.run([str(BIN / "mpiexec"), "-n", "2", str(BIN / "miniapp-accuracy"),
+                        str(d / "small.toml"), "--resolutions", "4", "8", "--light-steps", "1",
+                        "--repeat", "1", "--out-dir", str(tmp_path / "o"),
+                        "--cache-dir", str(tmp_path / "c"), "--no-context"],
+                       capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr + p.stdout
+    assert p.stdout.count("miniapp-accuracy:") == 1           # the root prints
+    rows = acc.read_csv(tmp_path / "o" / "accuracy.csv")
+    assert [r["ranks"] for r in rows] == [2, 2, 2]
+    assert rows[1]["rmse"] > rows[2]["rmse"] > 0

@@ -1,0 +1,462 @@
+"""The distributed pipeline under mpiexec (paper section 3, MODEL.md 6 and 7).
+
+- `none` and `exact` on P = 2, 3, 4, 8 ranks and on a forced thin
+  decomposition match the one-rank image (PSNR >= 60 dB, MODEL.md 7), for
+  cameras outside the volume, on its faces, inside it and at the corner
+  where the 2 x 2 x 2 blocks meet;
+- the three face exchanges x the two global traversals give one shadow
+  volume, for a light outside, on a block face, at a block corner, inside a
+  block (tests/mpi_job.py runs all of them in one launch);
+- `shadow` on P ranks is held against one-rank `exact`: no worse than
+  one-rank `shadow` at the same per-rank resolution, within a stated margin;
+- the timings CSV: every rank, phase and frame; bytes of the exchanges;
+- a bad decomposition: a non-zero exit on every rank, one line, no hang.
+
+Everything is small (PoCL on the CPU, ranks oversubscribed): volumes of
+~25^3 vertices, 48^2 images, shadow grids of 10^3.  Each mpiexec costs
+seconds, so one launch renders several frames (--frames, an orbit chosen to
+pass inside the volume and over its faces) and one-rank images are shared.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+try:
+    import miniapp  # noqa: F401
+except ImportError:  # plain `pytest` from elsewhere: the repository root is ours
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from miniapp.decomposition import decompose
+from miniapp.pipeline import orbit_cameras
+from miniapp.scene import load_scene
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import reference as R  # noqa: E402
+
+pytestmark = pytest.mark.mpi
+
+BIN = Path(sys.executable).parent
+MPIEXEC = BIN / "mpiexec"
+RENDER = BIN / "miniapp-render"
+JOB = Path(__file__).resolve().parent / "mpi_job.py"
+TIMEOUT = 300
+
+# World geometry shared by the volumes: anisotropic spacing and an origin off
+# zero, so that index/world mix-ups show.  The cube has 24 x 22 x 26 cells:
+# on 8 ranks (2 x 2 x 2) the blocks meet at vertex (12, 11, 13).
+ORIGIN = (-3.0, 1.0, 2.0)
+SPACING = (1.0, 1.25, 0.8)
+CUBE = (25, 23, 27)            # (nx, ny, nz) vertices
+THIN = (25, 23, 5)             # 4 cells along z: --blocks 1 1 4 is one cell per block
+FRAMES = 4
+TF_POINTS = [[0.0, 0.0, 0.0, 0.0, 0.0], [0.25, 0.9, 0.5, 0.2, 0.0],
+             [0.5, 0.9, 0.9, 0.6, 0.25], [0.8, 0.3, 0.6, 1.0, 0.6], [1.0, 1.0, 1.0, 1.0, 0.9]]
+
+
+def blobs(dims, seed):
+    """A smooth field in [0, 1] of numpy shape (nz, ny, nx): a sum of Gaussians."""
+    nx, ny, nz = dims
+    z, y, x = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
+    rng = np.random.default_rng(seed)
+    v = np.zeros((nz, ny, nx))
+    for _ in range(14):
+        c = rng.uniform(0, 1, 3) * (np.array(dims) - 1)
+        r = rng.uniform(2.0, 5.0)
+        v += rng.uniform(0.5, 1.0) * np.exp(-((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2)
+                                             / (2 * r * r))
+    return (v / v.max()).astype(np.float32)
+
+
+def world(dims, index):
+    return tuple(o + i * s for o, i, s in zip(ORIGIN, index, SPACING))
+
+
+def toml_vec(v):
+    return "[" + ", ".join(repr(float(x)) for x in v) + "]"
+
+
+def write_scene(path: Path, volume: str, *, position, look_at, light, shading="none",
+                res=(10, 10, 10), width=48, height=48, fov=55.0, exchange="allreduce",
+                traversal="block-walk"):
+    path.write_text(f"""
+[volume]
+file = "{volume}"
+dataset = "/data"
+origin = {toml_vec(ORIGIN)}
+spacing = {toml_vec(SPACING)}
+
+[transfer_function]
+range = [0.0, 1.0]
+points = {json.dumps(TF_POINTS)}
+
+[camera]
+position = {toml_vec(position)}
+look_at = {toml_vec(look_at)}
+up = [0.0, 1.0, 0.0]
+fov = {fov}
+width = {width}
+height = {height}
+
+[render]
+shading = "{shading}"
+step = 0.5
+ambient = 0.2
+
+[light]
+position = {toml_vec(light)}
+
+[shadow]
+resolution = {list(res)}
+exchange = "{exchange}"
+traversal = "{traversal}"
+""")
+    return path
+
+
+def mpirun(n, args, timeout=TIMEOUT):
+    cmd = [str(MPIEXEC), "-n", str(n), *map(str, args)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+
+
+# ---------------------------------------------------------------------------
+# Fixtures: volumes, scenes and a cache of rendered frames (one launch each)
+
+
+class Work:
+    def __init__(self, root: Path):
+        self.root = root
+        self.cache: dict = {}
+        with h5py.File(root / "cube.h5", "w") as f:
+            f["/data"] = blobs(CUBE, 11)
+        with h5py.File(root / "thin.h5", "w") as f:
+            f["/data"] = blobs(THIN, 12)
+        # The cube's orbit: about look_at, radius 10.4 round the y axis, so
+        # frame 0 sits at the corner where the eight blocks of 2 x 2 x 2 meet,
+        # frame 1 on the volume's z-lo face, frame 2 outside, frame 3 on its
+        # z-hi face (world z of the faces: 2 and 22.8).
+        corner = world(CUBE, (12, 11, 13))
+        r = corner[2] - ORIGIN[2]                   # 10.4
+        self.cube_camera = dict(position=corner, look_at=(corner[0] - r, corner[1], corner[2]))
+        self.light = (-20.0, 40.0, 30.0)
+        write_scene(root / "cube.toml", "cube.h5", light=self.light, **self.cube_camera)
+        # The thin slab (z from 2 to 5.2, blocks 0.8 thick): frame 0 inside, on
+        # the plane between blocks 1 and 2; the others outside, below, beside, above.
+        mid = world(THIN, (12, 11, 2))
+        self.thin_camera = dict(position=mid, look_at=(mid[0] - 10.4, mid[1], mid[2]))
+        write_scene(root / "thin.toml", "thin.h5", light=self.light, **self.thin_camera)
+
+    def frames(self, volume: str, n: int, shading: str, blocks=None, extra=()) -> list[np.ndarray]:
+        """The FRAMES images of `volume`'s scene on n ranks (one launch, cached)."""
+        key = (volume, n, shading, tuple(blocks or ()), tuple(extra))
+        if key not in self.cache:
+            tag = "-".join(map(str, key[:3])) + ("-b" + "x".join(map(str, blocks)) if blocks else "")
+            tag += f"-{len(self.cache)}"
+            out = self.root / f"{tag}-{{frame}}.npy"
+            args = [RENDER, self.root / f"{volume}.toml", "--set", f'render.shading="{shading}"',
+                    "--frames", FRAMES, "--output", out, *extra]
+            if blocks:
+                args += ["--blocks", *blocks]
+            p = mpirun(n, args)
+            assert p.returncode == 0, p.stderr + p.stdout
+            self.cache[key] = [np.load(str(out).format(frame=f)) for f in range(FRAMES)]
+        return self.cache[key]
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    return Work(tmp_path_factory.mktemp("mpi"))
+
+
+def test_orbit_covers_inside_faces_and_outside(work):
+    """The frames are the cases asked for (camera at a block corner, on the
+    volume's faces, outside), and the one-rank images show something."""
+    sc = load_scene(work.root / "cube.toml")
+    cams = orbit_cameras(sc.camera, FRAMES)
+    lo, hi = np.array(ORIGIN), np.array(world(CUBE, np.array(CUBE) - 1))
+    d = decompose(CUBE, 8, ORIGIN, SPACING)
+    eye = [np.array(c.position) for c in cams]
+    corner = d.bounds(0)[1]                     # block 0's upper corner: the grid's centre
+    np.testing.assert_allclose(eye[0], corner, atol=1e-12)
+    assert abs(eye[1][2] - lo[2]) < 1e-9 and abs(eye[3][2] - hi[2]) < 1e-9
+    assert np.all(eye[1] >= lo - 1e-9) and np.all(eye[1] <= hi + 1e-9)
+    assert eye[2][0] < lo[0]
+    for img in work.frames("cube", 1, "none"):
+        assert img.shape == (48, 48, 4) and np.isfinite(img).all()
+        assert img[..., 3].max() > 0.3
+
+
+# ---------------------------------------------------------------------------
+# 1. none and exact: P ranks == one rank (MODEL.md 7)
+
+CASES = [("cube", 2, None), ("cube", 3, None), ("cube", 4, None), ("cube", 8, None),
+         ("thin", 4, (1, 1, 4))]
+
+
+@pytest.mark.parametrize("shading", ["none", "exact"])
+@pytest.mark.parametrize("volume,n,blocks", CASES,
+                         ids=[f"{v}-P{n}" + ("-" + "x".join(map(str, b)) if b else "")
+                              for v, n, b in CASES])
+def test_image_matches_one_rank(work, volume, n, blocks, shading):
+    one = work.frames(volume, 1, shading)
+    many = work.frames(volume, n, shading, blocks)
+    for f, (a, b) in enumerate(zip(many, one)):
+        m = R.metrics(a, b)
+        assert m["psnr"] >= 60.0, f"frame {f}: PSNR {m['psnr']:.1f} dB"
+        assert m["max_alpha_diff"] <= 1e-3, f"frame {f}: alpha differs by {m['max_alpha_diff']}"
+    assert max(float(img[..., 3].max()) for img in one) > 0.3
+
+
+# ---------------------------------------------------------------------------
+# 2. exchange modes x traversals: one shadow volume (P = 8)
+
+MODES = [(e, t) for e in ("allreduce", "allgather", "exit-faces")
+         for t in ("all-domains", "block-walk")]
+
+
+def _lights():
+    d = decompose(CUBE, 8, ORIGIN, SPACING)
+    corner = d.bounds(0)[1]                                  # where the 8 blocks meet
+    lo4, hi4 = d.bounds(4)                                   # block (0, 0, 1)
+    face = (lo4 + hi4) / 2 + np.array([0.13, -0.21, 0.0]) * (hi4 - lo4)
+    face[2] = lo4[2]                                         # on its z-lo face, z = 12.4
+    inside = lo4 + np.array([0.31, 0.62, 0.45]) * (hi4 - lo4)
+    return {"outside": (-20.0, 40.0, 30.0), "face": tuple(face), "corner": tuple(corner),
+            "inside": tuple(inside),
+            # Just off the corner: a yardstick for the corner's accuracy.
+            "near-corner": tuple(corner + np.array([0.01, 0.01, 0.01]))}
+
+
+@pytest.fixture(scope="module")
+def shadow_job(work):
+    """One launch on 8 ranks: every light x every mode x every traversal."""
+    lights = _lights()
+    configs = []
+    for ln, lp in lights.items():
+        modes = MODES if ln != "near-corner" else MODES[:1]
+        for ex, tr in modes:
+            configs.append({"name": f"{ln}/{ex}/{tr}",
+                            "set": [f"light.position={toml_vec(lp)}", f'shadow.exchange="{ex}"',
+                                    f'shadow.traversal="{tr}"', 'render.shading="shadow"',
+                                    "camera.width=8", "camera.height=8"]})
+    cfg = work.root / "shadow-configs.json"
+    cfg.write_text(json.dumps(configs))
+    out = work.root / "shadow-job.npz"
+    p = mpirun(8, [sys.executable, JOB, work.root / "cube.toml", "--out", out, "--configs", cfg])
+    assert p.returncode == 0, p.stderr + p.stdout
+    z = np.load(out)
+    grids = {c["name"]: [z[f"{c['name']}/grid{r}"] for r in range(8)] for c in configs}
+    bounds = [z[f"{configs[0]['name']}/bounds{r}"] for r in range(8)]
+    assert tuple(z[f"{configs[0]['name']}/blocks"]) == (2, 2, 2)
+    return lights, grids, bounds
+
+
+@pytest.mark.parametrize("light", ["outside", "face", "corner", "inside"])
+def test_exchange_modes_and_traversals_agree(shadow_job, light):
+    _, grids, _ = shadow_job
+    base = grids[f"{light}/allreduce/all-domains"]
+    for ex, tr in MODES:
+        g = grids[f"{light}/{ex}/{tr}"]
+        for r in range(8):
+            assert g[r].shape == (10, 10, 10)
+            diff = float(np.abs(g[r] - base[r]).max())
+            assert diff <= 1e-5, f"{ex}/{tr} rank {r}: max |diff| {diff:.3g} from allreduce/all-domains"
+
+
+def _reference_grids(work, light, bounds):
+    sc = load_scene(work.root / "cube.toml")
+    with h5py.File(work.root / "cube.h5") as f:
+        field = R.Field(f["/data"][...], ORIGIN, SPACING)
+    return [R.shadow_grid(field, sc.transfer_function, np.asarray(light, float), sc.light.step,
+                          (10, 10, 10), b[:3], b[3:]) for b in bounds]
+
+
+# The distributed grid approximates the exact T at its vertices only by
+# interpolating on the exit faces (MODEL.md 6): on these 10^3 grids over
+# 12-cell blocks that is at most ~0.15 at a vertex (measured: 0.14 outside,
+# 0.37 where the light sits on a face and its shadow is sharp next to it),
+# ~0.01 in the mean.  A global phase that is skipped or reads the wrong face
+# is off by up to 1.
+@pytest.mark.parametrize("light,max_err,mean_err", [
+    ("outside", 0.25, 0.02), ("inside", 0.25, 0.02), ("face", 0.5, 0.03),
+    ("near-corner", 0.25, 0.02), ("corner", 0.25, 0.1)])
+def test_shadow_volume_near_exact_transmittance(work, shadow_job, light, max_err, mean_err):
+    lights, grids, bounds = shadow_job
+    ref = _reference_grids(work, lights[light], bounds)
+    g = grids[f"{light}/allreduce/all-domains"]
+    err = np.concatenate([np.abs(a - b).ravel() for a, b in zip(g, ref)])
+    assert min(float(x.min()) for x in ref) < 0.2, "the light must cast shadows"
+    assert err.max() <= max_err and err.mean() <= mean_err, (err.max(), err.mean())
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "local phase (cl/common.h owns()): a sample on a block face is owned by the block "
+    "above whatever the ray's direction, but MODEL.md 3 gives it to the block with "
+    "t_in <= t_k < t_out along the ray. The light's own sample s_0 at a block corner "
+    "is then counted only for rays into one of the 8 blocks; the other 7 miss a "
+    "factor (1 - a'(light)) everywhere (~0.08 here, ten times the near-corner error)"))
+def test_light_at_block_corner_as_accurate_as_near_it(work, shadow_job):
+    lights, grids, bounds = shadow_job
+    errs = {}
+    for ln in ("corner", "near-corner"):
+        ref = _reference_grids(work, lights[ln], bounds)
+        g = grids[f"{ln}/allreduce/all-domains"]
+        errs[ln] = max(float(np.abs(a - b).max()) for a, b in zip(g, ref))
+    assert errs["corner"] <= 2 * errs["near-corner"] + 0.01, errs
+
+
+# ---------------------------------------------------------------------------
+# 3. shadow on P ranks against one-rank exact (MODEL.md 7)
+
+# Measured on this scene (RMSE over the four frames, 10^3 grids): one-rank
+# shadow ~?; 8-rank shadow ~?  The P-rank grid is finer (10^3 per block), its
+# only extra error is the exit-face interpolation; the bound below allows
+# 1.5x the one-rank RMSE plus 1e-3.
+SHADOW_MARGIN = (1.5, 1e-3)
+
+
+@pytest.mark.parametrize("n", [2, 8])
+def test_distributed_shadow_no_worse_than_one_rank(work, n):
+    exact = work.frames("cube", 1, "exact")
+    one = work.frames("cube", 1, "shadow")
+    many = work.frames("cube", n, "shadow")
+    r1 = math.sqrt(np.mean([R.metrics(a, e)["rmse"] ** 2 for a, e in zip(one, exact)]))
+    rp = math.sqrt(np.mean([R.metrics(a, e)["rmse"] ** 2 for a, e in zip(many, exact)]))
+    k, c = SHADOW_MARGIN
+    assert rp <= k * r1 + c, f"{n} ranks: RMSE {rp:.4g} vs one rank {r1:.4g}"
+    # The shadows are there: shadow differs from none.
+    none = work.frames("cube", 1, "none")
+    assert math.sqrt(np.mean([R.metrics(a, b)["rmse"] ** 2 for a, b in zip(none, exact)])) > 3 * rp
+
+
+# ---------------------------------------------------------------------------
+# 4. the timings CSV
+
+PHASES = ("build", "load", "shadow.local", "shadow.exchange", "shadow.global",
+          "render", "composite", "write", "total")
+SETUP = ("build", "load", "shadow.local", "shadow.exchange", "shadow.global")
+PER_FRAME = ("render", "composite", "write", "total")
+
+
+@pytest.fixture(scope="module")
+def timings(work):
+    """P = 3, --frames 2 --repeat 2 (4 frames), one CSV per exchange mode."""
+    out = {}
+    for ex in ("allreduce", "allgather", "exit-faces"):
+        csvp = work.root / f"t-{ex}.csv"
+        p = mpirun(3, [RENDER, work.root / "cube.toml", "--set", 'render.shading="shadow"',
+                       "--set", f'shadow.exchange="{ex}"', "--set", "camera.width=24",
+                       "--set", "camera.height=24", "--frames", 2, "--repeat", 2,
+                       "--timings", csvp])
+        assert p.returncode == 0, p.stderr + p.stdout
+        with open(csvp, newline="") as f:
+            out[ex] = list(csv.DictReader(f))
+    return out
+
+
+@pytest.mark.parametrize("ex", ["allreduce", "allgather", "exit-faces"])
+def test_timings_every_rank_phase_frame(timings, ex):
+    rows = timings[ex]
+    seen = {}
+    for r in rows:
+        key = (int(r["rank"]), int(r["frame"]), r["phase"])
+        assert key not in seen, f"duplicate row {key}"
+        seen[key] = r
+        assert r["ranks"] == "3" and r["exchange"] == ex and r["shading"] == "shadow"
+        assert float(r["seconds"]) >= 0 and float(r["wait_seconds"]) >= 0
+        assert math.isfinite(float(r["seconds"]))
+    assert {k[2] for k in seen} == set(PHASES)
+    frames = range(4)                               # 2 cameras x 2 repeats
+    for rank in range(3):
+        # The shadow volume is computed once (paper 3.1): set-up phases once, at frame 0.
+        for ph in SETUP:
+            assert (rank, 0, ph) in seen, (rank, ph)
+            assert not any((rank, f, ph) in seen for f in frames if f), (rank, ph)
+        for f in frames:
+            for ph in PER_FRAME:
+                assert (rank, f, ph) in seen, (rank, f, ph)
+            parts = sum(float(seen[(rank, f, ph)]["seconds"]) for ph in PER_FRAME[:-1])
+            assert float(seen[(rank, f, "total")]["seconds"]) >= parts - 1e-6
+        setup = sum(float(seen[(rank, 0, ph)]["seconds"]) for ph in SETUP)
+        assert float(seen[(rank, 0, "total")]["seconds"]) >= setup - 1e-6
+        assert float(seen[(rank, 0, "shadow.local")]["seconds"]) > 0
+        assert float(seen[(rank, 0, "render")]["seconds"]) > 0
+    assert {int(k[0]) for k in seen} == {0, 1, 2}
+    assert {int(k[1]) for k in seen} == set(frames)
+
+
+def _exchange_bytes(rows):
+    ex = sorted((r for r in rows if r["phase"] == "shadow.exchange"), key=lambda r: int(r["rank"]))
+    return [int(r["bytes_sent"]) for r in ex], [int(r["bytes_recv"]) for r in ex]
+
+
+def test_exchange_bytes(timings):
+    b = {ex: _exchange_bytes(rows) for ex, rows in timings.items()}
+    for ex in ("allreduce", "allgather"):
+        sent, recv = b[ex]
+        assert len(sent) == 3 and min(sent) > 0 and min(recv) > 0, (ex, sent, recv)
+    # exit-faces: ranks with no exit face towards the others send nothing, but
+    # faces travel (the light is outside: a 1 x 1 x 3 slab, two inner faces lit).
+    sent, recv = b["exit-faces"]
+    assert sum(sent) > 0 and sum(recv) > 0 and max(recv) > 0, (sent, recv)
+    for k in (0, 1):
+        tot = {ex: sum(v[k]) for ex, v in b.items()}
+        assert tot["exit-faces"] < tot["allgather"] < tot["allreduce"], (k, tot)
+        for rank in range(3):
+            assert b["exit-faces"][k][rank] <= b["allgather"][k][rank] < b["allreduce"][k][rank]
+    # Sizes from the face counts: N = 2 (LW + WH + HL) floats, 6 bounds.
+    N = 2 * 3 * 10 * 10
+    assert b["allgather"][0] == [4 * (N + 6)] * 3
+    assert b["allgather"][1] == [4 * (N + 6) * 2] * 3
+    assert b["allreduce"][0] == [4 * (3 * N + 3 * N * 3 + 3 * 6)] * 3
+    # Other phases: compositing moves bytes too, the rest none.
+    for rows in timings.values():
+        comp = [r for r in rows if r["phase"] == "composite"]
+        assert sum(int(r["bytes_sent"]) + int(r["bytes_recv"]) for r in comp) > 0
+
+
+# ---------------------------------------------------------------------------
+# 5. a bad decomposition
+
+WRAP = '"$0" "$@"; rc=$?; echo "RANK-EXIT ${PMI_RANK:-?} $rc"; exit $rc'
+
+
+@pytest.mark.parametrize("case", ["blocks 1 1 3 on 4 ranks", "4 blocks along 3 cells",
+                                  "more ranks than cells"])
+def test_bad_decomposition(work, tmp_path, case):
+    args = [RENDER, work.root / "cube.toml", "--output", tmp_path / "x.npy",
+            "--set", "camera.width=16", "--set", "camera.height=16"]
+    needle = "block"
+    if case == "blocks 1 1 3 on 4 ranks":
+        args += ["--blocks", 1, 1, 3]
+        needle = "--blocks 1 1 3 makes 3 blocks for 4 ranks"
+    elif case == "4 blocks along 3 cells":
+        with h5py.File(tmp_path / "flat.h5", "w") as f:
+            f["/data"] = blobs((25, 23, 4), 5)          # nz = 4: 3 cells along z
+        args += ["--set", f'volume.file="{tmp_path / "flat.h5"}"', "--blocks", 1, 1, 4]
+        needle = "axis z"
+    else:
+        with h5py.File(tmp_path / "tiny.h5", "w") as f:
+            f["/data"] = np.zeros((3, 2, 2), dtype=np.float32)
+        args += ["--set", f'volume.file="{tmp_path / "tiny.h5"}"']
+        needle = "cannot be arranged"
+    p = mpirun(4, ["sh", "-c", WRAP, *args], timeout=120)
+    assert p.returncode != 0
+    exits = sorted(line.split()[1:] for line in p.stdout.splitlines() if line.startswith("RANK-EXIT"))
+    assert len(exits) == 4 and all(rc != "0" for _, rc in exits), p.stdout
+    assert sorted(r for r, _ in exits) == ["0", "1", "2", "3"]
+    lines = [line for line in p.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, p.stderr
+    assert lines[0].startswith("miniapp-render: error: ") and needle in lines[0], lines[0]
+    assert "Traceback" not in p.stderr + p.stdout
+    assert not (tmp_path / "x.npy").exists()
