@@ -231,7 +231,8 @@ class Field:
         """Trilinear interpolation of one or more flat vertex arrays.
 
         Only vertices with non-zero weight enter the sum; a NaN there makes
-        the result NaN (MODEL.md section 5's rule).
+        the result NaN (MODEL.md section 5's rule); +-Inf propagate, and +Inf
+        with -Inf in one sum gives NaN (docs/model.md).
         """
         i0, f = self._cells(points)
         nx, ny = int(self.n[0]), int(self.n[1])
@@ -247,7 +248,11 @@ class Field:
             for k, arr in enumerate(flat_arrays):
                 v = arr[idx]
                 nanhit |= nzw & np.isnan(v)
-                outs[k] += np.where(nzw, w * np.nan_to_num(v, nan=0.0), 0.0)
+                # Zero weights never enter (0 * Inf would be NaN); with non-zero
+                # weights Inf stays Inf and +Inf + -Inf is NaN, hence transparent
+                # (docs/model.md).
+                with np.errstate(invalid="ignore"):
+                    outs[k] += np.where(nzw, w * np.where(np.isnan(v), 0.0, v), 0.0)
         for o in outs:
             o[nanhit] = np.nan
         return outs

@@ -64,8 +64,9 @@ TF_POINTS = [[0.0, 0.0, 0.0, 0.0, 0.0], [0.25, 0.9, 0.5, 0.2, 0.0],
              [0.5, 0.9, 0.9, 0.6, 0.25], [0.8, 0.3, 0.6, 1.0, 0.6], [1.0, 1.0, 1.0, 1.0, 0.9]]
 
 
-def blobs(dims, seed):
-    """A smooth field in [0, 1] of numpy shape (nz, ny, nx): a sum of Gaussians."""
+def blobs(dims, seed, dense_at=None):
+    """A smooth field in [0, 1] of numpy shape (nz, ny, nx): a sum of Gaussians,
+    and a dense one centred on vertex `dense_at` (x, y, z) if given."""
     nx, ny, nz = dims
     z, y, x = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
     rng = np.random.default_rng(seed)
@@ -75,7 +76,12 @@ def blobs(dims, seed):
         r = rng.uniform(2.0, 5.0)
         v += rng.uniform(0.5, 1.0) * np.exp(-((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2)
                                              / (2 * r * r))
-    return (v / v.max()).astype(np.float32)
+    v /= v.max()
+    if dense_at is not None:
+        c = dense_at
+        v = np.maximum(v, 0.95 * np.exp(-((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2)
+                                        / (2 * 2.0 ** 2)))
+    return v.astype(np.float32)
 
 
 def world(dims, index):
@@ -138,7 +144,8 @@ class Work:
         self.root = root
         self.cache: dict = {}
         with h5py.File(root / "cube.h5", "w") as f:
-            f["/data"] = blobs(CUBE, 11)
+            # Dense where the 8 blocks meet: a light there shades strongly.
+            f["/data"] = blobs(CUBE, 11, dense_at=(12, 11, 13))
         with h5py.File(root / "thin.h5", "w") as f:
             f["/data"] = blobs(THIN, 12)
         # The cube's orbit: about look_at, radius 10.4 round the y axis, so

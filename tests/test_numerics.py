@@ -744,9 +744,6 @@ def test_plus_and_minus_inf_in_one_cell_is_transparent(probe):
     assert probe.tf(PTS, (0, 1), s[:1])[0, 3] == 0.0
 
 
-@pytest.mark.xfail(strict=True, reason="tests/reference.py: Field._interp uses np.nan_to_num, "
-                   "which turns +-Inf into +-1.8e308, so +Inf and -Inf in one cell give a finite "
-                   "value instead of NaN (reported; not edited here)")
 def test_reference_plus_and_minus_inf_in_one_cell():
     vol = np.full((2, 2, 2), 0.5)
     vol[0, 0, 0], vol[1, 1, 1] = np.inf, -np.inf
