@@ -43,6 +43,11 @@ def main(argv=None) -> int:
 
     comm = MPI.COMM_WORLD
     root = comm.rank == 0
+    if comm.size > 1:
+        # An unexpected exception on one rank aborts the job rather than
+        # leaving the others in a collective until the test's timeout.
+        from miniapp.drivers.render import _install_abort_hook
+        _install_abort_hook(comm)
     text = args.configs
     if not text.lstrip().startswith("["):
         with open(text) as f:

@@ -329,3 +329,35 @@ def test_visibility_order_simple_cases():
     # From beyond the (+,+,+) corner, block 7 is first and block 0 last.
     order = d.visibility_order((30, 30, 30))
     assert order[0] == 7 and order[-1] == 0
+
+
+def _owner_float32(d, p):
+    """The rank whose block owns point p by the kernels' rule (cl/common.h
+    world_to_index and owns(), in float32): lower faces belong to the block,
+    upper faces only on the volume's bound."""
+    g = (np.float32(p) - np.asarray(d.origin, np.float32)) * \
+        (1.0 / np.asarray(d.spacing)).astype(np.float32)
+    for r, b in enumerate(d.blocks):
+        ok = all(g[a] >= np.float32(b.lo[a]) and
+                 (g[a] <= np.float32(b.hi[a]) if b.hi[a] == d.dims[a] - 1 else g[a] < np.float32(b.hi[a]))
+                 for a in range(3))
+        if ok:
+            return r
+    return None
+
+
+@pytest.mark.parametrize("z_index", [1, 2, 3])
+def test_visibility_order_camera_on_block_plane_starts_with_eye_owner(z_index):
+    # The camera's slab is found in float32, as the kernels find a sample's
+    # block: (3.6 - 2) / 0.8 is 2.0 in float64 but 1.9999999 in float32.  The
+    # order starts with the block that holds the eye by the kernels' position
+    # rule (rays leaving the plane downwards give their samples to the block
+    # below, which then has none of the upward rays' samples: either order of
+    # the two is correct for them, and this one is stable).
+    d = decompose((25, 23, 5), 4, (-3.0, 1.0, 2.0), (1.0, 1.25, 0.8), (1, 1, 4))
+    o, s = np.asarray(d.origin), np.asarray(d.spacing)
+    for eye in ([9.0, 14.75, o[2] + z_index * s[2]],            # inside, on the plane
+                [-30.0, 14.75, o[2] + z_index * s[2]]):         # outside, in the plane
+        eye = np.array(eye)
+        owner = _owner_float32(d, np.clip(eye, o, o + (np.asarray(d.dims) - 1) * s))
+        assert d.visibility_order(eye)[0] == owner

@@ -25,7 +25,6 @@ import json
 import math
 import subprocess
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -207,7 +206,7 @@ def test_orbit_covers_inside_faces_and_outside(work):
 # 1. none and exact: P ranks == one rank (MODEL.md 7)
 
 CASES = [("cube", 2, None), ("cube", 3, None), ("cube", 4, None), ("cube", 8, None),
-         ("thin", 4, (1, 1, 4))]
+         ("cube", 4, (4, 1, 1)), ("thin", 4, (1, 1, 4))]
 
 
 @pytest.mark.parametrize("shading", ["none", "exact"])
@@ -220,7 +219,7 @@ def test_image_matches_one_rank(work, volume, n, blocks, shading):
     for f, (a, b) in enumerate(zip(many, one)):
         m = R.metrics(a, b)
         assert m["psnr"] >= 60.0, f"frame {f}: PSNR {m['psnr']:.1f} dB"
-        assert m["max_alpha_diff"] <= 1e-3, f"frame {f}: alpha differs by {m['max_alpha_diff']}"
+        assert m["max_alpha_diff"] <= 1e-4, f"frame {f}: alpha differs by {m['max_alpha_diff']}"
     assert max(float(img[..., 3].max()) for img in one) > 0.3
 
 
@@ -289,14 +288,16 @@ def _reference_grids(work, light, bounds):
 
 
 # The distributed grid approximates the exact T at its vertices only by
-# interpolating on the exit faces (MODEL.md 6): on these 10^3 grids over
-# 12-cell blocks that is at most ~0.15 at a vertex (measured: 0.14 outside,
-# 0.37 where the light sits on a face and its shadow is sharp next to it),
-# ~0.01 in the mean.  A global phase that is skipped or reads the wrong face
-# is off by up to 1.
+# interpolating on the exit faces (MODEL.md 6).  Measured on these 10^3 grids
+# over 12-cell blocks (max / mean over all vertices): outside 0.079 / 0.003,
+# inside 0.080 / 0.006, on a face 0.35 / 0.012 (the shadow is sharp next to
+# the light, the faces coarse), near the corner 0.004 / 0.0005.  The bounds
+# are about twice that; a global phase that is skipped, or reads the wrong
+# face or the wrong side of it, is off by up to 1.  (The light exactly at
+# the corner: see the next test.)
 @pytest.mark.parametrize("light,max_err,mean_err", [
-    ("outside", 0.25, 0.02), ("inside", 0.25, 0.02), ("face", 0.5, 0.03),
-    ("near-corner", 0.25, 0.02), ("corner", 0.25, 0.1)])
+    ("outside", 0.15, 0.01), ("inside", 0.15, 0.015), ("face", 0.6, 0.025),
+    ("near-corner", 0.02, 0.002)])
 def test_shadow_volume_near_exact_transmittance(work, shadow_job, light, max_err, mean_err):
     lights, grids, bounds = shadow_job
     ref = _reference_grids(work, lights[light], bounds)
@@ -306,30 +307,30 @@ def test_shadow_volume_near_exact_transmittance(work, shadow_job, light, max_err
     assert err.max() <= max_err and err.mean() <= mean_err, (err.max(), err.mean())
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "local phase (cl/common.h owns()): a sample on a block face is owned by the block "
-    "above whatever the ray's direction, but MODEL.md 3 gives it to the block with "
-    "t_in <= t_k < t_out along the ray. The light's own sample s_0 at a block corner "
-    "is then counted only for rays into one of the 8 blocks; the other 7 miss a "
-    "factor (1 - a'(light)) everywhere (~0.08 here, ten times the near-corner error)"))
+# The light exactly at the corner where 8 blocks meet: its own sample s_0
+# belongs, for each light ray, to the block that ray enters (cl/common.h
+# owns(), MODEL.md 3's t_in <= t_k < t_out), so every block's vertices see it
+# and the corner is as accurate as a light just beside it.
 def test_light_at_block_corner_as_accurate_as_near_it(work, shadow_job):
     lights, grids, bounds = shadow_job
-    errs = {}
-    for ln in ("corner", "near-corner"):
+    for ln in ("near-corner", "corner"):
         ref = _reference_grids(work, lights[ln], bounds)
         g = grids[f"{ln}/allreduce/all-domains"]
-        errs[ln] = max(float(np.abs(a - b).max()) for a, b in zip(g, ref))
-    assert errs["corner"] <= 2 * errs["near-corner"] + 0.01, errs
+        for r in range(8):
+            lit = ref[r] > 0.05
+            ratio = float(np.median(g[r][lit] / ref[r][lit]))
+            assert abs(ratio - 1.0) <= 0.05, f"{ln}, rank {r}: T / exact T = {ratio:.3f}"
 
 
 # ---------------------------------------------------------------------------
 # 3. shadow on P ranks against one-rank exact (MODEL.md 7)
 
-# Measured on this scene (RMSE over the four frames, 10^3 grids): one-rank
-# shadow ~?; 8-rank shadow ~?  The P-rank grid is finer (10^3 per block), its
-# only extra error is the exit-face interpolation; the bound below allows
-# 1.5x the one-rank RMSE plus 1e-3.
-SHADOW_MARGIN = (1.5, 1e-3)
+# RMSE against one-rank exact over the four frames, 10^3 grids, measured:
+# none 0.337; shadow on 1 rank 0.106, on 2 ranks 0.084, on 8 ranks 0.0095
+# (3 ranks 0.082, 4 ranks 0.050).  The P-rank grid is finer (10^3 per
+# block); its only extra error is the exit-face interpolation.  The bound:
+# no worse than one rank, with 10% + 1e-3 of slack.
+SHADOW_MARGIN = (1.1, 1e-3)
 
 
 @pytest.mark.parametrize("n", [2, 8])

@@ -117,9 +117,10 @@ class Probe:
                                 [(n, np.int32), (n, F32), (n, F32)])
         return hit, t0, t1
 
-    def owns(self, block, g):
+    def owns(self, block, g, d):
         g = np.asarray(g, F32).reshape(-1, 3)
-        (out,) = self.call("p_owns", (len(g),), [*vol_args(self, block), self.inp(g)],
+        d = np.broadcast_to(np.asarray(d, F32), g.shape).copy()
+        (out,) = self.call("p_owns", (len(g),), [*vol_args(self, block), self.inp(g), self.inp(d)],
                            [(len(g), np.int32)])
         return out
 
@@ -612,16 +613,17 @@ def _axis_values(n):
     return np.array(v, F32)
 
 
-def _view_positions(probe, cams, step):
+def _view_positions(probe, cams, step, K=80):
     """The float32 index positions of the render kernel's samples along the
-    rays of the given cameras (k = 0 .. K-1)."""
-    gs = []
+    rays of the given cameras (k = 0 .. K-1), and each sample's ray direction."""
+    gs, ds = [], []
     for cam in cams:
         o, dirs = R.camera_rays(cam)
         D = dirs.reshape(-1, 3)
         O = np.broadcast_to(o, D.shape)
-        gs.append(probe.view_samples(O, D, step, 80, OORIGIN, OSPACING))
-    return np.concatenate(gs)
+        gs.append(probe.view_samples(O, D, step, K, OORIGIN, OSPACING))
+        ds.append(np.repeat(D, K, axis=0))
+    return np.concatenate(gs), np.concatenate(ds)
 
 
 @pytest.mark.parametrize("blocks", DECOMPS)
@@ -641,8 +643,14 @@ def test_every_sample_has_exactly_one_owner(probe, blocks):
         R.make_scene(points=PTS, position=w((3, 2, -4)), look_at=w((3, 2, 4)), width=9, height=9).camera,
         R.make_scene(points=PTS, position=w((2, 3, -4)), look_at=w((2, 3, 4)), width=9, height=9).camera,
     ]
-    g = np.concatenate([lattice, _view_positions(probe, cams, 0.375)])
-    count = sum(probe.owns(b, g) for b in bl)
+    # Lattice points on every face, edge and corner, for rays of every sign
+    # pattern (-1, -0.0, +0.0, +1 per axis), then the render kernel's samples.
+    signs = np.array(np.meshgrid(*([(-1.0, -0.0, 0.0, 1.0)] * 3), indexing="ij")).reshape(3, -1).T
+    gl = np.repeat(lattice, len(signs), axis=0)
+    dl = np.tile(signs, (len(lattice), 1))
+    gv, dv = _view_positions(probe, cams, 0.375)
+    g, d = np.concatenate([gl, gv]), np.concatenate([dl, dv])
+    count = sum(probe.owns(b, g, d) for b in bl)
     g64 = g.astype(np.float64)
     inside = np.all((g64 >= 0) & (g64 <= np.array(ODIMS) - 1), axis=1)
     assert np.all(count[inside] == 1), g[inside & (count != 1)][:5]

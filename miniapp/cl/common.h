@@ -46,17 +46,29 @@ inline float3 world_to_index(const volume_t *v, float3 p)
     return (p - v->origin.xyz) * v->inv_spacing.xyz;
 }
 
-/* Sample ownership in global index space (MODEL.md 3): lower faces belong to
- * the block, upper faces to the next one, except at the global bound.  Every
- * rank evaluates the same float position, so a sample has exactly one owner. */
-inline int owns(const volume_t *v, float3 g)
+/* Sample ownership (MODEL.md 3: a block owns the samples with t_in <= t_k <
+ * t_out along the ray), decided per axis in global index space: inside the
+ * slab, owned; on a face, owned where the ray enters the block there (lower
+ * face with d > 0, upper face with d < 0); a ray lying in a block plane
+ * (d == 0, either sign of zero) gives its samples to the block whose lower
+ * face that is; on the volume's own bounds a sample is always inside.  Every
+ * rank evaluates the same float position and direction, so a sample has
+ * exactly one owner, and the light's own sample s_0 on a block face, edge or
+ * corner goes to the block that the light ray enters. */
+inline int owns_axis(float g, int lo, int hi, int lo_bound, int hi_bound, float d)
 {
-    int in = 1;
-    in &= (g.x >= (float)v->own_lo.x) & (g.y >= (float)v->own_lo.y) & (g.z >= (float)v->own_lo.z);
-    in &= v->closed.x ? (g.x <= (float)v->own_hi.x) : (g.x < (float)v->own_hi.x);
-    in &= v->closed.y ? (g.y <= (float)v->own_hi.y) : (g.y < (float)v->own_hi.y);
-    in &= v->closed.z ? (g.z <= (float)v->own_hi.z) : (g.z < (float)v->own_hi.z);
-    return in;
+    float l = (float)lo, h = (float)hi;
+    if (g > l && g < h) return 1;
+    if (g == l) return lo_bound || d >= 0.0f;
+    if (g == h) return hi_bound || d < 0.0f;
+    return 0;
+}
+
+inline int owns(const volume_t *v, float3 g, float3 d)
+{
+    return owns_axis(g.x, v->own_lo.x, v->own_hi.x, v->own_lo.x == 0, v->closed.x, d.x)
+         & owns_axis(g.y, v->own_lo.y, v->own_hi.y, v->own_lo.y == 0, v->closed.y, d.y)
+         & owns_axis(g.z, v->own_lo.z, v->own_hi.z, v->own_lo.z == 0, v->closed.z, d.z);
 }
 
 /* Trilinear value at global index g (MODEL.md 1), NaN if a NaN vertex has
@@ -184,7 +196,7 @@ inline float light_depth(__global const float *vol, const volume_t *v,
         if (!(s < dist)) break;
         float3 p = light + s * dir;
         float3 g = world_to_index(v, p);
-        if (!owns(v, g)) continue;
+        if (!owns(v, g, dir)) continue;
         float a = tf_lookup(pts, tf, sample_volume(vol, v, g)).w;
         if (a > 0.0f) {
             kahan_add(&tau, &comp, optical_depth(a, r));

@@ -57,7 +57,7 @@ __kernel void render(
         for (int k = k0; k <= k1; ++k) {
             float3 p = o + ((float)k * step) * dir;
             float3 g = world_to_index(&v, p);
-            if (!owns(&v, g)) continue;
+            if (!owns(&v, g, dir)) continue;
             float4 c = tf_lookup(tf_pts, &tf, sample_volume(vol, &v, g));
             if (!(c.w > 0.0f)) continue;        /* transparent: no shading work */
             float3 rgb = c.xyz;

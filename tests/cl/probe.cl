@@ -64,12 +64,13 @@ __kernel void p_clip(__global const float *o, __global const float *d,
     t1[i] = b;
 }
 
-/* Ownership of global index positions g by one block. */
-__kernel void p_owns(VOLUME_ARGS, __global const float *g, __global int *out)
+/* Ownership of global index positions g, on rays of direction d, by one block. */
+__kernel void p_owns(VOLUME_ARGS, __global const float *g, __global const float *d,
+                     __global int *out)
 {
     int i = get_global_id(0);
     MAKE_VOLUME(v);
-    out[i] = owns(&v, vload3(i, g));
+    out[i] = owns(&v, vload3(i, g), vload3(i, d));
 }
 
 /* The view samples of the render kernel, p = o + (k step) dir, g as it
