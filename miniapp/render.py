@@ -92,6 +92,49 @@ def screen_rect(frame: CameraFrame, lo, hi) -> tuple[int, int, int, int]:
     return x0, y0, x1 - x0, y1 - y0
 
 
+MACRO = 8   # macrocell size in cells (cl/common.h MACRO)
+
+
+def _macro_reduce(values: np.ndarray, fn) -> np.ndarray:
+    """fn (np.fmin or np.fmax, NaN-ignoring) over each macrocell's vertices:
+    macrocell m spans vertices m*MACRO .. min((m+1)*MACRO, n-1) on each axis,
+    so neighbours share a vertex plane, as cells do."""
+    out = values
+    for axis in range(3):
+        n = out.shape[axis]
+        starts = np.arange(0, max(n - 1, 1), MACRO)
+        red = fn.reduceat(out, starts, axis=axis)
+        # Add the shared plane at the far end of each macrocell.
+        far = np.minimum(starts + MACRO, n - 1)
+        out = fn(red, np.take(out, far, axis=axis))
+    return out
+
+
+def occupancy(values: np.ndarray, points, tf_range) -> np.ndarray:
+    """uint8 (mz, my, mx): 0 where the transfer function is transparent for
+    every value in the macrocell (conservative: a piecewise-linear opacity is
+    zero on a segment only if it is zero at both of its points).  NaN is
+    transparent; +-Inf clamp to the range's ends (docs/model.md)."""
+    v = values.astype(np.float32, copy=False)
+    with np.errstate(invalid="ignore"):
+        vmin, vmax = _macro_reduce(v, np.fmin), _macro_reduce(v, np.fmax)
+    smin, smax = tf_range
+    inv = 1.0 / (smax - smin) if smax > smin else 0.0
+    with np.errstate(invalid="ignore"):
+        umin = np.clip((vmin.astype(np.float64) - smin) * inv, 0.0, 1.0)
+        umax = np.clip((vmax.astype(np.float64) - smin) * inv, 0.0, 1.0)
+    pts = np.asarray(points, dtype=np.float64)
+    u, a = pts[:, 0], pts[:, 4]
+    occ = np.zeros(umin.shape, dtype=bool)
+    occ |= (umin <= u[0]) & (a[0] > 0)                  # held below the first point
+    occ |= (umax >= u[-1]) & (a[-1] > 0)                # held above the last point
+    for i in range(len(u) - 1):
+        if max(a[i], a[i + 1]) > 0:
+            occ |= (umin <= u[i + 1]) & (umax >= u[i])
+    occ &= ~np.isnan(vmin)                               # all-NaN: transparent
+    return occ.astype(np.uint8)
+
+
 def _or(buf, dummy):
     return dummy if buf is None else buf
 
@@ -112,7 +155,8 @@ class Renderer:
     """One rank's block on one device: buffers uploaded once, kernels kept."""
 
     def __init__(self, dev: Device, scene: Scene, block: BlockData,
-                 tf_range: tuple[float, float], whole: BlockData | None = None):
+                 tf_range: tuple[float, float], whole: BlockData | None = None,
+                 skip_empty: bool = True):
         self.dev, self.scene, self.block = dev, scene, block
         self.shading = scene.render.shading
         tf = scene.transfer_function
@@ -130,17 +174,27 @@ class Renderer:
                          _f4(1.0 / np.asarray(block.spacing))]
         lo, hi = block.bounds()
         self.lo, self.hi = lo, hi
+        occ = occupancy(block.values, tf.points, tf_range)
+        if not skip_empty:      # every macrocell "occupied": the plain march
+            occ[:] = 1
+        self.occ, self.mdim = dev.buffer(occ), _i4(occ.shape[::-1])
+        self.empty_fraction = 1.0 - float(occ.mean())
         self.dummy = dev.buffer(np.zeros(4, dtype=np.float32))
         # Kernels built once, up front (timed as the `build` phase).
         self.k_render = dev.kernel("render.cl", "render", {"SHADING": SHADING_CODES[self.shading]})
         self.k_shadow = dev.kernel("shadow_local.cl", "shadow_local") if self.shading == "shadow" else None
         self.whole = self.grad = None
+        self.wocc, self.wmdim = self.occ, self.mdim
         if self.shading == "exact":
             w = whole if whole is not None else block
             if w.held != w.dims:
                 raise DeviceError("exact shading needs the whole volume on every rank")
             self.whole = self.vol if w is block else dev.buffer(w.values.astype(np.float32, copy=False))
             self.whole_dim = _i4(w.dims)
+            if w is not block:
+                wocc = occupancy(w.values, tf.points, tf_range) if skip_empty else \
+                    np.ones((1, 1, 1), np.uint8)
+                self.wocc, self.wmdim = dev.buffer(wocc), _i4(wocc.shape[::-1])
         if self.shading == "phong":
             k = dev.kernel("render.cl", "vertex_gradient", {"SHADING": SHADING_CODES[self.shading]})
             n = int(np.prod(block.held))
@@ -159,7 +213,8 @@ class Renderer:
         self.k_shadow(self.dev.queue, tuple(int(r) for r in s.shadow.resolution), None,
                       *self.vol_args, self.tf_pts, self.tf_smin, self.tf_inv, self.tf_n,
                       _f4(s.light.position), np.float32(s.light.step), self.r_light,
-                      self.sres, _f4(self.lo), _f4(self.hi), self.shadow_grid)
+                      self.sres, _f4(self.lo), _f4(self.hi), self.occ, self.mdim,
+                      self.shadow_grid)
         self.dev.queue.finish()
 
     def read_shadow(self) -> np.ndarray:
@@ -214,6 +269,7 @@ class Renderer:
                 _f4(s.light.position), np.float32(s.light.step), self.r_light,
                 _or(self.whole, self.dummy),
                 self.whole_dim if self.whole is not None else _i4((1, 1, 1)),
+                self.occ, self.mdim, self.wocc, self.wmdim,
                 _or(self.grad, self.dummy), np.float32(ph.diffuse), np.float32(ph.specular),
                 np.float32(ph.shininess), out]
         lws = None

@@ -185,3 +185,35 @@ def test_shadow_converges_to_exact(device):
         errs.append(ref.metrics(img, exact)["rmse"])
     assert all(b < a for a, b in zip(errs, errs[1:])), errs
     assert errs[-1] < 0.25 * errs[0], errs
+
+
+SPARSE_POINTS = ((0.0, 0.0, 0.0, 0.0, 0.0), (0.45, 0.9, 0.5, 0.1, 0.0),
+                 (0.7, 0.2, 0.8, 0.4, 0.5), (1.0, 1.0, 1.0, 1.0, 0.9))
+
+
+@pytest.mark.parametrize("shading", ["none", "exact", "shadow", "phong"])
+def test_empty_space_skipping_changes_nothing(device, shading):
+    """Macrocells where the transfer function is transparent are jumped over
+    (no work for transparent space): the image is bit-identical to the plain
+    march, and matches the reference."""
+    vol = blob_volume((34, 30, 36), seed=7)
+    c = [0.5 * (n - 1) for n in vol.shape[::-1]]
+    sc = scene_for(shading, points=SPARSE_POINTS, look_at=c,
+                   position=(c[0] + 60, c[1] + 40, c[2] + 70), light=(c[0] - 40, c[1] + 50, c[2]),
+                   resolution=(10, 10, 10))
+    n = tuple(vol.shape[::-1])
+    b = BlockData(vol.astype(np.float32), (0, 0, 0), (0, 0, 0), tuple(d - 1 for d in n), n,
+                  (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    images = []
+    for skip in (True, False):
+        r = Renderer(device, sc, b, (0.0, 1.0), skip_empty=skip)
+        if skip:
+            assert r.empty_fraction > 0.3, "the scene must have empty macrocells to skip"
+        if shading == "shadow":
+            r.shadow_local()
+        images.append(r.render()[1])
+    np.testing.assert_array_equal(images[0], images[1])
+    img, _ = kernel_render(device, sc, vol)
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    assert want[..., 3].max() > 0.3
+    assert np.abs(img - want).max() <= MAX_ABS

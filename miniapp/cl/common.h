@@ -168,13 +168,47 @@ inline void owned_box(const volume_t *v, float3 *lo, float3 *hi)
     *hi = v->origin.xyz + convert_float3(v->own_hi.xyz) * sp;
 }
 
+/* Empty-space skipping: the held vertices are cut into macrocells of MACRO
+ * cells a side; occ[m] is 0 where the transfer function gives opacity 0 to
+ * every value in macrocell m (render.py `occupancy`, conservative), so a ray
+ * may jump over the samples it has inside m: they would all have a' = 0 and
+ * change nothing.  The jump stops one step short of the macrocell's exit,
+ * so rounding never skips a sample beyond it. */
+#ifndef MACRO
+#define MACRO 8
+#endif
+
+typedef struct {
+    __global const uchar *occ;   /* 0: no skipping */
+    int4 mdim;                   /* macrocells per axis */
+} skip_t;
+
+/* The first k' > k worth sampling after sample k at g on the ray o + t d,
+ * or k + 1 if g's macrocell is not empty. */
+inline int skip_empty(const skip_t *sk, const volume_t *v, float3 g, float3 o, float3 d,
+                      float step, int k)
+{
+    if (sk->occ == 0) return k + 1;
+    int3 m = clamp(convert_int3(floor((g - convert_float3(v->off.xyz)) / (float)MACRO)),
+                   (int3)(0), sk->mdim.xyz - 1);
+    if (sk->occ[m.x + sk->mdim.x * (m.y + sk->mdim.y * m.z)]) return k + 1;
+    float3 sp = 1.0f / v->inv_spacing.xyz;
+    float3 ilo = convert_float3(v->off.xyz + m * MACRO);
+    float3 ihi = fmin(ilo + (float)MACRO, convert_float3(v->off.xyz + v->dim.xyz - 1));
+    float t0, t1;
+    if (!clip_ray(o, d, v->origin.xyz + ilo * sp, v->origin.xyz + ihi * sp, &t0, &t1))
+        return k + 1;
+    return max(k + 1, (int)floor(t1 / step) - 1);
+}
+
 /* Optical depth along the light ray from `light` to `x` through the owned
  * domain only (MODEL.md 4): samples s_k = k * step from the light, s_k < |x -
  * light|, owned by this block.  The clip only bounds the loop (one step of
- * slack each side); ownership is decided per sample.  Stops past ERT_TAU. */
-inline float light_depth(__global const float *vol, const volume_t *v,
-                         __constant const float *pts, const tf_t *tf,
-                         float3 light, float3 x, float step, float r)
+ * slack each side); ownership is decided per sample.  Stops past ERT_TAU;
+ * jumps over empty macrocells when sk->occ is given. */
+inline float light_depth_skip(__global const float *vol, const volume_t *v, const skip_t *sk,
+                              __constant const float *pts, const tf_t *tf,
+                              float3 light, float3 x, float step, float r)
 {
     float3 dvec = x - light;
     float dist = length(dvec);
@@ -191,19 +225,30 @@ inline float light_depth(__global const float *vol, const volume_t *v,
     int k0 = max(0, (int)floor(t0 / step) - 1);
     int k1 = (int)ceil(t1 / step) + 1;
     float tau = 0.0f, comp = 0.0f;
-    for (int k = k0; k <= k1; ++k) {
+    for (int k = k0; k <= k1;) {
         float s = (float)k * step;
         if (!(s < dist)) break;
         float3 p = light + s * dir;
         float3 g = world_to_index(v, p);
-        if (!owns(v, g, dir)) continue;
+        if (!owns(v, g, dir)) { ++k; continue; }
         float a = tf_lookup(pts, tf, sample_volume(vol, v, g)).w;
         if (a > 0.0f) {
             kahan_add(&tau, &comp, optical_depth(a, r));
             if (tau > ERT_TAU) break;
+            ++k;
+        } else {
+            k = skip_empty(sk, v, g, light, dir, step, k);
         }
     }
     return tau;
+}
+
+inline float light_depth(__global const float *vol, const volume_t *v,
+                         __constant const float *pts, const tf_t *tf,
+                         float3 light, float3 x, float step, float r)
+{
+    skip_t none = {0, (int4)(1)};
+    return light_depth_skip(vol, v, &none, pts, tf, light, x, step, r);
 }
 
 /* Trilinear interpolation in a shadow grid of res vertices spanning [lo, hi]

@@ -26,6 +26,8 @@ __kernel void render(
     float4 light, float light_step, float r_light,
     /* exact: the whole volume, for the light march */
     __global const float *whole, int4 wdim,
+    /* empty-space skipping: macrocell occupancy of the held and the whole volume */
+    __global const uchar *occ, int4 mdim, __global const uchar *wocc, int4 wmdim,
     /* phong: gradient at the vertices held, and the coefficients */
     __global const float4 *grad, float diffuse, float specular, float shininess,
     __global float4 *out)
@@ -51,21 +53,28 @@ __kernel void render(
         int k1 = (int)ceil(t1 / step) + 1;
 #if SHADING == 2
         volume_t w = {wdim, (int4)(0), (int4)(0), wdim - 1, (int4)(1), origin, inv_spacing};
+        skip_t wsk = {wocc, wmdim};
 #endif
+        skip_t sk = {occ, mdim};
         float tau = 0.0f, comp = 0.0f;      /* optical depth in front of the sample */
         float3 C = (float3)(0.0f);
-        for (int k = k0; k <= k1; ++k) {
+        for (int k = k0, next = k0; k <= k1; k = next) {
+            next = k + 1;
             float3 p = o + ((float)k * step) * dir;
             float3 g = world_to_index(&v, p);
             if (!owns(&v, g, dir)) continue;
             float4 c = tf_lookup(tf_pts, &tf, sample_volume(vol, &v, g));
-            if (!(c.w > 0.0f)) continue;        /* transparent: no shading work */
+            if (!(c.w > 0.0f)) {                 /* transparent: no shading work, */
+                next = skip_empty(&sk, &v, g, o, dir, step, k);   /* and skip empty space */
+                continue;
+            }
             float3 rgb = c.xyz;
 #if SHADING == 1
             float T = shadow_lookup(shadow, sres, slo.xyz, shi.xyz, p);
             rgb *= ambient + (1.0f - ambient) * T;
 #elif SHADING == 2
-            float T = exp(-light_depth(whole, &w, tf_pts, &tf, light.xyz, p, light_step, r_light));
+            float T = exp(-light_depth_skip(whole, &w, &wsk, tf_pts, &tf, light.xyz, p,
+                                            light_step, r_light));
             rgb *= ambient + (1.0f - ambient) * T;
 #elif SHADING == 3
             /* Trilinear gradient (MODEL.md 5), VTK's two-sided Blinn-Phong. */

@@ -10,6 +10,7 @@ __kernel void shadow_local(
     __constant const float *tf_pts, float tf_smin, float tf_inv_srange, int tf_n,
     float4 light, float light_step, float r_light,
     int4 sres, float4 slo, float4 shi,
+    __global const uchar *occ, int4 mdim,
     __global float *transmittance)
 {
     int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
@@ -22,6 +23,7 @@ __kernel void shadow_local(
     if (i == sres.x - 1) x.x = shi.x;
     if (j == sres.y - 1) x.y = shi.y;
     if (k == sres.z - 1) x.z = shi.z;
-    float tau = light_depth(vol, &v, tf_pts, &tf, light.xyz, x, light_step, r_light);
+    skip_t sk = {occ, mdim};
+    float tau = light_depth_skip(vol, &v, &sk, tf_pts, &tf, light.xyz, x, light_step, r_light);
     transmittance[i + sres.x * (j + sres.y * k)] = exp(-tau);
 }
