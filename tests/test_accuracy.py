@@ -198,6 +198,8 @@ def test_driver_bad_arguments(study, capsys):
         err = capsys.readouterr().err
         assert rc == 1 and err.startswith("miniapp-accuracy: error:") and len(err.splitlines()) == 1
     assert not (d / "bad").exists()
+    assert driver.main([str(d / "small.toml"), "--light-steps", "x"]) == 1    # not 2
+    assert driver.main(["--help"]) == 0
 
 
 def test_metrics_match_numpy():

@@ -8,7 +8,8 @@ volume file), then `shadow` for every (resolution, light step) pair, and
 `none` / `phong` for context; writes accuracy.csv and accuracy.png to
 --out-dir (default reports/accuracy/<scene name>) and prints a table.
 With --max-rmse X: prints the cheapest `shadow` configuration with
-RMSE <= X and exits 0, or says none meets it and exits 2.  Under mpiexec the
+RMSE <= X and exits 0, or says none meets it and exits 2 (any other error,
+a usage error included, exits 1).  Under mpiexec the
 shadow resolution is per rank.
 """
 
@@ -71,7 +72,10 @@ def table(rows) -> list[str]:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:            # usage errors: 1, so that 2 means only
+        return 1 if e.code == 2 else (e.code or 0)   # "no configuration meets it"
     from mpi4py import MPI
 
     comm = MPI.COMM_WORLD
