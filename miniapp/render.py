@@ -205,6 +205,7 @@ class Renderer:
         res = scene.shadow.resolution
         self.sres = _i4(res)
         self.shadow_grid = dev.empty(4 * int(np.prod(res))) if self.shading == "shadow" else None
+        self._out = None
 
     # -- paper 3.2.1 -------------------------------------------------------
     def shadow_local(self) -> None:
@@ -257,7 +258,9 @@ class Renderer:
         img = np.zeros((h, w, 4), dtype=np.float32)
         if w == 0 or h == 0:
             return rect, img
-        out = self.dev.empty(img.nbytes)
+        if self._out is None or self._out[1] < img.nbytes:    # reused across frames
+            self._out = (self.dev.empty(img.nbytes), img.nbytes)
+        out = self._out[0]
         ph = s.phong
         args = [*self.vol_args, self.tf_pts, self.tf_smin, self.tf_inv, self.tf_n,
                 _f4(frame.eye), _f4(frame.forward), _f4(frame.right), _f4(frame.up),
