@@ -203,18 +203,10 @@ def run(scene: Scene, comm=None, options: RunOptions | None = None) -> RunResult
         with timer.phase("write", f):
             if me == 0:
                 image = res.image
-                last = f == len(cams) - 1
-                for o in opt.outputs:
-                    if "{frame" in o:
-                        written.append(str(write_image(o.format(frame=f), image)))
-                    elif last:
-                        written.append(str(write_image(o, image)))
+            written += _write_frame(comm, opt.outputs, image, f, f == len(cams) - 1)
         waits = sum(r.wait_seconds for r in timer.records if r.frame == f and r.phase != "total")
         total = time.perf_counter() - tf0 + (setup_seconds if f == 0 else 0.0)
         timer.add("total", total - waits, f, wait_seconds=waits)
-    # Write failures on the root must reach every rank.
-    agree(comm, lambda: None)
-
     records = comm.gather(timer.rows(), root=0)
     run_info = {
         "dataset": Path(scene.volume.file).name,
@@ -232,6 +224,22 @@ def run(scene: Scene, comm=None, options: RunOptions | None = None) -> RunResult
     flat = [r for rank_rows in records for r in rank_rows] if me == 0 else []
     return RunResult(image if me == 0 else None, flat, run_info, describe(dev.device),
                      written, nonfinite, shadow_grids, dev)
+
+
+def _write_frame(comm, outputs, image, frame: int, last: bool) -> list[str]:
+    """The root writes frame `frame`'s files; a failure there is raised on
+    every rank (agree), so no rank waits for a root that has given up."""
+    def write():
+        if comm.rank != 0:
+            return []
+        out = []
+        for o in outputs:
+            if "{frame" in o:
+                out.append(str(write_image(o.format(frame=frame), image)))
+            elif last:
+                out.append(str(write_image(o, image)))
+        return out
+    return agree(comm, write)
 
 
 def _check_image_fits(dev: Device, cam: Camera) -> None:

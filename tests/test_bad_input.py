@@ -95,3 +95,20 @@ def test_bad_input_under_mpi(tmp_path, case):
     assert "error" in lines[0] and needle.lower() in lines[0].lower(), lines[0]
     assert "Traceback" not in p.stderr + p.stdout
     assert set(tmp_path.iterdir()) == before           # no output, no CSV, no temp file
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("what", ["output", "timings"])
+def test_write_failure_at_the_end_fails_every_rank(tmp_path, what):
+    """The root fails to write (the path is a folder): every rank exits
+    non-zero, none hangs, and no temporary file is left behind."""
+    target = tmp_path / ("x.png" if what == "output" else "t.csv")
+    target.mkdir()
+    flag = "--output" if what == "output" else "--timings"
+    script = (f'{BIN / "miniapp-render"} {DEFAULT} --set camera.width=24 --set camera.height=24 '
+              f'{flag} {target} >/dev/null; echo "rank exit $?"')
+    p = subprocess.run([str(BIN / "mpiexec"), "-n", "2", "sh", "-c", script],
+                       capture_output=True, text=True, timeout=240)
+    assert p.stdout.count("rank exit 1") == 2, p.stdout + p.stderr
+    assert "Traceback" not in p.stderr
+    assert [e.name for e in tmp_path.iterdir()] == [target.name]

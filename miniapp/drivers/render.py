@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     if args.repeat < 1 or args.frames < 1:
         return fail("--repeat and --frames must be >= 1")
 
-    from miniapp.pipeline import RunOptions, run
+    from miniapp.pipeline import RunOptions, agree, run
     from miniapp.scene import load_scene
     from miniapp.timing import append_csv
     try:
@@ -91,8 +91,10 @@ def main(argv=None) -> int:
         opts = RunOptions(device=args.device, blocks=tuple(args.blocks) if args.blocks else None,
                           repeat=args.repeat, frames=args.frames, outputs=tuple(args.output))
         result = run(scene, comm, opts)
-        if root and args.timings:
-            append_csv(args.timings, result.run, result.records)
+        if args.timings:
+            # The root writes; a failure there is every rank's failure.
+            agree(comm, lambda: append_csv(args.timings, result.run, result.records)
+                  if root else None)
     except (MiniappError, OSError, ValueError) as e:
         return fail(str(e))
 
