@@ -119,7 +119,7 @@ def run(scene: Scene, comm=None, options: RunOptions | None = None) -> RunResult
     agree(comm, lambda: [check_output_path(o) for o in opt.outputs] if me == 0 else None)
 
     # -- load: metadata, decomposition, this rank's block --------------------
-    with timer.phase("load") as rec_load:
+    with timer.phase("load"):
         info = agree(comm, io.volume_info, scene.volume.file, scene.volume.dataset)
         origin = scene.volume.origin or info.origin
         spacing = scene.volume.spacing or info.spacing
@@ -152,8 +152,10 @@ def run(scene: Scene, comm=None, options: RunOptions | None = None) -> RunResult
             hi = float(own[finite].max()) if finite.any() else -math.inf
             lo, hi = comm.allreduce(lo, op=MPI.MIN), comm.allreduce(hi, op=MPI.MAX)
             if not hi > lo:
+                what = (f"all finite values are {lo}" if math.isfinite(lo)
+                        else "it has no finite value")
                 agree(comm, _raise, f"{scene.path}: transfer_function.range: \"auto\" needs a "
-                      f"field that is not constant (all finite values are {lo}); give a range")
+                      f"field that is not constant ({what}); give a range")
             tf_range = (lo, hi)
 
     # -- build: device, programs, buffers ------------------------------------
