@@ -39,7 +39,6 @@ import json
 import math
 import os
 import statistics
-import tempfile
 import time
 from dataclasses import dataclass, replace
 from importlib import resources
@@ -49,6 +48,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from . import pipeline
+from .atomic import atomic_write
 from .errors import MiniappError
 from .scene import Scene
 
@@ -195,19 +195,7 @@ def _load_cached(npy: Path, meta: Path, shape) -> tuple[np.ndarray, dict] | None
 
 
 def _save_atomic(path: Path, writer) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)          # mkstemp's 0600 is for secrets
-        with os.fdopen(fd, "wb") as f:
-            writer(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, writer)
 
 
 def exact_image(scene: Scene, comm=None, cache_dir=None, device: str | None = None,

@@ -42,7 +42,11 @@ def direct_send(comm, rect, partial: np.ndarray, order: list[int], width: int, h
     P, me = comm.size, comm.rank
     t0 = time.perf_counter()
     tiles = tile_rows(height, P)
+    # The first collective of the phase: here a rank waits for the slowest
+    # renderer, so its time counts as waiting, not as compositing work.
+    tw = time.perf_counter()
     rects = comm.allgather(tuple(int(v) for v in rect))
+    wait = time.perf_counter() - tw
     sent = recv_bytes = 0
     x, y, w, h = rect
     # Post receives for my tile from every rank whose rectangle meets it.
@@ -69,7 +73,7 @@ def direct_send(comm, rect, partial: np.ndarray, order: list[int], width: int, h
     from mpi4py import MPI
     tw = time.perf_counter()
     MPI.Request.Waitall(reqs)
-    wait = time.perf_counter() - tw
+    wait += time.perf_counter() - tw
     tile = np.zeros((ty1 - ty0, width, 4), dtype=np.float32)
     for r in reversed(order):       # back to front: each piece goes over the tile
         if r not in pieces:

@@ -4,11 +4,11 @@ temporary name beside it and renamed, so a failed run leaves no half file."""
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from .atomic import atomic_path
 
 FORMATS = (".exr", ".png", ".npy")
 
@@ -29,9 +29,7 @@ def to_png8(image: np.ndarray) -> np.ndarray:
 def write_image(path: str | Path, image: np.ndarray) -> Path:
     path = check_output_path(path)
     suffix = path.suffix.lower()
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix) as tmp:
         if suffix == ".npy":
             np.save(tmp, np.ascontiguousarray(image, dtype=np.float32))
         else:
@@ -49,11 +47,6 @@ def write_image(path: str | Path, image: np.ndarray) -> Path:
             out.close()
             if not ok:
                 raise OSError(f"{path}: cannot write: {oiio.geterror()}")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 

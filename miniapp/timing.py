@@ -9,12 +9,12 @@ ranks in a collective, kept apart so that imbalance shows.
 from __future__ import annotations
 
 import csv
-import os
-import tempfile
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from .atomic import atomic_path
 
 PHASES = ("build", "load", "shadow.local", "shadow.exchange", "shadow.global",
           "render", "composite", "write", "total")
@@ -69,17 +69,10 @@ def append_csv(path: str | Path, run: dict, rows: list[dict]) -> None:
     old = path.read_text() if path.exists() else ""
     if old and old.splitlines()[0].split(",") != cols:
         raise ValueError(f"{path}: existing CSV has other columns; write to a new file")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(old)
-            w = csv.DictWriter(f, fieldnames=cols)
-            if not old:
-                w.writeheader()
-            for r in rows:
-                w.writerow({**run, **r})
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
+        f.write(old)
+        w = csv.DictWriter(f, fieldnames=cols)
+        if not old:
+            w.writeheader()
+        for r in rows:
+            w.writerow({**run, **r})

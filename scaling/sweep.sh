@@ -6,8 +6,10 @@
 #   sbatch -N 4 --ntasks-per-node=8 scaling/sweep.sh SCENE.toml OUT.csv   # under Slurm (srun)
 #
 # Environment: RANKS (default "1 2 4 8"), RESOLUTIONS ("32 64 128 256"),
-# EXCHANGES ("allreduce allgather exit-faces"), REPEAT (3), LAUNCH (srun when
-# SLURM_JOB_ID is set, else mpiexec from the virtual environment).
+# EXCHANGES ("allreduce allgather exit-faces"), FRAMES (frames per run, the
+# shadow volume reused: 3), RUNS (runs per configuration, for medians: 1),
+# LAUNCH (srun when SLURM_JOB_ID is set, else mpiexec from the virtual
+# environment), RENDER (miniapp-render of the virtual environment).
 #SBATCH --job-name=miniapp-sweep
 #SBATCH --time=01:00:00
 set -euo pipefail
@@ -22,10 +24,12 @@ for p in ${RANKS:-1 2 4 8}; do
   for r in ${RESOLUTIONS:-32 64 128 256}; do
     for x in ${EXCHANGES:-allreduce allgather exit-faces}; do
       [ "$p" = 1 ] && [ "$x" != allreduce ] && continue   # one rank exchanges nothing
-      echo "ranks=$p resolution=$r exchange=$x" >&2
-      $launch $nflag "$p" "$render" "$scene" "$@" \
-        --set "shadow.resolution=[$r,$r,$r]" --set "shadow.exchange=$x" \
-        --repeat "${REPEAT:-3}" --timings "$out" > /dev/null
+      for run in $(seq "${RUNS:-1}"); do
+        echo "ranks=$p resolution=$r exchange=$x run=$run" >&2
+        $launch $nflag "$p" "$render" "$scene" "$@" \
+          --set "shadow.resolution=[$r,$r,$r]" --set "shadow.exchange=$x" \
+          --repeat "${FRAMES:-3}" --timings "$out" > /dev/null
+      done
     done
   done
 done

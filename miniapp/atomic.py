@@ -1,0 +1,38 @@
+"""Atomic file writes: every file the miniapp writes (images, timing CSVs,
+study results) goes to a temporary name beside its target and is renamed
+over it only when complete, so a failed run leaves no half-written file."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+
+@contextmanager
+def atomic_path(path: str | Path, suffix: str = ".tmp"):
+    """Yield a temporary path beside `path`; on success it replaces `path`
+    (mode 0666 & ~umask, not mkstemp's 0600), on any failure it is removed."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        yield tmp
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write(path: str | Path, write, mode: str = "wb") -> Path:
+    """write(f) into `path` atomically, creating its folder if needed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp, open(tmp, mode) as f:
+        write(f)
+    return path

@@ -1,0 +1,674 @@
+"""Reading the timings CSV (miniapp.timing) and drawing the paper's figures.
+
+A *run* is one `miniapp-render --timings` invocation: a contiguous group of
+rows with the same run parameters (timing.RUN_COLUMNS) holding each rank's
+records for frames 0 .. N-1.  One CSV may hold several runs with the same
+parameters (repeats, e.g. `scaling/sweep.sh` run twice into one file): a new
+run starts where the parameters change or where a (rank, frame, phase) that
+the current run already holds appears again.
+
+Definitions used throughout (the README of reports/scaling repeats them):
+
+- *slowest rank* of a phase: the largest `seconds` over the ranks, a rank's
+  own work (its `wait_seconds` excluded).  The paper's Figure 5 bars.
+- *elapsed* of a rank: `seconds + wait_seconds`; the largest over the ranks is
+  the frame's wall time as a user sees it.  The Figure 6 lines.
+- *steady frames*: frames 1 .. N-1 of a run (frame 0 holds the set-up and the
+  first kernel launches); a run with one frame uses frame 0.  Per-frame
+  phases (render, composite, write, total) are reported as the median over a
+  run's steady frames of the per-frame value; frame 0's total is reported
+  apart (`frame0_s`).
+- every per-run value is then reduced over the repeats of a configuration by
+  the median.
+
+No printing here; bad input raises ReportError (a MiniappError).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import statistics
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+from .atomic import atomic_write
+from .errors import MiniappError
+from .timing import ROW_COLUMNS, RUN_COLUMNS
+
+SETUP_PHASES = ("build", "load", "shadow.local", "shadow.exchange", "shadow.global")
+FRAME_PHASES = ("render", "composite", "write", "total")
+SHADOW_PHASES = ("shadow.local", "shadow.exchange", "shadow.global")
+EXCHANGE_ORDER = ("allreduce", "allgather", "exit-faces")
+IMBALANCE_PHASES = ("shadow.local", "shadow.global", "render", "composite")
+WAIT_PHASES = ("shadow.exchange", "composite")
+
+_INT_FIELDS = ("ranks", "width", "height", "rank", "frame", "bytes_sent", "bytes_recv")
+_FLOAT_FIELDS = ("seconds", "wait_seconds")
+
+
+class ReportError(MiniappError):
+    """A timings CSV cannot be read or summarised."""
+
+
+@dataclass
+class Run:
+    """One run's rows.  `params` holds the RUN_COLUMNS (ranks, width and
+    height as int, the rest as in the CSV)."""
+
+    params: dict
+    source: str
+    line: int                      # CSV line of the run's first row
+    records: dict = field(default_factory=dict)   # (rank, frame, phase) -> row dict
+
+    @property
+    def key(self) -> tuple:
+        return tuple(self.params[c] for c in RUN_COLUMNS)
+
+    @property
+    def ranks(self) -> int:
+        return self.params["ranks"]
+
+    @property
+    def frames(self) -> list[int]:
+        return sorted({f for (_, f, _) in self.records})
+
+    @property
+    def steady_frames(self) -> list[int]:
+        fr = self.frames
+        return fr[1:] if len(fr) > 1 else fr
+
+    def has(self, phase: str, frame: int = 0) -> bool:
+        return (0, frame, phase) in self.records
+
+    def values(self, phase: str, frame: int = 0, column: str = "seconds") -> list:
+        """`column` of `phase` at `frame`, one value per rank (rank order)."""
+        return [self.records[(r, frame, phase)][column] for r in range(self.ranks)]
+
+    def slowest(self, phase: str, frame: int = 0) -> float:
+        return max(self.values(phase, frame))
+
+    def elapsed(self, phase: str, frame: int = 0) -> float:
+        """Largest seconds + wait_seconds over the ranks."""
+        return max(self.records[(r, frame, phase)]["seconds"] + self.records[(r, frame, phase)]["wait_seconds"]
+                   for r in range(self.ranks))
+
+    def imbalance(self, phase: str, frame: int = 0) -> float:
+        """Slowest rank / median rank of `phase` (nan where the median is 0)."""
+        v = self.values(phase, frame)
+        med = statistics.median(v)
+        return max(v) / med if med > 0 else math.nan
+
+
+# -- reading -------------------------------------------------------------------
+
+def _parse_row(raw: dict, where: str) -> tuple[dict, dict]:
+    params, row = {}, {}
+    try:
+        for c in RUN_COLUMNS:
+            params[c] = int(raw[c]) if c in _INT_FIELDS else raw[c]
+        for c in ROW_COLUMNS:
+            v = raw[c]
+            row[c] = int(v) if c in _INT_FIELDS else float(v) if c in _FLOAT_FIELDS else v
+    except (TypeError, ValueError) as e:
+        raise ReportError(f"{where}: not a timings row ({e})") from None
+    if params["ranks"] < 1 or not 0 <= row["rank"] < params["ranks"] or row["frame"] < 0:
+        raise ReportError(f"{where}: rank {row['rank']} / frame {row['frame']} out of range "
+                          f"for {params['ranks']} ranks")
+    return params, row
+
+
+def read_runs(path: str | Path) -> list[Run]:
+    """The runs of one timings CSV, in file order."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ReportError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ReportError(f"{path}: is a directory, not a timings CSV") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ReportError(f"{path}: cannot read ({e})") from None
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    header = reader.fieldnames
+    if not header:
+        raise ReportError(f"{path}: empty file, no timings")
+    missing = [c for c in (*RUN_COLUMNS, *ROW_COLUMNS) if c not in header]
+    if missing:
+        raise ReportError(f"{path}: not a miniapp-render --timings CSV "
+                          f"(no column {', '.join(missing)})")
+    runs: list[Run] = []
+    cur: Run | None = None
+    for raw in reader:
+        where = f"{path}:{reader.line_num}"
+        if None in raw or any(raw[c] is None for c in header):
+            raise ReportError(f"{where}: {len(header)} columns expected")
+        params, row = _parse_row(raw, where)
+        rk = (row["rank"], row["frame"], row["phase"])
+        if cur is None or tuple(params[c] for c in RUN_COLUMNS) != cur.key or rk in cur.records:
+            cur = Run(params, str(path), reader.line_num)
+            runs.append(cur)
+        cur.records[rk] = row
+    if not runs:
+        raise ReportError(f"{path}: no timing rows (header only)")
+    for run in runs:
+        _check_complete(run)
+    return runs
+
+
+def _check_complete(run: Run) -> None:
+    """Every (frame, phase) a run holds is held by all its ranks."""
+    seen: dict[tuple, set] = {}
+    for (r, f, p) in run.records:
+        seen.setdefault((f, p), set()).add(r)
+    for (f, p), ranks in sorted(seen.items()):
+        if len(ranks) != run.ranks:
+            lack = sorted(set(range(run.ranks)) - ranks)
+            raise ReportError(f"{run.source}:{run.line}: incomplete run: phase {p} frame {f} "
+                              f"lacks rank(s) {', '.join(map(str, lack))} of {run.ranks}")
+    if not run.has("total", 0):
+        raise ReportError(f"{run.source}:{run.line}: run has no frame 0 total")
+
+
+def load_timings(paths: Iterable[str | Path]) -> list[Run]:
+    """All runs of all the given CSVs, in order."""
+    paths = list(paths)
+    if not paths:
+        raise ReportError("no timings CSV given")
+    runs: list[Run] = []
+    for p in paths:
+        runs.extend(read_runs(p))
+    return runs
+
+
+# -- summarising ---------------------------------------------------------------
+
+def parse_resolution(text: str) -> tuple[int, int, int]:
+    """'64x64x64' (as the CSV holds it) -> (64, 64, 64)."""
+    try:
+        v = tuple(int(x) for x in str(text).lower().split("x"))
+    except ValueError:
+        v = ()
+    if len(v) == 1:
+        v = v * 3
+    if len(v) != 3 or min(v) < 1:
+        raise ReportError(f"shadow resolution {text!r}: expected N or LxWxH")
+    return v  # type: ignore[return-value]
+
+
+def paper_face_values(resolution) -> int:
+    """The paper's equation 2: N = 2 (LW + WH + HL) attenuation values per rank."""
+    L, W, H = parse_resolution(resolution) if isinstance(resolution, str) else resolution
+    return 2 * (L * W + W * H + H * L)
+
+
+def group_runs(runs: Sequence[Run]) -> dict[tuple, list[Run]]:
+    """Runs by their parameters, in order of first appearance."""
+    groups: dict[tuple, list[Run]] = {}
+    for r in runs:
+        groups.setdefault(r.key, []).append(r)
+    return groups
+
+
+def _median(values) -> float:
+    v = [x for x in values if x is not None and not (isinstance(x, float) and math.isnan(x))]
+    return statistics.median(v) if v else math.nan
+
+
+def _steady(run: Run, fn) -> float:
+    return statistics.median(fn(f) for f in run.steady_frames)
+
+
+def run_metrics(run: Run) -> dict:
+    """One run's numbers (before the median over repeats)."""
+    m: dict = {"frames": len(run.frames)}
+    for p in SETUP_PHASES:
+        m[f"{p}_s"] = run.slowest(p, 0) if run.has(p, 0) else math.nan
+    shadow = [m[f"{p}_s"] for p in SHADOW_PHASES]
+    m["shadow_s"] = sum(shadow) if not any(math.isnan(x) for x in shadow) else math.nan
+    for p in FRAME_PHASES:
+        m[f"{p}_s"] = _steady(run, lambda f, p=p: run.slowest(p, f))
+    m["frame0_s"] = run.elapsed("total", 0)
+    later = run.frames[1:]
+    m["frame_s"] = statistics.median(run.elapsed("total", f) for f in later) if later else math.nan
+
+    def rc(f):
+        return max(run.records[(r, f, "render")]["seconds"] + run.records[(r, f, "composite")]["seconds"]
+                   + run.records[(r, f, "composite")]["wait_seconds"] for r in range(run.ranks))
+    m["render_composite_s"] = _steady(run, rc)
+    if run.has("shadow.exchange", 0) and run.ranks > 1:
+        sent = run.values("shadow.exchange", 0, "bytes_sent")
+        recv = run.values("shadow.exchange", 0, "bytes_recv")
+        m.update(exchange_bytes_sent_median=statistics.median(sent), exchange_bytes_sent_max=max(sent),
+                 exchange_bytes_recv_median=statistics.median(recv), exchange_bytes_recv_max=max(recv))
+    else:
+        m.update(exchange_bytes_sent_median=math.nan, exchange_bytes_sent_max=math.nan,
+                 exchange_bytes_recv_median=math.nan, exchange_bytes_recv_max=math.nan)
+    m["composite_bytes_sent_max"] = _steady(run, lambda f: max(run.values("composite", f, "bytes_sent")))
+    for p in IMBALANCE_PHASES:
+        key = f"imbalance_{p}"
+        if p in SETUP_PHASES:
+            m[key] = run.imbalance(p, 0) if run.has(p, 0) else math.nan
+        else:
+            m[key] = _steady(run, lambda f, p=p: run.imbalance(p, f))
+    for p in WAIT_PHASES:
+        key = f"wait_{p}_s"
+        if p in SETUP_PHASES:
+            m[key] = max(run.values(p, 0, "wait_seconds")) if run.has(p, 0) else math.nan
+        else:
+            m[key] = _steady(run, lambda f, p=p: max(run.values(p, f, "wait_seconds")))
+    m["wait_total0_s"] = max(run.values("total", 0, "wait_seconds"))
+    return m
+
+
+SUMMARY_COLUMNS = (
+    "dataset", "dims", "resolution", "ranks", "blocks", "exchange", "traversal", "shading",
+    "width", "height", "device", "runs", "frames",
+    *(f"{p}_s" for p in SETUP_PHASES), "shadow_s",
+    *(f"{p}_s" for p in FRAME_PHASES), "frame0_s", "frame_s", "render_composite_s",
+    "exchange_bytes_sent_median", "exchange_bytes_sent_max",
+    "exchange_bytes_recv_median", "exchange_bytes_recv_max",
+    "paper_N", "paper_values_bytes", "paper_values_positions_bytes",
+    "composite_bytes_sent_max",
+    *(f"imbalance_{p}" for p in IMBALANCE_PHASES),
+    *(f"wait_{p}_s" for p in WAIT_PHASES), "wait_total0_s",
+)
+
+
+def _sort_key(row: dict):
+    ex = row["exchange"]
+    return (row["dataset"], row["dims"], row["shading"], parse_resolution(row["resolution"]),
+            row["ranks"], EXCHANGE_ORDER.index(ex) if ex in EXCHANGE_ORDER else -1 if not ex else 99,
+            ex, row["traversal"], row["width"], row["height"], row["device"], row["blocks"])
+
+
+def summarize(runs: Sequence[Run]) -> list[dict]:
+    """One row per configuration (SUMMARY_COLUMNS): the median over its runs of
+    each run's slowest-rank (or elapsed, see the module's doc) seconds."""
+    if not runs:
+        raise ReportError("no runs to summarise")
+    out = []
+    for key, group in group_runs(runs).items():
+        p = group[0].params
+        metrics = [run_metrics(r) for r in group]
+        row = {"dataset": p["dataset"], "dims": p["dims"], "resolution": p["shadow_resolution"],
+               "ranks": p["ranks"], "blocks": p["blocks"], "exchange": p["exchange"],
+               "traversal": p["traversal"], "shading": p["shading"], "width": p["width"],
+               "height": p["height"], "device": p["device"], "runs": len(group)}
+        for k in metrics[0]:
+            row[k] = _median(m[k] for m in metrics)
+        row["frames"] = int(row["frames"])
+        N = paper_face_values(p["shadow_resolution"])
+        shadowed = p["shading"] == "shadow" and p["ranks"] > 1
+        row["paper_N"] = N if shadowed else math.nan
+        row["paper_values_bytes"] = 4 * N if shadowed else math.nan
+        row["paper_values_positions_bytes"] = 16 * N if shadowed else math.nan
+        out.append({c: row[c] for c in SUMMARY_COLUMNS})
+    out.sort(key=_sort_key)
+    return out
+
+
+# -- writing -------------------------------------------------------------------
+
+def _atomic_write(path: Path, write) -> Path:
+    return atomic_write(path, write)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        if math.isnan(v):
+            return ""
+        if v.is_integer() and abs(v) < 2**53:
+            return str(int(v))
+        return repr(v)
+    return str(v)
+
+
+def write_summary_csv(rows: Sequence[dict], path: str | Path) -> Path:
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(SUMMARY_COLUMNS)
+    for r in rows:
+        w.writerow([_fmt(r[c]) for c in SUMMARY_COLUMNS])
+    data = buf.getvalue().encode()
+    return _atomic_write(Path(path), lambda f: f.write(data))
+
+
+def read_summary_csv(path: str | Path) -> list[dict]:
+    """summary.csv back as dicts (numbers as int/float, empty as nan)."""
+    out = []
+    with open(path, newline="") as f:
+        for raw in csv.DictReader(f):
+            row = {}
+            for k, v in raw.items():
+                if k in ("dataset", "dims", "resolution", "blocks", "exchange", "traversal",
+                         "shading", "device"):
+                    row[k] = v
+                elif v == "":
+                    row[k] = math.nan
+                else:
+                    row[k] = float(v) if any(c in v for c in ".eEn") else int(v)
+            out.append(row)
+    return out
+
+
+def _ms(v) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{1e3 * v:.1f}"
+
+
+def _bytes(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    for unit, s in (("MiB", 2**20), ("KiB", 2**10)):
+        if v >= s:
+            return f"{v / s:.1f} {unit}"
+    return f"{int(v)} B"
+
+
+def summary_markdown(rows: Sequence[dict], title: str | None = None) -> str:
+    """A short Markdown table (milliseconds, slowest rank, median over runs)."""
+    lines = [f"# {title}" if title else "# Timings summary", ""]
+    devices = sorted({r["device"] for r in rows})
+    lines.append("Device: " + "; ".join(f"`{d}`" for d in devices) + ".")
+    lines.append("")
+    lines.append("Milliseconds, slowest rank's own work, median over runs (frame 0 total and "
+                 "render+composite are elapsed, waits included; render+composite from the "
+                 "frames after the first). Bytes: shadow.exchange `bytes_sent` per rank "
+                 "(median / max over ranks); the paper's N = 2(LW+WH+HL) values per rank "
+                 "are 4N bytes (and 16N with the 3N vertex positions the paper's allreduce sends).")
+    lines.append("")
+    head = ("| dataset | res | ranks | exchange | runs | local | exchange | global | shadow "
+            "| render | composite | frame 0 total | render+composite | sent (median / max) | paper 4N |")
+    lines += [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        sent = ("-" if math.isnan(r["exchange_bytes_sent_max"]) else
+                f"{_bytes(r['exchange_bytes_sent_median'])} / {_bytes(r['exchange_bytes_sent_max'])}")
+        lines.append(
+            f"| {r['dataset']} | {r['resolution']} | {r['ranks']} | {r['exchange'] or '-'} | {r['runs']} "
+            f"| {_ms(r['shadow.local_s'])} | {_ms(r['shadow.exchange_s'])} | {_ms(r['shadow.global_s'])} "
+            f"| {_ms(r['shadow_s'])} | {_ms(r['render_s'])} | {_ms(r['composite_s'])} "
+            f"| {_ms(r['frame0_s'])} | {_ms(r['render_composite_s'])} | {sent} "
+            f"| {_bytes(r['paper_values_bytes'])} |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    data = text.encode()
+    return _atomic_write(Path(path), lambda f: f.write(data))
+
+
+# -- figures -------------------------------------------------------------------
+
+PHASE_COLOURS = {"shadow.local": "#4c72b0", "shadow.exchange": "#dd8452", "shadow.global": "#55a868",
+                 "render": "#8c8c8c", "composite": "#c7c7c7"}
+EXCHANGE_STYLE = {"allreduce": ("#c44e52", "o", ""), "allgather": ("#4c72b0", "s", "//"),
+                  "exit-faces": ("#55a868", "^", ".."), "": ("#333333", "D", "")}
+
+
+def _figure(w, h):
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+    return Figure(figsize=(w, h), layout="constrained")
+
+
+def _save(fig, path) -> Path:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    data = buf.getvalue()
+    return _atomic_write(Path(path), lambda f: f.write(data))
+
+
+def _datasets(rows):
+    out = []
+    for r in rows:
+        k = (r["dataset"], r["dims"])
+        if k not in out:
+            out.append(k)
+    return out
+
+
+def _shadow_rows(rows):
+    return [r for r in rows if r["shading"] == "shadow"]
+
+
+def _res_n(r) -> int:
+    return max(parse_resolution(r["resolution"]))
+
+
+def default_resolution(rows: Sequence[dict]) -> str:
+    """The resolution of the Figure 6 analogue: the paper's 64^3 if measured,
+    else the one measured at the most rank counts (the largest of those)."""
+    rows = _shadow_rows(rows) or list(rows)
+    if not rows:
+        raise ReportError("no configurations")
+    res = {r["resolution"] for r in rows}
+    if "64x64x64" in res:
+        return "64x64x64"
+    return max(res, key=lambda s: (len({r["ranks"] for r in rows if r["resolution"] == s}),
+                                   parse_resolution(s)))
+
+
+def _title(t, fig):
+    if t:
+        fig.suptitle(t, fontsize=10)
+
+
+def _suffix_modes(rows):
+    ex = {r["exchange"] for r in rows}
+    return [m for m in EXCHANGE_ORDER if m in ex] + sorted(ex - set(EXCHANGE_ORDER) - {""})
+
+
+def plot_shadow_phases(rows: Sequence[dict], path: str | Path, title: str | None = None) -> Path:
+    """Figure 5 analogue: per dataset, bars over (resolution, ranks); per
+    exchange mode a stack of shadow.local / exchange / global, and a stack of
+    render / composite beside them; ms, slowest rank, median over runs."""
+    rows = _shadow_rows(rows)
+    if not rows:
+        raise ReportError("no shading = \"shadow\" runs: nothing for the shadow-phase figure")
+    sets = _datasets(rows)
+    fig = _figure(max(8.0, 0.9 * len({(r['resolution'], r['ranks']) for r in rows}) + 3), 3.6 * len(sets))
+    axes = fig.subplots(len(sets), 1, squeeze=False)[:, 0]
+    from matplotlib.patches import Patch
+    for ax, (ds, dims) in zip(axes, sets):
+        sub = [r for r in rows if (r["dataset"], r["dims"]) == (ds, dims)]
+        configs = sorted({(r["resolution"], r["ranks"]) for r in sub},
+                         key=lambda c: (parse_resolution(c[0]), c[1]))
+        x, ticks, labels = 0.0, [], []
+        for res, P in configs:
+            cfg = [r for r in sub if (r["resolution"], r["ranks"]) == (res, P)]
+            cfg.sort(key=lambda r: EXCHANGE_ORDER.index(r["exchange"]) if r["exchange"] in EXCHANGE_ORDER else -1)
+            start = x
+            for r in cfg:
+                bottom = 0.0
+                for p in SHADOW_PHASES:
+                    v = r[f"{p}_s"]
+                    v = 0.0 if math.isnan(v) else 1e3 * v
+                    ax.bar(x, v, 0.8, bottom=bottom, color=PHASE_COLOURS[p],
+                           hatch=EXCHANGE_STYLE.get(r["exchange"], ("", "", ""))[2], edgecolor="white",
+                           linewidth=0.5)
+                    bottom += v
+                x += 1
+            bottom = 0.0
+            for p in ("render", "composite"):
+                v = _median(r[f"{p}_s"] for r in cfg)
+                v = 0.0 if math.isnan(v) else 1e3 * v
+                ax.bar(x, v, 0.8, bottom=bottom, color=PHASE_COLOURS[p], edgecolor="black", linewidth=0.5)
+                bottom += v
+            ticks.append((start + x) / 2)
+            labels.append(f"{_res_n(cfg[0])}³\n{P} rank{'s' if P > 1 else ''}")
+            x += 1.6
+        ax.set_xticks(ticks, labels, fontsize=8)
+        ax.set_ylabel("time (ms)")
+        ax.set_title(f"{ds} ({dims}): shadow volume sub-phases vs render + composite", fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+        modes = _suffix_modes(sub)
+        handles = [Patch(color=PHASE_COLOURS[p], label=p) for p in (*SHADOW_PHASES, "render", "composite")]
+        handles += [Patch(facecolor="white", edgecolor="black", hatch=EXCHANGE_STYLE[m][2] or None,
+                          label=f"exchange: {m}") for m in modes if m in EXCHANGE_STYLE]
+        ax.legend(handles=handles, fontsize=7, ncols=2, loc="upper left")
+    _title(title, fig)
+    return _save(fig, path)
+
+
+def plot_scaling(rows: Sequence[dict], path: str | Path, resolution: str | None = None,
+                 title: str | None = None) -> Path:
+    """Figure 6 analogue: frame 0 total (set-up included) and the amortised
+    per-frame render + composite against ranks at one shadow resolution, one
+    line per exchange mode (the 1-rank run, which exchanges nothing, starts
+    every line); elapsed of the slowest rank, ms, median over runs."""
+    rows = _shadow_rows(rows)
+    if not rows:
+        raise ReportError("no shading = \"shadow\" runs: nothing for the scaling figure")
+    res = resolution or default_resolution(rows)
+    sel = [r for r in rows if r["resolution"] == res]
+    if not sel:
+        have = ", ".join(sorted({r["resolution"] for r in rows}, key=parse_resolution))
+        raise ReportError(f"no runs at shadow resolution {res} (have {have})")
+    sets = _datasets(sel)
+    fig = _figure(6.5 * len(sets), 4.2)
+    axes = fig.subplots(1, len(sets), squeeze=False)[0]
+    for ax, (ds, dims) in zip(axes, sets):
+        sub = [r for r in sel if (r["dataset"], r["dims"]) == (ds, dims)]
+        base = [r for r in sub if r["ranks"] == 1]
+        modes = _suffix_modes([r for r in sub if r["ranks"] > 1]) or [""]
+        for m in modes:
+            pts = sorted(base + [r for r in sub if r["exchange"] == m and r["ranks"] > 1],
+                         key=lambda r: r["ranks"])
+            col, mk, _ = EXCHANGE_STYLE.get(m, ("#000000", "x", ""))
+            P = [r["ranks"] for r in pts]
+            ax.plot(P, [1e3 * r["frame0_s"] for r in pts], marker=mk, color=col,
+                    label=f"frame 0 total, {m or 'no exchange'}")
+            ax.plot(P, [1e3 * r["render_composite_s"] for r in pts], marker=mk, color=col,
+                    linestyle="--", alpha=0.8, label=f"render+composite, later frames, {m or '-'}")
+        ax.set_xscale("log", base=2)
+        allp = sorted({r["ranks"] for r in sub})
+        ax.set_xticks(allp, [str(p) for p in allp])
+        ax.set_yscale("log")
+        ax.set_xlabel("MPI ranks")
+        ax.set_ylabel("time (ms, slowest rank, elapsed)")
+        ax.set_title(f"{ds} ({dims}), shadow {res} per rank", fontsize=10)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    _title(title, fig)
+    return _save(fig, path)
+
+
+def plot_bytes(rows: Sequence[dict], path: str | Path, title: str | None = None) -> Path:
+    """Bytes of shadow.exchange per rank (median and max over ranks) against
+    ranks, one panel per shadow resolution, one colour per exchange mode,
+    with the paper's 4N (values) and 16N (values + 3N positions) per rank."""
+    rows = [r for r in _shadow_rows(rows) if r["ranks"] > 1
+            and not math.isnan(r["exchange_bytes_sent_max"])]
+    if not rows:
+        raise ReportError("no multi-rank shadow runs: nothing for the bytes figure")
+    ds0 = _datasets(rows)[0]
+    rows = [r for r in rows if (r["dataset"], r["dims"]) == ds0]
+    resolutions = sorted({r["resolution"] for r in rows}, key=parse_resolution)
+    fig = _figure(4.3 * len(resolutions), 4.6)
+    axes = fig.subplots(1, len(resolutions), squeeze=False)[0]
+    for ax, res in zip(axes, resolutions):
+        sub = [r for r in rows if r["resolution"] == res]
+        for m in _suffix_modes(sub):
+            pts = sorted((r for r in sub if r["exchange"] == m), key=lambda r: r["ranks"])
+            col, mk, _ = EXCHANGE_STYLE.get(m, ("#000000", "x", ""))
+            P = [r["ranks"] for r in pts]
+            ax.plot(P, [r["exchange_bytes_sent_median"] for r in pts], marker=mk, color=col,
+                    label=f"{m} median")
+            ax.plot(P, [r["exchange_bytes_sent_max"] for r in pts], marker=mk, color=col,
+                    linestyle=":", mfc="none", label=f"{m} max")
+        N = paper_face_values(res)
+        ax.axhline(4 * N, color="black", linestyle="--", linewidth=1, label="paper: 4N (values)")
+        ax.axhline(16 * N, color="grey", linestyle="-.", linewidth=1,
+                   label="paper: 16N (values + 3N positions)")
+        allp = sorted({r["ranks"] for r in sub})
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(allp, [str(p) for p in allp])
+        ax.set_yscale("log")
+        ax.set_xlabel("MPI ranks")
+        ax.set_ylabel("bytes sent per rank")
+        ax.set_title(f"shadow {res} per rank (N = {N})", fontsize=10)
+        ax.grid(alpha=0.3, which="both")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=4, fontsize=7)
+    _title(title or f"{ds0[0]} ({ds0[1]}): face exchange (shadow.exchange bytes_sent)", fig)
+    return _save(fig, path)
+
+
+def plot_imbalance(rows: Sequence[dict], path: str | Path, resolution: str | None = None,
+                   title: str | None = None) -> Path:
+    """Left: slowest rank / median rank per phase against ranks (median over
+    exchange modes and runs).  Right: the largest wait_seconds of the exchange
+    and of the compositing, per exchange mode.  At one shadow resolution."""
+    rows = [r for r in _shadow_rows(rows) if r["ranks"] > 1]
+    if not rows:
+        raise ReportError("no multi-rank shadow runs: nothing for the imbalance figure")
+    res = resolution or default_resolution(rows)
+    sel = [r for r in rows if r["resolution"] == res]
+    if not sel:
+        raise ReportError(f"no multi-rank runs at shadow resolution {res}")
+    ds0 = _datasets(sel)[0]
+    sel = [r for r in sel if (r["dataset"], r["dims"]) == ds0]
+    fig = _figure(11, 4.0)
+    a1, a2 = fig.subplots(1, 2)
+    allp = sorted({r["ranks"] for r in sel})
+    w = 0.8 / len(IMBALANCE_PHASES)
+    for i, p in enumerate(IMBALANCE_PHASES):
+        vals = [_median(r[f"imbalance_{p}"] for r in sel if r["ranks"] == P) for P in allp]
+        a1.bar([k + (i - (len(IMBALANCE_PHASES) - 1) / 2) * w for k in range(len(allp))], vals, w,
+               color=PHASE_COLOURS[p], label=p, edgecolor="black", linewidth=0.4)
+    a1.axhline(1.0, color="black", linewidth=0.8)
+    a1.set_xticks(range(len(allp)), [str(p) for p in allp])
+    a1.set_xlabel("MPI ranks")
+    a1.set_ylabel("slowest rank / median rank")
+    a1.set_title("imbalance (own work)", fontsize=10)
+    a1.legend(fontsize=7)
+    a1.grid(axis="y", alpha=0.3)
+    for m in _suffix_modes(sel):
+        pts = sorted((r for r in sel if r["exchange"] == m), key=lambda r: r["ranks"])
+        col, mk, _ = EXCHANGE_STYLE.get(m, ("#000000", "x", ""))
+        P = [r["ranks"] for r in pts]
+        a2.plot(P, [1e3 * r["wait_shadow.exchange_s"] for r in pts], marker=mk, color=col,
+                label=f"before shadow.exchange, {m}")
+        a2.plot(P, [1e3 * r["wait_composite_s"] for r in pts], marker=mk, color=col, linestyle="--",
+                label=f"in composite, {m}")
+    a2.set_xscale("log", base=2)
+    a2.set_xticks(allp, [str(p) for p in allp])
+    a2.set_xlabel("MPI ranks")
+    a2.set_ylabel("largest wait_seconds (ms)")
+    a2.set_title("waiting for other ranks", fontsize=10)
+    a2.grid(alpha=0.3)
+    a2.legend(fontsize=7)
+    _title(title or f"{ds0[0]} ({ds0[1]}), shadow {res} per rank", fig)
+    return _save(fig, path)
+
+
+REPORT_FILES = ("summary.csv", "summary.md", "shadow_phases.png", "scaling.png",
+                "exchange_bytes.png", "imbalance.png")
+
+
+def write_report(paths: Iterable[str | Path], outdir: str | Path, title: str | None = None,
+                 resolution: str | None = None) -> list[Path]:
+    """Reads the CSVs and writes REPORT_FILES (the figures that have data) to outdir."""
+    runs = load_timings(paths)
+    rows = summarize(runs)
+    if resolution is not None:
+        resolution = "x".join(map(str, parse_resolution(resolution)))
+        have = {r["resolution"] for r in _shadow_rows(rows)}
+        if resolution not in have:
+            raise ReportError(f"no runs at shadow resolution {resolution} (have "
+                              f"{', '.join(sorted(have, key=parse_resolution)) or 'none'})")
+    out = Path(outdir)
+    written = [write_summary_csv(rows, out / "summary.csv"),
+               write_text(out / "summary.md", summary_markdown(rows, title))]
+    if not _shadow_rows(rows):
+        return written
+    written.append(plot_shadow_phases(rows, out / "shadow_phases.png", title))
+    written.append(plot_scaling(rows, out / "scaling.png", resolution, title))
+    if any(r["ranks"] > 1 for r in _shadow_rows(rows)):
+        written.append(plot_bytes(rows, out / "exchange_bytes.png"))
+        written.append(plot_imbalance(rows, out / "imbalance.png", resolution))
+    return written

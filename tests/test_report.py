@@ -1,0 +1,245 @@
+"""miniapp-report: runs, repeats, slowest rank, median over runs, the files it
+writes, bad input, and one real mpiexec run end to end."""
+
+from __future__ import annotations
+
+import csv
+import math
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from miniapp import report as R
+from miniapp.drivers.report import main
+from miniapp.timing import append_csv
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+# Known numbers.  Rank weights make rank 1 the slowest (and not the last);
+# the repeats' factors 1, 3, 2 make the median over runs factor 2.
+WEIGHT = [1.0, 5.0, 2.0, 3.0]
+FACTOR = [1.0, 3.0, 2.0]
+BASE = {"load": 0.01, "build": 0.02, "shadow.local": 0.1, "shadow.exchange": 0.003,
+        "shadow.global": 0.05, "render": 0.2, "composite": 0.04, "write": 0.001}
+FRAME0_RENDER = 10.0          # frame 0's render is 10x: only later frames count
+FRAMES = 2
+
+
+def run_params(res, ranks, exchange):
+    return {"dataset": "synth.h5", "dims": "32x32x32", "shadow_resolution": f"{res}x{res}x{res}",
+            "ranks": ranks, "blocks": {1: "1x1x1", 2: "2x1x1", 4: "2x2x1"}[ranks], "device": "test device",
+            "shading": "shadow", "exchange": exchange if ranks > 1 else "",
+            "traversal": "exit-faces" if ranks > 1 else "", "width": 16, "height": 16}
+
+
+def run_rows(ranks, k, res):
+    """The rows of one run, in the pipeline's order (rank by rank)."""
+    f = FACTOR[k]
+    rows = []
+    for r in range(ranks):
+        w = WEIGHT[r] * f
+        rows.append(dict(rank=r, frame=0, phase="load", seconds=BASE["load"] * w))
+        rows.append(dict(rank=r, frame=0, phase="build", seconds=BASE["build"] * w))
+        rows.append(dict(rank=r, frame=0, phase="shadow.local", seconds=BASE["shadow.local"] * w * res))
+        if ranks > 1:
+            rows.append(dict(rank=r, frame=0, phase="shadow.exchange", seconds=BASE["shadow.exchange"] * w,
+                             wait_seconds=0.01 * r * f, bytes_sent=1000 * (r + 1) * res,
+                             bytes_recv=500 * (r + 1)))
+            rows.append(dict(rank=r, frame=0, phase="shadow.global", seconds=BASE["shadow.global"] * w))
+        else:
+            rows.append(dict(rank=r, frame=0, phase="shadow.exchange", seconds=0.0))
+            rows.append(dict(rank=r, frame=0, phase="shadow.global", seconds=0.0))
+        for fr in range(FRAMES):
+            rw = BASE["render"] * w * (FRAME0_RENDER if fr == 0 else 1.0)
+            rows.append(dict(rank=r, frame=fr, phase="render", seconds=rw))
+            rows.append(dict(rank=r, frame=fr, phase="composite", seconds=BASE["composite"] * w,
+                             wait_seconds=0.002, bytes_sent=64, bytes_recv=64))
+            rows.append(dict(rank=r, frame=fr, phase="write", seconds=BASE["write"] * w))
+            rows.append(dict(rank=r, frame=fr, phase="total", seconds=(1.0 + fr) * w, wait_seconds=0.5))
+    for row in rows:
+        for c in ("wait_seconds", "bytes_sent", "bytes_recv"):
+            row.setdefault(c, 0)
+    return rows
+
+
+CONFIGS = [(res, P, x) for res in (8, 16) for P in (1, 2, 4)
+           for x in (("allreduce", "allgather") if P > 1 else ("allreduce",))]
+BACK_TO_BACK = (8, 2, "allreduce")    # its three repeats are appended one after another
+
+
+@pytest.fixture
+def synth(tmp_path):
+    path = tmp_path / "t.csv"
+    for res, P, x in CONFIGS:          # first: the repeats of one configuration back to back
+        if (res, P, x) == BACK_TO_BACK:
+            for k in range(3):
+                append_csv(path, run_params(res, P, x), run_rows(P, k, res))
+    for k in range(3):                 # then: as sweep.sh passes, one run per configuration
+        for res, P, x in CONFIGS:
+            if (res, P, x) != BACK_TO_BACK:
+                append_csv(path, run_params(res, P, x), run_rows(P, k, res))
+    return path
+
+
+def find(rows, res, P, x):
+    x = x if P > 1 else ""
+    (row,) = [r for r in rows if r["resolution"] == f"{res}x{res}x{res}" and r["ranks"] == P
+              and r["exchange"] == x]
+    return row
+
+
+def test_runs_and_repeats(synth):
+    runs = R.load_timings([synth])
+    assert len(runs) == 3 * len(CONFIGS)
+    groups = R.group_runs(runs)
+    assert len(groups) == len(CONFIGS)
+    assert all(len(g) == 3 for g in groups.values())
+    assert all(r.frames == [0, 1] and r.steady_frames == [1] for r in runs)
+    # the back-to-back repeats are three runs, each with its own ranks' rows
+    b2b = [r for r in runs if r.key == tuple(run_params(*BACK_TO_BACK)[c] for c in R.RUN_COLUMNS)]
+    assert [r.slowest("shadow.local") for r in b2b] == pytest.approx(
+        [BASE["shadow.local"] * 5 * 8 * f for f in FACTOR])
+    # two files: the same configurations again are more repeats of them
+    assert len(R.group_runs(R.load_timings([synth, synth]))[b2b[0].key]) == 6
+
+
+@pytest.mark.parametrize("res,P,x", CONFIGS)
+def test_summarize_slowest_rank_median_of_runs(synth, res, P, x):
+    rows = R.summarize(R.load_timings([synth]))
+    assert len(rows) == len(CONFIGS)
+    row = find(rows, res, P, x)
+    wmax = max(WEIGHT[:P])
+    med = 2.0                                           # median of FACTOR
+    assert row["runs"] == 3 and row["frames"] == FRAMES
+    assert row["shadow.local_s"] == pytest.approx(BASE["shadow.local"] * wmax * med * res)
+    assert row["load_s"] == pytest.approx(BASE["load"] * wmax * med)
+    assert row["render_s"] == pytest.approx(BASE["render"] * wmax * med)      # frame 1, not frame 0
+    assert row["composite_s"] == pytest.approx(BASE["composite"] * wmax * med)
+    assert row["frame0_s"] == pytest.approx(1.0 * wmax * med + 0.5)          # elapsed: + wait
+    assert row["frame_s"] == pytest.approx(2.0 * wmax * med + 0.5)
+    assert row["render_composite_s"] == pytest.approx((BASE["render"] + BASE["composite"]) * wmax * med
+                                                      + 0.002)
+    if P == 1:
+        assert row["shadow.exchange_s"] == 0 and row["shadow.global_s"] == 0
+        assert math.isnan(row["exchange_bytes_sent_max"]) and math.isnan(row["paper_N"])
+        assert row["shadow_s"] == pytest.approx(row["shadow.local_s"])
+    else:
+        assert row["shadow.global_s"] == pytest.approx(BASE["shadow.global"] * wmax * med)
+        assert row["shadow_s"] == pytest.approx(
+            (BASE["shadow.local"] * res + BASE["shadow.exchange"] + BASE["shadow.global"]) * wmax * med)
+        sent = [1000 * (r + 1) * res for r in range(P)]
+        assert row["exchange_bytes_sent_max"] == max(sent)
+        assert row["exchange_bytes_sent_median"] == pytest.approx(sorted(sent)[P // 2] if P % 2
+                                                                  else sum(sorted(sent)[P // 2 - 1:P // 2 + 1]) / 2)
+        assert row["paper_N"] == 6 * res * res
+        assert row["paper_values_bytes"] == 24 * res * res
+        assert row["paper_values_positions_bytes"] == 96 * res * res
+        assert row["wait_shadow.exchange_s"] == pytest.approx(0.01 * (P - 1) * med)
+        w = WEIGHT[:P]
+        assert row["imbalance_shadow.local"] == pytest.approx(max(w) / statistics.median(w))
+    assert row["imbalance_render"] == pytest.approx(max(WEIGHT[:P]) / statistics.median(WEIGHT[:P]))
+
+
+def test_summary_order_and_csv_roundtrip(synth, tmp_path):
+    rows = R.summarize(R.load_timings([synth]))
+    keys = [(r["resolution"], r["ranks"], r["exchange"]) for r in rows]
+    assert keys[:5] == [("8x8x8", 1, ""), ("8x8x8", 2, "allreduce"), ("8x8x8", 2, "allgather"),
+                        ("8x8x8", 4, "allreduce"), ("8x8x8", 4, "allgather")]
+    p = R.write_summary_csv(rows, tmp_path / "s.csv")
+    back = R.read_summary_csv(p)
+    assert len(back) == len(rows)
+    assert list(back[0]) == list(R.SUMMARY_COLUMNS)
+    for a, b in zip(rows, back):
+        assert b["shadow.local_s"] == pytest.approx(a["shadow.local_s"])
+        assert b["ranks"] == a["ranks"] and b["exchange"] == a["exchange"]
+    md = R.summary_markdown(rows, "Synthetic")
+    assert md.startswith("# Synthetic") and md.count("| synth.h5 |") == len(rows)
+
+
+def test_paper_N():
+    assert R.paper_face_values("64x64x64") == 2 * 3 * 64 * 64
+    assert R.paper_face_values((4, 5, 6)) == 2 * (20 + 30 + 24)
+    assert R.parse_resolution("16") == (16, 16, 16)
+    with pytest.raises(R.ReportError):
+        R.parse_resolution("8x8")
+
+
+def test_driver_writes_files(synth, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main([str(synth), "-o", str(out), "--title", "Synthetic", "--resolution", "16"]) == 0
+    for name in R.REPORT_FILES:
+        f = out / name
+        assert f.is_file() and f.stat().st_size > 0, name
+        if name.endswith(".png"):
+            assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(out.glob(".*.tmp"))                   # atomic: no temporary left
+    with open(out / "summary.csv", newline="") as f:
+        assert len(list(csv.DictReader(f))) == len(CONFIGS)
+    assert capsys.readouterr().out.count("miniapp-report: wrote") == len(R.REPORT_FILES)
+
+
+def _one_line_error(capsys, argv, *needles):
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("miniapp-report: error:")
+    for n in needles:
+        assert n in err, err
+    return err
+
+
+def test_bad_input(tmp_path, capsys, synth):
+    out = str(tmp_path / "o")
+    _one_line_error(capsys, [str(tmp_path / "absent.csv"), "-o", out], "absent.csv", "no such file")
+    other = tmp_path / "other.csv"
+    other.write_text("shading,shadow_resolution,rmse\nshadow,8x8x8,0.1\n")
+    _one_line_error(capsys, [str(other), "-o", out], "other.csv", "not a miniapp-render --timings CSV")
+    empty = tmp_path / "empty.csv"
+    empty.write_text("")
+    _one_line_error(capsys, [str(empty), "-o", out], "empty.csv", "empty")
+    header = tmp_path / "header.csv"
+    header.write_text(synth.read_text().splitlines()[0] + "\n")
+    _one_line_error(capsys, [str(header), "-o", out], "header.csv", "no timing rows")
+    broken = tmp_path / "broken.csv"
+    with open(synth, newline="") as f:
+        rows = list(csv.reader(f))
+    rows[1][rows[0].index("ranks")] = "one"
+    with open(broken, "w", newline="") as f:
+        csv.writer(f).writerows(rows[:2])
+    _one_line_error(capsys, [str(broken), "-o", out], "broken.csv:2")
+    partial = tmp_path / "partial.csv"                   # a 2-rank run without rank 1's rows
+    append_csv(partial, run_params(8, 2, "allgather"), [r for r in run_rows(2, 0, 8) if r["rank"] == 0])
+    _one_line_error(capsys, [str(partial), "-o", out], "incomplete run")
+    _one_line_error(capsys, [str(tmp_path), "-o", out], "directory")
+    _one_line_error(capsys, [str(synth), "-o", out, "--resolution", "32"], "no runs at shadow resolution 32x32x32")
+    assert not Path(out).exists() or not list(Path(out).glob("*.png"))
+    assert main([]) == 1                                  # usage error
+    capsys.readouterr()
+
+
+@pytest.mark.mpi
+def test_end_to_end_mpiexec(tmp_path):
+    t = tmp_path / "t.csv"
+    p = subprocess.run([str(BIN / "mpiexec"), "-n", "2", str(BIN / "miniapp-render"),
+                        str(ROOT / "inputs" / "default.toml"), "--set", "camera.width=32",
+                        "--set", "camera.height=32", "--set", "shadow.resolution=[8,8,8]",
+                        "--repeat", "2", "--timings", str(t)],
+                       capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr + p.stdout
+    out = tmp_path / "report"
+    q = subprocess.run([str(BIN / "miniapp-report"), str(t), "-o", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert q.returncode == 0, q.stderr + q.stdout
+    (row,) = R.read_summary_csv(out / "summary.csv")
+    assert row["ranks"] == 2 and row["resolution"] == "8x8x8" and row["runs"] == 1
+    assert row["frames"] == 2 and row["shadow.local_s"] > 0 and row["frame0_s"] > row["render_s"]
+    assert row["paper_N"] == 384
+    # allreduce (the default) reduces all ranks' values and 3N positions: > the paper's 4N per rank
+    if row["exchange"] == "allreduce":
+        assert row["exchange_bytes_sent_max"] >= 2 * 16 * 384
+    for name in R.REPORT_FILES:
+        assert (out / name).stat().st_size > 0, name
