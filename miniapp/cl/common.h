@@ -74,21 +74,46 @@ inline int owns(const volume_t *v, float3 g, float3 d)
 /* Trilinear value at global index g (MODEL.md 1), NaN if a NaN vertex has
  * non-zero weight (MODEL.md 5).  Zero weights are skipped, so 0 * NaN and
  * 0 * Inf never enter the sum. */
-inline float sample_volume(__global const float *vol, const volume_t *v, float3 g)
+/* The cell of the held vertices that holds global index g: the flat index of
+ * its first vertex, the strides, and the fractions f in [0, 1]. */
+typedef struct {
+    size_t base, sy, sz;
+    float3 f;
+} cell_t;
+
+inline cell_t cell_at(const volume_t *v, float3 g)
 {
     float3 l = g - convert_float3(v->off.xyz);
-    int3 hi = v->dim.xyz - 2;
-    int3 i0 = clamp(convert_int3(floor(l)), (int3)(0), max(hi, (int3)(0)));
-    float3 f = clamp(l - convert_float3(i0), 0.0f, 1.0f);
-    float wx[2] = {1.0f - f.x, f.x}, wy[2] = {1.0f - f.y, f.y}, wz[2] = {1.0f - f.z, f.z};
-    size_t sx = 1, sy = (size_t)v->dim.x, sz = (size_t)v->dim.x * (size_t)v->dim.y;
-    size_t base = (size_t)i0.x + sy * (size_t)i0.y + sz * (size_t)i0.z;
+    int3 i0 = clamp(convert_int3(floor(l)), (int3)(0), max(v->dim.xyz - 2, (int3)(0)));
+    cell_t c;
+    c.f = clamp(l - convert_float3(i0), 0.0f, 1.0f);
+    c.sy = (size_t)v->dim.x;
+    c.sz = (size_t)v->dim.x * (size_t)v->dim.y;
+    c.base = (size_t)i0.x + c.sy * (size_t)i0.y + c.sz * (size_t)i0.z;
+    return c;
+}
+
+/* Corner k (0..7, x fastest) of a cell: its weight and its flat index. */
+inline float corner_weight(const cell_t *c, int k)
+{
+    int dx = k & 1, dy = (k >> 1) & 1, dz = k >> 2;
+    return (dx ? c->f.x : 1.0f - c->f.x) * (dy ? c->f.y : 1.0f - c->f.y)
+         * (dz ? c->f.z : 1.0f - c->f.z);
+}
+
+inline size_t corner_index(const cell_t *c, int k)
+{
+    return c->base + (size_t)(k & 1) + (size_t)((k >> 1) & 1) * c->sy + (size_t)(k >> 2) * c->sz;
+}
+
+inline float sample_volume(__global const float *vol, const volume_t *v, float3 g)
+{
+    cell_t c = cell_at(v, g);
     float acc = 0.0f;
-    for (int c = 0; c < 8; ++c) {
-        int dx = c & 1, dy = (c >> 1) & 1, dz = c >> 2;
-        float w = wx[dx] * wy[dy] * wz[dz];
+    for (int k = 0; k < 8; ++k) {
+        float w = corner_weight(&c, k);
         if (w != 0.0f) {
-            float s = vol[base + dx * sx + dy * sy + dz * sz];
+            float s = vol[corner_index(&c, k)];
             if (isnan(s)) return NAN;
             acc += w * s;
         }

@@ -78,16 +78,11 @@ __kernel void render(
             rgb *= ambient + (1.0f - ambient) * T;
 #elif SHADING == 3
             /* Trilinear gradient (MODEL.md 5), VTK's two-sided Blinn-Phong. */
-            float3 l3 = g - convert_float3(off.xyz);
-            int3 i0 = clamp(convert_int3(floor(l3)), (int3)(0), max(dim.xyz - 2, (int3)(0)));
-            float3 f = clamp(l3 - convert_float3(i0), 0.0f, 1.0f);
-            size_t sy = (size_t)dim.x, sz = (size_t)dim.x * (size_t)dim.y;
-            size_t b = (size_t)i0.x + sy * (size_t)i0.y + sz * (size_t)i0.z;
+            cell_t cell = cell_at(&v, g);
             float3 n = (float3)(0.0f);
             for (int cc = 0; cc < 8; ++cc) {
-                int dx = cc & 1, dy = (cc >> 1) & 1, dz = cc >> 2;
-                float wgt = (dx ? f.x : 1.0f - f.x) * (dy ? f.y : 1.0f - f.y) * (dz ? f.z : 1.0f - f.z);
-                if (wgt != 0.0f) n += wgt * grad[b + dx + dy * sy + dz * sz].xyz;
+                float wgt = corner_weight(&cell, cc);
+                if (wgt != 0.0f) n += wgt * grad[corner_index(&cell, cc)].xyz;
             }
             float nl = length(n);
             if (nl > 0.0f && isfinite(nl)) {
