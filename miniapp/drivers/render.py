@@ -9,6 +9,7 @@ summary.  Errors are one line from the root and a non-zero exit on every rank.
 from __future__ import annotations
 
 import argparse
+import signal
 import statistics
 import sys
 import traceback
@@ -60,6 +61,9 @@ def summarize(result, records) -> list[str]:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    # `miniapp-render ... | head` should end quietly, as other tools do.
+    if hasattr(signal, "SIGPIPE") and argv is None:
+        signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     from mpi4py import MPI
 
     comm = MPI.COMM_WORLD
