@@ -110,3 +110,14 @@ def test_missing_volume_is_one_line(tmp_path):
     p = run_cli(sc, "--output", tmp_path / "x.png")
     assert p.returncode == 1 and "nowhere.h5" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "x.png").exists()
+
+
+@pytest.mark.parametrize("how", [["--device", "0:0"], ["--device", "portable"],
+                                 ["--set", 'device.select="portable"'],
+                                 ["--device", "0"]])
+def test_device_selection(tmp_path, how):
+    """--device P:D, P, a name substring, or the scene's [device] select."""
+    out = tmp_path / "d.npy"
+    p = run_cli(DEFAULT, *SMALL, *how, "--output", out)
+    assert p.returncode == 0, p.stderr
+    assert "Portable Computing Language" in p.stdout and out.exists()
