@@ -116,3 +116,14 @@ def test_shadow_light_on_block_face_thin_blocks(hard):
     assert np.isfinite(many).all()
     e1, ep = ref.metrics(one, exact)["rmse"], ref.metrics(many, exact)["rmse"]
     assert ep <= 1.1 * e1 + 1e-3, (ep, e1)
+
+
+@pytest.mark.mpi
+def test_more_ranks_than_image_rows(hard):
+    """8 ranks, a 5 x 3 image: most direct-send tiles are empty rows."""
+    d, vol, scenes = hard
+    args = ("--set", "camera.width=5", "--set", "camera.height=3")
+    one, _ = render(scenes["outside"], 1, *args)
+    many, _ = render(scenes["outside"], 8, *args, "--blocks", "2", "2", "2")
+    assert one.shape == (3, 5, 4) and one[..., 3].max() > 0.1
+    np.testing.assert_allclose(many, one, atol=2e-6)
