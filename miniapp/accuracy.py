@@ -51,6 +51,7 @@ from . import pipeline
 from .atomic import atomic_write
 from .errors import MiniappError
 from .scene import Scene
+from .scene import parse_resolution as scene_parse_resolution
 
 COLUMNS = ("scene", "dims", "ranks", "device", "shading", "shadow_resolution", "light_step",
            "shadow_seconds", "render_seconds", "total_seconds",
@@ -97,24 +98,10 @@ def image_error(image: np.ndarray, reference: np.ndarray) -> dict:
 
 def parse_resolution(value) -> tuple[int, int, int]:
     """32 -> (32, 32, 32); "32x32x16" or (32, 32, 16) as given.  Each >= 2."""
-    if isinstance(value, str):
-        parts = value.lower().split("x")
-        try:
-            nums = [int(p) for p in parts]
-        except ValueError:
-            raise AccuracyError(f"shadow resolution {value!r}: expected N or LxWxH") from None
-    elif isinstance(value, (int, np.integer)) and not isinstance(value, bool):
-        nums = [int(value)]
-    else:
-        try:
-            nums = [int(v) for v in value]
-        except (TypeError, ValueError):
-            raise AccuracyError(f"shadow resolution {value!r}: expected N or LxWxH") from None
-    if len(nums) == 1:
-        nums = nums * 3
-    if len(nums) != 3 or any(n < 2 for n in nums):
-        raise AccuracyError(f"shadow resolution {value!r}: need 1 or 3 integers, each >= 2")
-    return tuple(nums)
+    try:
+        return scene_parse_resolution(value)
+    except ValueError as e:
+        raise AccuracyError(str(e)) from None
 
 
 def res_label(res) -> str:

@@ -132,15 +132,22 @@ def run(scene: Scene, comm=None, options: RunOptions | None = None) -> RunResult
                 agree(comm, _raise, f"exact shading on {P} ranks needs the whole volume "
                       f"({nbytes / 2**20:.0f} MiB) on every rank, more than "
                       f"{EXACT_WHOLE_LIMIT / 2**20:.0f} MiB; use shading = \"shadow\" or one rank")
-        values = agree(comm, io.read_extent, scene.volume.file, scene.volume.dataset,
-                       b.ghost_lo, b.ghost_hi)
-        block = BlockData(values, b.ghost_lo, b.lo, b.hi, info.dims, tuple(origin), tuple(spacing))
         whole = None
         if shading == "exact" and P > 1:
+            # Every rank holds the whole volume for its light marches; its
+            # block is a view of it, not a second read.
+            last = tuple(d - 1 for d in info.dims)
             allv = agree(comm, io.read_extent, scene.volume.file, scene.volume.dataset,
-                         (0, 0, 0), tuple(d - 1 for d in info.dims))
-            whole = BlockData(allv, (0, 0, 0), (0, 0, 0), tuple(d - 1 for d in info.dims),
-                              info.dims, tuple(origin), tuple(spacing))
+                         (0, 0, 0), last)
+            whole = BlockData(allv, (0, 0, 0), (0, 0, 0), last, info.dims,
+                              tuple(origin), tuple(spacing))
+            values = np.ascontiguousarray(allv[b.ghost_lo[2]:b.ghost_hi[2] + 1,
+                                               b.ghost_lo[1]:b.ghost_hi[1] + 1,
+                                               b.ghost_lo[0]:b.ghost_hi[0] + 1])
+        else:
+            values = agree(comm, io.read_extent, scene.volume.file, scene.volume.dataset,
+                           b.ghost_lo, b.ghost_hi)
+        block = BlockData(values, b.ghost_lo, b.lo, b.hi, info.dims, tuple(origin), tuple(spacing))
         own = values[b.lo[2] - b.ghost_lo[2]:b.hi[2] - b.ghost_lo[2] + 1,
                      b.lo[1] - b.ghost_lo[1]:b.hi[1] - b.ghost_lo[1] + 1,
                      b.lo[0] - b.ghost_lo[0]:b.hi[0] - b.ghost_lo[0] + 1]
@@ -165,8 +172,7 @@ def run(scene: Scene, comm=None, options: RunOptions | None = None) -> RunResult
     agree(comm, _check_image_fits, dev, scene.camera)
     renderer: Renderer = agree(comm, Renderer, dev, scene, block, tf_range, whole)
     if shading == "shadow" and P > 1:
-        agree(comm, dev.kernel, "shadow_global.cl", "shadow_global",
-              {"TRAVERSAL": 0 if scene.shadow.traversal == "all-domains" else 1})
+        agree(comm, renderer.global_kernel)
     timer.add("build", time.perf_counter() - t0)
 
     # -- shadow volume (paper 3.2), once ---------------------------------------

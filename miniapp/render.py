@@ -174,10 +174,11 @@ class Renderer:
                          _f4(1.0 / np.asarray(block.spacing))]
         lo, hi = block.bounds()
         self.lo, self.hi = lo, hi
-        occ = occupancy(block.values, tf.points, tf_range)
-        if not skip_empty:      # every macrocell "occupied": the plain march
-            occ[:] = 1
-        self.occ, self.mdim = dev.buffer(occ), _i4(occ.shape[::-1])
+        def macrocells(values):
+            # skip_empty=False: one "occupied" macrocell, the plain march.
+            occ = occupancy(values, tf.points, tf_range) if skip_empty else np.ones((1, 1, 1), np.uint8)
+            return occ, dev.buffer(occ), _i4(occ.shape[::-1])
+        occ, self.occ, self.mdim = macrocells(block.values)
         self.empty_fraction = 1.0 - float(occ.mean())
         self.dummy = dev.buffer(np.zeros(4, dtype=np.float32))
         # Kernels built once, up front (timed as the `build` phase).
@@ -192,9 +193,7 @@ class Renderer:
             self.whole = self.vol if w is block else dev.buffer(w.values.astype(np.float32, copy=False))
             self.whole_dim = _i4(w.dims)
             if w is not block:
-                wocc = occupancy(w.values, tf.points, tf_range) if skip_empty else \
-                    np.ones((1, 1, 1), np.uint8)
-                self.wocc, self.wmdim = dev.buffer(wocc), _i4(wocc.shape[::-1])
+                _, self.wocc, self.wmdim = macrocells(w.values)
         if self.shading == "phong":
             k = dev.kernel("render.cl", "vertex_gradient", {"SHADING": SHADING_CODES[self.shading]})
             n = int(np.prod(block.held))
@@ -225,17 +224,17 @@ class Renderer:
         cl.enqueue_copy(self.dev.queue, out, self.shadow_grid)
         return out
 
-    def write_shadow(self, grid: np.ndarray) -> None:
-        cl.enqueue_copy(self.dev.queue, self.shadow_grid, np.ascontiguousarray(grid, dtype=np.float32))
-        self.dev.queue.finish()
-
     # -- paper 3.2.3 -------------------------------------------------------
+    def global_kernel(self):
+        """cl/shadow_global.cl for the scene's traversal (built once per device)."""
+        traversal = 0 if self.scene.shadow.traversal == "all-domains" else 1
+        return self.dev.kernel("shadow_global.cl", "shadow_global", {"TRAVERSAL": traversal})
+
     def shadow_global(self, ex, me: int, blocks, me_index, rank_of, planes) -> None:
         """Multiply in the other domains' exit-face transmittances (ex is the
         face exchange's ExchangeResult)."""
         s = self.scene
-        k = self.dev.kernel("shadow_global.cl", "shadow_global",
-                            {"TRAVERSAL": 0 if s.shadow.traversal == "all-domains" else 1})
+        k = self.global_kernel()
         nd = ex.bounds.shape[0]
         k(self.dev.queue, tuple(int(r) for r in s.shadow.resolution), None,
           self.shadow_grid, self.sres, _f4(self.lo), _f4(self.hi), _f4(s.light.position),
@@ -275,9 +274,7 @@ class Renderer:
                 self.occ, self.mdim, self.wocc, self.wmdim,
                 _or(self.grad, self.dummy), np.float32(ph.diffuse), np.float32(ph.specular),
                 np.float32(ph.shininess), out]
-        lws = None
-        gws = (w, h)
-        self.k_render(self.dev.queue, gws, lws, *args)
+        self.k_render(self.dev.queue, (w, h), None, *args)
         cl.enqueue_copy(self.dev.queue, img, out)
         self.dev.queue.finish()
         return rect, img

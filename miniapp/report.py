@@ -36,6 +36,7 @@ from typing import Iterable, Sequence
 
 from .atomic import atomic_write
 from .errors import MiniappError
+from .scene import parse_resolution as scene_parse_resolution
 from .timing import ROW_COLUMNS, RUN_COLUMNS
 
 SETUP_PHASES = ("build", "load", "shadow.local", "shadow.exchange", "shadow.global")
@@ -188,14 +189,9 @@ def load_timings(paths: Iterable[str | Path]) -> list[Run]:
 def parse_resolution(text: str) -> tuple[int, int, int]:
     """'64x64x64' (as the CSV holds it) -> (64, 64, 64)."""
     try:
-        v = tuple(int(x) for x in str(text).lower().split("x"))
-    except ValueError:
-        v = ()
-    if len(v) == 1:
-        v = v * 3
-    if len(v) != 3 or min(v) < 1:
-        raise ReportError(f"shadow resolution {text!r}: expected N or LxWxH")
-    return v  # type: ignore[return-value]
+        return scene_parse_resolution(text)
+    except ValueError as e:
+        raise ReportError(str(e)) from None
 
 
 def paper_face_values(resolution) -> int:

@@ -12,6 +12,7 @@ import copy
 import hashlib
 import json
 import math
+import numbers
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -149,6 +150,33 @@ class _Checker:
 def _show(v: Any) -> str:
     s = repr(v)
     return s if len(s) <= 60 else s[:57] + "..."
+
+
+def parse_resolution(value) -> tuple[int, int, int]:
+    """A shadow resolution as a user or a CSV gives it: 32, "32", "32x32x16"
+    or (32, 32, 16) -> (L, W, H), each >= 2 vertices; ValueError otherwise."""
+    if isinstance(value, str):
+        parts = value.lower().split("x")
+    elif isinstance(value, bool):
+        parts = None
+    elif isinstance(value, numbers.Integral):
+        parts = [value]
+    else:
+        try:
+            parts = list(value)
+        except TypeError:
+            parts = None
+    try:
+        nums = [int(p) for p in parts] if parts is not None else []
+    except (TypeError, ValueError):
+        nums = []
+    if not nums:
+        raise ValueError(f"shadow resolution {value!r}: expected N or LxWxH")
+    if len(nums) == 1:
+        nums = nums * 3
+    if len(nums) != 3 or any(n < 2 for n in nums):
+        raise ValueError(f"shadow resolution {value!r}: need 1 or 3 integers, each >= 2")
+    return tuple(nums)
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
