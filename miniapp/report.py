@@ -540,17 +540,23 @@ def plot_scaling(rows: Sequence[dict], path: str | Path, resolution: str | None 
                     label=f"frame 0 total, {m or 'no exchange'}")
             ax.plot(P, [1e3 * r["render_composite_s"] for r in pts], marker=mk, color=col,
                     linestyle="--", alpha=0.8, label=f"render+composite, later frames, {m or '-'}")
-        ax.set_xscale("log", base=2)
-        allp = sorted({r["ranks"] for r in sub})
-        ax.set_xticks(allp, [str(p) for p in allp])
-        ax.set_yscale("log")
-        ax.set_xlabel("MPI ranks")
-        ax.set_ylabel("time (ms, slowest rank, elapsed)")
-        ax.set_title(f"{ds} ({dims}), shadow {res} per rank", fontsize=10)
-        ax.grid(alpha=0.3, which="both")
+        _ranks_axes(ax, sub, "time (ms, slowest rank, elapsed)",
+                    f"{ds} ({dims}), shadow {res} per rank")
         ax.legend(fontsize=7)
     _title(title, fig)
     return _save(fig, path)
+
+
+def _ranks_axes(ax, rows, ylabel: str, title: str) -> None:
+    """Log-log axes against MPI ranks, ticked at the rank counts measured."""
+    allp = sorted({r["ranks"] for r in rows})
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(allp, [str(p) for p in allp])
+    ax.set_yscale("log")
+    ax.set_xlabel("MPI ranks")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3, which="both")
 
 
 def plot_bytes(rows: Sequence[dict], path: str | Path, title: str | None = None) -> Path:
@@ -580,14 +586,7 @@ def plot_bytes(rows: Sequence[dict], path: str | Path, title: str | None = None)
         ax.axhline(4 * N, color="black", linestyle="--", linewidth=1, label="paper: 4N (values)")
         ax.axhline(16 * N, color="grey", linestyle="-.", linewidth=1,
                    label="paper: 16N (values + 3N positions)")
-        allp = sorted({r["ranks"] for r in sub})
-        ax.set_xscale("log", base=2)
-        ax.set_xticks(allp, [str(p) for p in allp])
-        ax.set_yscale("log")
-        ax.set_xlabel("MPI ranks")
-        ax.set_ylabel("bytes sent per rank")
-        ax.set_title(f"shadow {res} per rank (N = {N})", fontsize=10)
-        ax.grid(alpha=0.3, which="both")
+        _ranks_axes(ax, sub, "bytes sent per rank", f"shadow {res} per rank (N = {N})")
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncols=4, fontsize=7)
     _title(title or f"{ds0[0]} ({ds0[1]}): face exchange (shadow.exchange bytes_sent)", fig)
