@@ -1,0 +1,43 @@
+"""Behaviour kept: every image (and every rank's shadow grid) bit-identical to
+the ones the commit before the redesign made (tests/golden/make_golden.py),
+all four shading modes, on one rank and on four, the three exchanges.
+
+Bit identity is a property of one device's arithmetic: on the device that made
+the files (recorded in them) the test asks for equality to the bit; on another
+OpenCL device it asks for the float rounding of the kernels (1e-5 absolute),
+and says which bound it applied.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE / "golden"))
+import make_golden as G  # noqa: E402
+
+pytestmark = pytest.mark.mpi
+
+
+@pytest.mark.parametrize("ranks", G.RANKS)
+def test_images_bit_identical_to_golden(ranks, tmp_path):
+    from miniapp.device import describe, pick_device
+    out = tmp_path / "now.npz"
+    G.run_job(ranks, out)
+    golden = np.load(HERE / "golden" / f"golden-P{ranks}.npz")
+    same_device = str(golden["__device__"]) == describe(pick_device())
+    now = np.load(out)
+    names = [k for k in golden.files if k != "__device__"]
+    assert len(names) >= (4 if ranks == 1 else 4 + 2 + 3 * 4), names
+    for k in names:
+        a, b = now[k], golden[k]
+        assert a.shape == b.shape, k
+        if same_device:
+            assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), \
+                f"{k}: {np.count_nonzero(a != b)} values differ, largest {np.abs(a - b).max():.3g}"
+        else:
+            assert np.abs(a - b).max() <= 1e-5, f"{k} (other device: 1e-5 bound)"
