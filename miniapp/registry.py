@@ -1,0 +1,25 @@
+"""The names a user types and a CSV holds, in one place (issue 7).
+
+The scene parser validates against these, the CLI offers them, the timings
+CSV and the report use the phase names, and the tests import them: a new
+mode, exchange, traversal, compositor or phase is added here once.
+"""
+
+from __future__ import annotations
+
+# render.shading (MODEL.md 5)
+SHADING_MODES = ("none", "shadow", "exact", "phong")
+# shadow.exchange (paper 3.2.2): the paper's, its reviewer's, and ours
+EXCHANGE_MODES = ("allreduce", "allgather", "exit-faces")
+# shadow.traversal (paper 3.2.3)
+TRAVERSALS = ("all-domains", "block-walk")
+# shadow.method: how the local phase fills a rank's shadow grid (paper 3.2.1)
+SHADOW_METHODS = ("march",)
+# composite.method (paper 3.3.2)
+COMPOSITORS = ("direct-send",)
+
+# Timed phases, in the order a frame runs them (timings CSV `phase`).
+SHADOW_PHASES = ("shadow.local", "shadow.exchange", "shadow.global")
+SETUP_PHASES = ("build", "load", *SHADOW_PHASES)
+FRAME_PHASES = ("render", "composite", "write", "total")
+PHASES = (*SETUP_PHASES[:2], *SHADOW_PHASES, *FRAME_PHASES)
