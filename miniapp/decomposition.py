@@ -10,7 +10,7 @@ need one ghost vertex more on each side that is not a global bound.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -61,17 +61,67 @@ def factor_blocks(nranks: int, dims: tuple[int, int, int]) -> tuple[int, int, in
 
 @dataclass(frozen=True)
 class Block:
+    """One rank's part of the volume: the vertices it owns, the vertices it
+    holds (one ghost layer more where it has a neighbour), the global grid's
+    geometry, and, once a volume source has read them, the held values."""
     rank: int
     index: tuple[int, int, int]          # position in the block grid
     lo: tuple[int, int, int]             # first owned vertex (x, y, z)
     hi: tuple[int, int, int]             # last owned vertex, inclusive
-    ghost_lo: tuple[int, int, int]       # first vertex read (with the ghost layer)
-    ghost_hi: tuple[int, int, int]       # last vertex read, inclusive
+    ghost_lo: tuple[int, int, int]       # first vertex held (with the ghost layer)
+    ghost_hi: tuple[int, int, int]       # last vertex held, inclusive
+    dims: tuple[int, int, int]           # the global grid's vertices (x, y, z)
+    origin: tuple[float, float, float]
+    spacing: tuple[float, float, float]
+    values: np.ndarray | None = field(default=None, compare=False, repr=False)
+
+    @classmethod
+    def whole(cls, dims, origin, spacing, values=None) -> "Block":
+        """The whole volume as one block (one rank, or `exact`'s light marches)."""
+        last = tuple(int(d) - 1 for d in dims)
+        b = cls(0, (0, 0, 0), (0, 0, 0), last, (0, 0, 0), last, tuple(int(d) for d in dims),
+                tuple(map(float, origin)), tuple(map(float, spacing)))
+        return b if values is None else b.with_values(values)
 
     @property
     def read_shape(self) -> tuple[int, int, int]:
-        """numpy shape (nz, ny, nx) of the block as read, ghosts included."""
+        """numpy shape (nz, ny, nx) of the vertices held, ghosts included."""
         return tuple(self.ghost_hi[a] - self.ghost_lo[a] + 1 for a in (2, 1, 0))
+
+    @property
+    def held(self) -> tuple[int, int, int]:
+        """Vertices held per axis (x, y, z)."""
+        return self.read_shape[::-1]
+
+    def with_values(self, values: np.ndarray) -> "Block":
+        v = np.ascontiguousarray(values, dtype=np.float32)
+        if v.shape != self.read_shape:
+            raise DecompositionError(f"block {self.index}: values of shape {v.shape}, "
+                                     f"but it holds {self.read_shape} (nz, ny, nx)")
+        return replace(self, values=v)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """World-space box [lo, hi] of the owned domain."""
+        o, s = np.asarray(self.origin), np.asarray(self.spacing)
+        return o + np.asarray(self.lo) * s, o + np.asarray(self.hi) * s
+
+    def closed(self) -> tuple[int, int, int]:
+        """1 where the upper face is a global bound (samples on it are kept)."""
+        return tuple(int(self.hi[a] == self.dims[a] - 1) for a in range(3))
+
+    def owned_values(self) -> np.ndarray:
+        """A view of the owned vertices of the held values."""
+        g = self.ghost_lo
+        return self.values[self.lo[2] - g[2]:self.hi[2] - g[2] + 1,
+                           self.lo[1] - g[1]:self.hi[1] - g[1] + 1,
+                           self.lo[0] - g[0]:self.hi[0] - g[0] + 1]
+
+    def cut(self, block: "Block") -> "Block":
+        """`block` with its held values sliced from this block's (which holds them)."""
+        g, o = block.ghost_lo, self.ghost_lo
+        return block.with_values(self.values[g[2] - o[2]:block.ghost_hi[2] - o[2] + 1,
+                                             g[1] - o[1]:block.ghost_hi[1] - o[1] + 1,
+                                             g[0] - o[0]:block.ghost_hi[0] - o[0] + 1])
 
 
 @dataclass(frozen=True)
@@ -88,14 +138,7 @@ class Decomposition:
 
     def bounds(self, rank: int) -> tuple[np.ndarray, np.ndarray]:
         """World-space box [lo, hi] of a rank's domain."""
-        b = self.blocks[rank]
-        o, s = np.asarray(self.origin), np.asarray(self.spacing)
-        return o + np.asarray(b.lo) * s, o + np.asarray(b.hi) * s
-
-    def upper_closed(self, rank: int) -> tuple[bool, bool, bool]:
-        """Whether the block's upper face is a global bound (samples on it are kept)."""
-        b = self.blocks[rank]
-        return tuple(b.hi[a] == self.dims[a] - 1 for a in range(3))
+        return self.blocks[rank].bounds()
 
     def visibility_order(self, eye) -> list[int]:
         """Front-to-back order of the blocks for a camera at `eye`.
@@ -130,6 +173,7 @@ class Decomposition:
 def decompose(dims, nranks: int, origin, spacing, blocks=None, ghost: int = 1) -> Decomposition:
     """Split a volume of `dims` (nx, ny, nz) vertices among `nranks` ranks."""
     dims = tuple(int(d) for d in dims)
+    origin, spacing = tuple(map(float, origin)), tuple(map(float, spacing))
     if blocks is None:
         blocks = factor_blocks(nranks, dims)
     blocks = tuple(int(b) for b in blocks)
@@ -150,6 +194,5 @@ def decompose(dims, nranks: int, origin, spacing, blocks=None, ghost: int = 1) -
         hi = tuple(runs[a][idx[a]][1] for a in range(3))
         glo = tuple(max(lo[a] - ghost, 0) for a in range(3))
         ghi = tuple(min(hi[a] + ghost, dims[a] - 1) for a in range(3))
-        out.append(Block(rank, idx, lo, hi, glo, ghi))
-    return Decomposition(dims, blocks, tuple(out), tuple(map(float, origin)),
-                         tuple(map(float, spacing)))
+        out.append(Block(rank, idx, lo, hi, glo, ghi, dims, origin, spacing))
+    return Decomposition(dims, blocks, tuple(out), origin, spacing)

@@ -10,7 +10,6 @@ or a case-insensitive substring of the platform or device name.
 from __future__ import annotations
 
 import os
-import time
 from dataclasses import dataclass, field
 from importlib import resources
 
@@ -74,11 +73,12 @@ def pick_device(select: str | None = None, node_rank: int = 0) -> cl.Device:
 
 @dataclass
 class Device:
-    """A context, a profiling queue and the programs built on them."""
+    """A context, an in-order queue, the programs built on them (once per
+    source and defines) and the bytes allocated on the device so far."""
     device: cl.Device
     context: cl.Context
     queue: cl.CommandQueue
-    build_seconds: float = 0.0
+    allocated_bytes: int = 0
     _programs: dict = field(default_factory=dict)
     _kernels: dict = field(default_factory=dict)
 
@@ -98,12 +98,10 @@ class Device:
             # path with spaces or an installed zip never breaks the build.
             text = text.replace('#include "common.h"', header)
             options = [f"-D{k}={v}" for k, v in opts]
-            t0 = time.perf_counter()
             try:
                 prg = cl.Program(self.context, text).build(options=options)
             except cl.RuntimeError as e:
                 raise DeviceError(f"building cl/{source} failed on {self.name}: {e}") from None
-            self.build_seconds += time.perf_counter() - t0
             self._programs[key] = prg
         kkey = (key, name)
         k = self._kernels.get(kkey)
@@ -116,6 +114,7 @@ class Device:
         a = np.ascontiguousarray(array)
         if a.nbytes == 0:
             a = np.zeros(1, dtype=a.dtype)
+        self.allocated_bytes += a.nbytes
         return cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)
 
     def empty(self, nbytes: int) -> cl.Buffer:
@@ -123,14 +122,17 @@ class Device:
             raise DeviceError(
                 f"{nbytes / 2**20:.1f} MiB is more than {self.name} can allocate at once "
                 f"({self.device.max_mem_alloc_size / 2**20:.0f} MiB)")
+        self.allocated_bytes += max(int(nbytes), 4)
         return cl.Buffer(self.context, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
 
 
-def open_device(select: str | None = None, node_rank: int = 0) -> Device:
-    dev = pick_device(select, node_rank)
+def open_device(select: str | None = None, node_rank: int = 0,
+                device: cl.Device | None = None) -> Device:
+    """A context and queue on `device`, or on the device pick_device chooses."""
+    dev = device if device is not None else pick_device(select, node_rank)
     try:
         ctx = cl.Context([dev])
-        q = cl.CommandQueue(ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
+        q = cl.CommandQueue(ctx)
     except cl.Error as e:
         raise DeviceError(f"cannot open {describe(dev)}: {e}") from None
     return Device(dev, ctx, q)

@@ -16,14 +16,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import io
+from . import volume
 from .decomposition import decompose
 from .errors import InputError
+from .volume.raw import RAW_DTYPES, parse_raw_name  # noqa: F401  (re-exported)
+from .volume.raw import check_dims as _check_dims
 
 WRITE_DTYPES = ("float32", "float64", "float16", "uint8", "uint16")
-RAW_DTYPES = {"uint8": "<u1", "uint16": "<u2", "int16": "<i2", "uint32": "<u4",
-              "int32": "<i4", "float32": "<f4", "float64": "<f8"}
-_RAW_NAME = re.compile(r"^(?P<name>.+)_(?P<nx>\d+)x(?P<ny>\d+)x(?P<nz>\d+)_(?P<dtype>[a-z0-9]+)\.raw$")
 _SLAB_BYTES = 64 << 20
 _CHUNK = 32
 
@@ -106,16 +105,6 @@ def _to_dtype(values, dtype: np.dtype) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- writing
 
-def _check_dims(what, dims) -> tuple[int, int, int]:
-    try:
-        d = tuple(int(x) for x in dims)
-    except (TypeError, ValueError):
-        d = ()
-    if len(d) != 3 or min(d) < 2:
-        raise InputError(f"{what}: dims must be 3 integers >= 2 (nx, ny, nz), got {dims!r}")
-    return d
-
-
 def _check_vec3(what, name, v, positive=False):
     try:
         t = tuple(float(x) for x in v)
@@ -168,7 +157,7 @@ def _create_volume(f: h5py.File, dims, dtype, fmt, dataset, origin, spacing,
 def write_perlin(path, dims, seed: int, octaves: int = 4, frequency: float = 4.0,
                  dtype="float32", fmt: str = "dataset", compression: str | None = None,
                  shuffle: bool = False, slab: int | None = None,
-                 dataset: str = "/data") -> io.VolumeInfo:
+                 dataset: str = "/data") -> volume.VolumeInfo:
     """Write fractal Perlin noise (see `perlin`) to `path`, slab by slab."""
     dims = _check_dims(str(path), dims)
     if str(np.dtype(dtype)) not in WRITE_DTYPES:
@@ -186,27 +175,14 @@ def write_perlin(path, dims, seed: int, octaves: int = 4, frequency: float = 4.0
         for z0 in range(0, dims[2], step):
             z1 = min(z0 + step, dims[2])
             ds[z0:z1] = _to_dtype(perlin(dims, seed, z0, z1, octaves, frequency), dtype)
-    return io.volume_info(path, dataset)
+    return volume.volume_info(path, dataset)
 
 
 # ----------------------------------------------------------------------------- raw
 
-def parse_raw_name(path) -> tuple[tuple[int, int, int], np.dtype]:
-    """dims (nx, ny, nz) and little-endian dtype from an Open SciVis name
-    ``NAME_NXxNYxNZ_DTYPE.raw``."""
-    m = _RAW_NAME.match(Path(path).name)
-    if not m:
-        raise InputError(f"{path}: the name does not follow NAME_NXxNYxNZ_DTYPE.raw "
-                         "(e.g. neghip_66x66x66_uint8.raw); give dims and dtype")
-    if m["dtype"] not in RAW_DTYPES:
-        raise InputError(f"{path}: unknown raw data type {m['dtype']!r} "
-                         f"(known: {', '.join(RAW_DTYPES)})")
-    return _check_dims(str(path), (m["nx"], m["ny"], m["nz"])), np.dtype(RAW_DTYPES[m["dtype"]])
-
-
 def import_raw(raw_path, out_path, dims=None, dtype=None, spacing=None,
                compression: str | None = "gzip", slab: int | None = None,
-               dataset: str = "/data") -> io.VolumeInfo:
+               dataset: str = "/data") -> volume.VolumeInfo:
     """Convert a headerless raw volume (x fastest, little-endian) to an HDF5 dataset
     of shape (nz, ny, nx) in its own type, spacing 1 unless given."""
     raw_path = Path(raw_path)
@@ -241,7 +217,7 @@ def import_raw(raw_path, out_path, dims=None, dtype=None, spacing=None,
         for z0 in range(0, dims[2], step):
             ds[z0:z0 + step] = mm[z0:z0 + step]
     del mm
-    return io.volume_info(out_path, dataset)
+    return volume.volume_info(out_path, dataset)
 
 
 # ----------------------------------------------------------------------------- blocks
@@ -256,7 +232,7 @@ def write_blocks(in_path, dataset: str, out_path, blocks=(2, 2, 2), per_file: bo
     ``{rank}`` (e.g. ``parts/part_{rank:03d}.h5``) or a folder (then
     ``block_{rank:05d}.h5`` in it). Returns the (path, dataset) to read them by.
     """
-    info = io.volume_info(in_path, dataset)
+    info = volume.volume_info(in_path, dataset)
     try:
         blocks = tuple(int(b) for b in blocks)
     except (TypeError, ValueError):
@@ -269,7 +245,7 @@ def write_blocks(in_path, dataset: str, out_path, blocks=(2, 2, 2), per_file: bo
     opts = dict(compression=compression) if compression else {}
 
     def put(node, key, b):
-        data = io.read_extent(in_path, dataset, b.lo, b.hi, dtype=None)   # stored type kept
+        data = volume.read_extent(in_path, dataset, b.lo, b.hi, dtype=None)   # stored type kept
         ds = node.create_dataset(key, data=data, **opts)
         ds.attrs["extent"] = np.array([v for a in range(3) for v in (b.lo[a], b.hi[a])],
                                       dtype=np.int64)

@@ -1,38 +1,39 @@
-"""One run, on one rank or P: scene -> blocks -> shadow volume -> frames.
+"""One run, on one rank or P, as the paper's Figure 2 draws it:
 
-    decomposition  blocks, ghosts, visibility order    (decomposition.py)
-    io             this rank's block only              (io.py)
-    device         context, programs built once        (device.py)
-    shadow         local -> face exchange -> global    (render.py, shadow.py)
-    render         one partial image per block         (render.py)
-    composite      direct send, gather at the root     (composite.py)
-    output         written atomically by the root      (output.py)
+    plan        volume source, decomposition, device    (known before any read)
+    load        this rank's Block                       (volume/)
+    build       DeviceBlock, ShadowVolume, renderer     (device_block.py, shadow/, render/)
+    shadow      local -> face exchange -> global        (shadow/, once: paper 3.1)
+    frames      render -> composite -> write            (render/, composite/, output.py)
 
-The shadow volume is computed once and reused by every frame (paper 3.1:
-only the camera moves).  Any failure on any rank is turned into the same
-MiniappError on every rank at the next agreement point, so no rank is left
-waiting in a collective.
+The shadow volume is computed once and reused by every frame (only the camera
+moves).  Any failure on any rank is turned into the same MiniappError on
+every rank at the next agreement point (`agree`), so no rank is left waiting
+in a collective.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import io
-from .composite import direct_send
-from .decomposition import Decomposition, decompose
-from .device import Device, describe, open_device
+from .composite import COMPOSITORS
+from .decomposition import Block, Decomposition, decompose
+from .device import Device, describe, open_device, pick_device
+from .device_block import DeviceBlock
 from .errors import MiniappError
 from .output import check_output_path, write_image
-from .render import BlockData, Renderer
+from .render import make_renderer, orbit_cameras
 from .scene import Camera, Scene
-from .shadow import block_grid_tables, face_exchange
+from .shadow import ShadowVolume
 from .timing import PhaseTimer
+from .volume import VolumeInfo, load_block, open_source
+
+__all__ = ["RunOptions", "RunResult", "Plan", "plan", "execute", "run", "agree",
+           "orbit_cameras", "EXACT_WHOLE_LIMIT"]
 
 # `exact` on P ranks needs the whole volume on every rank; above this it refuses.
 EXACT_WHOLE_LIMIT = 1 << 30
@@ -61,6 +62,39 @@ class RunResult:
     opened: Device | None = None       # the device used, to pass to the next run
 
 
+@dataclass
+class Plan:
+    """What a run will do, known before any vertex is read (the banner)."""
+    scene: Scene
+    comm: object
+    options: RunOptions
+    source: object                     # a volume source (miniapp.volume)
+    info: VolumeInfo                   # as stored; origin and spacing below win
+    decomp: Decomposition
+    cl_device: object                  # the pyopencl Device this rank will use
+    t_start: float
+    seconds: float                     # reading the metadata: booked to `load`
+
+    @property
+    def shading(self) -> str:
+        return self.scene.render.shading
+
+    @property
+    def distributed_shadow(self) -> bool:
+        return self.shading == "shadow" and self.comm.size > 1
+
+    def describe(self) -> dict:
+        """The run's parameters (the banner, and the CSV's run columns)."""
+        s, d = self.scene, self.decomp
+        return {"dataset": self.source.name, "dims": "x".join(map(str, d.dims)),
+                "shadow_resolution": "x".join(map(str, s.shadow.resolution)),
+                "ranks": self.comm.size, "blocks": "x".join(map(str, d.blocks_per_axis)),
+                "device": describe(self.cl_device), "shading": self.shading,
+                "exchange": s.shadow.exchange if self.distributed_shadow else "",
+                "traversal": s.shadow.traversal if self.distributed_shadow else "",
+                "width": s.camera.width, "height": s.camera.height}
+
+
 def agree(comm, fn, *args, **kwargs):
     """Run fn on every rank; if it fails on any rank, raise on every rank the
     first failing rank's message (so no rank waits forever in a collective)."""
@@ -78,160 +112,112 @@ def agree(comm, fn, *args, **kwargs):
     return out
 
 
-def orbit_cameras(cam: Camera, frames: int) -> list[Camera]:
-    """`frames` positions on a circle about look_at, around the up axis."""
-    if frames <= 1:
-        return [cam]
-    c = np.asarray(cam.look_at, float)
-    p = np.asarray(cam.position, float) - c
-    u = np.asarray(cam.up, float) / np.linalg.norm(cam.up)
-    out = []
-    for f in range(frames):
-        th = 2.0 * math.pi * f / frames
-        # Rodrigues' rotation of p about u.
-        q = p * math.cos(th) + np.cross(u, p) * math.sin(th) + u * np.dot(u, p) * (1 - math.cos(th))
-        out.append(replace(cam, position=tuple(float(v) for v in c + q)))
-    return out
-
-
-def _node_rank(comm) -> int:
-    from mpi4py import MPI
-    try:
-        node = comm.Split_type(MPI.COMM_TYPE_SHARED)
-        r = node.rank
-        node.Free()
-        return r
-    except Exception:  # pragma: no cover - MPI without shared-memory split
-        return 0
-
-
 def run(scene: Scene, comm=None, options: RunOptions | None = None) -> RunResult:
-    from mpi4py import MPI
+    return execute(plan(scene, comm, options))
 
+
+def plan(scene: Scene, comm=None, options: RunOptions | None = None) -> Plan:
+    """Check the outputs, read the volume's metadata, decompose, pick the device."""
+    from mpi4py import MPI
     comm = comm or MPI.COMM_WORLD
     opt = options or RunOptions()
-    P, me = comm.size, comm.rank
-    timer = PhaseTimer(me)
-    t_start = time.perf_counter()
-    shading = scene.render.shading
-
-    # Outputs are checked before any work (the root writes them).
-    agree(comm, lambda: [check_output_path(o) for o in opt.outputs] if me == 0 else None)
-
-    # -- load: metadata, decomposition, this rank's block --------------------
-    with timer.phase("load"):
-        info = agree(comm, io.volume_info, scene.volume.file, scene.volume.dataset)
-        origin = scene.volume.origin or info.origin
-        spacing = scene.volume.spacing or info.spacing
-        decomp: Decomposition = agree(comm, decompose, info.dims, P, origin, spacing,
-                                      opt.blocks, ghost=1)
-        b = decomp.blocks[me]
-        if shading == "exact" and P > 1:
-            nbytes = 4 * int(np.prod(info.dims))
-            if nbytes > EXACT_WHOLE_LIMIT:
-                agree(comm, _raise, f"exact shading on {P} ranks needs the whole volume "
-                      f"({nbytes / 2**20:.0f} MiB) on every rank, more than "
-                      f"{EXACT_WHOLE_LIMIT / 2**20:.0f} MiB; use shading = \"shadow\" or one rank")
-        whole = None
-        if shading == "exact" and P > 1:
-            # Every rank holds the whole volume for its light marches; its
-            # block is a view of it, not a second read.
-            last = tuple(d - 1 for d in info.dims)
-            allv = agree(comm, io.read_extent, scene.volume.file, scene.volume.dataset,
-                         (0, 0, 0), last)
-            whole = BlockData(allv, (0, 0, 0), (0, 0, 0), last, info.dims,
-                              tuple(origin), tuple(spacing))
-            values = np.ascontiguousarray(allv[b.ghost_lo[2]:b.ghost_hi[2] + 1,
-                                               b.ghost_lo[1]:b.ghost_hi[1] + 1,
-                                               b.ghost_lo[0]:b.ghost_hi[0] + 1])
-        else:
-            values = agree(comm, io.read_extent, scene.volume.file, scene.volume.dataset,
-                           b.ghost_lo, b.ghost_hi)
-        block = BlockData(values, b.ghost_lo, b.lo, b.hi, info.dims, tuple(origin), tuple(spacing))
-        own = values[b.lo[2] - b.ghost_lo[2]:b.hi[2] - b.ghost_lo[2] + 1,
-                     b.lo[1] - b.ghost_lo[1]:b.hi[1] - b.ghost_lo[1] + 1,
-                     b.lo[0] - b.ghost_lo[0]:b.hi[0] - b.ghost_lo[0] + 1]
-        finite = np.isfinite(own)
-        nonfinite = comm.allreduce(int(own.size - np.count_nonzero(finite)))
-        tf_range = scene.transfer_function.range
-        if tf_range is None:
-            lo = float(own[finite].min()) if finite.any() else math.inf
-            hi = float(own[finite].max()) if finite.any() else -math.inf
-            lo, hi = comm.allreduce(lo, op=MPI.MIN), comm.allreduce(hi, op=MPI.MAX)
-            if not hi > lo:
-                what = (f"all finite values are {lo}" if math.isfinite(lo)
-                        else "it has no finite value")
-                agree(comm, _raise, f"{scene.path}: transfer_function.range: \"auto\" needs a "
-                      f"field that is not constant ({what}); give a range")
-            tf_range = (lo, hi)
-
-    # -- build: device, programs, buffers ------------------------------------
     t0 = time.perf_counter()
-    dev: Device = opt.opened or agree(comm, open_device, opt.device or scene.device,
-                                      _node_rank(comm))
-    agree(comm, _check_image_fits, dev, scene.camera)
-    renderer: Renderer = agree(comm, Renderer, dev, scene, block, tf_range, whole)
-    if shading == "shadow" and P > 1:
-        agree(comm, renderer.global_kernel)
-    timer.add("build", time.perf_counter() - t0)
+    agree(comm, lambda: [check_output_path(o) for o in opt.outputs] if comm.rank == 0 else None)
+    source = agree(comm, open_source, scene.volume)
+    info = source.info
+    origin = scene.volume.origin or info.origin
+    spacing = scene.volume.spacing or info.spacing
+    decomp = agree(comm, decompose, info.dims, comm.size, origin, spacing, opt.blocks, ghost=1)
+    agree(comm, _check_exact_fits, scene, comm.size, info.dims)
+    cl_device = (opt.opened.device if opt.opened else
+                 agree(comm, pick_device, opt.device or scene.device, _node_rank(comm)))
+    return Plan(scene, comm, opt, source, info, decomp, cl_device, t0, time.perf_counter() - t0)
 
-    # -- shadow volume (paper 3.2), once ---------------------------------------
-    shadow_grids = None
-    if shading == "shadow":
-        with timer.phase("shadow.local"):
-            renderer.shadow_local()
-        if P > 1:
-            grid = renderer.read_shadow()
-            ex = face_exchange(comm, decomp, grid, scene.shadow.resolution,
-                               scene.light.position, scene.shadow.exchange)
-            timer.add("shadow.exchange", ex.seconds, wait_seconds=ex.wait_seconds,
-                      bytes_sent=ex.bytes_sent, bytes_recv=ex.bytes_recv)
-            with timer.phase("shadow.global"):
-                rank_of, planes = block_grid_tables(decomp)
-                renderer.shadow_global(ex, me, decomp.blocks_per_axis, b.index, rank_of, planes)
-        else:
-            timer.add("shadow.exchange", 0.0)
-            timer.add("shadow.global", 0.0)
-        if opt.keep_shadow:
-            shadow_grids = comm.gather(renderer.read_shadow(), root=0)
-    setup_seconds = time.perf_counter() - t_start
 
-    # -- frames (paper 3.3) ----------------------------------------------------
-    cams = [c for c in orbit_cameras(scene.camera, opt.frames) for _ in range(max(1, opt.repeat))]
+def execute(p: Plan) -> RunResult:
+    """Load, build, shadow volume, frames: every phase timed on every rank."""
+    comm, timer = p.comm, PhaseTimer(p.comm.rank)
+    t0 = time.perf_counter()
+    block, whole = agree(comm, _load, p)
+    nonfinite, tf_range = field_stats(comm, block, p.scene)
+    timer.add("load", p.seconds + time.perf_counter() - t0)
+    with timer.phase("build"):
+        dev, renderer, shadow = agree(comm, _build, p, block, whole, tf_range)
+    if shadow is not None:
+        shadow.compute(timer)
+    grids = comm.gather(shadow.read(), root=0) if shadow and p.options.keep_shadow else None
+    image, written = _frames(p, timer, renderer, time.perf_counter() - p.t_start)
+    records = comm.gather(timer.rows(), root=0)
+    flat = [r for rank_rows in records for r in rank_rows] if comm.rank == 0 else []
+    return RunResult(image, flat, p.describe(), describe(dev.device), written, nonfinite,
+                     grids, dev)
+
+
+def _load(p: Plan) -> tuple[Block, Block | None]:
+    """This rank's block; for `exact` on P ranks also the whole volume, read
+    once, the block a slice of it."""
+    b = p.decomp.blocks[p.comm.rank]
+    if p.shading == "exact" and p.comm.size > 1:
+        whole = load_block(p.source, Block.whole(b.dims, b.origin, b.spacing))
+        return whole.cut(b), whole
+    return load_block(p.source, b), None
+
+
+def field_stats(comm, block: Block, scene: Scene) -> tuple[int, tuple[float, float]]:
+    """NaN/Inf count over all ranks, and the transfer function's range
+    ("auto": the finite min and max over all ranks)."""
+    from mpi4py import MPI
+    own = block.owned_values()
+    finite = np.isfinite(own)
+    nonfinite = comm.allreduce(int(own.size - np.count_nonzero(finite)))
+    if scene.transfer_function.range is not None:
+        return nonfinite, scene.transfer_function.range
+    lo = float(own[finite].min()) if finite.any() else math.inf
+    hi = float(own[finite].max()) if finite.any() else -math.inf
+    lo, hi = comm.allreduce(lo, op=MPI.MIN), comm.allreduce(hi, op=MPI.MAX)
+    if not hi > lo:
+        what = f"all finite values are {lo}" if math.isfinite(lo) else "it has no finite value"
+        agree(comm, _raise, f"{scene.path}: transfer_function.range: \"auto\" needs a "
+              f"field that is not constant ({what}); give a range")
+    return nonfinite, (lo, hi)
+
+
+def _build(p: Plan, block: Block, whole: Block | None, tf_range):
+    """The device, the block on it, the shadow volume's and the renderer's kernels."""
+    s = p.scene
+    dev = p.options.opened or open_device(device=p.cl_device)
+    _check_image_fits(dev, s.camera)
+    db = DeviceBlock.upload(dev, block, s.transfer_function, tf_range)
+    wdb = (DeviceBlock.upload(dev, whole, s.transfer_function, tf_range, tf_points=db.tf_points)
+           if whole is not None else None)
+    shadow = ShadowVolume(dev, db, s, p.decomp, p.comm) if p.shading == "shadow" else None
+    return dev, make_renderer(dev, db, s, shadow=shadow, whole=wdb), shadow
+
+
+def _frames(p: Plan, timer: PhaseTimer, renderer, setup_seconds: float):
+    """Render, composite and write every frame (paper 3.3); returns the root's
+    last image and the files written."""
+    comm, opt = p.comm, p.options
+    composite = COMPOSITORS["direct-send"]
+    cams = [c for c in orbit_cameras(p.scene.camera, opt.frames) for _ in range(max(1, opt.repeat))]
     image, written = None, []
     for f, cam in enumerate(cams):
         tf0 = time.perf_counter()
         with timer.phase("render", f):
             rect, partial = renderer.render(cam)
         with timer.phase("composite", f) as rec:
-            order = decomp.visibility_order(cam.position)
-            res = direct_send(comm, rect, partial, order, cam.width, cam.height)
+            order = p.decomp.visibility_order(cam.position)
+            res = composite(comm, rect, partial, order, cam.width, cam.height)
             rec.wait_seconds = res.wait_seconds
             rec.bytes_sent, rec.bytes_recv = res.bytes_sent, res.bytes_recv
         with timer.phase("write", f):
-            if me == 0:
+            if comm.rank == 0:
                 image = res.image
             written += _write_frame(comm, opt.outputs, image, f, f == len(cams) - 1)
         waits = sum(r.wait_seconds for r in timer.records if r.frame == f and r.phase != "total")
         total = time.perf_counter() - tf0 + (setup_seconds if f == 0 else 0.0)
         timer.add("total", total - waits, f, wait_seconds=waits)
-    records = comm.gather(timer.rows(), root=0)
-    run_info = {
-        "dataset": Path(scene.volume.file).name,
-        "dims": "x".join(str(d) for d in info.dims),
-        "shadow_resolution": "x".join(str(r) for r in scene.shadow.resolution),
-        "ranks": P,
-        "blocks": "x".join(str(v) for v in decomp.blocks_per_axis),
-        "device": describe(dev.device),
-        "shading": shading,
-        "exchange": scene.shadow.exchange if (shading == "shadow" and P > 1) else "",
-        "traversal": scene.shadow.traversal if (shading == "shadow" and P > 1) else "",
-        "width": scene.camera.width,
-        "height": scene.camera.height,
-    }
-    flat = [r for rank_rows in records for r in rank_rows] if me == 0 else []
-    return RunResult(image if me == 0 else None, flat, run_info, describe(dev.device),
-                     written, nonfinite, shadow_grids, dev)
+    return image, written
 
 
 def _write_frame(comm, outputs, image, frame: int, last: bool) -> list[str]:
@@ -248,6 +234,25 @@ def _write_frame(comm, outputs, image, frame: int, last: bool) -> list[str]:
                 out.append(str(write_image(o, image)))
         return out
     return agree(comm, write)
+
+
+def _node_rank(comm) -> int:
+    from mpi4py import MPI
+    try:
+        node = comm.Split_type(MPI.COMM_TYPE_SHARED)
+        r = node.rank
+        node.Free()
+        return r
+    except Exception:  # pragma: no cover - MPI without shared-memory split
+        return 0
+
+
+def _check_exact_fits(scene: Scene, ranks: int, dims) -> None:
+    nbytes = 4 * int(np.prod(dims))
+    if scene.render.shading == "exact" and ranks > 1 and nbytes > EXACT_WHOLE_LIMIT:
+        raise MiniappError(f"exact shading on {ranks} ranks needs the whole volume "
+                           f"({nbytes / 2**20:.0f} MiB) on every rank, more than "
+                           f"{EXACT_WHOLE_LIMIT / 2**20:.0f} MiB; use shading = \"shadow\" or one rank")
 
 
 def _check_image_fits(dev: Device, cam: Camera) -> None:

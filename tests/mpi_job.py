@@ -71,7 +71,7 @@ def main(argv=None) -> int:
                     for r, g in enumerate(res.shadow_grids):
                         out[f"{name}/grid{r}"] = g
             # Every rank's domain, for the caller's checks.
-            from miniapp import io
+            from miniapp import volume as io
             from miniapp.decomposition import decompose
             info = io.volume_info(scene.volume.file, scene.volume.dataset)
             d = decompose(info.dims, comm.size, scene.volume.origin or info.origin,

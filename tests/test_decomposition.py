@@ -138,7 +138,7 @@ def _check_decomposition(d, dims, P, ghost=1):
                 assert nb.lo[a] == b.hi[a]
                 assert all(nb.lo[c] == b.lo[c] and nb.hi[c] == b.hi[c] for c in range(3) if c != a)
         # Upper faces closed exactly on the global bound.
-        assert d.upper_closed(r) == tuple(b.hi[a] == dims[a] - 1 for a in range(3))
+        assert d.blocks[r].closed() == tuple(int(b.hi[a] == dims[a] - 1) for a in range(3))
     assert (owner >= 0).all(), "cells left unowned"
     assert len(seen_index) == P
     # Bounds in world space.

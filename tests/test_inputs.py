@@ -7,7 +7,8 @@ import h5py
 import numpy as np
 import pytest
 
-from miniapp import inputs, io
+from miniapp import inputs
+from miniapp import volume as io
 from miniapp.decomposition import decompose
 from miniapp.drivers.inputs import main
 from miniapp.errors import InputError

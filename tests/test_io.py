@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from miniapp import io
+from miniapp import volume as io
+from miniapp.volume import hdf5
 from miniapp.errors import InputError
 from miniapp.inputs import write_blocks
 
@@ -330,15 +331,15 @@ def test_coverage_of_decompositions(blocks):
     from miniapp.decomposition import decompose
     dims = (11, 9, 7)
     dec = decompose(dims, int(np.prod(blocks)), (0, 0, 0), (1, 1, 1), blocks=blocks, ghost=0)
-    pieces = [io._Piece("f.h5", f"b{b.rank}", b.lo, b.hi) for b in dec.blocks]
-    io._check_coverage("f.h5", dims, pieces, True)
+    pieces = [hdf5._Piece("f.h5", f"b{b.rank}", b.lo, b.hi) for b in dec.blocks]
+    hdf5._check_coverage("f.h5", dims, pieces, True)
     if len(pieces) > 1:
         with pytest.raises(InputError, match="gap"):
-            io._check_coverage("f.h5", dims, pieces[1:], True)
+            hdf5._check_coverage("f.h5", dims, pieces[1:], True)
         b = dec.blocks[0]
-        grown = io._Piece("f.h5", "b0", b.lo, tuple(min(h + 1, n - 1) for h, n in zip(b.hi, dims)))
+        grown = hdf5._Piece("f.h5", "b0", b.lo, tuple(min(h + 1, n - 1) for h, n in zip(b.hi, dims)))
         with pytest.raises(InputError, match="b0.*overlap|overlap.*b0"):
-            io._check_coverage("f.h5", dims, [grown] + pieces[1:], True)
+            hdf5._check_coverage("f.h5", dims, [grown] + pieces[1:], True)
 
 
 def test_raw_file_read_in_place_matches_fromfile():

@@ -26,7 +26,10 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from miniapp.decomposition import decompose
 from miniapp.device import CL_DIR
-from miniapp.render import BlockData, Renderer, _f4, _i4
+from miniapp.kernels import f4 as _f4
+from miniapp.kernels import grid_struct, light_struct, tf_struct, volume_struct
+
+from blocks import OneBlock, blocks_of, whole_block
 
 try:
     from tests import reference as R
@@ -63,7 +66,7 @@ def _report():
 
 class Probe:
     NAMES = ("p_opacity", "p_accumulate", "p_accumulate_seq", "p_clip", "p_owns",
-             "p_view_samples", "p_sample", "p_tf", "p_light")
+             "p_view_samples", "p_shadow_vertex", "p_sample", "p_tf", "p_light")
 
     def __init__(self, dev):
         src = PROBE.read_text()
@@ -120,7 +123,7 @@ class Probe:
     def owns(self, block, g, d):
         g = np.asarray(g, F32).reshape(-1, 3)
         d = np.broadcast_to(np.asarray(d, F32), g.shape).copy()
-        (out,) = self.call("p_owns", (len(g),), [*vol_args(self, block), self.inp(g), self.inp(d)],
+        (out,) = self.call("p_owns", (len(g),), [vol_struct(block), self.inp(g), self.inp(d)],
                            [(len(g), np.int32)])
         return out
 
@@ -128,14 +131,22 @@ class Probe:
         o = np.asarray(o, F32).reshape(-1, 3)
         d = np.asarray(d, F32).reshape(-1, 3)
         n = len(o)
+        v = volume_struct((2, 2, 2), (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), origin, spacing)
         (g,) = self.call("p_view_samples", (n, K),
-                         [self.inp(o), self.inp(d), F32(step), np.int32(K), _f4(origin),
-                          _f4(1.0 / np.asarray(spacing, np.float64))], [(3 * n * K, F32)])
+                         [self.inp(o), self.inp(d), F32(step), np.int32(K), v], [(3 * n * K, F32)])
         return g.reshape(n * K, 3)
+
+    def shadow_vertices(self, res, lo, hi):
+        """(H, W, L, 3) world positions of a shadow grid's vertices."""
+        L, W, H = res
+        (x,) = self.call("p_shadow_vertex", (L, W, H), [grid_struct(res, lo, hi)],
+                         [(3 * L * W * H, F32)])
+        return x.reshape(H, W, L, 3)
 
     def sample(self, block, g):
         g = np.asarray(g, F32).reshape(-1, 3)
-        (out,) = self.call("p_sample", (len(g),), [*vol_args(self, block), self.inp(g)],
+        (out,) = self.call("p_sample", (len(g),),
+                           [self.inp(block.values.astype(F32)), vol_struct(block), self.inp(g)],
                            [(len(g), F32)])
         return out
 
@@ -148,21 +159,18 @@ class Probe:
     def light(self, block, points, srange, light, step, r, x):
         x = np.asarray(x, F32).reshape(-1, 3)
         (T,) = self.call("p_light", (len(x),),
-                         [*vol_args(self, block), *tf_args(self, points, srange), _f4(light),
-                          F32(step), F32(r), self.inp(x)], [(len(x), F32)])
+                         [self.inp(block.values.astype(F32)), vol_struct(block),
+                          *tf_args(self, points, srange), light_struct(light, step, r),
+                          self.inp(x)], [(len(x), F32)])
         return T
 
 
-def vol_args(probe, b: BlockData):
-    return [probe.inp(b.values.astype(F32)), _i4(b.held), _i4(b.off), _i4(b.own_lo),
-            _i4(b.own_hi), _i4(b.closed()), _f4(b.origin),
-            _f4(1.0 / np.asarray(b.spacing, np.float64))]
+def vol_struct(b):
+    return volume_struct(b.held, b.ghost_lo, b.lo, b.hi, b.closed(), b.origin, b.spacing)
 
 
 def tf_args(probe, points, srange):
-    smin, smax = srange
-    return [probe.inp(np.asarray(points, F32).ravel()), F32(smin), F32(1.0 / (smax - smin)),
-            np.int32(len(points))]
+    return [probe.inp(np.asarray(points, F32).ravel()), tf_struct(len(points), srange)]
 
 
 @pytest.fixture(scope="module")
@@ -185,25 +193,6 @@ def smooth_field(shape=(16, 16, 16)):
     z, y, x = np.meshgrid(np.linspace(0, 1, nz), np.linspace(0, 1, ny), np.linspace(0, 1, nx),
                           indexing="ij")
     return (0.5 + 0.25 * np.sin(5 * x + 1) * np.cos(4 * y) + 0.25 * np.sin(3 * z + 2 * x)).astype(F32)
-
-
-def whole_block(vol, origin=(0.0, 0.0, 0.0), spacing=(1.0, 1.0, 1.0)):
-    nz, ny, nx = vol.shape
-    return BlockData(np.ascontiguousarray(vol, F32), (0, 0, 0), (0, 0, 0),
-                     (nx - 1, ny - 1, nz - 1), (nx, ny, nz), tuple(origin), tuple(spacing))
-
-
-def blocks_of(vol, blocks, origin=(0.0, 0.0, 0.0), spacing=(1.0, 1.0, 1.0)):
-    """(Decomposition, [BlockData]) as pipeline.py builds them (one ghost layer)."""
-    nz, ny, nx = vol.shape
-    dec = decompose((nx, ny, nz), int(np.prod(blocks)), origin, spacing, blocks=blocks)
-    out = []
-    for b in dec.blocks:
-        (x0, y0, z0), (x1, y1, z1) = b.ghost_lo, b.ghost_hi
-        vals = np.ascontiguousarray(vol[z0:z1 + 1, y0:y1 + 1, x0:x1 + 1], F32)
-        out.append(BlockData(vals, b.ghost_lo, b.lo, b.hi, (nx, ny, nz), tuple(origin),
-                             tuple(spacing)))
-    return dec, out
 
 
 def scene(**kw):
@@ -538,13 +527,31 @@ LIGHTS = {
 }
 
 
+@pytest.mark.parametrize("res,lo,hi", [((8, 8, 8), (0, 0, 0), (15, 15, 15)),
+                                       ((5, 7, 3), (-3.0, 1.0, 2.0), (9.0, 28.5, 22.8)),
+                                       ((2, 2, 2), (0.1, 0.2, 0.3), (0.7, 0.5, 0.9))])
+def test_shadow_vertex_positions(probe, res, lo, hi):
+    """shadow_vertex (every shadow kernel's vertex): within float rounding of
+    lo + i / (n - 1) (hi - lo), and on the domain's faces exactly, so that
+    neighbouring domains' face vertices coincide (MODEL.md 6)."""
+    X = probe.shadow_vertices(res, lo, hi).astype(np.float64)
+    lo32, hi32 = np.asarray(lo, F32).astype(np.float64), np.asarray(hi, F32).astype(np.float64)
+    want = R.grid_vertices(res, lo32, hi32)
+    span = np.abs(hi32 - lo32).max() + np.abs(lo32).max()
+    assert np.abs(X - want).max() <= 4 * U * span
+    L, W, H = res
+    assert np.all(X[:, :, 0, 0] == lo32[0]) and np.all(X[:, :, L - 1, 0] == hi32[0])
+    assert np.all(X[:, 0, :, 1] == lo32[1]) and np.all(X[:, W - 1, :, 1] == hi32[1])
+    assert np.all(X[0, :, :, 2] == lo32[2]) and np.all(X[H - 1, :, :, 2] == hi32[2])
+
+
 @pytest.mark.parametrize("where", list(LIGHTS))
 def test_shadow_local_against_reference(device, where):
     light, res = LIGHTS[where]
     vol = smooth_field()
     sc = scene(position=(40, 30, 50), shading="shadow", light=light, light_step=0.5,
                resolution=res)
-    r = Renderer(device, sc, whole_block(vol), (0.0, 1.0))
+    r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
     r.shadow_local()
     grid = r.read_shadow()
     ref = R.shadow_grid(R.Field(vol), sc.transfer_function, light, 0.5, res, (0, 0, 0),
@@ -704,9 +711,9 @@ def test_block_images_composite_to_the_one_block_image(device, blocks, cam):
     sc = scene(look_at=CAMS[cam]["look_at"], position=CAMS[cam]["position"],
                fov=CAMS[cam].get("fov", 30.0), width=17, height=17, step=0.5)
     dec, bl = blocks_of(vol, blocks)
-    rect, one = Renderer(device, sc, whole_block(vol), (0.0, 1.0)).render()
+    rect, one = OneBlock(device, sc, whole_block(vol), (0.0, 1.0)).render()
     full = _composite([(rect, one)], [0], 17, 17)
-    parts = [Renderer(device, sc, b, (0.0, 1.0)).render() for b in bl]
+    parts = [OneBlock(device, sc, b, (0.0, 1.0)).render() for b in bl]
     img = _composite(parts, dec.visibility_order(sc.camera.position), 17, 17)
     err = np.abs(img - full).max()
     measured("blocks.composite_vs_one.abs", err)
@@ -787,7 +794,7 @@ def test_nan_and_inf_images_against_reference(device, mode, cam):
     vol = nonfinite_field()
     sc = scene(shading=mode, light=(-6.3, 24.1, 3.7), light_step=0.5, resolution=(16, 16, 16),
                ambient=0.25, **NF_CAMS[cam])
-    rend = Renderer(device, sc, whole_block(vol), (0.0, 1.0))
+    rend = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
     if mode == "shadow":
         rend.shadow_local()
         assert np.isfinite(rend.read_shadow()).all()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import reference as ref
-from miniapp.render import BlockData, Renderer
+from blocks import OneBlock, whole_block
 
 POINTS = ((0.0, 0.0, 0.0, 0.0, 0.0),
           (0.3, 0.9, 0.5, 0.1, 0.05),
@@ -31,11 +31,9 @@ def blob_volume(n=(20, 18, 22), seed=3):
 
 def kernel_render(device, scene, vol, origin=(0.0, 0.0, 0.0), spacing=(1.0, 1.0, 1.0)):
     """One-rank image from the OpenCL kernels (shadow volume first if asked)."""
-    n = tuple(vol.shape[::-1])
-    b = BlockData(vol.astype(np.float32), (0, 0, 0), (0, 0, 0), tuple(d - 1 for d in n), n,
-                  tuple(origin), tuple(spacing))
+    b = whole_block(vol, origin, spacing)
     rng = scene.transfer_function.range or (float(np.nanmin(vol)), float(np.nanmax(vol)))
-    r = Renderer(device, scene, b, rng)
+    r = OneBlock(device, scene, b, rng)
     if scene.render.shading == "shadow":
         r.shadow_local()
     (x, y, w, h), part = r.render()
@@ -201,12 +199,10 @@ def test_empty_space_skipping_changes_nothing(device, shading):
     sc = scene_for(shading, points=SPARSE_POINTS, look_at=c,
                    position=(c[0] + 60, c[1] + 40, c[2] + 70), light=(c[0] - 40, c[1] + 50, c[2]),
                    resolution=(10, 10, 10))
-    n = tuple(vol.shape[::-1])
-    b = BlockData(vol.astype(np.float32), (0, 0, 0), (0, 0, 0), tuple(d - 1 for d in n), n,
-                  (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    b = whole_block(vol)
     images = []
     for skip in (True, False):
-        r = Renderer(device, sc, b, (0.0, 1.0), skip_empty=skip)
+        r = OneBlock(device, sc, b, (0.0, 1.0), skip_empty=skip)
         if skip:
             assert r.empty_fraction > 0.3, "the scene must have empty macrocells to skip"
         if shading == "shadow":

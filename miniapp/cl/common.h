@@ -41,6 +41,61 @@ typedef struct {
     float pad;
 } tf_t;
 
+/* The kernels' other arguments, each a struct filled once on the host
+ * (miniapp/kernels.py packs them with the same layout: every member is a
+ * 4-vector or one of four scalars, so no compiler pads them differently). */
+
+/* The view (MODEL.md 3) and the part of the screen this launch renders. */
+typedef struct {
+    float4 eye, forward, right, up;   /* camera frame: up is the true up   */
+    float tan_x, tan_y;               /* tan(fov/2) * aspect, tan(fov/2)   */
+    int width, height;                /* the whole image                   */
+    int4 rect;                        /* x, y, w, h of the partial image   */
+    float step;                       /* render.step, world units          */
+    float r_view;                     /* step / unit_distance (MODEL.md 2) */
+    float ambient;
+    float pad;
+} camera_t;
+
+/* One light (MODEL.md 4). */
+typedef struct {
+    float4 position;
+    float step;                       /* light.step, world units           */
+    float r;                          /* step / unit_distance              */
+    float pad0, pad1;
+} light_t;
+
+/* A shadow grid of res vertices spanning the domain [lo, hi] (MODEL.md 6). */
+typedef struct {
+    int4 res;
+    float4 lo, hi;
+} grid_t;
+
+/* Blinn-Phong coefficients (MODEL.md 5). */
+typedef struct {
+    float diffuse, specular, shininess, pad;
+} phong_t;
+
+/* Sample k of a ray from o along the unit direction d, at t = k * step: the
+ * view samples (MODEL.md 3) and the light samples (MODEL.md 4) alike, so that
+ * every rank and every probe forms the same float position. */
+inline float3 ray_point(float3 o, float3 d, int k, float step)
+{
+    return o + ((float)k * step) * d;
+}
+
+/* World position of shadow-grid vertex (i, j, k): exact at both ends of each
+ * axis, so that neighbouring domains' face vertices coincide. */
+inline float3 shadow_vertex(const grid_t *g, int i, int j, int k)
+{
+    float3 f = (float3)((float)i, (float)j, (float)k) / convert_float3(g->res.xyz - 1);
+    float3 x = mix(g->lo.xyz, g->hi.xyz, f);
+    if (i == g->res.x - 1) x.x = g->hi.x;
+    if (j == g->res.y - 1) x.y = g->hi.y;
+    if (k == g->res.z - 1) x.z = g->hi.z;
+    return x;
+}
+
 inline float3 world_to_index(const volume_t *v, float3 p)
 {
     return (p - v->origin.xyz) * v->inv_spacing.xyz;
@@ -156,6 +211,39 @@ inline void kahan_add(float *sum, float *comp, float x)
     *sum = t;
 }
 
+/* Front-to-back compositing along a view ray (MODEL.md 3), premultiplied:
+ * C += (1 - A) a'_k c_k with 1 - A = exp(-tau), tau the compensated optical
+ * depth in front of the sample.  Every kernel and probe accumulates through
+ * these. */
+typedef struct {
+    float3 C;
+    float tau, comp;
+} ray_acc_t;
+
+inline ray_acc_t ray_acc_init(void)
+{
+    ray_acc_t a;
+    a.C = (float3)(0.0f);
+    a.tau = 0.0f;
+    a.comp = 0.0f;
+    return a;
+}
+
+/* Add a sample of optical depth tk and colour rgb; returns 1 once the ray
+ * may stop (early termination, ERT_TAU). */
+inline int ray_acc_add(ray_acc_t *a, float tk, float3 rgb)
+{
+    float ak = -expm1(-tk);                  /* a'_k, MODEL.md 2 */
+    a->C += exp(-a->tau) * ak * rgb;         /* (1 - A) a'_k c_k, MODEL.md 3 */
+    kahan_add(&a->tau, &a->comp, tk);
+    return a->tau > ERT_TAU;
+}
+
+inline float4 ray_acc_result(const ray_acc_t *a)
+{
+    return (float4)(a->C, -expm1(-a->tau));
+}
+
 /* Ray-box clipping with the slab method: returns 1 and [t0, t1] (t1 >= t0)
  * if the ray o + t d meets the closed box [lo, hi].  A zero direction
  * component (either sign) never divides: the ray is inside that slab or not.
@@ -251,9 +339,8 @@ inline float light_depth_skip(__global const float *vol, const volume_t *v, cons
     int k1 = (int)ceil(t1 / step) + 1;
     float tau = 0.0f, comp = 0.0f;
     for (int k = k0; k <= k1;) {
-        float s = (float)k * step;
-        if (!(s < dist)) break;
-        float3 p = light + s * dir;
+        if (!((float)k * step < dist)) break;
+        float3 p = ray_point(light, dir, k, step);
         float3 g = world_to_index(v, p);
         if (!owns(v, g, dir)) { ++k; continue; }
         float a = tf_lookup(pts, tf, sample_volume(vol, v, g)).w;

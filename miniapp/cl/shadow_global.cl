@@ -91,19 +91,17 @@ inline float domain_factor(__global const float *bounds, __global const int *fac
 }
 
 __kernel void shadow_global(
-    __global float *transmittance, int4 sres, float4 slo, float4 shi,
-    float4 light, int me, int ndomains,
+    __global float *transmittance, grid_t grid, float4 light,
+    /* the face exchange's result: every domain's bounds and sent faces */
+    int me, int ndomains,
     __global const float *bounds, __global const int *face_off, __global const float *faces,
     /* block-walk: the block grid */
     int4 blocks, int4 me_index, __global const int *rank_of, __global const float *planes)
 {
     int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    int4 sres = grid.res;
     if (i >= sres.x || j >= sres.y || k >= sres.z) return;
-    float3 f = (float3)((float)i, (float)j, (float)k) / convert_float3(sres.xyz - 1);
-    float3 x = mix(slo.xyz, shi.xyz, f);
-    if (i == sres.x - 1) x.x = shi.x;
-    if (j == sres.y - 1) x.y = shi.y;
-    if (k == sres.z - 1) x.z = shi.z;
+    float3 x = shadow_vertex(&grid, i, j, k);
     size_t idx = i + sres.x * (j + sres.y * (size_t)k);
     float3 dvec = x - light.xyz;
     float dist = length(dvec);

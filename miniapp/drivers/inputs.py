@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from .. import inputs, io
+from .. import inputs, volume
 from ..errors import MiniappError
 
 
@@ -54,8 +54,8 @@ def _min_max(path, dataset, info):
     step = max(1, (16 << 20) // (nx * ny))
     lo, hi, bad = np.inf, -np.inf, 0
     for z0 in range(0, nz, step):
-        a = io.read_extent(path, dataset, (0, 0, z0), (nx - 1, ny - 1, min(z0 + step, nz) - 1))
-        bad += io.count_nonfinite(a)
+        a = volume.read_extent(path, dataset, (0, 0, z0), (nx - 1, ny - 1, min(z0 + step, nz) - 1))
+        bad += volume.count_nonfinite(a)
         fin = a[np.isfinite(a)]
         if fin.size:
             lo, hi = min(lo, float(fin.min())), max(hi, float(fin.max()))
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
             n = int(np.prod(args.blocks))
             print(f"wrote {n} blocks: file = \"{path}\", dataset = \"{ds}\"")
         else:
-            info = io.volume_info(args.file, args.dataset)
+            info = volume.volume_info(args.file, args.dataset)
             lo, hi, bad = _min_max(args.file, args.dataset, info)
             print(f"{args.file}:{args.dataset} ({info.layout})\n"
                   f"  dims    {' x '.join(map(str, info.dims))} (nx ny nz), {info.dtype}\n"

@@ -1,4 +1,4 @@
-"""Face exchange and global shadow volume (paper 3.2.2 and 3.2.3).
+"""Face exchange (paper 3.2.2).
 
 A rank's shadow grid is numpy (H, W, L), x fastest.  Its six faces, in the
 order f = 2 axis + side (x-lo, x-hi, y-lo, y-hi, z-lo, z-hi), hold
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .decomposition import Decomposition
+from ..decomposition import Decomposition
 
 
 def face_slices(grid: np.ndarray) -> list[np.ndarray]:
@@ -146,18 +146,3 @@ def face_exchange(comm, decomp: Decomposition, grid: np.ndarray, res, light, mod
         return ExchangeResult(_bounds_table(decomp), face_off, recv, send.nbytes,
                               int(counts.sum() - counts[me]) * 4, seconds, wait)
     raise ValueError(f"unknown exchange mode {mode!r}")
-
-
-def block_grid_tables(decomp: Decomposition) -> tuple[np.ndarray, np.ndarray]:
-    """rank_of[bx + BX (by + BY bz)] and the block planes (x planes, y planes, z planes)."""
-    B = decomp.blocks_per_axis
-    rank_of = np.zeros(B[0] * B[1] * B[2], dtype=np.int32)
-    for b in decomp.blocks:
-        i, j, k = b.index
-        rank_of[i + B[0] * (j + B[1] * k)] = b.rank
-    o, s = np.asarray(decomp.origin), np.asarray(decomp.spacing)
-    planes = []
-    for a in range(3):
-        edges = sorted({b.lo[a] for b in decomp.blocks} | {decomp.dims[a] - 1})
-        planes.append(o[a] + np.asarray(edges, dtype=np.float64) * s[a])
-    return rank_of, np.concatenate(planes).astype(np.float32)

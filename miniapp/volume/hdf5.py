@@ -14,11 +14,7 @@ Three layouts, told apart by what the file holds:
 
 Every read is an HDF5 hyperslab of the vertices asked for, never the whole array.
 
-A fourth, read-only convenience: a path ending in ``.raw`` named in the Open
-SciVis convention ``NAME_NXxNYxNZ_DTYPE.raw`` (x fastest, little-endian, no
-header, origin 0, spacing 1) is read in place through a memory map, so the
-real volumes in ../shared/data can be rendered without converting them
-(``dataset`` is then ignored); ``miniapp-inputs raw`` converts them to HDF5.
+Raw files are read by ``miniapp.volume.raw``; ``miniapp.volume`` chooses.
 """
 
 from __future__ import annotations
@@ -31,18 +27,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
-LAYOUTS = ("dataset", "vtkhdf", "blocks", "raw")
-
-
-@dataclass(frozen=True)
-class VolumeInfo:
-    dims: tuple[int, int, int]              # (nx, ny, nz) vertices
-    origin: tuple[float, float, float]      # world position of vertex (0, 0, 0)
-    spacing: tuple[float, float, float]
-    dtype: np.dtype                         # as stored (reads give float32)
-    layout: str                             # "dataset" | "vtkhdf" | "blocks"
+from .info import VolumeInfo
 
 
 @dataclass(frozen=True)
@@ -68,8 +55,6 @@ class _Source:
 
 def volume_info(path, dataset: str) -> VolumeInfo:
     """Dims, geometry, stored type and layout of a volume; checks every block."""
-    if _is_raw(path):
-        return _raw_info(path)
     return _resolve(path, dataset).info
 
 
@@ -80,8 +65,6 @@ def read_extent(path, dataset: str, lo, hi, dtype=np.float32) -> np.ndarray:
     float32 unless ``dtype`` says otherwise (None keeps the stored type);
     NaN and Inf are kept as they are.
     """
-    if _is_raw(path):
-        return _read_raw(path, lo, hi, dtype)
     src = _resolve(path, dataset)
     lo, hi = _box(src, lo, hi)
     out = np.empty(tuple(hi[a] - lo[a] + 1 for a in (2, 1, 0)),
@@ -110,45 +93,6 @@ def read_extent(path, dataset: str, lo, hi, dtype=np.float32) -> np.ndarray:
         finally:
             if opened is not None:
                 opened.close()
-    return out
-
-
-def count_nonfinite(array) -> int:
-    """How many values are NaN or +-Inf."""
-    a = np.asarray(array)
-    if a.dtype.kind not in "fc":
-        return 0
-    return int(a.size - np.count_nonzero(np.isfinite(a)))
-
-
-# --------------------------------------------------------------------------- raw files
-
-def _is_raw(path) -> bool:
-    return str(path).lower().endswith(".raw")
-
-
-def _raw_info(path) -> VolumeInfo:
-    from .inputs import parse_raw_name
-    dims, dtype = parse_raw_name(path)
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{path}: no such file")
-    want = int(np.prod(dims)) * dtype.itemsize
-    if p.stat().st_size != want:
-        raise InputError(f"{path}: {p.stat().st_size} bytes, but {dims[0]}x{dims[1]}x{dims[2]} "
-                         f"{dtype.name} needs {want}")
-    return VolumeInfo(dims, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), dtype, "raw")
-
-
-def _read_raw(path, lo, hi, dtype) -> np.ndarray:
-    info = _raw_info(path)
-    nx, ny, nz = info.dims
-    if any(lo[a] < 0 or hi[a] >= info.dims[a] or lo[a] > hi[a] for a in range(3)):
-        raise InputError(f"{path}: extent {tuple(lo)}..{tuple(hi)} is outside {info.dims}")
-    mm = np.memmap(path, dtype=info.dtype, mode="r", shape=(nz, ny, nx))
-    part = mm[lo[2]:hi[2] + 1, lo[1]:hi[1] + 1, lo[0]:hi[0] + 1]
-    out = np.array(part, dtype=info.dtype if dtype is None else np.dtype(dtype))
-    del mm
     return out
 
 

@@ -10,29 +10,10 @@ Premultiplied "over": C = C_front + (1 - A_front) C_back.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
-
-def tile_rows(height: int, ntiles: int) -> list[tuple[int, int]]:
-    edges = [(height * t) // ntiles for t in range(ntiles + 1)]
-    return [(edges[t], edges[t + 1]) for t in range(ntiles)]
-
-
-def over(front: np.ndarray, back: np.ndarray) -> np.ndarray:
-    """Premultiplied front-over-back, in place on `front`."""
-    front += (1.0 - front[..., 3:4]) * back
-    return front
-
-
-@dataclass
-class CompositeResult:
-    image: np.ndarray | None     # (H, W, 4) on the root, None elsewhere
-    seconds: float               # packing, compositing, the transfers
-    wait_seconds: float          # waiting for the other ranks
-    bytes_sent: int
-    bytes_recv: int
+from .image import CompositeResult, over, tile_rows
 
 
 def direct_send(comm, rect, partial: np.ndarray, order: list[int], width: int, height: int,

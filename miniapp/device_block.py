@@ -1,0 +1,102 @@
+"""A block on the device: its vertices, its macrocells and the transfer
+function, uploaded once and read by every phase (shadow local, render).
+
+Empty-space skipping (cl/common.h skip_empty): the held vertices are cut into
+macrocells of MACRO cells a side; a macrocell that the transfer function makes
+transparent for every value in it is jumped over by view and light rays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyopencl as cl
+
+from .decomposition import Block
+from .device import Device
+from .kernels import i4, tf_struct, volume_struct
+
+MACRO = 8   # macrocell size in cells (cl/common.h MACRO)
+
+
+def _macro_reduce(values: np.ndarray, fn) -> np.ndarray:
+    """fn (np.fmin or np.fmax, NaN-ignoring) over each macrocell's vertices:
+    macrocell m spans vertices m*MACRO .. min((m+1)*MACRO, n-1) on each axis,
+    so neighbours share a vertex plane, as cells do."""
+    out = values
+    for axis in range(3):
+        n = out.shape[axis]
+        starts = np.arange(0, max(n - 1, 1), MACRO)
+        red = fn.reduceat(out, starts, axis=axis)
+        # Add the shared plane at the far end of each macrocell.
+        far = np.minimum(starts + MACRO, n - 1)
+        out = fn(red, np.take(out, far, axis=axis))
+    return out
+
+
+def occupancy(values: np.ndarray, points, tf_range) -> np.ndarray:
+    """uint8 (mz, my, mx): 0 where the transfer function is transparent for
+    every value in the macrocell (conservative: a piecewise-linear opacity is
+    zero on a segment only if it is zero at both of its points).  NaN is
+    transparent; +-Inf clamp to the range's ends (docs/model.md)."""
+    v = values.astype(np.float32, copy=False)
+    with np.errstate(invalid="ignore"):
+        vmin, vmax = _macro_reduce(v, np.fmin), _macro_reduce(v, np.fmax)
+    smin, smax = tf_range
+    inv = 1.0 / (smax - smin) if smax > smin else 0.0
+    with np.errstate(invalid="ignore"):
+        umin = np.clip((vmin.astype(np.float64) - smin) * inv, 0.0, 1.0)
+        umax = np.clip((vmax.astype(np.float64) - smin) * inv, 0.0, 1.0)
+    pts = np.asarray(points, dtype=np.float64)
+    u, a = pts[:, 0], pts[:, 4]
+    occ = np.zeros(umin.shape, dtype=bool)
+    occ |= (umin <= u[0]) & (a[0] > 0)                  # held below the first point
+    occ |= (umax >= u[-1]) & (a[-1] > 0)                # held above the last point
+    for i in range(len(u) - 1):
+        if max(a[i], a[i + 1]) > 0:
+            occ |= (umin <= u[i + 1]) & (umax >= u[i])
+    occ &= ~np.isnan(vmin)                               # all-NaN: transparent
+    return occ.astype(np.uint8)
+
+
+@dataclass
+class DeviceBlock:
+    """The kernels' common arguments for one block: `args` is
+    (vol, volume_t, tf points, tf_t, occ, mdim), the head of every kernel's
+    argument list that reads the volume."""
+    block: Block
+    vol: cl.Buffer
+    volume: np.ndarray            # volume_t
+    tf_points: cl.Buffer
+    tf: np.ndarray                # tf_t
+    occ: cl.Buffer
+    mdim: np.ndarray              # macrocells per axis, int4
+    empty_fraction: float         # macrocells skipped, for the run record
+    unit_distance: float          # MODEL.md 2: transfer_function.unit_distance or min(spacing)
+
+    @classmethod
+    def upload(cls, dev: Device, block: Block, tf, tf_range, skip_empty: bool = True,
+               tf_points: cl.Buffer | None = None) -> "DeviceBlock":
+        """`tf` is the scene's TransferFunction; `tf_range` its resolved range
+        (auto ranges come from the data).  skip_empty=False gives one
+        occupied macrocell: the plain march."""
+        occ = (occupancy(block.values, tf.points, tf_range) if skip_empty
+               else np.ones((1, 1, 1), np.uint8))
+        pts = tf_points or dev.buffer(np.asarray(tf.points, dtype=np.float32).ravel())
+        unit = tf.unit_distance if tf.unit_distance is not None else min(block.spacing)
+        return cls(block, dev.buffer(block.values), _volume_t(block), pts,
+                   tf_struct(len(tf.points), tf_range), dev.buffer(occ), i4(occ.shape[::-1]),
+                   1.0 - float(occ.mean()), unit)
+
+    @property
+    def args(self) -> list:
+        return [self.vol, self.volume, self.tf_points, self.tf, self.occ, self.mdim]
+
+    def ratio(self, step: float) -> np.float32:
+        """step / unit_distance, the exponent of the opacity correction (MODEL.md 2)."""
+        return np.float32(step / self.unit_distance)
+
+
+def _volume_t(b: Block) -> np.ndarray:
+    return volume_struct(b.held, b.ghost_lo, b.lo, b.hi, b.closed(), b.origin, b.spacing)

@@ -1,0 +1,89 @@
+"""The kernels' argument structs, packed on the host (cl/common.h).
+
+Each struct is a numpy structured scalar with the layout of its C twin:
+every member is a 4-vector or one of four 4-byte scalars, so the layout has
+no padding a compiler could choose differently.  They are filled once per
+block, light, grid or frame, and passed by value.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pyopencl import cltypes as ct
+
+VOLUME_T = np.dtype([("dim", ct.int4), ("off", ct.int4), ("own_lo", ct.int4),
+                     ("own_hi", ct.int4), ("closed", ct.int4), ("origin", ct.float4),
+                     ("inv_spacing", ct.float4)])
+TF_T = np.dtype([("smin", np.float32), ("inv_srange", np.float32), ("n", np.int32),
+                 ("pad", np.float32)])
+CAMERA_T = np.dtype([("eye", ct.float4), ("forward", ct.float4), ("right", ct.float4),
+                     ("up", ct.float4), ("tan_x", np.float32), ("tan_y", np.float32),
+                     ("width", np.int32), ("height", np.int32), ("rect", ct.int4),
+                     ("step", np.float32), ("r_view", np.float32), ("ambient", np.float32),
+                     ("pad", np.float32)])
+LIGHT_T = np.dtype([("position", ct.float4), ("step", np.float32), ("r", np.float32),
+                    ("pad0", np.float32), ("pad1", np.float32)])
+GRID_T = np.dtype([("res", ct.int4), ("lo", ct.float4), ("hi", ct.float4)])
+PHONG_T = np.dtype([("diffuse", np.float32), ("specular", np.float32),
+                    ("shininess", np.float32), ("pad", np.float32)])
+
+
+def i4(v) -> np.ndarray:
+    """An int4 of the first three values (w = 0)."""
+    a = np.zeros(4, dtype=np.int32)
+    a[:3] = v
+    return a.view(ct.int4)[0]
+
+
+def f4(v) -> np.ndarray:
+    """A float4 of the first three values (w = 0), rounded to float32 once."""
+    a = np.zeros(4, dtype=np.float32)
+    a[:3] = v
+    return a.view(ct.float4)[0]
+
+
+def pack(dtype: np.dtype, **fields) -> np.ndarray:
+    """A 0-d struct of `dtype` with the given members (the rest zero); every
+    member must be named, so a forgotten one is an error, not a zero."""
+    missing = [n for n in dtype.names if n not in fields and not n.startswith("pad")]
+    if missing:
+        raise TypeError(f"{dtype}: members not given: {', '.join(missing)}")
+    s = np.zeros((), dtype)
+    for name, value in fields.items():
+        s[name] = value
+    return s
+
+
+def volume_struct(held, off, own_lo, own_hi, closed, origin, spacing) -> np.ndarray:
+    """volume_t: the vertices held (ghosts included) and the part owned."""
+    return pack(VOLUME_T, dim=i4(held), off=i4(off), own_lo=i4(own_lo), own_hi=i4(own_hi),
+                closed=i4(closed), origin=f4(origin),
+                inv_spacing=f4(1.0 / np.asarray(spacing, dtype=np.float64)))
+
+
+def tf_struct(n_points: int, tf_range) -> np.ndarray:
+    """tf_t: u = (s - smin) * inv_srange (MODEL.md 2)."""
+    smin, smax = tf_range
+    inv = np.float32(1.0 / (smax - smin)) if smax > smin else np.float32(0.0)
+    return pack(TF_T, smin=np.float32(smin), inv_srange=inv, n=n_points)
+
+
+def light_struct(position, step: float, r: float) -> np.ndarray:
+    return pack(LIGHT_T, position=f4(position), step=np.float32(step), r=np.float32(r))
+
+
+def grid_struct(res, lo, hi) -> np.ndarray:
+    return pack(GRID_T, res=i4(res), lo=f4(lo), hi=f4(hi))
+
+
+def phong_struct(diffuse: float, specular: float, shininess: float) -> np.ndarray:
+    return pack(PHONG_T, diffuse=diffuse, specular=specular, shininess=shininess)
+
+
+def camera_struct(frame, rect, step: float, r_view, ambient: float) -> np.ndarray:
+    """camera_t for a CameraFrame and a partial image's rectangle (x, y, w, h)."""
+    return pack(CAMERA_T, eye=f4(frame.eye), forward=f4(frame.forward), right=f4(frame.right),
+                up=f4(frame.up), tan_x=np.float32(frame.tan_x), tan_y=np.float32(frame.tan_y),
+                width=frame.width, height=frame.height,
+                rect=np.array([*rect], dtype=np.int32).view(ct.int4)[0],
+                step=np.float32(step), r_view=np.float32(r_view), ambient=np.float32(ambient))

@@ -1,0 +1,119 @@
+"""Ray casting of one block into its partial image (paper 3.3.1, cl/render.cl).
+
+One renderer class per shading mode (MODEL.md 5), chosen by name from
+RENDERERS.  The kernel is built once per mode with SHADING fixed, and each
+mode passes only the arguments its kernel reads (`mode_args`): the block's
+common arguments (DeviceBlock.args), the camera struct, the mode's own, the
+output.  Nothing here talks MPI.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyopencl as cl
+
+from ..device import Device
+from ..device_block import DeviceBlock
+from ..errors import DeviceError
+from ..kernels import camera_struct, i4, f4, light_struct, phong_struct
+from ..scene import Camera, Scene
+from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
+
+__all__ = ["RENDERERS", "make_renderer", "Renderer", "CameraFrame", "camera_frame",
+           "orbit_cameras", "screen_rect"]
+
+SHADING_CODES = {"none": 0, "shadow": 1, "exact": 2, "phong": 3}   # cl/render.cl SHADING
+
+
+class Renderer:
+    """`none`: the transfer function's colour (MODEL.md 5)."""
+    shading = "none"
+
+    def __init__(self, dev: Device, db: DeviceBlock, scene: Scene, **_needs):
+        self.dev, self.db, self.scene = dev, db, scene
+        self.lo, self.hi = db.block.bounds()
+        self.kernel = dev.kernel("render.cl", "render", {"SHADING": SHADING_CODES[self.shading]})
+        self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
+
+    def mode_args(self) -> list:
+        """The arguments after the camera that this mode's kernel takes."""
+        return []
+
+    def render(self, cam: Camera | None = None) -> tuple[tuple[int, int, int, int], np.ndarray]:
+        """The owned block's screen rectangle and the partial image there,
+        float32 (h, w, 4) premultiplied RGBA."""
+        s = self.scene
+        frame = camera_frame(cam or s.camera)
+        rect = screen_rect(frame, self.lo, self.hi)
+        x, y, w, h = rect
+        img = np.zeros((h, w, 4), dtype=np.float32)
+        if w == 0 or h == 0:
+            return rect, img
+        if self._out is None or self._out[1] < img.nbytes:
+            self._out = (self.dev.empty(img.nbytes), img.nbytes)
+        camera = camera_struct(frame, rect, s.render.step, self.db.ratio(s.render.step),
+                               s.render.ambient)
+        self.kernel(self.dev.queue, (w, h), None, *self.db.args, camera, *self.mode_args(),
+                    self._out[0])
+        cl.enqueue_copy(self.dev.queue, img, self._out[0])
+        self.dev.queue.finish()
+        return rect, img
+
+    def _light(self) -> np.ndarray:
+        light = self.scene.light
+        return light_struct(light.position, light.step, self.db.ratio(light.step))
+
+
+class ShadowRenderer(Renderer):
+    """`shadow`: T read from this rank's shadow volume (MODEL.md 5 and 6)."""
+    shading = "shadow"
+
+    def __init__(self, dev, db, scene, *, shadow, **needs):
+        super().__init__(dev, db, scene)
+        self.shadow = shadow
+
+    def mode_args(self) -> list:
+        return [self.shadow.grid, self.shadow.grid_t]
+
+
+class ExactRenderer(Renderer):
+    """`exact`: T by a light march per sample through the whole volume, the
+    reference the shadow volume approximates (MODEL.md 5)."""
+    shading = "exact"
+
+    def __init__(self, dev, db, scene, *, whole: DeviceBlock | None = None, **needs):
+        super().__init__(dev, db, scene)
+        self.whole = whole or db
+        if self.whole.block.held != self.whole.block.dims:
+            raise DeviceError("exact shading needs the whole volume on every rank")
+
+    def mode_args(self) -> list:
+        w = self.whole
+        return [w.vol, w.volume, w.occ, w.mdim, self._light()]
+
+
+class PhongRenderer(Renderer):
+    """`phong`: VTK's two-sided Blinn-Phong on the trilinear gradient (MODEL.md 5)."""
+    shading = "phong"
+
+    def __init__(self, dev, db, scene, **needs):
+        super().__init__(dev, db, scene)
+        b = db.block
+        k = dev.kernel("render.cl", "vertex_gradient", {"SHADING": SHADING_CODES[self.shading]})
+        self.grad = dev.empty(16 * int(np.prod(b.held)))
+        k(dev.queue, b.held, None, db.vol, i4(b.held), f4(b.spacing), self.grad)
+        dev.queue.finish()
+        ph = scene.phong
+        self.phong_t = phong_struct(ph.diffuse, ph.specular, ph.shininess)
+
+    def mode_args(self) -> list:
+        return [self.grad, self._light(), self.phong_t]
+
+
+RENDERERS = {cls.shading: cls for cls in (Renderer, ShadowRenderer, ExactRenderer, PhongRenderer)}
+
+
+def make_renderer(dev: Device, db: DeviceBlock, scene: Scene, **needs) -> Renderer:
+    """The renderer of the scene's shading mode; `needs` holds what a mode
+    reads beyond the block (shadow: the ShadowVolume; exact: the whole volume)."""
+    return RENDERERS[scene.render.shading](dev, db, scene, **needs)

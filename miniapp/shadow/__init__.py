@@ -1,0 +1,65 @@
+"""The shadow volume (paper 3.2, MODEL.md 6): one per light, over each rank's
+domain, in three sub-phases that each report to the rank's timer:
+
+    local      LOCAL_METHODS[shadow.method]   shadow/local.py      (paper 3.2.1)
+    exchange   face_exchange                  shadow/exchange.py   (paper 3.2.2)
+    global     GlobalTraversal                shadow/traversal.py  (paper 3.2.3)
+
+On one rank the local phase is the whole volume: exchange and global are 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyopencl as cl
+
+from ..decomposition import Decomposition
+from ..device import Device
+from ..device_block import DeviceBlock
+from ..kernels import grid_struct
+from ..registry import SHADOW_METHODS
+from .exchange import ExchangeResult, exit_faces, face_exchange, face_sizes, face_slices
+from .local import LOCAL_METHODS
+from .traversal import GlobalTraversal, block_grid_tables
+
+__all__ = ["ShadowVolume", "ExchangeResult", "exit_faces", "face_exchange", "face_sizes",
+           "face_slices", "block_grid_tables", "LOCAL_METHODS"]
+
+
+class ShadowVolume:
+    """One light's shadow grid over this rank's domain, on the device."""
+
+    def __init__(self, dev: Device, db: DeviceBlock, scene, decomp: Decomposition, comm):
+        self.dev, self.scene, self.decomp, self.comm = dev, scene, decomp, comm
+        self.light = scene.light
+        res = scene.shadow.resolution
+        lo, hi = db.block.bounds()
+        self.grid = dev.empty(4 * int(np.prod(res)))
+        self.grid_t = grid_struct(res, lo, hi)
+        method = getattr(scene.shadow, "method", SHADOW_METHODS[0])
+        self.local = LOCAL_METHODS[method](dev, db, self.light)
+        self.traversal = (GlobalTraversal(dev, scene.shadow.traversal, decomp)
+                          if comm.size > 1 else None)
+
+    def compute(self, timer) -> None:
+        """Local, face exchange, global: the grid then holds T (MODEL.md 6)."""
+        with timer.phase("shadow.local"):
+            self.local.run(self.grid, self.grid_t)
+        if self.traversal is None:
+            timer.add("shadow.exchange", 0.0)
+            timer.add("shadow.global", 0.0)
+            return
+        s = self.scene.shadow
+        ex = face_exchange(self.comm, self.decomp, self.read(), s.resolution,
+                           self.light.position, s.exchange)
+        timer.add("shadow.exchange", ex.seconds, wait_seconds=ex.wait_seconds,
+                  bytes_sent=ex.bytes_sent, bytes_recv=ex.bytes_recv)
+        with timer.phase("shadow.global"):
+            self.traversal.run(self.grid, self.grid_t, self.light.position, self.comm.rank, ex)
+
+    def read(self) -> np.ndarray:
+        """The shadow grid as numpy (H, W, L), x fastest."""
+        L, W, H = self.scene.shadow.resolution
+        out = np.empty((H, W, L), dtype=np.float32)
+        cl.enqueue_copy(self.dev.queue, out, self.grid)
+        return out
