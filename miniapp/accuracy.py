@@ -50,14 +50,14 @@ import numpy as np
 from . import pipeline
 from .atomic import atomic_write
 from .errors import MiniappError
+from .registry import FRAME_PHASES, SHADOW_PHASES
 from .scene import Scene
 from .scene import parse_resolution as scene_parse_resolution
 
 COLUMNS = ("scene", "dims", "ranks", "device", "shading", "shadow_resolution", "light_step",
            "shadow_seconds", "render_seconds", "total_seconds",
            "rmse", "psnr", "ssim", "max_alpha_diff")
-SHADOW_PHASES = ("shadow.local", "shadow.exchange", "shadow.global")
-RENDER_PHASES = ("render", "composite")
+RENDER_PHASES = FRAME_PHASES[:2]          # render, composite
 LUMA = (0.2125, 0.7154, 0.0721)
 CACHE_FORMAT = 1
 

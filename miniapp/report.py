@@ -1,7 +1,7 @@
 """Reading the timings CSV (miniapp.timing) and drawing the paper's figures.
 
 A *run* is one `miniapp-render --timings` invocation: a contiguous group of
-rows with the same run parameters (timing.RUN_COLUMNS) holding each rank's
+rows with the same run parameters (timing.COLUMNS' run columns) holding each rank's
 records for frames 0 .. N-1.  One CSV may hold several runs with the same
 parameters (repeats, e.g. `scaling/sweep.sh` run twice into one file): a new
 run starts where the parameters change or where a (rank, frame, phase) that
@@ -37,17 +37,13 @@ from typing import Iterable, Sequence
 from .atomic import atomic_write
 from .errors import MiniappError
 from .scene import parse_resolution as scene_parse_resolution
-from .timing import ROW_COLUMNS, RUN_COLUMNS
+from . import timing
+from .registry import EXCHANGE_MODES, FRAME_PHASES, SETUP_PHASES, SHADOW_PHASES
+from .timing import ROW_COLUMNS, RUN_COLUMNS  # noqa: F401  (re-exported)
 
-SETUP_PHASES = ("build", "load", "shadow.local", "shadow.exchange", "shadow.global")
-FRAME_PHASES = ("render", "composite", "write", "total")
-SHADOW_PHASES = ("shadow.local", "shadow.exchange", "shadow.global")
-EXCHANGE_ORDER = ("allreduce", "allgather", "exit-faces")
-IMBALANCE_PHASES = ("shadow.local", "shadow.global", "render", "composite")
-WAIT_PHASES = ("shadow.exchange", "composite")
-
-_INT_FIELDS = ("ranks", "width", "height", "rank", "frame", "bytes_sent", "bytes_recv")
-_FLOAT_FIELDS = ("seconds", "wait_seconds")
+EXCHANGE_ORDER = EXCHANGE_MODES
+IMBALANCE_PHASES = (SHADOW_PHASES[0], SHADOW_PHASES[2], *FRAME_PHASES[:2])  # local, global, render, composite
+WAIT_PHASES = (SHADOW_PHASES[1], FRAME_PHASES[1])                          # exchange, composite
 
 
 class ReportError(MiniappError):
@@ -56,17 +52,21 @@ class ReportError(MiniappError):
 
 @dataclass
 class Run:
-    """One run's rows.  `params` holds the RUN_COLUMNS (ranks, width and
-    height as int, the rest as in the CSV)."""
+    """One run's rows.  `params` holds timing.COLUMNS' run columns (typed as
+    COLUMNS says; a column the CSV lacks, or an empty cell, as its default)."""
 
     params: dict
     source: str
     line: int                      # CSV line of the run's first row
     records: dict = field(default_factory=dict)   # (rank, frame, phase) -> row dict
 
+    extra: dict = field(default_factory=dict)     # columns unknown to timing.COLUMNS
+
     @property
     def key(self) -> tuple:
-        return tuple(self.params[c] for c in RUN_COLUMNS)
+        """The run's parameters: timing.COLUMNS' run columns, then any unknown
+        columns (so that runs differing there are not taken for repeats)."""
+        return _run_key(self.params, self.extra)
 
     @property
     def ranks(self) -> int:
@@ -105,24 +105,38 @@ class Run:
 
 # -- reading -------------------------------------------------------------------
 
-def _parse_row(raw: dict, where: str) -> tuple[dict, dict]:
+def _run_key(params: dict, extra: dict) -> tuple:
+    return (*(params[c] for c in params), *sorted(extra.items()))
+
+
+def _cell(name: str, col, raw: dict):
+    """One cell, typed; a lacking column or an empty cell of an optional one
+    is its default."""
+    v = raw.get(name)
+    if (v is None or v == "") and col.default is not None:
+        v = col.default
+    if v is None:
+        raise ValueError(f"no value for {name}")
+    return col.type(v) if col.type is not str else str(v)
+
+
+def _parse_row(raw: dict, where: str, extra_names=()) -> tuple[dict, dict, dict]:
     params, row = {}, {}
     try:
-        for c in RUN_COLUMNS:
-            params[c] = int(raw[c]) if c in _INT_FIELDS else raw[c]
-        for c in ROW_COLUMNS:
-            v = raw[c]
-            row[c] = int(v) if c in _INT_FIELDS else float(v) if c in _FLOAT_FIELDS else v
+        for c, col in timing.COLUMNS.items():
+            (params if col.kind == "run" else row)[c] = _cell(c, col, raw)
     except (TypeError, ValueError) as e:
         raise ReportError(f"{where}: not a timings row ({e})") from None
     if params["ranks"] < 1 or not 0 <= row["rank"] < params["ranks"] or row["frame"] < 0:
         raise ReportError(f"{where}: rank {row['rank']} / frame {row['frame']} out of range "
                           f"for {params['ranks']} ranks")
-    return params, row
+    return params, row, {c: raw[c] for c in extra_names}
 
 
 def read_runs(path: str | Path) -> list[Run]:
-    """The runs of one timings CSV, in file order."""
+    """The runs of one timings CSV, in file order.  The file may lack the
+    columns that timing.COLUMNS gives a default (an older file) and may hold
+    columns it does not know (a newer one): those are kept in Run.extra."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -136,20 +150,21 @@ def read_runs(path: str | Path) -> list[Run]:
     header = reader.fieldnames
     if not header:
         raise ReportError(f"{path}: empty file, no timings")
-    missing = [c for c in (*RUN_COLUMNS, *ROW_COLUMNS) if c not in header]
+    missing = [c for c, col in timing.COLUMNS.items() if col.default is None and c not in header]
     if missing:
         raise ReportError(f"{path}: not a miniapp-render --timings CSV "
                           f"(no column {', '.join(missing)})")
+    extra_names = [c for c in header if c not in timing.COLUMNS]
     runs: list[Run] = []
     cur: Run | None = None
     for raw in reader:
         where = f"{path}:{reader.line_num}"
         if None in raw or any(raw[c] is None for c in header):
             raise ReportError(f"{where}: {len(header)} columns expected")
-        params, row = _parse_row(raw, where)
+        params, row, extra = _parse_row(raw, where, extra_names)
         rk = (row["rank"], row["frame"], row["phase"])
-        if cur is None or tuple(params[c] for c in RUN_COLUMNS) != cur.key or rk in cur.records:
-            cur = Run(params, str(path), reader.line_num)
+        if cur is None or _run_key(params, extra) != cur.key or rk in cur.records:
+            cur = Run(params, str(path), reader.line_num, extra=extra)
             runs.append(cur)
         cur.records[rk] = row
     if not runs:
@@ -398,8 +413,8 @@ def write_text(path: str | Path, text: str) -> Path:
 
 # -- figures -------------------------------------------------------------------
 
-PHASE_COLOURS = {"shadow.local": "#4c72b0", "shadow.exchange": "#dd8452", "shadow.global": "#55a868",
-                 "render": "#8c8c8c", "composite": "#c7c7c7"}
+PHASE_COLOURS = dict(zip((*SHADOW_PHASES, *FRAME_PHASES[:2]),
+                         ("#4c72b0", "#dd8452", "#55a868", "#8c8c8c", "#c7c7c7")))
 EXCHANGE_STYLE = {"allreduce": ("#c44e52", "o", ""), "allgather": ("#4c72b0", "s", "//"),
                   "exit-faces": ("#55a868", "^", ".."), "": ("#333333", "D", "")}
 

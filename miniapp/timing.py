@@ -1,27 +1,89 @@
 """Per-rank phase timer and the timings CSV (one row per rank, frame and phase).
 
-Phases: build, load, shadow.local, shadow.exchange, shadow.global, render,
-composite, write, total.  `seconds` is a rank's own work (wall clock read
-after queue.finish()); `wait_seconds` is the time it spent waiting for other
-ranks in a collective, kept apart so that imbalance shows.
+Every column of the CSV is described once, in COLUMNS below; the README's
+table of them is rendered from it (columns_markdown(), checked by the tests).
+Phase names are miniapp.registry's PHASES.  `seconds` is a rank's own work
+(wall clock read after queue.finish()); `wait_seconds` is the time it spent
+waiting for other ranks in a collective, kept apart so that imbalance shows.
+
+The record grows: a column added later (a new option, a light count, a
+compositor) is added to COLUMNS with the `default` that a run recorded before
+it had, and append_csv() merges headers, so appending to an older file never
+fails; miniapp.report reads files with or without it.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from .atomic import atomic_path
+from .registry import PHASES
 
-PHASES = ("build", "load", "shadow.local", "shadow.exchange", "shadow.global",
-          "render", "composite", "write", "total")
+__all__ = ["PHASES", "Column", "COLUMNS", "RUN_COLUMNS", "ROW_COLUMNS", "PhaseRecord",
+           "PhaseTimer", "append_csv", "columns_markdown"]
 
-RUN_COLUMNS = ("dataset", "dims", "shadow_resolution", "ranks", "blocks", "device",
-               "shading", "exchange", "traversal", "width", "height")
-ROW_COLUMNS = ("rank", "frame", "phase", "seconds", "wait_seconds", "bytes_sent", "bytes_recv")
+
+@dataclass(frozen=True)
+class Column:
+    """One CSV column.  `kind`: "run" (a run's parameters, the same on all its
+    rows) or "row" (one rank's record of one phase at one frame).  `type`: how
+    the report reads it.  `default`: None where every timings CSV has the
+    column (the report refuses a file without it); else the value read for a
+    file that lacks the column, or for an empty cell (the rows written before
+    the column existed)."""
+    kind: str
+    type: type
+    doc: str
+    default: object = None
+
+
+_PHASE_LIST = ", ".join(f"`{p}`" for p in PHASES)
+
+# In the order a new file has them.  Add new columns at the end of their kind,
+# with a default.
+COLUMNS: dict[str, Column] = {
+    "dataset": Column("run", str, "the volume file's name (no folder)"),
+    "dims": Column("run", str, "the volume's vertices, `NXxNYxNZ`"),
+    "shadow_resolution": Column("run", str, "the shadow grid's vertices per rank, `LxWxH`"),
+    "ranks": Column("run", int, "MPI ranks P"),
+    "blocks": Column("run", str, "the decomposition, blocks per axis `BXxBYxBZ`"),
+    "device": Column("run", str, "the OpenCL device (platform and device name)"),
+    "shading": Column("run", str, "`render.shading`: none, shadow, exact or phong"),
+    "exchange": Column("run", str, "`shadow.exchange`; empty unless shading is shadow on P > 1"),
+    "traversal": Column("run", str, "`shadow.traversal`; empty unless shading is shadow on P > 1"),
+    "width": Column("run", int, "image width, pixels"),
+    "height": Column("run", int, "image height, pixels"),
+    "rank": Column("row", int, "the rank that recorded the row, 0 .. P-1"),
+    "frame": Column("row", int, "the frame, 0 .. N-1 (`--frames` x `--repeat`); the set-up "
+                                "phases are recorded once, at frame 0"),
+    "phase": Column("row", str, f"one of {_PHASE_LIST}; the `shadow.*` phases only where "
+                                "shading is shadow (`shadow.exchange` and `shadow.global` "
+                                "0 on one rank); frame 0's `total` includes the set-up"),
+    "seconds": Column("row", float, "the rank's own work in the phase, wall clock after "
+                                    "`queue.finish()`, its waits excluded"),
+    "wait_seconds": Column("row", float, "time the rank spent waiting for others in the "
+                                         "phase's collectives"),
+    "bytes_sent": Column("row", int, "bytes the rank sent in the phase (exchange, compositing)"),
+    "bytes_recv": Column("row", int, "bytes the rank received in the phase"),
+}
+
+RUN_COLUMNS = tuple(n for n, c in COLUMNS.items() if c.kind == "run")
+ROW_COLUMNS = tuple(n for n, c in COLUMNS.items() if c.kind == "row")
+
+
+def columns_markdown(columns: dict[str, Column] | None = None) -> str:
+    """COLUMNS as the README's markdown table."""
+    columns = COLUMNS if columns is None else columns
+    lines = ["| column | kind | description |", "|---|---|---|"]
+    for n, c in columns.items():
+        doc = c.doc + ("" if c.default is None else f" (absent or empty: `{c.default}`)")
+        lines.append(f"| `{n}` | {c.kind} | {doc} |")
+    return "\n".join(lines) + "\n"
 
 
 @dataclass
@@ -61,18 +123,54 @@ class PhaseTimer:
         return [asdict(r) for r in self.records]
 
 
+def _new_columns(run: dict, rows: list[dict]) -> list[str]:
+    """The columns of these rows: COLUMNS' order, then (undocumented, kept
+    rather than lost) any other key in the order first seen."""
+    cols = list(COLUMNS)
+    for d in (run, *rows):
+        cols += [k for k in d if k not in cols]
+    return cols
+
+
 def append_csv(path: str | Path, run: dict, rows: list[dict]) -> None:
     """Append rows (with the run's parameters) to a CSV, atomically: the old
-    content plus the new rows go to a temporary file that replaces it."""
+    content plus the new rows go to a temporary file that replaces it.
+
+    Where the existing header lacks some of the new columns, the file is
+    rewritten with the union of the columns (the old ones in their order, the
+    new ones after) and its old rows empty in the new columns; a new row that
+    lacks an old column has it empty."""
     path = Path(path)
-    cols = list(RUN_COLUMNS) + list(ROW_COLUMNS)
-    old = path.read_text() if path.exists() else ""
-    if old and old.splitlines()[0].split(",") != cols:
-        raise ValueError(f"{path}: existing CSV has other columns; write to a new file")
+    new = _new_columns(run, rows)
+    old = ""
+    if path.exists():
+        with open(path, newline="") as f:      # as written: keep its line ends
+            old = f.read()
+    old_rows = None
+    if old:
+        reader = csv.DictReader(io.StringIO(old, newline=""))
+        header = list(reader.fieldnames or [])
+        if not header or len(set(header)) != len(header):
+            raise ValueError(f"{path}: not a timings CSV (its header is empty or repeats a column)")
+        added = [c for c in new if c not in header]
+        cols = header + added
+        if added:
+            old_rows = list(reader)
+            if any(None in r or any(v is None for v in r.values()) for r in old_rows):
+                raise ValueError(f"{path}: a row has more or fewer fields than the header; "
+                                 "not merging into it")
+    else:
+        cols = new
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
-        f.write(old)
-        w = csv.DictWriter(f, fieldnames=cols)
-        if not old:
+        w = csv.DictWriter(f, fieldnames=cols, restval="")
+        if old_rows is not None:
             w.writeheader()
+            w.writerows(old_rows)
+        else:
+            f.write(old)
+            if old and not old.endswith(("\n", "\r")):
+                f.write("\r\n")
+            if not old:
+                w.writeheader()
         for r in rows:
             w.writerow({**run, **r})

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from miniapp import registry
 from miniapp.output import read_image
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,8 +44,7 @@ def test_default_scene_renders_all_formats(tmp_path):
     np.testing.assert_allclose(png, np.clip(npy[..., :3], 0, 1), atol=0.5 / 255 + 1e-6)
     rows = list(csv.DictReader(csvp.open()))
     phases = {r["phase"] for r in rows}
-    assert phases == {"build", "load", "shadow.local", "shadow.exchange", "shadow.global",
-                      "render", "composite", "write", "total"}
+    assert phases == set(registry.PHASES)
     assert all(r["shading"] == "shadow" and r["ranks"] == "1" for r in rows)
     assert float(next(r for r in rows if r["phase"] == "render")["seconds"]) > 0
     # Appending a second run keeps one header.

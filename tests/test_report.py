@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 
 from miniapp import report as R
+from miniapp import timing
+from miniapp.registry import FRAME_PHASES, SETUP_PHASES, SHADOW_PHASES
 from miniapp.drivers.report import main
 from miniapp.timing import append_csv
 
@@ -219,6 +221,105 @@ def test_bad_input(tmp_path, capsys, synth):
     assert not Path(out).exists() or not list(Path(out).glob("*.png"))
     assert main([]) == 1                                  # usage error
     capsys.readouterr()
+
+
+# ---------------------------------------------------------------------------
+# A record that grows: a column added later (here a light count, `lights`,
+# default 1) must not make appending to an older file fail, and the report
+# reads old, new and merged files.
+
+LIGHTS = timing.Column("run", int, "lights in the scene", default="1")
+
+
+def _header_and_rows(path):
+    with open(path, newline="") as f:
+        r = csv.DictReader(f)
+        return r.fieldnames, list(r)
+
+
+def test_rows_cover_the_registry_phases():
+    # The synthetic runs are the pipeline's phases, named as the registry does.
+    assert {r["phase"] for r in run_rows(2, 0, 8)} == {*SETUP_PHASES, *FRAME_PHASES}
+    assert set(SHADOW_PHASES) <= set(SETUP_PHASES) and timing.PHASES[-1] == "total"
+
+
+def test_append_new_column_to_old_csv_merges(tmp_path, monkeypatch):
+    path = tmp_path / "t.csv"
+    append_csv(path, run_params(8, 2, "allreduce"), run_rows(2, 0, 8))       # an old file
+    old_header, old_rows = _header_and_rows(path)
+    assert old_header == list(timing.COLUMNS)
+    monkeypatch.setitem(timing.COLUMNS, "lights", LIGHTS)                   # the code grows
+    append_csv(path, {**run_params(8, 2, "allreduce"), "lights": 3}, run_rows(2, 1, 8))
+    header, rows = _header_and_rows(path)
+    assert header == old_header + ["lights"]                                 # old order, then new
+    assert len(rows) == 2 * len(old_rows)
+    assert [r["lights"] for r in rows] == [""] * len(old_rows) + ["3"] * len(old_rows)
+    assert rows[:len(old_rows)] == [{**r, "lights": ""} for r in old_rows]   # old rows kept
+    assert not list(tmp_path.glob(".*.tmp"))                                 # atomic
+    # The report reads both: the old rows as 1 light, the new as 3: two configurations.
+    runs = R.read_runs(path)
+    assert [r.params["lights"] for r in runs] == [1, 3]
+    assert len(R.group_runs(runs)) == 2
+    assert runs[1].slowest("shadow.local") == pytest.approx(BASE["shadow.local"] * 5 * 3 * 8)
+    assert len(R.summarize(runs)) == 2
+    # Appending an old-style run (no `lights`) again: no rewrite needed, the cell is empty.
+    append_csv(path, run_params(8, 2, "allreduce"), run_rows(2, 2, 8))
+    header2, rows2 = _header_and_rows(path)
+    assert header2 == header and [r["lights"] for r in rows2[len(rows):]] == [""] * len(old_rows)
+    assert [r.params["lights"] for r in R.read_runs(path)] == [1, 3, 1]
+
+
+def test_old_csv_without_new_column_is_read(synth, monkeypatch):
+    before = R.summarize(R.load_timings([synth]))
+    monkeypatch.setitem(timing.COLUMNS, "lights", LIGHTS)
+    runs = R.load_timings([synth])
+    assert "lights" not in synth.read_text().splitlines()[0]
+    assert len(runs) == 3 * len(CONFIGS) and all(r.params["lights"] == 1 for r in runs)
+    after = R.summarize(runs)
+    assert [(a["resolution"], a["ranks"], a["exchange"], a["shadow.local_s"]) for a in after] == \
+        [(b["resolution"], b["ranks"], b["exchange"], b["shadow.local_s"]) for b in before]
+    # A required column is still required.
+    monkeypatch.setitem(timing.COLUMNS, "lights", timing.Column("run", int, "lights"))
+    with pytest.raises(R.ReportError, match="no column lights"):
+        R.load_timings([synth])
+
+
+def test_unknown_columns_are_kept_and_rows_lacking_a_column_get_it_empty(tmp_path):
+    path = tmp_path / "t.csv"
+    # A newer file: a column this code does not know, with two values.
+    for k, comp in enumerate(("direct-send", "binary-swap")):
+        append_csv(path, {**run_params(8, 2, "allgather"), "compositor": comp}, run_rows(2, k, 8))
+    header, rows = _header_and_rows(path)
+    assert header == list(timing.COLUMNS) + ["compositor"]
+    # This code's rows lack it: appended with the cell empty, the header kept.
+    append_csv(path, run_params(8, 2, "allgather"), run_rows(2, 2, 8))
+    header2, rows2 = _header_and_rows(path)
+    assert header2 == header and {r["compositor"] for r in rows2[len(rows):]} == {""}
+    runs = R.read_runs(path)
+    assert [r.extra for r in runs] == [{"compositor": "direct-send"}, {"compositor": "binary-swap"},
+                                       {"compositor": ""}]
+    assert len(R.group_runs(runs)) == 3          # an unknown column still tells runs apart
+    assert [r.slowest("render", 1) for r in runs] == pytest.approx(
+        [BASE["render"] * 5 * f for f in FACTOR])
+
+
+def test_append_refuses_to_merge_into_a_broken_file(tmp_path, monkeypatch):
+    path = tmp_path / "t.csv"
+    append_csv(path, run_params(8, 1, ""), run_rows(1, 0, 8))
+    text = path.read_bytes() + b"1,2,3\r\n"                  # a short row
+    path.write_bytes(text)
+    monkeypatch.setitem(timing.COLUMNS, "lights", LIGHTS)
+    with pytest.raises(ValueError, match="fields"):
+        append_csv(path, {**run_params(8, 1, ""), "lights": 2}, run_rows(1, 1, 8))
+    assert path.read_bytes() == text                           # untouched
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_readme_documents_every_column():
+    """The README's table of the timings columns is timing.COLUMNS, rendered."""
+    readme = (ROOT / "README.md").read_text()
+    assert timing.columns_markdown() in readme
+    assert all(c.doc for c in timing.COLUMNS.values())
 
 
 @pytest.mark.mpi
