@@ -7,8 +7,9 @@
 - the three face exchanges x the two global traversals give one shadow
   volume, for a light outside, on a block face, at a block corner, inside a
   block (tests/mpi_job.py runs all of them in one launch);
-- `shadow` on P ranks is held against one-rank `exact`: no worse than
-  one-rank `shadow` at the same per-rank resolution, within a stated margin;
+- every vertex of the P-rank shadow grids against the reference's exact T,
+  and the `shadow` image on 1, 2 and 8 ranks against the reference's model
+  of that many ranks, with bounds measured and stated where they are used;
 - the timings CSV: every rank, phase and frame; bytes of the exchanges;
 - a bad decomposition: a non-zero exit on every rank, one line, no hang.
 
@@ -21,6 +22,7 @@ pass inside the volume and over its faces) and one-rank images are shared.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import subprocess
@@ -36,6 +38,7 @@ try:
 except ImportError:  # plain `pytest` from elsewhere: the repository root is ours
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from miniapp import registry, timing
 from miniapp.decomposition import decompose
 from miniapp.pipeline import orbit_cameras
 from miniapp.scene import load_scene
@@ -287,73 +290,136 @@ def _reference_grids(work, light, bounds):
                           (10, 10, 10), b[:3], b[3:]) for b in bounds]
 
 
-# The distributed grid approximates the exact T at its vertices only by
-# interpolating on the exit faces (MODEL.md 6).  Measured on these 10^3 grids
-# over 12-cell blocks (max / mean over all vertices): outside 0.079 / 0.003,
-# inside 0.080 / 0.006, on a face 0.35 / 0.012 (the shadow is sharp next to
-# the light, the faces coarse), near the corner 0.004 / 0.0005.  The bounds
-# are about twice that; a global phase that is skipped, or reads the wrong
-# face or the wrong side of it, is off by up to 1.  (The light exactly at
-# the corner: see the next test.)
-@pytest.mark.parametrize("light,max_err,mean_err", [
-    ("outside", 0.15, 0.01), ("inside", 0.15, 0.015), ("face", 0.6, 0.025),
-    ("near-corner", 0.02, 0.002)])
-def test_shadow_volume_near_exact_transmittance(work, shadow_job, light, max_err, mean_err):
+def _crosses_others(light, box_lo, box_hi):
+    """(H, W, L) bool: does the light ray to each vertex of the box's 10^3 grid
+    cross the volume outside the box (another domain: the global phase's
+    work)?  Else the local phase alone gives its T."""
+    L = np.asarray(light, float)
+    V = R.grid_vertices((10, 10, 10), box_lo, box_hi)
+    d = V - L                                   # the segment L + t d, t in [0, 1]
+    vlo, vhi = np.array(ORIGIN), np.array(world(CUBE, np.array(CUBE) - 1))
+    with np.errstate(invalid="ignore"):
+        t_vol, _ = R._slab(L, d, vlo, vhi)
+        t_box, _ = R._slab(L, d, box_lo, box_hi)
+    return np.maximum(t_vol, 0.0) < t_box - 1e-9
+
+
+# Every vertex of every rank's grid against the reference's exact T (float64,
+# MODEL.md 4).  A vertex whose light ray stays in its own block gets its T
+# from the local phase alone, which takes the same light samples as the
+# reference: float32 rounding only (measured max 8.1e-7 over all lights; the
+# bound, 3e-6, is ~4x that).  A vertex whose ray crosses other blocks also
+# takes their attenuation interpolated on exit faces (MODEL.md 6), the
+# approximation's only error.  Measured on these 10^3 grids over 12-cell
+# blocks, over those vertices (max / 99th percentile / mean):
+#   outside      0.0794 / 0.0438 / 0.00492   (4966 of 8000 vertices cross)
+#   inside       0.0798 / 0.0472 / 0.0071    (7000)
+#   face         0.345  / 0.126  / 0.0101    (6000; the shadow is sharp next
+#                                              to the light, the faces coarse)
+#   near-corner  0.0040 / 0.0022 / 0.00052   (7000)
+# The bounds are 1.5x those.  A global phase that is skipped, or reads the
+# wrong face or the wrong side of it, is off by up to 1.  (The light exactly
+# at the corner: see the next test.)
+LOCAL_BOUND = 3e-6
+CROSS_MEASURED = {"outside": (0.0794, 0.0438, 0.00492), "inside": (0.0798, 0.0472, 0.0071),
+                  "face": (0.345, 0.126, 0.0101), "near-corner": (0.0040, 0.0022, 0.00052)}
+
+
+@pytest.mark.parametrize("light", list(CROSS_MEASURED))
+def test_shadow_volume_near_exact_transmittance(work, shadow_job, light):
     lights, grids, bounds = shadow_job
     ref = _reference_grids(work, lights[light], bounds)
     g = grids[f"{light}/allreduce/all-domains"]
-    err = np.concatenate([np.abs(a - b).ravel() for a, b in zip(g, ref)])
     assert min(float(x.min()) for x in ref) < 0.2, "the light must cast shadows"
-    assert err.max() <= max_err and err.mean() <= mean_err, (err.max(), err.mean())
+    local, cross = [], []
+    for r in range(8):
+        err = np.abs(g[r].astype(np.float64) - ref[r])
+        far = _crosses_others(lights[light], bounds[r][:3], bounds[r][3:])
+        local.append(err[~far])
+        cross.append(err[far])
+    local, cross = np.concatenate(local), np.concatenate(cross)
+    assert local.size >= 1000 and cross.size >= 4000, (local.size, cross.size)
+    assert local.max() <= LOCAL_BOUND, f"local-only vertices: max |T - exact T| {local.max():.3g}"
+    got = (float(cross.max()), float(np.percentile(cross, 99)), float(cross.mean()))
+    for name, v, m in zip(("max", "99th percentile", "mean"), got, CROSS_MEASURED[light]):
+        assert v <= 1.5 * m, f"{light}: {name} of |T - exact T| {v:.3g} > 1.5 x {m:.3g}"
 
 
 # The light exactly at the corner where 8 blocks meet: its own sample s_0
 # belongs, for each light ray, to the block that ray enters (cl/common.h
 # owns(), MODEL.md 3's t_in <= t_k < t_out), so every block's vertices see it
-# and the corner is as accurate as a light just beside it.
-def test_light_at_block_corner_as_accurate_as_near_it(work, shadow_job):
+# and no light ray crosses another block: every vertex of every block is the
+# local phase's, exact to float rounding (measured max 2.4e-7; the same
+# 3e-6 bound as above).  A block that lost s_0 would be off by its opacity
+# (a factor 1 - a'_0 at every vertex).
+def test_light_at_block_corner_exact_at_every_vertex(work, shadow_job):
     lights, grids, bounds = shadow_job
-    for ln in ("near-corner", "corner"):
-        ref = _reference_grids(work, lights[ln], bounds)
-        g = grids[f"{ln}/allreduce/all-domains"]
-        for r in range(8):
-            lit = ref[r] > 0.05
-            ratio = float(np.median(g[r][lit] / ref[r][lit]))
-            assert abs(ratio - 1.0) <= 0.05, f"{ln}, rank {r}: T / exact T = {ratio:.3f}"
+    ref = _reference_grids(work, lights["corner"], bounds)
+    g = grids["corner/allreduce/all-domains"]
+    assert min(float(x.min()) for x in ref) < 0.2, "the light must cast shadows"
+    for r in range(8):
+        assert not _crosses_others(lights["corner"], bounds[r][:3], bounds[r][3:]).any()
+        err = float(np.abs(g[r].astype(np.float64) - ref[r]).max())
+        assert err <= LOCAL_BOUND, f"corner light, rank {r}: max |T - exact T| {err:.3g}"
 
 
 # ---------------------------------------------------------------------------
 # 3. shadow on P ranks against one-rank exact (MODEL.md 7)
 
-# RMSE against one-rank exact over the four frames, 10^3 grids, measured:
-# none 0.337; shadow on 1 rank 0.106, on 2 ranks 0.084, on 8 ranks 0.0095
-# (3 ranks 0.082, 4 ranks 0.050).  The P-rank grid is finer (10^3 per
-# block); its only extra error is the exit-face interpolation.  The bound:
-# no worse than one rank, with 10% + 1e-3 of slack.
-SHADOW_MARGIN = (1.1, 1e-3)
+# The P-rank image against the reference's P-rank model (tests/reference.py,
+# render(shadow_boxes=the P domains)): each block's 10^3 grid holding the
+# exact T at its vertices, each sample reading the grid of the block that
+# owns it.  The kernels differ from that ideal by float rounding on one rank
+# and, on P ranks, by the exit-face interpolation of the global phase
+# (MODEL.md 6).  Measured over the four frames (RMS of the frames' RMSE; the
+# largest |RGB difference| of any pixel):
+#   1 rank  6.4e-8 / 6.4e-7    2 ranks 0.00227 / 0.0233    8 ranks 0.00109 / 0.0098
+# The bounds are 3x the RMSE and 2x the largest difference (on one rank, 1e-6
+# and 2e-6: float rounding).  For scale: a one-rank grid (10^3 over the whole
+# volume) is 0.106 RMSE from exact, the 8-rank image 0.0095, none 0.337.
+SHADOW_BOUNDS = {1: (1e-6, 2e-6), 2: (3 * 0.00227, 2 * 0.0233), 8: (3 * 0.00109, 2 * 0.0098)}
 
 
-@pytest.mark.parametrize("n", [2, 8])
-def test_distributed_shadow_no_worse_than_one_rank(work, n):
-    exact = work.frames("cube", 1, "exact")
-    one = work.frames("cube", 1, "shadow")
+def _reference_frames(work, n):
+    sc = load_scene(work.root / "cube.toml")
+    with h5py.File(work.root / "cube.h5") as f:
+        vol = f["/data"][...]
+    d = decompose(CUBE, n, ORIGIN, SPACING)
+    boxes = [d.bounds(r) for r in range(n)]
+    return [R.render(dataclasses.replace(sc, camera=cam), vol, ORIGIN, SPACING, shading="shadow",
+                     shadow_boxes=boxes) for cam in orbit_cameras(sc.camera, FRAMES)]
+
+
+def _rms_rmse(images, refs):
+    return math.sqrt(np.mean([R.metrics(a, e)["rmse"] ** 2 for a, e in zip(images, refs)]))
+
+
+@pytest.mark.parametrize("n", [1, 2, 8])
+def test_distributed_shadow_matches_reference_model(work, n):
     many = work.frames("cube", n, "shadow")
-    r1 = math.sqrt(np.mean([R.metrics(a, e)["rmse"] ** 2 for a, e in zip(one, exact)]))
-    rp = math.sqrt(np.mean([R.metrics(a, e)["rmse"] ** 2 for a, e in zip(many, exact)]))
-    k, c = SHADOW_MARGIN
-    assert rp <= k * r1 + c, f"{n} ranks: RMSE {rp:.4g} vs one rank {r1:.4g}"
-    # The shadows are there: shadow differs from none.
+    ref = _reference_frames(work, n)
+    rmse_bound, max_bound = SHADOW_BOUNDS[n]
+    rp = _rms_rmse(many, ref)
+    worst = max(float(np.abs(a[..., :3] - b[..., :3]).max()) for a, b in zip(many, ref))
+    assert rp <= rmse_bound, f"{n} ranks: RMSE {rp:.4g} from the reference's {n}-rank model"
+    assert worst <= max_bound, f"{n} ranks: a pixel differs by {worst:.4g} from the reference"
+    # Shadows change colour, not opacity (MODEL.md 5).
+    assert max(R.metrics(a, b)["max_alpha_diff"] for a, b in zip(many, ref)) <= 1e-5
+    # The shadows are there, and the finer P-rank grid is nearer exact.
+    exact = work.frames("cube", 1, "exact")
     none = work.frames("cube", 1, "none")
-    assert math.sqrt(np.mean([R.metrics(a, b)["rmse"] ** 2 for a, b in zip(none, exact)])) > 3 * rp
+    re = _rms_rmse(many, exact)
+    assert _rms_rmse(none, exact) > 3 * re
+    if n > 1:
+        assert re < _rms_rmse(work.frames("cube", 1, "shadow"), exact)
 
 
 # ---------------------------------------------------------------------------
 # 4. the timings CSV
 
-PHASES = ("build", "load", "shadow.local", "shadow.exchange", "shadow.global",
-          "render", "composite", "write", "total")
-SETUP = ("build", "load", "shadow.local", "shadow.exchange", "shadow.global")
-PER_FRAME = ("render", "composite", "write", "total")
+PHASES = registry.PHASES
+SETUP = registry.SETUP_PHASES
+PER_FRAME = registry.FRAME_PHASES
 
 
 @pytest.fixture(scope="module")
@@ -368,7 +434,10 @@ def timings(work):
                        "--timings", csvp])
         assert p.returncode == 0, p.stderr + p.stdout
         with open(csvp, newline="") as f:
-            out[ex] = list(csv.DictReader(f))
+            reader = csv.DictReader(f)
+            # Every column the pipeline writes is documented in timing.COLUMNS.
+            assert reader.fieldnames == list(timing.COLUMNS), reader.fieldnames
+            out[ex] = list(reader)
     return out
 
 
