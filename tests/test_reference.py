@@ -384,20 +384,75 @@ def test_interp_grid_reproduces_linear_and_vertices():
     np.testing.assert_allclose(R.interp_grid(grid, lo, hi, p), lin(p), atol=1e-13)
 
 
-def test_shadow_grid_holds_exact_t():
-    field = R.Field(blob())
-    sc = blob_scene((5, 4, 3))
-    tf = R.resolve_tf(sc.transfer_function, field)
-    lo, hi = field.lo, field.hi
-    g = R.shadow_grid(field, tf, sc.light.position, 0.5, (5, 4, 3), lo, hi)
-    assert g.shape == (3, 4, 5)
-    v = np.array([lo[0] + 3 * (hi[0] - lo[0]) / 4, lo[1] + 2 * (hi[1] - lo[1]) / 3, hi[2]])
-    T = R.transmittance(field, tf, sc.light.position, 0.5, v[None])
-    np.testing.assert_allclose(g[2, 2, 3], T[0], rtol=1e-14)
-    assert 0.0 < g.min() and g.max() <= 1.0 and g.min() < 0.9
+def test_shadow_grid_holds_closed_form_t():
+    # A homogeneous slab (x in [0, 8], y and z in [0, 20]), the light beside its x = 0
+    # face: the light ray to a vertex enters by that face, so its samples are counted
+    # by hand (_slab_count) and T = (1 - a')^n at each vertex of a grid over a box.
+    ls, a = 0.6, 0.25
+    field = R.Field(np.full((21, 21, 9), 0.7))
+    tf = R.RefTF(tuple(map(tuple, const_tf(a=a))), (0.0, 1.0), 1.0)
+    L = (-2.35, 10.0, 10.0)
+    lo, hi = (1.0, 4.0, 5.0), (7.0, 16.0, 15.0)
+    g = R.shadow_grid(field, tf, L, ls, (4, 5, 3), lo, hi)
+    assert g.shape == (3, 5, 4)                          # (H, W, L)
+    q = 1 - corrected(a, ls, 1.0)
+    counts = set()
+    for k, z in enumerate((5.0, 10.0, 15.0)):
+        for j, y in enumerate((4.0, 7.0, 10.0, 13.0, 16.0)):
+            for i, x in enumerate((1.0, 3.0, 5.0, 7.0)):
+                n = _slab_count(L, (x, y, z), ls, 0.0, 8.0)
+                counts.add(n)
+                np.testing.assert_allclose(g[k, j, i], q ** n, rtol=1e-13)
+    assert len(counts) >= 8                              # T varies over the grid
+
+
+def _t_one_sample(v, ls=0.6):
+    """Closed-form T at v for one_sample_scene's light (-0.35, 2, 0.5): a constant
+    field of a = 0.5 on x in [0, 4], y in [0, 4], z in [0, 1]; the light ray to v
+    (y = 2, z in [0, 1]) is inside the volume where x >= 0."""
+    n = _slab_count((-0.35, 2.0, 0.5), v, ls, 0.0, 4.0)
+    return (1 - corrected(0.5, ls, 1.0)) ** n
+
+
+def test_shadow_shading_interpolates_the_grid_closed_form():
+    # One view sample at (2.5, 2, 0.5) (camera at x = 2.5): `shadow` reads T
+    # trilinearly from the L x W x H grid of the box that holds the sample.
+    ls = 0.6
+    vol = np.full((2, 5, 5), 0.4)
+
+    def pixel(T):
+        c = np.array(PH_C0) * (0.2 + 0.8 * T)
+        return [*(0.5 * c), 0.5]
+
+    def scene(res):
+        return R.make_scene(points=const_tf(PH_C0, 0.5), position=(2.5, 2.0, -0.5),
+                            look_at=(2.5, 2.0, 4.0), width=1, height=1, step=1.0,
+                            unit_distance=1.0, light=(-0.35, 2.0, 0.5), light_step=ls,
+                            shading="shadow", resolution=res)
+
+    T = {(x, z): _t_one_sample((x, 2.0, z)) for x in (2.0, 2.5, 3.0, 4.0) for z in (0.0, 0.5, 1.0)}
+    # One box, 3 x 5 x 2 vertices: x = 0, 2, 4 (weights 0.75, 0.25), z = 0, 1 (0.5, 0.5).
+    one = R.render(scene((3, 5, 2)), vol, (0, 0, 0), (1, 1, 1))
+    t1 = 0.5 * (0.75 * (T[2, 0] + T[2, 1]) + 0.25 * (T[4, 0] + T[4, 1]))
+    np.testing.assert_allclose(one[0, 0], pixel(t1), rtol=1e-12)
+    # Two boxes split at x = 2: the sample's box [2, 4] has x = 2, 3, 4 (weights 0.5, 0.5).
+    two = R.render(scene((3, 5, 2)), vol, (0, 0, 0), (1, 1, 1),
+                   shadow_boxes=[((0, 0, 0), (2, 4, 1)), ((2, 0, 0), (4, 4, 1))])
+    t2 = 0.5 * (0.5 * (T[2, 0] + T[2, 1]) + 0.5 * (T[3, 0] + T[3, 1]))
+    np.testing.assert_allclose(two[0, 0], pixel(t2), rtol=1e-12)
+    # A grid with a vertex at the sample gives exact T there; exact shading too.
+    fine = R.render(scene((9, 5, 3)), vol, (0, 0, 0), (1, 1, 1))
+    exact = R.render(scene((3, 5, 2)), vol, (0, 0, 0), (1, 1, 1), shading="exact")
+    np.testing.assert_allclose(fine[0, 0], pixel(T[2.5, 0.5]), rtol=1e-12)
+    np.testing.assert_allclose(exact[0, 0], pixel(T[2.5, 0.5]), rtol=1e-12)
+    # The three T differ, so each check above tells the grids apart.
+    assert min(abs(t1 - t2), abs(t1 - T[2.5, 0.5]), abs(t2 - T[2.5, 0.5])) > 1e-3, (t1, t2, T)
 
 
 def test_shadow_converges_to_exact():
+    # Convergence of `shadow` to `exact` with the grid's resolution (MODEL.md 6):
+    # a property of the model, checked on the reference's own two modes, whose
+    # pieces the closed forms above pin down.
     vol = blob()
     exact = R.render(blob_scene((2, 2, 2), "exact"), vol, (0, 0, 0), (1, 1, 1))
     assert exact[..., 3].max() > 0.5
@@ -409,14 +464,6 @@ def test_shadow_converges_to_exact():
         assert m["max_alpha_diff"] < 1e-14        # shadows change colour only
     assert all(b < a for a, b in zip(errs, errs[1:])), errs
     assert errs[-1] < 0.1 * errs[0], errs
-    # Boxes: [whole] is the one-rank grid; two boxes at res 16 are finer than one at 8.
-    one = R.render(blob_scene((8, 8, 8)), vol, (0, 0, 0), (1, 1, 1))
-    same = R.render(blob_scene((8, 8, 8)), vol, (0, 0, 0), (1, 1, 1),
-                    shadow_boxes=[((0, 0, 0), (11, 11, 11))])
-    np.testing.assert_array_equal(one, same)
-    two = R.render(blob_scene((16, 16, 16)), vol, (0, 0, 0), (1, 1, 1),
-                   shadow_boxes=[((0, 0, 0), (5.5, 11, 11)), ((5.5, 0, 0), (11, 11, 11))])
-    assert R.metrics(two, exact)["rmse"] < errs[1]
 
 
 def test_shadow_boxes_must_cover():
