@@ -141,12 +141,14 @@ def execute(p: Plan) -> RunResult:
     block, whole = agree(comm, _load, p)
     nonfinite, tf_range = field_stats(comm, block, p.scene)
     timer.add("load", p.seconds + time.perf_counter() - t0)
+    allocated0 = p.options.opened.allocated_bytes if p.options.opened else 0
     with timer.phase("build"):
         dev, renderer, shadow = agree(comm, _build, p, block, whole, tf_range)
     if shadow is not None:
         shadow.compute(timer)
     grids = comm.gather(shadow.read(), root=0) if shadow and p.options.keep_shadow else None
     image, written = _frames(p, timer, renderer, time.perf_counter() - p.t_start)
+    timer.memory(dev.allocated_bytes - allocated0)
     records = comm.gather(timer.rows(), root=0)
     flat = [r for rank_rows in records for r in rank_rows] if comm.rank == 0 else []
     return RunResult(image, flat, p.describe(), describe(dev.device), written, nonfinite,

@@ -70,6 +70,12 @@ COLUMNS: dict[str, Column] = {
                                          "phase's collectives"),
     "bytes_sent": Column("row", int, "bytes the rank sent in the phase (exchange, compositing)"),
     "bytes_recv": Column("row", int, "bytes the rank received in the phase"),
+    "host_peak_bytes": Column("row", int, "the rank's peak resident host memory over the run "
+                                          "(getrusage ru_maxrss), the same on all its rows",
+                              default=0),
+    "device_bytes": Column("row", int, "bytes the run allocated on the rank's OpenCL device "
+                                       "(volume, macrocells, shadow grid, images), the same on "
+                                       "all its rows", default=0),
 }
 
 RUN_COLUMNS = tuple(n for n, c in COLUMNS.items() if c.kind == "run")
@@ -95,6 +101,16 @@ class PhaseRecord:
     wait_seconds: float = 0.0
     bytes_sent: int = 0
     bytes_recv: int = 0
+    host_peak_bytes: int = 0
+    device_bytes: int = 0
+
+
+def host_peak_bytes() -> int:
+    """This process's peak resident memory so far (Linux: ru_maxrss in KiB)."""
+    import resource
+    import sys
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(rss) if sys.platform == "darwin" else int(rss) * 1024
 
 
 class PhaseTimer:
@@ -121,6 +137,12 @@ class PhaseTimer:
 
     def rows(self) -> list[dict]:
         return [asdict(r) for r in self.records]
+
+    def memory(self, device_bytes: int) -> None:
+        """Stamp every record with the rank's memory use at the end of the run."""
+        host = host_peak_bytes()
+        for r in self.records:
+            r.host_peak_bytes, r.device_bytes = host, int(device_bytes)
 
 
 def _new_columns(run: dict, rows: list[dict]) -> list[str]:

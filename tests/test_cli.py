@@ -55,6 +55,37 @@ def test_default_scene_renders_all_formats(tmp_path):
     assert {r["shading"] for r in csv.DictReader(csvp.open())} == {"shadow", "none"}
 
 
+def test_banner_and_verify_valid_for_the_default_scene():
+    """The banner names the run's inputs before it starts; the default scene as
+    shipped ends with a VERIFY line its known answer holds (inputs/known_answers.toml)."""
+    p = run_cli(DEFAULT)
+    assert p.returncode == 0, p.stderr
+    out = p.stdout
+    head = out[:out.index("rendered (")]
+    for word in ("volume", "perlin-64.h5", "64x64x64", "ranks", "blocks 1x1x1", "device",
+                 "shading", "shadow", "image", "384x384", "shadow grid", "32x32x32"):
+        assert word in head, word
+    verify = [ln for ln in out.splitlines() if ln.startswith("VERIFY")]
+    assert len(verify) == 1 and verify[0].endswith("(valid)"), verify
+
+
+def test_verify_invalid_against_a_wrong_known_answer(tmp_path):
+    """A known answer the image does not meet says INVALID and what it expected."""
+    scene = tmp_path / "default.toml"
+    scene.write_text(DEFAULT.read_text().replace('file = "perlin-64.h5"',
+                                                 f'file = "{ROOT / "inputs" / "perlin-64.h5"}"')
+                     .replace("width = 384", "width = 48").replace("height = 384", "height = 40"))
+    (tmp_path / "known_answers.toml").write_text(
+        '[default]\n"1" = { mean_rgba = [0.5, 0.5, 0.5, 0.5], tolerance = 1e-4 }\n')
+    p = run_cli(scene)
+    assert p.returncode == 0, p.stderr
+    verify = [ln for ln in p.stdout.splitlines() if ln.startswith("VERIFY")][0]
+    assert "(INVALID: expected 0.500000 0.500000 0.500000 0.500000 within 0.0001)" in verify
+    p = run_cli(scene, "--set", "render.step=0.25")
+    verify = [ln for ln in p.stdout.splitlines() if ln.startswith("VERIFY")][0]
+    assert "no known answer" in verify and "INVALID" not in verify
+
+
 def test_list_devices():
     p = run_cli("--list-devices")
     assert p.returncode == 0 and ":" in p.stdout

@@ -47,6 +47,24 @@ def _install_abort_hook(comm) -> None:
     sys.excepthook = hook
 
 
+def banner(planned) -> list[str]:
+    """The run's inputs, printed before it starts (XSBench's habit)."""
+    d, s = planned.describe(), planned.scene
+    shadow = (f"{d['shadow_resolution']} vertices per rank" if d["shading"] == "shadow" else "-")
+    if d["exchange"]:
+        shadow += f", exchange {d['exchange']}, traversal {d['traversal']}"
+    rule = "=" * 72
+    rows = [("scene", str(s.path)),
+            ("volume", f"{d['dataset']} ({s.volume.dataset}), {d['dims']} vertices"),
+            ("ranks", f"{d['ranks']}, blocks {d['blocks']}"),
+            ("device", d["device"]),
+            ("shading", f"{d['shading']}, step {s.render.step}, ambient {s.render.ambient}"),
+            ("image", f"{d['width']}x{d['height']}"),
+            ("shadow grid", shadow)]
+    return [rule, "miniapp-render: distributed-memory volume rendering with shadows", rule,
+            *(f"{k:<12} {v}" for k, v in rows), rule]
+
+
 def summarize(result, records) -> list[str]:
     phases: dict[str, list[tuple[float, float]]] = {}
     for r in records:
@@ -87,14 +105,17 @@ def main(argv=None) -> int:
     if args.repeat < 1 or args.frames < 1:
         return fail("--repeat and --frames must be >= 1")
 
-    from miniapp.pipeline import RunOptions, agree, run
+    from miniapp.pipeline import RunOptions, agree, execute, plan
     from miniapp.scene import load_scene
     from miniapp.timing import append_csv
     try:
         scene = load_scene(args.scene, args.overrides)
         opts = RunOptions(device=args.device, blocks=tuple(args.blocks) if args.blocks else None,
                           repeat=args.repeat, frames=args.frames, outputs=tuple(args.output))
-        result = run(scene, comm, opts)
+        planned = plan(scene, comm, opts)
+        if root:
+            print("\n".join(banner(planned)), flush=True)
+        result = execute(planned)
         if args.timings:
             # The root writes; a failure there is every rank's failure.
             agree(comm, lambda: append_csv(args.timings, result.run, result.records)
@@ -122,7 +143,9 @@ def main(argv=None) -> int:
         print("RESULT " + " ".join([f"dataset={result.run['dataset']}", f"dims={result.run['dims']}",
                                     f"ranks={comm.size}", f"shading={result.run['shading']}"]
                                    + [f"{k}={v:.4f}" for k, v in tot.items()]))
-        print(f"VERIFY mean_rgba={' '.join(f'{v:.6f}' for v in img.reshape(-1, 4).mean(axis=0))}")
+        from miniapp.verify import verify_line
+        as_shipped = not args.overrides and not args.blocks and args.frames == 1
+        print(verify_line(img, scene.path, comm.size, as_shipped))
     return 0
 
 
