@@ -32,7 +32,6 @@ returns the same rows on every rank.
 
 from __future__ import annotations
 
-import copy
 import csv
 import hashlib
 import json
@@ -50,13 +49,13 @@ import numpy as np
 from . import pipeline
 from .atomic import atomic_write
 from .errors import MiniappError
-from .scene import Scene
+from .registry import SHADOW_PHASES
+from .scene import Scene, ShadowSpec
 from .scene import parse_resolution as scene_parse_resolution
 
 COLUMNS = ("scene", "dims", "ranks", "device", "shading", "shadow_resolution", "light_step",
            "shadow_seconds", "render_seconds", "total_seconds",
            "rmse", "psnr", "ssim", "max_alpha_diff")
-SHADOW_PHASES = ("shadow.local", "shadow.exchange", "shadow.global")
 RENDER_PHASES = ("render", "composite")
 LUMA = (0.2125, 0.7154, 0.0721)
 CACHE_FORMAT = 1
@@ -110,18 +109,14 @@ def res_label(res) -> str:
 
 def variant(scene: Scene, shading: str, resolution=None, light_step: float | None = None) -> Scene:
     """The scene with another shading (and shadow resolution, light step);
-    its table is updated too, so content_hash() follows."""
-    table = copy.deepcopy(scene.table)
-    table.setdefault("render", {})["shading"] = shading
+    content_hash() is over the typed values, so it follows."""
     render = replace(scene.render, shading=shading)
     light, shadow = scene.light, scene.shadow
     if light_step is not None:
         light = replace(light, step=float(light_step))
-        table.setdefault("light", {})["step"] = float(light_step)
     if resolution is not None:
         shadow = replace(shadow, resolution=tuple(int(r) for r in resolution))
-        table.setdefault("shadow", {})["resolution"] = [int(r) for r in resolution]
-    return replace(scene, render=render, light=light, shadow=shadow, table=table)
+    return replace(scene, render=render, light=light, shadow=shadow)
 
 
 # --------------------------------------------------------------------------- the exact cache
@@ -142,20 +137,17 @@ def _kernel_hash() -> str:
 
 def exact_cache_key(scene: Scene, ranks: int) -> str:
     """What determines the `exact` image: the scene's content (normalised to
-    shading exact with its effective light step; the shadow grid plays no
-    part), the rank count, the volume file's path, size and mtime, and the
-    render kernel's source.  A 24-hex-digit key."""
-    ex = variant(scene, "exact", resolution=(2, 2, 2), light_step=scene.light.step)
-    ex.table["shadow"] = {"resolution": [2, 2, 2]}     # exchange, traversal: no part either
+    shading exact; light.step is already the effective one; the shadow grid,
+    exchange and traversal play no part), the rank count, the volume file's
+    path, size and mtime, and the render kernel's source.  A 24-hex-digit key."""
+    ex = replace(variant(scene, "exact"), shadow=ShadowSpec((2, 2, 2)))
     vol = Path(scene.volume.file)
     try:
         st = vol.stat()
         stamp = (str(vol.resolve()), st.st_size, st.st_mtime_ns)
     except OSError:
         stamp = (str(vol), -1, -1)
-    fields = repr((ex.volume, ex.transfer_function, ex.camera, ex.render, ex.light, ex.phong,
-                   ex.device))
-    blob = json.dumps([CACHE_FORMAT, ex.content_hash(), fields, int(ranks), stamp,
+    blob = json.dumps([CACHE_FORMAT, ex.content_hash(), int(ranks), stamp,
                        _kernel_hash()], default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:24]
 
@@ -253,11 +245,8 @@ def warm_up(scene: Scene, comm=None, device: str | None = None) -> None:
     launch in a process, and a kernel the OpenCL compiler has not seen
     before, cost more than later ones and would bias the first timing."""
     far = 1e6
-    table = copy.deepcopy(scene.table)
-    table.setdefault("render", {})["step"] = far
-    table.setdefault("light", {})["step"] = far
     sc = replace(scene, render=replace(scene.render, step=far),
-                 light=replace(scene.light, step=far), table=table)
+                 light=replace(scene.light, step=far))
     pipeline.run(sc, _comm(comm), pipeline.RunOptions(device=device))
 
 

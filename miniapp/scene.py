@@ -4,25 +4,48 @@ Every check runs before any work starts; a failure is one SceneError whose
 message names the file and the field (``scene.toml: camera.fov: ...``).
 ``--set key=value`` overrides are applied to the parsed TOML table before
 validation, so an override is checked exactly like a field in the file.
+
+One source of truth, ``_SECTIONS``: each section names the dataclass it
+builds and its fields, in order; each ``Field`` has a kind (a key of
+``_KINDS``: a function that checks the type and returns the typed value),
+whether it is required, and an optional check of the value's limits.
+Parsing (``scene_from_table``) is: the layout (known sections, known fields,
+required fields present), then section by section, field by field, the
+kind and then the check, then the section's builder: ``cls(**values)``
+unless it needs more (a path to resolve, a cross-field check, a default
+taken from another section).  An optional field left out takes its
+dataclass field's default, else None.  The Scene's fields are the section
+names, and ``Scene.content_hash`` is over the parsed values, so a
+``dataclasses.replace`` variant hashes like the scene it equals.
+
+To add
+- a field: one ``Field`` line in its section, and a dataclass field of the
+  same name (with its default, if optional);
+- a kind: one function ``(checker, name, value, field) -> typed value`` in
+  ``_KINDS``; a limit: one ``_limit(...)`` line;
+- a section: its dataclass, one ``Section`` entry and a ``Scene`` field of
+  the section's name (a builder function only if ``cls(**values)`` is not
+  enough).
+The names a user may type (shading modes, exchanges, traversals) come from
+``registry``.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 import math
 import numbers
+import os
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from .errors import SceneError
-
-SHADING_MODES = ("none", "shadow", "exact", "phong")
-EXCHANGE_MODES = ("allreduce", "allgather", "exit-faces")
-TRAVERSALS = ("all-domains", "block-walk")
+from .registry import EXCHANGE_MODES, SHADING_MODES, TRAVERSALS
 
 
 @dataclass(frozen=True)
@@ -88,38 +111,49 @@ class Scene:
     shadow: ShadowSpec
     phong: PhongSpec
     device: str | None = None             # [device] select = "0:0" (PYOPENCL_CTX syntax)
-    table: dict = field(default_factory=dict, compare=False, repr=False)
 
     def content_hash(self) -> str:
-        """Hash of everything that determines the image (not the file's name)."""
-        blob = json.dumps(self.table, sort_keys=True, default=str).encode()
+        """16 hex digits over every parsed value but ``path`` (the file's name
+        plays no part; the volume file counts as its absolute path)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        del values["path"]
+        values["volume"] = dataclasses.replace(
+            self.volume, file=os.path.abspath(self.volume.file))
+        blob = json.dumps(_canonical(values), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
-# ---------------------------------------------------------------------------
-# Field schema: section -> field -> (kind, required).  Kinds are checked by
-# the _check_* helpers below; ranges are checked after types.
-_SCHEMA: dict[str, dict[str, tuple[str, bool]]] = {
-    "volume": {"file": ("str", True), "dataset": ("str", True),
-               "origin": ("vec3", False), "spacing": ("vec3", False)},
-    "transfer_function": {"range": ("range", True), "unit_distance": ("float", False),
-                          "points": ("points", True)},
-    "camera": {"position": ("vec3", True), "look_at": ("vec3", True), "up": ("vec3", True),
-               "fov": ("float", True), "width": ("int", True), "height": ("int", True)},
-    "render": {"shading": ("str", True), "step": ("float", True), "ambient": ("float", False)},
-    "light": {"position": ("vec3", True), "step": ("float", False)},
-    "shadow": {"resolution": ("ivec3", True), "exchange": ("str", False),
-               "traversal": ("str", False)},
-    "phong": {"diffuse": ("float", False), "specular": ("float", False),
-              "shininess": ("float", False)},
-    "device": {"select": ("str", False)},
-}
-_OPTIONAL_SECTIONS = ("phong", "device")
+def _canonical(v: Any) -> Any:
+    """JSON-ready, with values that compare equal made the same: 2 and 2.0,
+    a tuple and a list, a dataclass and the dict of its fields."""
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return {f.name: _canonical(getattr(v, f.name)) for f in dataclasses.fields(v)}
+    if isinstance(v, dict):
+        return {str(k): _canonical(x) for k, x in v.items()}
+    if isinstance(v, (tuple, list)):
+        return [_canonical(x) for x in v]
+    if v is None or isinstance(v, (bool, str)):
+        return v
+    if isinstance(v, numbers.Integral):
+        return int(v)
+    if isinstance(v, numbers.Real):
+        f = float(v)
+        return int(f) if f.is_integer() else f
+    if isinstance(v, Path):
+        return str(v)
+    raise TypeError(f"content_hash: cannot hash {type(v).__name__} {v!r}")
 
+
+# ---------------------------------------------------------------------------
+# Checks shared by the kinds
 
 class _Checker:
-    def __init__(self, where: str):
-        self.where = where
+    """Raises SceneErrors naming the file; holds the sections built so far."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.where = str(path)
+        self.parts: dict[str, Any] = {}
 
     def fail(self, name: str, problem: str) -> SceneError:
         return SceneError(f"{self.where}: {name}: {problem}")
@@ -150,6 +184,175 @@ class _Checker:
 def _show(v: Any) -> str:
     s = repr(v)
     return s if len(s) <= 60 else s[:57] + "..."
+
+
+# ---------------------------------------------------------------------------
+# Kinds: (checker, "section.field", raw TOML value, Field) -> typed value
+
+def _string(c: _Checker, name: str, v: Any, f: Field) -> str:
+    if not isinstance(v, str) or not v:
+        raise c.fail(name, f"must be a non-empty string, got {_show(v)}")
+    return v
+
+
+def _choice(c: _Checker, name: str, v: Any, f: Field) -> str:
+    if v not in f.choices:
+        raise c.fail(name, f"must be one of {', '.join(f.choices)}, got {_show(v)}")
+    return v
+
+
+def _range(c: _Checker, name: str, v: Any, f: Field) -> tuple[float, float] | None:
+    if v == "auto":
+        return None
+    if not isinstance(v, list):
+        raise c.fail(name, f'must be [min, max] or "auto", got {_show(v)}')
+    return c.vec(name, v, 2, c.number)
+
+
+def _points(c: _Checker, name: str, v: Any, f: Field) -> tuple[tuple[float, ...], ...]:
+    if not isinstance(v, list) or not v:
+        raise c.fail(name, f"must be a non-empty list of [u, r, g, b, a], got {_show(v)}")
+    points: list[tuple[float, ...]] = []
+    for i, p in enumerate(v):
+        pname = f"{name}[{i}]"
+        if not isinstance(p, list) or len(p) != 5:
+            raise c.fail(pname, f"must be [u, r, g, b, a], got {_show(p)}")
+        q = tuple(c.number(f"{pname}[{j}]", x) for j, x in enumerate(p))
+        _each(_unit)(c, pname, q)
+        if points and q[0] < points[-1][0]:
+            raise c.fail(pname, f"u must be sorted (non-decreasing), got {q[0]} after {points[-1][0]}")
+        points.append(q)
+    return tuple(points)
+
+
+_KINDS: dict[str, Callable[[_Checker, str, Any, "Field"], Any]] = {
+    "str": _string,                                          # non-empty
+    "choice": _choice,                                       # one of Field.choices
+    "float": lambda c, name, v, f: c.number(name, v),        # finite
+    "int": lambda c, name, v, f: c.integer(name, v),
+    "vec3": lambda c, name, v, f: c.vec(name, v, 3, c.number),
+    "ivec3": lambda c, name, v, f: c.vec(name, v, 3, c.integer),
+    "range": _range,                                         # [min, max] or "auto" (None)
+    "points": _points,                                       # [[u, r, g, b, a], ...]
+}
+
+
+# ---------------------------------------------------------------------------
+# Limits: (checker, name, typed value) -> None, or raise
+
+def _limit(ok: Callable[[Any], bool], wanted: str):
+    def check(c: _Checker, name: str, v: Any) -> None:
+        if not ok(v):
+            raise c.fail(name, f"must be {wanted}, got {v}")
+    return check
+
+
+def _each(check):
+    """A vector's check: `check` on every element, named name[i]."""
+    def check_each(c: _Checker, name: str, v: Sequence) -> None:
+        for i, x in enumerate(v):
+            check(c, f"{name}[{i}]", x)
+    return check_each
+
+
+def _increasing(c: _Checker, name: str, v: tuple[float, float]) -> None:
+    if not v[1] > v[0]:
+        raise c.fail(name, f"max must be > min, got {list(v)}")
+
+
+_positive = _limit(lambda v: v > 0, "> 0")
+_non_negative = _limit(lambda v: v >= 0, ">= 0")
+_unit = _limit(lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
+_fov = _limit(lambda v: 0.0 < v < 180.0, "in (0, 180)")
+_pixels = _limit(lambda v: v >= 1, ">= 1")
+_vertices = _limit(lambda v: v >= 2, ">= 2 vertices")
+
+
+# ---------------------------------------------------------------------------
+# Section builders beyond cls(**values)
+
+def _volume(c: _Checker, v: dict) -> VolumeSpec:
+    file = Path(v["file"])
+    if not file.is_absolute():
+        file = c.path.parent / file
+    return VolumeSpec(**{**v, "file": file})
+
+
+def _camera(c: _Checker, v: dict) -> Camera:
+    pos, look, up = v["position"], v["look_at"], v["up"]
+    # hypot and unit vectors: no overflow or underflow on very large or small values
+    fwd = [b - a for a, b in zip(pos, look)]
+    fn = math.hypot(*fwd)
+    if fn == 0.0:
+        raise c.fail("camera.look_at", "must differ from camera.position")
+    if not math.isfinite(fn):
+        raise c.fail("camera.look_at", "is too far from camera.position")
+    un = math.hypot(*up)
+    if un == 0.0:
+        raise c.fail("camera.up", "must not be zero")
+    if not math.isfinite(un):
+        raise c.fail("camera.up", "is too large")
+    f = [x / fn for x in fwd]
+    u = [x / un for x in up]
+    cross = (f[1] * u[2] - f[2] * u[1], f[2] * u[0] - f[0] * u[2], f[0] * u[1] - f[1] * u[0])
+    if math.hypot(*cross) <= 1e-9:
+        raise c.fail("camera.up", "is parallel to the view direction (look_at - position)")
+    return Camera(**v)
+
+
+def _light(c: _Checker, v: dict) -> Light:
+    step = c.parts["render"].step if v["step"] is None else v["step"]
+    return Light(**{**v, "step": step})
+
+
+# ---------------------------------------------------------------------------
+# The schema
+
+@dataclass(frozen=True)
+class Field:
+    kind: str                                    # a key of _KINDS
+    required: bool = True
+    check: Callable[[_Checker, str, Any], None] | None = None   # limits, after the kind
+    choices: tuple[str, ...] = ()                # kind "choice"
+
+
+def _opt(kind: str, check=None, choices: tuple[str, ...] = ()) -> Field:
+    return Field(kind, False, check, choices)
+
+
+@dataclass(frozen=True)
+class Section:
+    cls: type | None                             # the dataclass built; None: one plain value
+    fields: dict[str, Field]
+    build: Callable[[_Checker, dict], Any] | None = None    # None: cls(**values)
+    optional: bool = False
+
+
+_SECTIONS: dict[str, Section] = {
+    "volume": Section(VolumeSpec, {
+        "file": Field("str"), "dataset": Field("str"),
+        "origin": _opt("vec3"), "spacing": _opt("vec3", _each(_positive))}, _volume),
+    "transfer_function": Section(TransferFunction, {
+        "range": Field("range", check=_increasing),
+        "unit_distance": _opt("float", _positive), "points": Field("points")}),
+    "camera": Section(Camera, {
+        "position": Field("vec3"), "look_at": Field("vec3"), "up": Field("vec3"),
+        "fov": Field("float", check=_fov),
+        "width": Field("int", check=_pixels), "height": Field("int", check=_pixels)}, _camera),
+    "render": Section(RenderSpec, {
+        "shading": Field("choice", choices=SHADING_MODES),
+        "step": Field("float", check=_positive), "ambient": _opt("float", _unit)}),
+    "light": Section(Light, {
+        "position": Field("vec3"), "step": _opt("float", _positive)}, _light),   # default render.step
+    "shadow": Section(ShadowSpec, {
+        "resolution": Field("ivec3", check=_each(_vertices)),
+        "exchange": _opt("choice", choices=EXCHANGE_MODES),
+        "traversal": _opt("choice", choices=TRAVERSALS)}),
+    "phong": Section(PhongSpec, {
+        "diffuse": _opt("float", _non_negative), "specular": _opt("float", _non_negative),
+        "shininess": _opt("float", _non_negative)}, optional=True),
+    "device": Section(None, {"select": _opt("str")}, lambda c, v: v["select"], optional=True),
+}
 
 
 def parse_resolution(value) -> tuple[int, int, int]:
@@ -231,158 +434,48 @@ def load_scene(path: str | Path, overrides: Sequence[str] = ()) -> Scene:
 
 def scene_from_table(table: dict, path: str | Path) -> Scene:
     """Validate a TOML table (MODEL.md section 0) into a Scene."""
-    path = Path(path)
-    c = _Checker(str(path))
+    c = _Checker(Path(path))
+    _check_layout(c, table)
+    for sec, spec in _SECTIONS.items():
+        values = _read_fields(c, sec, spec, table.get(sec, {}))
+        c.parts[sec] = spec.build(c, values) if spec.build else spec.cls(**values)
+    return Scene(c.path, **c.parts)
+
+
+def _check_layout(c: _Checker, table: dict) -> None:
+    """Known sections that are tables, known fields, required ones present."""
     for sec in table:
-        if sec not in _SCHEMA:
-            raise c.fail(sec, f"unknown section (known: {', '.join(_SCHEMA)})")
+        if sec not in _SECTIONS:
+            raise c.fail(sec, f"unknown section (known: {', '.join(_SECTIONS)})")
         if not isinstance(table[sec], dict):
             raise c.fail(sec, "must be a table")
-    for sec, fields in _SCHEMA.items():
+    for sec, spec in _SECTIONS.items():
         t = table.get(sec)
         if t is None:
-            if sec in _OPTIONAL_SECTIONS:
+            if spec.optional:
                 continue
             raise c.fail(sec, "missing section")
         for k in t:
-            if k not in fields:
-                raise c.fail(f"{sec}.{k}", f"unknown field (known: {', '.join(fields)})")
-        for k, (_, required) in fields.items():
-            if required and k not in t:
+            if k not in spec.fields:
+                raise c.fail(f"{sec}.{k}", f"unknown field (known: {', '.join(spec.fields)})")
+        for k, f in spec.fields.items():
+            if f.required and k not in t:
                 raise c.fail(f"{sec}.{k}", "missing required field")
 
-    def get(sec, k, default=None):
-        return table.get(sec, {}).get(k, default)
 
-    def vec3(sec, k):
-        v = get(sec, k)
-        return None if v is None else c.vec(f"{sec}.{k}", v, 3, c.number)
-
-    def positive(name, v):
-        if v <= 0:
-            raise c.fail(name, f"must be > 0, got {v}")
-        return v
-
-    # [volume]
-    vfile = get("volume", "file")
-    dataset = get("volume", "dataset")
-    for name, v in (("volume.file", vfile), ("volume.dataset", dataset)):
-        if not isinstance(v, str) or not v:
-            raise c.fail(name, f"must be a non-empty string, got {_show(v)}")
-    origin = vec3("volume", "origin")
-    spacing = vec3("volume", "spacing")
-    if spacing is not None:
-        for i, s in enumerate(spacing):
-            positive(f"volume.spacing[{i}]", s)
-    vpath = Path(vfile)
-    if not vpath.is_absolute():
-        vpath = (path.parent / vpath)
-    volume = VolumeSpec(vpath, dataset, origin, spacing)
-
-    # [transfer_function]
-    rng = get("transfer_function", "range")
-    if rng == "auto":
-        trange = None
-    else:
-        if not isinstance(rng, list):
-            raise c.fail("transfer_function.range", f'must be [min, max] or "auto", got {_show(rng)}')
-        trange = c.vec("transfer_function.range", rng, 2, c.number)
-        if not trange[1] > trange[0]:
-            raise c.fail("transfer_function.range", f"max must be > min, got {list(trange)}")
-    ud = get("transfer_function", "unit_distance")
-    if ud is not None:
-        ud = positive("transfer_function.unit_distance", c.number("transfer_function.unit_distance", ud))
-    pts = get("transfer_function", "points")
-    if not isinstance(pts, list) or not pts:
-        raise c.fail("transfer_function.points", f"must be a non-empty list of [u, r, g, b, a], got {_show(pts)}")
-    points = []
-    for i, p in enumerate(pts):
-        name = f"transfer_function.points[{i}]"
-        if not isinstance(p, list) or len(p) != 5:
-            raise c.fail(name, f"must be [u, r, g, b, a], got {_show(p)}")
-        q = tuple(c.number(f"{name}[{j}]", x) for j, x in enumerate(p))
-        for j, x in enumerate(q):
-            if not 0.0 <= x <= 1.0:
-                raise c.fail(f"{name}[{j}]", f"must be in [0, 1], got {x}")
-        if points and q[0] < points[-1][0]:
-            raise c.fail(name, f"u must be sorted (non-decreasing), got {q[0]} after {points[-1][0]}")
-        points.append(q)
-    tf = TransferFunction(trange, ud, tuple(points))
-
-    # [camera]
-    pos = vec3("camera", "position")
-    look = vec3("camera", "look_at")
-    up = vec3("camera", "up")
-    fov = c.number("camera.fov", get("camera", "fov"))
-    if not 0.0 < fov < 180.0:
-        raise c.fail("camera.fov", f"must be in (0, 180), got {fov}")
-    width = c.integer("camera.width", get("camera", "width"))
-    height = c.integer("camera.height", get("camera", "height"))
-    for name, v in (("camera.width", width), ("camera.height", height)):
-        if v < 1:
-            raise c.fail(name, f"must be >= 1, got {v}")
-    # hypot and unit vectors: no overflow or underflow on very large or small values
-    fwd = [b - a for a, b in zip(pos, look)]
-    fn = math.hypot(*fwd)
-    if fn == 0.0:
-        raise c.fail("camera.look_at", "must differ from camera.position")
-    if not math.isfinite(fn):
-        raise c.fail("camera.look_at", "is too far from camera.position")
-    un = math.hypot(*up)
-    if un == 0.0:
-        raise c.fail("camera.up", "must not be zero")
-    if not math.isfinite(un):
-        raise c.fail("camera.up", "is too large")
-    f = [x / fn for x in fwd]
-    u = [x / un for x in up]
-    cross = (f[1] * u[2] - f[2] * u[1], f[2] * u[0] - f[0] * u[2], f[0] * u[1] - f[1] * u[0])
-    if math.hypot(*cross) <= 1e-9:
-        raise c.fail("camera.up", "is parallel to the view direction (look_at - position)")
-    camera = Camera(pos, look, up, fov, width, height)
-
-    # [render]
-    shading = get("render", "shading")
-    if shading not in SHADING_MODES:
-        raise c.fail("render.shading", f"must be one of {', '.join(SHADING_MODES)}, got {_show(shading)}")
-    step = positive("render.step", c.number("render.step", get("render", "step")))
-    ambient = c.number("render.ambient", get("render", "ambient", 0.2))
-    if not 0.0 <= ambient <= 1.0:
-        raise c.fail("render.ambient", f"must be in [0, 1], got {ambient}")
-    render = RenderSpec(shading, step, ambient)
-
-    # [light]
-    lpos = vec3("light", "position")
-    lstep = get("light", "step")
-    lstep = step if lstep is None else positive("light.step", c.number("light.step", lstep))
-    light = Light(lpos, lstep)
-
-    # [shadow]
-    res = c.vec("shadow.resolution", get("shadow", "resolution"), 3, c.integer)
-    for i, r in enumerate(res):
-        if r < 2:
-            raise c.fail(f"shadow.resolution[{i}]", f"must be >= 2 vertices, got {r}")
-    exchange = get("shadow", "exchange", "allreduce")
-    if exchange not in EXCHANGE_MODES:
-        raise c.fail("shadow.exchange", f"must be one of {', '.join(EXCHANGE_MODES)}, got {_show(exchange)}")
-    traversal = get("shadow", "traversal", "block-walk")
-    if traversal not in TRAVERSALS:
-        raise c.fail("shadow.traversal", f"must be one of {', '.join(TRAVERSALS)}, got {_show(traversal)}")
-    shadow = ShadowSpec(res, exchange, traversal)
-
-    # [phong]
-    ph = {}
-    for k in ("diffuse", "specular", "shininess"):
-        v = get("phong", k)
-        if v is not None:
-            v = c.number(f"phong.{k}", v)
-            if v < 0:
-                raise c.fail(f"phong.{k}", f"must be >= 0, got {v}")
-            ph[k] = v
-    phong = PhongSpec(**ph)
-
-    # [device]
-    select = get("device", "select")
-    if select is not None and (not isinstance(select, str) or not select):
-        raise c.fail("device.select", f"must be a non-empty string, got {_show(select)}")
-
-    return Scene(path, volume, tf, camera, render, light, shadow, phong, select, table)
+def _read_fields(c: _Checker, sec: str, spec: Section, t: dict) -> dict:
+    """The section's typed values, field by field: the kind, then the check;
+    a field left out takes its dataclass default, else None."""
+    defaults = {f.name: f.default for f in dataclasses.fields(spec.cls)
+                if f.default is not dataclasses.MISSING} if spec.cls else {}
+    values = {}
+    for k, f in spec.fields.items():
+        if k not in t:
+            values[k] = defaults.get(k)
+            continue
+        name = f"{sec}.{k}"
+        v = _KINDS[f.kind](c, name, t[k], f)
+        if v is not None and f.check is not None:
+            f.check(c, name, v)
+        values[k] = v
+    return values

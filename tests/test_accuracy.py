@@ -13,6 +13,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -149,6 +150,52 @@ def test_exact_is_cached(study, monkeypatch):
     os.utime(d / "vol.h5", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     assert acc.exact_cache_key(scene, 1) != key
     os.utime(d / "vol.h5", ns=(st.st_atime_ns, st.st_mtime_ns))
+
+
+@pytest.fixture
+def small_scene(tmp_path):
+    """The study's scene file, with a volume file (its stamp is in the key)."""
+    write_volume(tmp_path / "vol.h5", 4)
+    (tmp_path / "small.toml").write_text(SCENE)
+    return tmp_path / "small.toml"
+
+
+def test_variant_is_the_scene_with_those_fields(small_scene):
+    scene = load_scene(small_scene)
+    v = acc.variant(scene, "exact", (4, 5, 6), 0.25)
+    parsed = load_scene(small_scene, ["render.shading=exact", "shadow.resolution=[4, 5, 6]",
+                                      "light.step=0.25"])
+    assert v == parsed and v.content_hash() == parsed.content_hash()
+    assert v.content_hash() != scene.content_hash()
+    assert acc.variant(scene, scene.render.shading) == scene
+    assert acc.variant(scene, "none").render == replace(scene.render, shading="none")
+
+
+@pytest.mark.parametrize("override", [
+    "shadow.resolution=[4, 4, 4]", "shadow.exchange=allgather", "shadow.exchange=exit-faces",
+    "shadow.traversal=all-domains", "render.shading=none", "render.shading=exact",
+    "light.step=0.5",          # = render.step: the effective light step is the same
+])
+def test_exact_cache_key_ignores_what_exact_does_not_use(small_scene, override):
+    base = acc.exact_cache_key(load_scene(small_scene), 1)
+    assert acc.exact_cache_key(load_scene(small_scene, [override]), 1) == base
+
+
+@pytest.mark.parametrize("override", [
+    "camera.fov=30", "camera.width=40", "camera.position=[60, 40, 71]", "render.step=0.25",
+    "render.ambient=0.3", "light.step=0.25", "light.position=[-20, 50, 11]",
+    "transfer_function.range=auto", "transfer_function.unit_distance=2",
+    "transfer_function.points=[[0, 0, 0, 0, 0], [1, 1, 1, 1, 0.4]]", "volume.dataset=/other",
+    "volume.spacing=[1, 1, 2]", "volume.origin=[0, 0, 1]", "phong.diffuse=0.5", "device.select=0:0",
+])
+def test_exact_cache_key_follows_what_exact_uses(small_scene, override):
+    base = acc.exact_cache_key(load_scene(small_scene), 1)
+    assert acc.exact_cache_key(load_scene(small_scene, [override]), 1) != base
+    # a replace()d scene: the same key as the parsed one
+    scene = load_scene(small_scene)
+    changed = replace(scene, light=replace(scene.light, step=0.125))
+    assert acc.exact_cache_key(changed, 1) == acc.exact_cache_key(
+        load_scene(small_scene, ["light.step=0.125"]), 1) != base
 
 
 def test_cheapest(study):

@@ -8,6 +8,7 @@ whatever the file or table holds (checked with hypothesis).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import datetime as dt
 import math
 import re
@@ -25,7 +26,9 @@ try:
 except ImportError:  # plain `pytest` from elsewhere: the repository root is ours
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from miniapp import scene as S
 from miniapp.errors import SceneError
+from miniapp.registry import EXCHANGE_MODES, SHADING_MODES, TRAVERSALS
 from miniapp.scene import (
     Camera, Light, PhongSpec, RenderSpec, Scene, ShadowSpec, TransferFunction,
     VolumeSpec, apply_overrides, load_scene, parse_override, scene_from_table,
@@ -235,16 +238,32 @@ def test_partial_phong_and_extensions(tmp_path):
     assert s.device == "0:1"
 
 
-@pytest.mark.parametrize("mode", ["allreduce", "allgather", "exit-faces"])
+@pytest.mark.parametrize("mode", EXCHANGE_MODES)
 def test_exchange_modes(tmp_path, mode):
     p = _write(tmp_path, MINIMAL)
     assert load_scene(p, [f"shadow.exchange={mode}"]).shadow.exchange == mode
 
 
-@pytest.mark.parametrize("mode", ["none", "shadow", "exact", "phong"])
+@pytest.mark.parametrize("mode", SHADING_MODES)
 def test_shading_modes(tmp_path, mode):
     p = _write(tmp_path, MINIMAL)
     assert load_scene(p, [f"render.shading={mode}"]).render.shading == mode
+
+
+@pytest.mark.parametrize("mode", TRAVERSALS)
+def test_traversals(tmp_path, mode):
+    p = _write(tmp_path, MINIMAL)
+    assert load_scene(p, [f"shadow.traversal={mode}"]).shadow.traversal == mode
+
+
+@pytest.mark.parametrize("field, names", [("render.shading", SHADING_MODES),
+                                          ("shadow.exchange", EXCHANGE_MODES),
+                                          ("shadow.traversal", TRAVERSALS)])
+def test_choices_come_from_the_registry(tmp_path, field, names):
+    p = _write(tmp_path, MINIMAL)
+    with pytest.raises(SceneError) as ei:
+        load_scene(p, [f"{field}=no-such-name"])
+    assert str(ei.value) == f"{p}: {field}: must be one of {', '.join(names)}, got 'no-such-name'"
 
 
 def test_volume_file_relative_to_scene_folder(tmp_path, monkeypatch):
@@ -404,6 +423,106 @@ BAD = [
 ]
 
 
+# The whole message after the path, for every BAD case: the text of the
+# pre-schema parser (d86dd80), kept word for word.
+BAD_MESSAGES = {
+    'unknown-field':
+        'camera.zoom: unknown field (known: position, look_at, up, fov, width, height)',
+    'unknown-field-nested-table': 'render.extra: unknown field (known: shading, step, ambient)',
+    'unknown-section':
+        'lights: unknown section (known: volume, transfer_function, camera, render, light, shadow, phong, device)',
+    'unknown-top-level-key':
+        'fov: unknown section (known: volume, transfer_function, camera, render, light, shadow, phong, device)',
+    'section-not-table': 'camera: must be a table',
+    'missing-section-light': 'light: missing section',
+    'missing-section-volume': 'volume: missing section',
+    'missing-section-shadow': 'shadow: missing section',
+    'missing-volume.file': 'volume.file: missing required field',
+    'missing-camera.fov': 'camera.fov: missing required field',
+    'missing-tf.points': 'transfer_function.points: missing required field',
+    'missing-tf.range': 'transfer_function.range: missing required field',
+    'missing-shadow.resolution': 'shadow.resolution: missing required field',
+    'missing-render.step': 'render.step: missing required field',
+    'missing-light.position': 'light.position: missing required field',
+    'fov-string': "camera.fov: must be a number, got 'wide'",
+    'width-float': 'camera.width: must be an integer, got 512.0',
+    'resolution-float': 'shadow.resolution[1]: must be an integer, got 64.0',
+    'file-number': 'volume.file: must be a non-empty string, got 3',
+    'file-empty': "volume.file: must be a non-empty string, got ''",
+    'dataset-list': "volume.dataset: must be a non-empty string, got ['/data']",
+    'shading-number': 'render.shading: must be one of none, shadow, exact, phong, got 1',
+    'device-select-number': 'device.select: must be a non-empty string, got 0',
+    'date-for-number': 'render.step: must be a number, got datetime.date(2020, 1, 1)',
+    'fov-bool': 'camera.fov: must be a number, got True',
+    'step-bool': 'render.step: must be a number, got False',
+    'width-bool': 'camera.width: must be an integer, got True',
+    'position-bool': 'camera.position[1]: must be a number, got True',
+    'resolution-bool': 'shadow.resolution[0]: must be an integer, got True',
+    'position-string': "camera.position: must be a list of 3 numbers, got '300, 200, 260'",
+    'resolution-string': "shadow.resolution: must be a list of 3 numbers, got '64'",
+    'points-string':
+        "transfer_function.points: must be a non-empty list of [u, r, g, b, a], got 'linear'",
+    'range-string': 'transfer_function.range: must be [min, max] or "auto", got \'automatic\'',
+    'spacing-string': "volume.spacing: must be a list of 3 numbers, got '1'",
+    'range-table':
+        'transfer_function.range: must be [min, max] or "auto", got {\'min\': 0, \'max\': 1}',
+    'fov-nan': 'camera.fov: must be finite, got nan',
+    'step-inf': 'render.step: must be finite, got inf',
+    'light-step-nan': 'light.step: must be finite, got nan',
+    'position-nan': 'camera.position[1]: must be finite, got nan',
+    'light-position-inf': 'light.position[0]: must be finite, got -inf',
+    'range-inf': 'transfer_function.range[1]: must be finite, got inf',
+    'points-nan': 'transfer_function.points[0][4]: must be finite, got nan',
+    'origin-nan': 'volume.origin[0]: must be finite, got nan',
+    'ambient-inf': 'render.ambient: must be finite, got -inf',
+    'unit-distance-nan': 'transfer_function.unit_distance: must be finite, got nan',
+    'phong-inf': 'phong.shininess: must be finite, got inf',
+    'step-negative': 'render.step: must be > 0, got -0.5',
+    'step-zero': 'render.step: must be > 0, got 0.0',
+    'light-step-negative': 'light.step: must be > 0, got -1.0',
+    'fov-zero': 'camera.fov: must be in (0, 180), got 0.0',
+    'fov-180': 'camera.fov: must be in (0, 180), got 180.0',
+    'fov-negative': 'camera.fov: must be in (0, 180), got -30.0',
+    'fov-huge': 'camera.fov: must be in (0, 180), got 270.0',
+    'up-parallel': 'camera.up: is parallel to the view direction (look_at - position)',
+    'up-antiparallel': 'camera.up: is parallel to the view direction (look_at - position)',
+    'up-zero': 'camera.up: must not be zero',
+    'look-at-equals-position': 'camera.look_at: must differ from camera.position',
+    'look-at-too-far': 'camera.look_at: is too far from camera.position',
+    'width-zero': 'camera.width: must be >= 1, got 0',
+    'height-negative': 'camera.height: must be >= 1, got -512',
+    'resolution-zero': 'shadow.resolution[0]: must be >= 2 vertices, got 0',
+    'resolution-negative': 'shadow.resolution[2]: must be >= 2 vertices, got -8',
+    'resolution-length': 'shadow.resolution: must be a list of 3 numbers, got [64, 64]',
+    'spacing-zero': 'volume.spacing[1]: must be > 0, got 0.0',
+    'spacing-negative': 'volume.spacing[0]: must be > 0, got -1.0',
+    'spacing-length': 'volume.spacing: must be a list of 3 numbers, got [1.0, 1.0]',
+    'unit-distance-zero': 'transfer_function.unit_distance: must be > 0, got 0.0',
+    'ambient-above-1': 'render.ambient: must be in [0, 1], got 1.5',
+    'phong-negative': 'phong.diffuse: must be >= 0, got -0.1',
+    'shading-unknown': "render.shading: must be one of none, shadow, exact, phong, got 'phongg'",
+    'shading-case': "render.shading: must be one of none, shadow, exact, phong, got 'Shadow'",
+    'exchange-unknown':
+        "shadow.exchange: must be one of allreduce, allgather, exit-faces, got 'broadcast'",
+    'traversal-unknown': "shadow.traversal: must be one of all-domains, block-walk, got 'random'",
+    'range-max-equals-min': 'transfer_function.range: max must be > min, got [0.5, 0.5]',
+    'range-max-below-min': 'transfer_function.range: max must be > min, got [1.0, 0.0]',
+    'range-length': 'transfer_function.range: must be a list of 2 numbers, got [0.0, 0.5, 1.0]',
+    'points-empty': 'transfer_function.points: must be a non-empty list of [u, r, g, b, a], got []',
+    'points-unsorted':
+        'transfer_function.points[2]: u must be sorted (non-decreasing), got 0.4 after 0.6',
+    'points-short': 'transfer_function.points[0]: must be [u, r, g, b, a], got [0.0, 0, 0, 0]',
+    'points-long': 'transfer_function.points[0]: must be [u, r, g, b, a], got [0.0, 0, 0, 0, 0, 0]',
+    'points-not-nested': 'transfer_function.points[0]: must be [u, r, g, b, a], got 0.0',
+    'points-u-above-1': 'transfer_function.points[1][0]: must be in [0, 1], got 1.5',
+    'points-u-negative': 'transfer_function.points[0][0]: must be in [0, 1], got -0.1',
+    'points-colour-negative': 'transfer_function.points[0][2]: must be in [0, 1], got -0.2',
+    'points-alpha-above-1': 'transfer_function.points[0][4]: must be in [0, 1], got 1.01',
+    'position-huge-int':
+        'camera.position[0]: is out of range, got 100000000000000000000000000000000000000000000000000000000...',
+}
+
+
 def _set(table: dict, dotted: str, value) -> None:
     *parents, last = dotted.split(".")
     node = table
@@ -431,6 +550,21 @@ def test_bad_scene_file(tmp_path, edits, field):
     with pytest.raises(SceneError) as ei:
         load_scene(path)
     _check_error(ei.value, path, field)
+
+
+def test_every_bad_case_has_its_message():
+    assert list(BAD_MESSAGES) == [i for i, _, _ in BAD]
+
+
+@pytest.mark.parametrize("case, edits", [pytest.param(i, e, id=i) for i, e, _ in BAD])
+def test_bad_scene_message_text(case, edits):
+    table = example_table()
+    for dotted, value in edits:
+        _set(table, dotted, value)
+    path = Path("some/dir/bad-table.toml")
+    with pytest.raises(SceneError) as ei:
+        scene_from_table(table, path)
+    assert str(ei.value) == f"{path}: {BAD_MESSAGES[case]}"
 
 
 @pytest.mark.parametrize("edits, field", [pytest.param(e, f, id=i) for i, e, f in BAD])
@@ -486,6 +620,101 @@ def test_scene_file_too_deeply_nested(tmp_path):
     with pytest.raises(SceneError) as ei:
         load_scene(path)
     assert str(ei.value).startswith(f"{path}: ")
+
+
+# ---------------------------------------------------------------------------
+# The schema (scene._SECTIONS) is what the parser runs on
+
+# kind -> (a value of the wrong type, the problem the message must give)
+WRONG_TYPE = {
+    "str": (3, "must be a non-empty string, got 3"),
+    "choice": (3, "must be one of {choices}, got 3"),
+    "float": ("x", "must be a number, got 'x'"),
+    "int": (1.5, "must be an integer, got 1.5"),
+    "vec3": ("x", "must be a list of 3 numbers, got 'x'"),
+    "ivec3": ("x", "must be a list of 3 numbers, got 'x'"),
+    "range": (5, 'must be [min, max] or "auto", got 5'),
+    "points": ("x", "must be a non-empty list of [u, r, g, b, a], got 'x'"),
+}
+SCHEMA_FIELDS = [(sec, k, f) for sec, spec in S._SECTIONS.items() for k, f in spec.fields.items()]
+
+
+def test_every_kind_has_a_wrong_type_case():
+    assert set(WRONG_TYPE) == set(S._KINDS)
+    assert {f.kind for _, _, f in SCHEMA_FIELDS} == set(S._KINDS)      # no kind unused
+
+
+@pytest.mark.parametrize("sec, key, field", SCHEMA_FIELDS,
+                         ids=[f"{s}.{k}" for s, k, _ in SCHEMA_FIELDS])
+def test_every_field_rejects_a_wrong_type(sec, key, field):
+    table = example_table()
+    value, problem = WRONG_TYPE[field.kind]
+    table.setdefault(sec, {})[key] = value
+    path = Path("d/wrong.toml")
+    with pytest.raises(SceneError) as ei:
+        scene_from_table(table, path)
+    problem = problem.format(choices=", ".join(field.choices))
+    assert str(ei.value) == f"{path}: {sec}.{key}: {problem}"
+
+
+@pytest.mark.parametrize("kind, value, index, problem", [
+    ("vec3", [1.0, "a", 2.0], 1, "must be a number, got 'a'"),
+    ("vec3", [1.0, 2.0, True], 2, "must be a number, got True"),
+    ("ivec3", [2, 2.5, 2], 1, "must be an integer, got 2.5"),
+    ("ivec3", ["2", 2, 2], 0, "must be an integer, got '2'"),
+    ("range", [0.0, "1"], 1, "must be a number, got '1'"),
+    ("points", [[0, 0, 0, 0, "a"]], 0, "must be a number, got 'a'"),
+])
+def test_kinds_check_every_element(kind, value, index, problem):
+    c = S._Checker(Path("k.toml"))
+    with pytest.raises(SceneError) as ei:
+        S._KINDS[kind](c, "sec.f", value, S.Field(kind))
+    where = f"sec.f[{index}][4]" if kind == "points" else f"sec.f[{index}]"
+    assert str(ei.value) == f"k.toml: {where}: {problem}"
+
+
+@pytest.mark.parametrize("kind, raw, typed", [
+    ("str", "a", "a"), ("float", 2, 2.0), ("int", 3, 3), ("vec3", [1, 2, 3.5], (1.0, 2.0, 3.5)),
+    ("ivec3", [2, 3, 4], (2, 3, 4)), ("range", "auto", None), ("range", [0, 2], (0.0, 2.0)),
+    ("points", [[0, 0, 0, 0, 0], [1, 1, 1, 1, 1]], ((0.0,) * 5, (1.0,) * 5)),
+])
+def test_kinds_return_typed_values(kind, raw, typed):
+    v = S._KINDS[kind](S._Checker(Path("k.toml")), "sec.f", raw, S.Field(kind))
+    assert v == typed
+    assert [type(x) for x in (v if isinstance(v, tuple) else [v])] == \
+        [type(x) for x in (typed if isinstance(typed, tuple) else [typed])]
+
+
+def test_schema_matches_the_dataclasses():
+    scene_fields = [f.name for f in dataclasses.fields(Scene)]
+    assert scene_fields == ["path", *S._SECTIONS]          # a section per Scene field
+    assert "table" not in scene_fields
+    for sec, spec in S._SECTIONS.items():
+        if spec.cls is not None:
+            assert list(spec.fields) == [f.name for f in dataclasses.fields(spec.cls)], sec
+
+
+def test_the_schema_kind_is_what_is_checked(monkeypatch):
+    """Change a field's kind in the schema and the parser follows it."""
+    table = example_table()                                 # camera.fov = 30.0
+    assert scene_from_table(table, "x.toml").camera.fov == 30.0
+    monkeypatch.setitem(S._SECTIONS["camera"].fields, "fov", S.Field("int"))
+    with pytest.raises(SceneError) as ei:
+        scene_from_table(table, "x.toml")
+    assert str(ei.value) == "x.toml: camera.fov: must be an integer, got 30.0"
+    # and its check
+    monkeypatch.setitem(S._SECTIONS["render"].fields, "step",
+                        S.Field("float", check=S._limit(lambda v: v > 1, "> 1")))
+    table["camera"]["fov"] = 30
+    with pytest.raises(SceneError) as ei:
+        scene_from_table(table, "x.toml")
+    assert str(ei.value) == "x.toml: render.step: must be > 1, got 0.5"
+
+
+def test_optional_fields_take_the_dataclass_defaults(monkeypatch):
+    """A default lives in one place: the dataclass field."""
+    monkeypatch.setattr(S.ShadowSpec.__dataclass_fields__["traversal"], "default", "all-domains")
+    assert scene_from_table(example_table(), "x.toml").shadow.traversal == "all-domains"
 
 
 # ---------------------------------------------------------------------------
@@ -626,9 +855,9 @@ def test_override_keeps_datetimes():
 # ---------------------------------------------------------------------------
 # content_hash
 
-def test_content_hash_equal_for_equal_tables(tmp_path):
+def test_content_hash_equal_for_equal_values(tmp_path):
     a = scene_from_table(example_table(), tmp_path / "a.toml")
-    b = scene_from_table(example_table(), tmp_path / "other" / "b.toml")
+    b = scene_from_table(example_table(), tmp_path / "b.toml")
     assert a.content_hash() == b.content_hash()
     # the order of sections and keys does not matter
     t = example_table()
@@ -638,6 +867,94 @@ def test_content_hash_equal_for_equal_tables(tmp_path):
     p = _write(tmp_path, EXAMPLE)
     assert load_scene(p).content_hash() == load_scene(p).content_hash() == a.content_hash()
     assert re.fullmatch(r"[0-9a-f]{16}", a.content_hash())
+    # spelled differently, parsed the same: 30 and 30.0, defaults written out or not
+    t = example_table()
+    t["camera"]["fov"] = 30
+    t["shadow"]["exchange"] = "allreduce"
+    del t["phong"]
+    assert scene_from_table(t, tmp_path / "d.toml").content_hash() == a.content_hash()
+
+
+def test_content_hash_follows_the_volume_file_not_the_scene_file(tmp_path):
+    a = scene_from_table(example_table(), tmp_path / "a.toml")
+    # another folder, the same relative volume path: another volume file
+    b = scene_from_table(example_table(), tmp_path / "other" / "b.toml")
+    assert b.volume.file != a.volume.file and b.content_hash() != a.content_hash()
+    # another folder, the same volume file named absolutely: the same scene
+    t = example_table()
+    t["volume"]["file"] = str(a.volume.file)
+    c = scene_from_table(t, tmp_path / "other" / "c.toml")
+    assert c.volume == a.volume and c.content_hash() == a.content_hash()
+
+
+def test_content_hash_of_a_replaced_scene(tmp_path):
+    p = _write(tmp_path, EXAMPLE)
+    base = load_scene(p)
+    parsed = load_scene(p, ["camera.fov=45", "shadow.resolution=[8, 9, 10]", "light.step=0.25"])
+    made = dataclasses.replace(
+        base, camera=dataclasses.replace(base.camera, fov=45.0),
+        shadow=dataclasses.replace(base.shadow, resolution=(8, 9, 10)),
+        light=dataclasses.replace(base.light, step=0.25))
+    assert made == parsed and made.content_hash() == parsed.content_hash()
+    assert made.content_hash() != base.content_hash()
+    # equal values of another Python type hash the same: 45 == 45.0
+    as_int = dataclasses.replace(made, camera=dataclasses.replace(made.camera, fov=45))
+    assert as_int == parsed and as_int.content_hash() == made.content_hash()
+    # and back again
+    undone = dataclasses.replace(made, camera=base.camera, shadow=base.shadow, light=base.light)
+    assert undone.content_hash() == base.content_hash()
+
+
+def _other(v):
+    """A value of the same type as v that is not equal to it."""
+    if v is None:
+        return (1.0, 2.0, 3.0)           # origin/spacing (a vector), range (any pair)
+    if isinstance(v, str):
+        return v + "x"
+    if isinstance(v, Path):
+        return v.with_name("other.h5")
+    if isinstance(v, (int, float)):
+        return v + 1 if v < 1 else v / 2
+    if isinstance(v, tuple):
+        return (_other(v[0]), *v[1:])
+    raise TypeError(v)
+
+
+def _all_fields():
+    s = scene_from_table(example_table(), "x.toml")
+    for f in dataclasses.fields(s):
+        part = getattr(s, f.name)
+        if f.name == "path":
+            continue
+        if dataclasses.is_dataclass(part):
+            for g in dataclasses.fields(part):
+                yield f.name, g.name
+        else:
+            yield f.name, None
+
+
+@pytest.mark.parametrize("section, name", list(_all_fields()),
+                         ids=[f"{a}.{b}" if b else a for a, b in _all_fields()])
+def test_content_hash_changes_with_any_replaced_field(section, name):
+    s = scene_from_table(example_table(), "x.toml")
+    part = getattr(s, section)
+    if name is None:
+        changed = dataclasses.replace(s, **{section: _other(part)})
+    else:
+        value = _other(getattr(part, name))
+        changed = dataclasses.replace(s, **{section: dataclasses.replace(part, **{name: value})})
+    assert changed != s
+    assert changed.content_hash() != s.content_hash()
+    # the file's own name plays no part
+    assert dataclasses.replace(s, path=Path("elsewhere/y.toml")).content_hash() == s.content_hash()
+
+
+def test_every_scene_field_is_covered_by_the_hash_test():
+    covered = {(a, b) for a, b in _all_fields()}
+    assert ("camera", "fov") in covered and ("device", None) in covered
+    expected = sum(len(dataclasses.fields(spec.cls)) if spec.cls else 1
+                   for spec in S._SECTIONS.values())
+    assert len(covered) == expected == 25
 
 
 @pytest.mark.parametrize("override", [
@@ -663,8 +980,7 @@ KNOWN_NAMES = sorted({"volume", "transfer_function", "camera", "render", "light"
                       "unit_distance", "points", "position", "look_at", "up", "fov", "width",
                       "height", "shading", "step", "ambient", "resolution", "exchange",
                       "traversal", "diffuse", "specular", "shininess", "select"})
-KNOWN_WORDS = ["none", "shadow", "exact", "phong", "auto", "allreduce", "allgather",
-               "exit-faces", "all-domains", "block-walk", "0:0", "", "/data", "x.h5"]
+KNOWN_WORDS = [*SHADING_MODES, "auto", *EXCHANGE_MODES, *TRAVERSALS, "0:0", "", "/data", "x.h5"]
 
 _text = st.text(st.characters(exclude_categories=("Cs",)), max_size=12)
 keys = st.sampled_from(KNOWN_NAMES) | _text
@@ -774,12 +1090,12 @@ def _check_scene(s: Scene) -> None:
     assert type(cam.width) is int and type(cam.height) is int and cam.width >= 1 <= cam.height
     view = [b - a for a, b in zip(cam.position, cam.look_at)]
     assert finite(*view) and any(view)
-    assert s.render.shading in ("none", "shadow", "exact", "phong")
+    assert s.render.shading in SHADING_MODES
     assert finite(s.render.step, s.render.ambient, s.light.step, *s.light.position)
     assert s.render.step > 0 and s.light.step > 0 and 0 <= s.render.ambient <= 1
     assert all(type(r) is int and r >= 2 for r in s.shadow.resolution)
-    assert s.shadow.exchange in ("allreduce", "allgather", "exit-faces")
-    assert s.shadow.traversal in ("all-domains", "block-walk")
+    assert s.shadow.exchange in EXCHANGE_MODES
+    assert s.shadow.traversal in TRAVERSALS
     assert finite(s.phong.diffuse, s.phong.specular, s.phong.shininess)
     assert min(s.phong.diffuse, s.phong.specular, s.phong.shininess) >= 0
     assert s.device is None or (isinstance(s.device, str) and s.device)

@@ -15,13 +15,15 @@ import statistics
 import sys
 from dataclasses import replace
 
+from miniapp.registry import SHADING_MODES
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="miniapp-bench", description=__doc__.splitlines()[0])
     p.add_argument("scene")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--modes", nargs="+", default=["none", "shadow", "phong"],
-                   choices=["none", "shadow", "exact", "phong"])
+                   choices=SHADING_MODES)
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--device")
     p.add_argument("--csv", help="append every run's timing rows (miniapp-render's columns)")
