@@ -398,28 +398,22 @@ def read_csv(path) -> list[dict]:
     return rows
 
 
-def plot(rows: Sequence[dict], path, title: str | None = None) -> Path:
-    """accuracy.png: (left) total time against RMSE, one line per light step,
-    points labelled by shadow resolution, `exact`'s time as a line and
-    `none` / `phong` as single points; (right) RMSE against resolution."""
-    import matplotlib
-    matplotlib.use("Agg")
+_TINY_RMSE = 1e-6          # an exact match, drawn on a log axis
+
+
+def _res_n(r) -> int:
+    return int(np.prod([int(v) for v in str(r["shadow_resolution"]).split("x")]))
+
+
+def _plot_shadow_sweep(ax, ax2, shadow) -> None:
+    """One line per light step: time against RMSE (left), RMSE against resolution (right)."""
     import matplotlib.pyplot as plt
-
-    path = Path(path)
-    shadow = [r for r in rows if r["shading"] == "shadow"]
     steps = sorted({float(r["light_step"]) for r in shadow})
-    tiny = 1e-6
-
-    def res_n(r):
-        return int(np.prod([int(v) for v in str(r["shadow_resolution"]).split("x")]))
-
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11.5, 4.8), constrained_layout=True)
     cmap = plt.get_cmap("viridis")
     for i, step in enumerate(steps):
-        pts = sorted((r for r in shadow if float(r["light_step"]) == step), key=res_n)
+        pts = sorted((r for r in shadow if float(r["light_step"]) == step), key=_res_n)
         col = cmap(i / max(1, len(steps) - 1) * 0.85)
-        x = [max(float(r["rmse"]), tiny) for r in pts]
+        x = [max(float(r["rmse"]), _TINY_RMSE) for r in pts]
         y = [float(r["total_seconds"]) for r in pts]
         ax.plot(x, y, "o-", color=col, label=f"shadow, light step {step:g}")
         for xi, yi, r in zip(x, y, pts):
@@ -428,21 +422,26 @@ def plot(rows: Sequence[dict], path, title: str | None = None) -> Path:
             lab = parts[0] if len(set(parts)) == 1 else lab
             ax.annotate(lab, (xi, yi), textcoords="offset points", xytext=(4, 4),
                         fontsize=8, color=col)
-        ax2.plot([round(res_n(r) ** (1 / 3)) for r in pts], x, "o-", color=col,
+        ax2.plot([round(_res_n(r) ** (1 / 3)) for r in pts], x, "o-", color=col,
                  label=f"light step {step:g}")
+
+
+def _plot_references(ax, ax2, rows) -> None:
+    """`exact`'s time as a line; `none` and `phong` as points and RMSE lines."""
     for r in rows:
         if r["shading"] == "exact":
             ax.axhline(float(r["total_seconds"]), color="k", ls="--", lw=1,
                        label=f"exact ({float(r['total_seconds']):.2f} s)")
         elif r["shading"] in ("none", "phong"):
-            mk = "s" if r["shading"] == "none" else "^"
-            ax.plot([max(float(r["rmse"]), tiny)], [float(r["total_seconds"])], mk,
-                    color="tab:red" if r["shading"] == "none" else "tab:orange",
-                    label=f"{r['shading']} (no shadows)" if r["shading"] == "none"
-                    else "phong (no shadows)")
-            ax2.axhline(max(float(r["rmse"]), tiny), ls=":", lw=1,
-                        color="tab:red" if r["shading"] == "none" else "tab:orange",
+            colour = "tab:red" if r["shading"] == "none" else "tab:orange"
+            ax.plot([max(float(r["rmse"]), _TINY_RMSE)], [float(r["total_seconds"])],
+                    "s" if r["shading"] == "none" else "^", color=colour,
+                    label=f"{r['shading']} (no shadows)")
+            ax2.axhline(max(float(r["rmse"]), _TINY_RMSE), ls=":", lw=1, color=colour,
                         label=r["shading"])
+
+
+def _style_axes(ax, ax2, shadow) -> None:
     from matplotlib.ticker import FuncFormatter, LogLocator, NullLocator
     plain = FuncFormatter(lambda v, _: f"{v:g}")
     ax.set_xscale("log")
@@ -452,7 +451,7 @@ def plot(rows: Sequence[dict], path, title: str | None = None) -> Path:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     ax2.set_xscale("log", base=2)
-    ticks = sorted({round(res_n(r) ** (1 / 3)) for r in shadow})
+    ticks = sorted({round(_res_n(r) ** (1 / 3)) for r in shadow})
     if ticks:
         ax2.set_xticks(ticks)
         ax2.set_xticklabels([str(t) for t in ticks])
@@ -466,17 +465,29 @@ def plot(rows: Sequence[dict], path, title: str | None = None) -> Path:
         axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
         axis.set_major_formatter(plain)
         axis.set_minor_formatter(FuncFormatter(lambda v, _: ""))
+
+
+def plot(rows: Sequence[dict], path, title: str | None = None) -> Path:
+    """accuracy.png: (left) total time against RMSE, one line per light step,
+    points labelled by shadow resolution, `exact`'s time as a line and
+    `none` / `phong` as single points; (right) RMSE against resolution."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    shadow = [r for r in rows if r["shading"] == "shadow"]
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11.5, 4.8), constrained_layout=True)
+    _plot_shadow_sweep(ax, ax2, shadow)
+    _plot_references(ax, ax2, rows)
+    _style_axes(ax, ax2, shadow)
     if title is None and rows:
         r0 = rows[0]
         title = f"{r0['scene']}: {r0['dims']} volume, {r0['ranks']} rank(s)"
     if title:
         fig.suptitle(title, fontsize=10)
-
-    def writer(f):
-        fig.savefig(f, format="png", dpi=110)
-
     try:
-        _save_atomic(path, writer)
+        _save_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
     finally:
         plt.close(fig)
     return path
