@@ -556,19 +556,9 @@ def test_every_bad_case_has_its_message():
     assert list(BAD_MESSAGES) == [i for i, _, _ in BAD]
 
 
-@pytest.mark.parametrize("case, edits", [pytest.param(i, e, id=i) for i, e, _ in BAD])
-def test_bad_scene_message_text(case, edits):
-    table = example_table()
-    for dotted, value in edits:
-        _set(table, dotted, value)
-    path = Path("some/dir/bad-table.toml")
-    with pytest.raises(SceneError) as ei:
-        scene_from_table(table, path)
-    assert str(ei.value) == f"{path}: {BAD_MESSAGES[case]}"
-
-
-@pytest.mark.parametrize("edits, field", [pytest.param(e, f, id=i) for i, e, f in BAD])
-def test_bad_scene_table(edits, field):
+@pytest.mark.parametrize("case, edits, field", [pytest.param(i, e, f, id=i) for i, e, f in BAD])
+def test_bad_scene_table(case, edits, field):
+    """Each bad table: the error names the field, in the exact words pinned."""
     table = example_table()
     for dotted, value in edits:
         _set(table, dotted, value)
@@ -576,6 +566,7 @@ def test_bad_scene_table(edits, field):
     with pytest.raises(SceneError) as ei:
         scene_from_table(table, path)
     _check_error(ei.value, path, field)
+    assert str(ei.value) == f"{path}: {BAD_MESSAGES[case]}"
 
 
 @pytest.mark.parametrize("text", [
