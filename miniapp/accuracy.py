@@ -111,12 +111,12 @@ def variant(scene: Scene, shading: str, resolution=None, light_step: float | Non
     """The scene with another shading (and shadow resolution, light step);
     content_hash() is over the typed values, so it follows."""
     render = replace(scene.render, shading=shading)
-    light, shadow = scene.light, scene.shadow
-    if light_step is not None:
-        light = replace(light, step=float(light_step))
+    lights, shadow = scene.lights, scene.shadow
+    if light_step is not None:          # every light's step
+        lights = tuple(replace(light, step=float(light_step)) for light in lights)
     if resolution is not None:
         shadow = replace(shadow, resolution=tuple(int(r) for r in resolution))
-    return replace(scene, render=render, light=light, shadow=shadow)
+    return replace(scene, render=render, lights=lights, shadow=shadow)
 
 
 # --------------------------------------------------------------------------- the exact cache
@@ -213,7 +213,7 @@ def exact_image(scene: Scene, comm=None, cache_dir=None, device: str | None = No
         _save_atomic(npy, lambda f: np.save(f, img))
         info = {"format": CACHE_FORMAT, "scene": str(scene.path), "ranks": comm.size,
                 "seconds": seconds, "device": result.device, "dims": dims,
-                "light_step": scene.light.step, "written": time.strftime("%Y-%m-%dT%H:%M:%S")}
+                "light_step": scene.lights[0].step, "written": time.strftime("%Y-%m-%dT%H:%M:%S")}
         _save_atomic(meta, lambda f: f.write(json.dumps(info, indent=1).encode()))
 
     pipeline.agree(comm, store)
@@ -246,7 +246,7 @@ def warm_up(scene: Scene, comm=None, device: str | None = None) -> None:
     before, cost more than later ones and would bias the first timing."""
     far = 1e6
     sc = replace(scene, render=replace(scene.render, step=far),
-                 light=replace(scene.light, step=far))
+                 lights=tuple(replace(light, step=far) for light in scene.lights))
     pipeline.run(sc, _comm(comm), pipeline.RunOptions(device=device))
 
 
@@ -306,7 +306,7 @@ def sweep(scene: Scene, resolutions, light_steps, comm=None, repeat: int = 3,
 
     base = {"scene": name, "dims": ex.dims, "ranks": comm.size}
     emit({**base, "device": ex.device, "shading": "exact", "shadow_resolution": "",
-          "light_step": scene.light.step, "shadow_seconds": 0.0,
+          "light_step": scene.lights[0].step, "shadow_seconds": 0.0,
           "render_seconds": ex.seconds, "total_seconds": ex.seconds,
           "rmse": 0.0, "psnr": math.inf, "ssim": 1.0, "max_alpha_diff": 0.0,
           # not CSV columns: where the reference came from

@@ -105,6 +105,11 @@ class Block:
         o, s = np.asarray(self.origin), np.asarray(self.spacing)
         return o + np.asarray(self.lo) * s, o + np.asarray(self.hi) * s
 
+    def volume_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """World-space box of the whole volume (every block's, the same)."""
+        o, s = np.asarray(self.origin), np.asarray(self.spacing)
+        return o, o + (np.asarray(self.dims) - 1) * s
+
     def closed(self) -> tuple[int, int, int]:
         """1 where the upper face is a global bound (samples on it are kept)."""
         return tuple(int(self.hi[a] == self.dims[a] - 1) for a in range(3))

@@ -15,7 +15,7 @@ import pyopencl as cl
 
 from .decomposition import Block
 from .device import Device
-from .kernels import i4, tf_struct, volume_struct
+from .kernels import i4, lights_array, tf_struct, volume_struct
 
 MACRO = 8   # macrocell size in cells (cl/common.h MACRO)
 
@@ -96,6 +96,27 @@ class DeviceBlock:
     def ratio(self, step: float) -> np.float32:
         """step / unit_distance, the exponent of the opacity correction (MODEL.md 2)."""
         return np.float32(step / self.unit_distance)
+
+
+@dataclass
+class DeviceLights:
+    """The scene's lights as light_t[] in a __constant buffer (MODEL.md 4):
+    `args` is (lights, nlights), as every kernel that reads them takes them."""
+    buffer: cl.Buffer
+    array: np.ndarray
+
+    @classmethod
+    def upload(cls, dev: Device, lights, db: DeviceBlock) -> "DeviceLights":
+        arr = lights_array(lights, db.unit_distance, db.block.volume_bounds())
+        return cls(dev.buffer(arr), arr)
+
+    @property
+    def count(self) -> int:
+        return len(self.array)
+
+    @property
+    def args(self) -> list:
+        return [self.buffer, np.int32(self.count)]
 
 
 def _volume_t(b: Block) -> np.ndarray:

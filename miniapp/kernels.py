@@ -21,8 +21,8 @@ CAMERA_T = np.dtype([("eye", ct.float4), ("forward", ct.float4), ("right", ct.fl
                      ("width", np.int32), ("height", np.int32), ("rect", ct.int4),
                      ("step", np.float32), ("r_view", np.float32), ("ambient", np.float32),
                      ("pad", np.float32)])
-LIGHT_T = np.dtype([("position", ct.float4), ("step", np.float32), ("r", np.float32),
-                    ("pad0", np.float32), ("pad1", np.float32)])
+LIGHT_T = np.dtype([("position", ct.float4), ("direction", ct.float4), ("step", np.float32),
+                    ("r", np.float32), ("intensity", np.float32), ("directional", np.int32)])
 GRID_T = np.dtype([("res", ct.int4), ("lo", ct.float4), ("hi", ct.float4)])
 PHONG_T = np.dtype([("diffuse", np.float32), ("specular", np.float32),
                     ("shininess", np.float32), ("pad", np.float32)])
@@ -68,8 +68,31 @@ def tf_struct(n_points: int, tf_range) -> np.ndarray:
     return pack(TF_T, smin=np.float32(smin), inv_srange=inv, n=n_points)
 
 
-def light_struct(position, step: float, r: float) -> np.ndarray:
-    return pack(LIGHT_T, position=f4(position), step=np.float32(step), r=np.float32(r))
+def first_corner(direction, lo, hi) -> np.ndarray:
+    """The corner c of the box [lo, hi] with the least c . d: a directional
+    light's rays start on the plane through it (MODEL.md 4)."""
+    d = np.asarray(direction, dtype=np.float64)
+    return np.where(d >= 0, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64))
+
+
+def light_struct(light, r, bounds) -> np.ndarray:
+    """light_t for a scene Light; `bounds` (lo, hi) are the whole volume's
+    (a directional light's start plane), `r` is step / unit_distance."""
+    if light.directional:
+        return pack(LIGHT_T, position=f4(first_corner(light.direction, *bounds)),
+                    direction=f4(light.direction), step=np.float32(light.step),
+                    r=np.float32(r), intensity=np.float32(light.intensity), directional=1)
+    return pack(LIGHT_T, position=f4(light.position), direction=f4((0.0, 0.0, 0.0)),
+                step=np.float32(light.step), r=np.float32(r),
+                intensity=np.float32(light.intensity), directional=0)
+
+
+def lights_array(lights, unit_distance: float, bounds) -> np.ndarray:
+    """light_t[] of a scene's lights, for a __constant buffer."""
+    out = np.zeros(len(lights), LIGHT_T)
+    for i, light in enumerate(lights):
+        out[i] = light_struct(light, np.float32(light.step / unit_distance), bounds)
+    return out
 
 
 def grid_struct(res, lo, hi) -> np.ndarray:

@@ -23,7 +23,7 @@ import numpy as np
 from .composite import COMPOSITORS
 from .decomposition import Block, Decomposition, decompose
 from .device import Device, describe, open_device, pick_device
-from .device_block import DeviceBlock
+from .device_block import DeviceBlock, DeviceLights
 from .errors import MiniappError
 from .output import check_output_path, write_image
 from .render import make_renderer, orbit_cameras
@@ -58,7 +58,7 @@ class RunResult:
     device: str
     written: list[str] = field(default_factory=list)
     nonfinite: int = 0
-    shadow_grids: list | None = None   # per rank (H, W, L), with keep_shadow
+    shadow_grids: list | None = None   # per rank (nlights, H, W, L), with keep_shadow
     opened: Device | None = None       # the device used, to pass to the next run
 
 
@@ -192,8 +192,10 @@ def _build(p: Plan, block: Block, whole: Block | None, tf_range):
     db = DeviceBlock.upload(dev, block, s.transfer_function, tf_range)
     wdb = (DeviceBlock.upload(dev, whole, s.transfer_function, tf_range, tf_points=db.tf_points)
            if whole is not None else None)
-    shadow = ShadowVolume(dev, db, s, p.decomp, p.comm) if p.shading == "shadow" else None
-    return dev, make_renderer(dev, db, s, shadow=shadow, whole=wdb), shadow
+    lights = DeviceLights.upload(dev, s.lights, db)
+    shadow = (ShadowVolume(dev, db, s, p.decomp, p.comm, lights) if p.shading == "shadow"
+              else None)
+    return dev, make_renderer(dev, db, s, shadow=shadow, whole=wdb, lights=lights), shadow
 
 
 def _frames(p: Plan, timer: PhaseTimer, renderer, setup_seconds: float):

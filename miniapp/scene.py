@@ -82,8 +82,16 @@ class RenderSpec:
 
 @dataclass(frozen=True)
 class Light:
-    position: tuple[float, float, float]
+    """A point light (`position`) or a directional light (`direction`, the way
+    its light travels, normalised), MODEL.md 4; exactly one of the two."""
+    position: tuple[float, float, float] | None
     step: float                # already defaulted to render.step
+    direction: tuple[float, float, float] | None = None
+    intensity: float = 1.0
+
+    @property
+    def directional(self) -> bool:
+        return self.direction is not None
 
 
 @dataclass(frozen=True)
@@ -107,7 +115,7 @@ class Scene:
     transfer_function: TransferFunction
     camera: Camera
     render: RenderSpec
-    light: Light
+    lights: tuple[Light, ...]             # [light] or one [[light]] table per light
     shadow: ShadowSpec
     phong: PhongSpec
     device: str | None = None             # [device] select = "0:0" (PYOPENCL_CTX syntax)
@@ -300,9 +308,22 @@ def _camera(c: _Checker, v: dict) -> Camera:
     return Camera(**v)
 
 
-def _light(c: _Checker, v: dict) -> Light:
+def _light(c: _Checker, v: dict, name: str = "light") -> Light:
+    """MODEL.md 4: exactly one of position and direction; a direction is a
+    non-zero vector, stored normalised; step defaults to render.step."""
     step = c.parts["render"].step if v["step"] is None else v["step"]
-    return Light(**{**v, "step": step})
+    pos, d = v["position"], v["direction"]
+    if (pos is None) == (d is None):
+        raise c.fail(name, "give exactly one of position (a point light) and direction "
+                     f"(a directional light), got {'both' if pos is not None else 'neither'}")
+    if d is not None:
+        n = math.hypot(*d)
+        if n == 0.0:
+            raise c.fail(f"{name}.direction", "must not be zero")
+        if not math.isfinite(n):
+            raise c.fail(f"{name}.direction", "is too large")
+        d = tuple(x / n for x in d)
+    return Light(pos, step, d, 1.0 if v["intensity"] is None else v["intensity"])
 
 
 # ---------------------------------------------------------------------------
@@ -326,6 +347,7 @@ class Section:
     fields: dict[str, Field]
     build: Callable[[_Checker, dict], Any] | None = None    # None: cls(**values)
     optional: bool = False
+    many: str | None = None      # also a list of tables ([[sec]]): the Scene field, a tuple
 
 
 _SECTIONS: dict[str, Section] = {
@@ -343,7 +365,9 @@ _SECTIONS: dict[str, Section] = {
         "shading": Field("choice", choices=SHADING_MODES),
         "step": Field("float", check=_positive), "ambient": _opt("float", _unit)}),
     "light": Section(Light, {
-        "position": Field("vec3"), "step": _opt("float", _positive)}, _light),   # default render.step
+        "position": _opt("vec3"), "step": _opt("float", _positive),   # step: default render.step
+        "direction": _opt("vec3"), "intensity": _opt("float", _non_negative)},
+        _light, many="lights"),
     "shadow": Section(ShadowSpec, {
         "resolution": Field("ivec3", check=_each(_vertices)),
         "exchange": _opt("choice", choices=EXCHANGE_MODES),
@@ -405,12 +429,27 @@ def apply_overrides(table: dict, overrides: Sequence[str]) -> dict:
         parts, value = parse_override(text)
         node = table
         for p in parts[:-1]:
-            nxt = node.setdefault(p, {})
+            nxt = _override_node(text, node, p)
             if not isinstance(nxt, dict):
                 raise SceneError(f"--set {text}: {p} is not a table")
             node = nxt
         node[parts[-1]] = value
     return table
+
+
+def _override_node(text: str, node: dict, part: str):
+    """The table `part` names in `node`: ``light`` (made if absent), or
+    ``light[1]``, one table of a [[light]] list."""
+    name, sep, index = part.partition("[")
+    if not sep:
+        return node.setdefault(part, {})
+    if not index.endswith("]") or not index[:-1].isdigit():
+        raise SceneError(f"--set {text}: bad key part {part!r}")
+    items, i = node.get(name), int(index[:-1])
+    if not isinstance(items, list) or i >= len(items):
+        have = len(items) if isinstance(items, list) else 0
+        raise SceneError(f"--set {text}: {name} has {have} [[{name}]] table(s), no [{i}]")
+    return items[i]
 
 
 def load_scene(path: str | Path, overrides: Sequence[str] = ()) -> Scene:
@@ -437,9 +476,22 @@ def scene_from_table(table: dict, path: str | Path) -> Scene:
     c = _Checker(Path(path))
     _check_layout(c, table)
     for sec, spec in _SECTIONS.items():
+        if spec.many:
+            c.parts[spec.many] = tuple(
+                spec.build(c, _read_fields(c, name, spec, t), name)
+                for name, t in _items(sec, table.get(sec)))
+            continue
         values = _read_fields(c, sec, spec, table.get(sec, {}))
         c.parts[sec] = spec.build(c, values) if spec.build else spec.cls(**values)
     return Scene(c.path, **c.parts)
+
+
+def _items(sec: str, t) -> list[tuple[str, dict]]:
+    """A section that may repeat: [sec] is one table named sec; [[sec]] a
+    list of them, named sec[0], sec[1], ..."""
+    if isinstance(t, dict):
+        return [(sec, t)]
+    return [(f"{sec}[{i}]", x) for i, x in enumerate(t)]
 
 
 def _check_layout(c: _Checker, table: dict) -> None:
@@ -447,7 +499,11 @@ def _check_layout(c: _Checker, table: dict) -> None:
     for sec in table:
         if sec not in _SECTIONS:
             raise c.fail(sec, f"unknown section (known: {', '.join(_SECTIONS)})")
-        if not isinstance(table[sec], dict):
+        t, many = table[sec], _SECTIONS[sec].many
+        if many and isinstance(t, list):
+            if not t or not all(isinstance(x, dict) for x in t):
+                raise c.fail(sec, f"must be a table, or a non-empty list of tables ([[{sec}]])")
+        elif not isinstance(t, dict):
             raise c.fail(sec, "must be a table")
     for sec, spec in _SECTIONS.items():
         t = table.get(sec)
@@ -455,12 +511,13 @@ def _check_layout(c: _Checker, table: dict) -> None:
             if spec.optional:
                 continue
             raise c.fail(sec, "missing section")
-        for k in t:
-            if k not in spec.fields:
-                raise c.fail(f"{sec}.{k}", f"unknown field (known: {', '.join(spec.fields)})")
-        for k, f in spec.fields.items():
-            if f.required and k not in t:
-                raise c.fail(f"{sec}.{k}", "missing required field")
+        for name, item in (_items(sec, t) if spec.many else [(sec, t)]):
+            for k in item:
+                if k not in spec.fields:
+                    raise c.fail(f"{name}.{k}", f"unknown field (known: {', '.join(spec.fields)})")
+            for k, f in spec.fields.items():
+                if f.required and k not in item:
+                    raise c.fail(f"{name}.{k}", "missing required field")
 
 
 def _read_fields(c: _Checker, sec: str, spec: Section, t: dict) -> dict:

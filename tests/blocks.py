@@ -8,7 +8,7 @@ import numpy as np
 from mpi4py import MPI
 
 from miniapp.decomposition import Block, decompose
-from miniapp.device_block import DeviceBlock
+from miniapp.device_block import DeviceBlock, DeviceLights
 from miniapp.render import make_renderer
 from miniapp.shadow import ShadowVolume
 
@@ -32,9 +32,10 @@ class OneBlock:
 
     def __init__(self, dev, scene, block: Block, tf_range, skip_empty: bool = True):
         self.db = DeviceBlock.upload(dev, block, scene.transfer_function, tf_range, skip_empty)
-        self.shadow = (ShadowVolume(dev, self.db, scene, None, MPI.COMM_SELF)
+        lights = DeviceLights.upload(dev, scene.lights, self.db)
+        self.shadow = (ShadowVolume(dev, self.db, scene, None, MPI.COMM_SELF, lights)
                        if scene.render.shading == "shadow" else None)
-        self.renderer = make_renderer(dev, self.db, scene, shadow=self.shadow)
+        self.renderer = make_renderer(dev, self.db, scene, shadow=self.shadow, lights=lights)
 
     @property
     def empty_fraction(self) -> float:
@@ -44,6 +45,10 @@ class OneBlock:
         self.shadow.local.run(self.shadow.grid, self.shadow.grid_t)
 
     def read_shadow(self) -> np.ndarray:
+        """The first light's grid (H, W, L); read_shadows() has every light's."""
+        return self.shadow.read()[0]
+
+    def read_shadows(self) -> np.ndarray:
         return self.shadow.read()
 
     def render(self, cam=None):

@@ -9,7 +9,8 @@ and then its own, run by miniapp.pipeline.run with keep_shadow=True.  The root
 saves with numpy.savez, for every configuration NAME:
 
     NAME/image          the composited image (H, W, 4)
-    NAME/grid<r>        rank r's shadow grid (H, W, L), where shading = "shadow"
+    NAME/grid<r>        rank r's shadow grid (H, W, L) of the first light, where
+                        shading = "shadow"; NAME/grid<r>.<l> light l's (l >= 1)
     NAME/bounds<r>      rank r's domain, lo.xyz and hi.xyz
     NAME/blocks         the block grid (BX, BY, BZ)
 
@@ -69,7 +70,9 @@ def main(argv=None) -> int:
                 out[f"{name}/blocks"] = np.array([int(v) for v in res.run["blocks"].split("x")])
                 if res.shadow_grids is not None:
                     for r, g in enumerate(res.shadow_grids):
-                        out[f"{name}/grid{r}"] = g
+                        out[f"{name}/grid{r}"] = g[0]          # the first light's
+                        for li in range(1, len(g)):
+                            out[f"{name}/grid{r}.{li}"] = g[li]
             # Every rank's domain, for the caller's checks.
             from miniapp import volume as io
             from miniapp.decomposition import decompose

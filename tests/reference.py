@@ -342,35 +342,69 @@ def _far_distance(p, lo, hi):
 
 
 def transmittance(field: Field, tf, light_pos, light_step, points):
-    """Exact ``T(x)`` (...,) at ``points`` (..., 3): MODEL.md section 4.
+    """Exact ``T(x)`` (...,) at ``points`` (..., 3) for a point light: MODEL.md 4.
 
     Light samples at ``s_k = k * light_step`` from the light toward x, every
     k >= 0 with ``s_k < |x - light|`` whose point ``light + s_k * dir`` lies
     inside the volume bounds; ``T = prod(1 - a'_n)`` with ``ds = light_step``;
     ``T = 1`` at ``x == light``.
     """
-    tf = resolve_tf(tf, field)
     L = np.asarray(light_pos, dtype=np.float64).reshape(3)
-    ls = float(light_step)
     pts = np.asarray(points, dtype=np.float64)
-    shape = pts.shape[:-1]
     P = pts.reshape(-1, 3)
-    N = P.shape[0]
-    T = np.ones(N)
-    if N == 0:
-        return T.reshape(shape)
     diff = P - L
     dist = np.linalg.norm(diff, axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         dirs = np.where(dist[:, None] > 0, diff / dist[:, None], 0.0)
+    origins = np.broadcast_to(L, P.shape)
+    return _march_light(field, tf, origins, dirs, dist, float(light_step)).reshape(pts.shape[:-1])
+
+
+def first_corner(field: Field, direction) -> np.ndarray:
+    """The corner c of the volume bounds with the least c . d (MODEL.md 4)."""
+    d = np.asarray(direction, dtype=np.float64)
+    return np.where(d >= 0, field.lo, field.hi)
+
+
+def transmittance_directional(field: Field, tf, direction, light_step, points):
+    """Exact ``T(x)`` for a directional light of unit direction d (MODEL.md 4):
+    with ``D = (x - c) . d`` for the first corner c, the ray starts at
+    ``q = x - D d`` and its samples are ``q + s_k d``, ``s_k = k step`` for
+    every k >= 0 with ``s_k < D`` inside the bounds; ``D <= 0``: T = 1."""
+    d = np.asarray(direction, dtype=np.float64).reshape(3)
+    d = d / np.linalg.norm(d)
+    pts = np.asarray(points, dtype=np.float64)
+    P = pts.reshape(-1, 3)
+    D = (P - first_corner(field, d)) @ d
+    origins = P - D[:, None] * d
+    dirs = np.broadcast_to(d, P.shape)
+    return _march_light(field, tf, origins, dirs, np.maximum(D, 0.0),
+                        float(light_step)).reshape(pts.shape[:-1])
+
+
+def light_transmittance(field: Field, tf, light, points):
+    """T_l at points for a scene Light (point or directional)."""
+    if getattr(light, "direction", None) is not None:
+        return transmittance_directional(field, tf, light.direction, light.step, points)
+    return transmittance(field, tf, light.position, light.step, points)
+
+
+def _march_light(field: Field, tf, origins, dirs, dist, ls):
+    """prod(1 - a'_n) over the samples origins + k ls dirs, k >= 0, k ls < dist,
+    inside the bounds (one ray per row)."""
+    tf = resolve_tf(tf, field)
+    N = origins.shape[0]
+    T = np.ones(N)
+    if N == 0:
+        return T
     has = dist > 0
-    kmin, kmax = _candidate_k(L, np.where(has[:, None], dirs, 1.0), field.lo, field.hi,
+    kmin, kmax = _candidate_k(origins, np.where(has[:, None], dirs, 1.0), field.lo, field.hi,
                               ls, dist)
     kmax = np.where(has, kmax, kmin - 1)
     count = np.maximum(kmax - kmin + 1, 0)
-    K = int(count.max()) if N else 0
+    K = int(count.max())
     if K == 0:
-        return T.reshape(shape)
+        return T
     per = max(1, _CHUNK // K)
     for s0 in range(0, N, per):
         sl = slice(s0, min(N, s0 + per))
@@ -379,7 +413,7 @@ def transmittance(field: Field, tf, light_pos, light_step, points):
             continue
         k = kmin[sl, None] + np.arange(Kc)[None, :]
         s = k * ls
-        q = L + s[..., None] * dirs[sl, None, :]
+        q = origins[sl, None, :] + s[..., None] * dirs[sl, None, :]
         valid = (k <= kmax[sl, None]) & (s < dist[sl, None])
         valid &= field.inside(q)
         vals, _ = field.value(q[valid])
@@ -387,7 +421,7 @@ def transmittance(field: Field, tf, light_pos, light_step, points):
         factor = np.ones(valid.shape)
         factor[valid] = 1.0 - ap
         T[sl] = np.prod(factor, axis=1)
-    return T.reshape(shape)
+    return T
 
 
 # ---------------------------------------------------------------------------
@@ -454,8 +488,10 @@ def _owner_box(points, dirs, boxes):
 # Section 5 and 3: shading and compositing
 
 
-def _phong(rgb, grad, x, light, cam, ambient, ph):
-    """VTK two-sided Blinn-Phong, white specular, no light attenuation."""
+def _phong(rgb, grad, x, lights, cam, ambient, ph):
+    """VTK two-sided Blinn-Phong summed over the lights (MODEL.md 5), white
+    specular, no light attenuation; l towards a point light, -d for a
+    directional one."""
     gn = np.linalg.norm(grad, axis=-1)
     good = np.isfinite(gn) & (gn > 0)
 
@@ -465,12 +501,19 @@ def _phong(rgb, grad, x, light, cam, ambient, ph):
             return np.where(nv > 0, v / nv, 0.0)
 
     n = unit(np.where(good[:, None], grad, 0.0))
-    l = unit(light - x)
     v = unit(cam - x)
-    h = unit(l + v)
-    ndl = np.abs(np.sum(n * l, axis=-1))
-    ndh = np.abs(np.sum(n * h, axis=-1))
-    c = rgb * (ambient + ph.diffuse * ndl)[:, None] + (ph.specular * ndh ** ph.shininess)[:, None]
+    diffuse = np.zeros(x.shape[0])
+    specular = np.zeros(x.shape[0])
+    for light in lights:
+        if getattr(light, "direction", None) is not None:
+            l = np.broadcast_to(-np.asarray(light.direction, dtype=np.float64), x.shape)
+        else:
+            l = unit(np.asarray(light.position, dtype=np.float64) - x)
+        h = unit(l + v)
+        i = float(getattr(light, "intensity", 1.0))
+        diffuse += i * np.abs(np.sum(n * l, axis=-1))
+        specular += i * np.abs(np.sum(n * h, axis=-1)) ** ph.shininess
+    c = rgb * (ambient + ph.diffuse * diffuse)[:, None] + (ph.specular * specular)[:, None]
     return np.where(good[:, None], c, rgb * ambient)
 
 
@@ -490,8 +533,7 @@ def render(scene, volume, origin, spacing, shading=None, shadow_boxes=None):
         raise ValueError(f"unknown shading {mode!r}")
     step = float(scene.render.step)
     ambient = float(scene.render.ambient)
-    light = np.asarray(scene.light.position, dtype=np.float64)
-    lstep = float(scene.light.step)
+    lights = scene.lights
 
     cam_o, dirs = camera_rays(scene.camera)
     hgt, wid = dirs.shape[:2]
@@ -502,8 +544,10 @@ def render(scene, volume, origin, spacing, shading=None, shadow_boxes=None):
     if mode == "shadow":
         boxes = ([(field.lo, field.hi)] if shadow_boxes is None
                  else [(np.asarray(lo, float), np.asarray(hi, float)) for lo, hi in shadow_boxes])
-        grids = [shadow_grid(field, tf, light, lstep, scene.shadow.resolution, lo, hi)
-                 for lo, hi in boxes]
+        # One grid per light and box: the exact T_l at the box's vertices.
+        grids = [[light_transmittance(field, tf, light,
+                                      grid_vertices(scene.shadow.resolution, lo, hi))
+                  for light in lights] for lo, hi in boxes]
 
     cap = float(_far_distance(cam_o, field.lo, field.hi)) + step
     kmin, kmax = _candidate_k(cam_o, D, field.lo, field.hi, step, cap)
@@ -531,18 +575,21 @@ def render(scene, volume, origin, spacing, shading=None, shadow_boxes=None):
         if mode == "none":
             c = rgb
         elif mode == "exact":
-            T = transmittance(field, tf, light, lstep, x)
-            c = rgb * (ambient + (1.0 - ambient) * T)[:, None]
+            # MODEL.md 4-5: S = sum_l intensity_l T_l, each T_l by a light march.
+            S = sum(float(light.intensity) * light_transmittance(field, tf, light, x)
+                    for light in lights)
+            c = rgb * (ambient + (1.0 - ambient) * S)[:, None]
         elif mode == "shadow":
             dx = np.broadcast_to(d[:, None, :], p.shape)[valid]
             owner = _owner_box(x, dx, boxes)
-            T = np.empty(x.shape[0])
+            S = np.zeros(x.shape[0])
             for b, (lo, hi) in enumerate(boxes):
                 m = owner == b
-                T[m] = interp_grid(grids[b], lo, hi, x[m])
-            c = rgb * (ambient + (1.0 - ambient) * T)[:, None]
+                for light, grid in zip(lights, grids[b]):
+                    S[m] += float(light.intensity) * interp_grid(grid, lo, hi, x[m])
+            c = rgb * (ambient + (1.0 - ambient) * S)[:, None]
         else:  # phong
-            c = _phong(rgb, field.gradient(x), x, light, cam_o, ambient, scene.phong)
+            c = _phong(rgb, field.gradient(x), x, lights, cam_o, ambient, scene.phong)
         # Transparent samples contribute nothing whatever their colour.
         c = np.where((ap > 0)[:, None], c, 0.0)
         A_s = np.zeros(valid.shape)
@@ -592,12 +639,14 @@ def metrics(img, ref, ssim=False):
 
 def make_scene(*, points, position, look_at, up=(0.0, 1.0, 0.0), fov=30.0,
                width=16, height=16, shading="none", step=0.5, ambient=0.2,
-               light=(0.0, 0.0, 0.0), light_step=None, resolution=(8, 8, 8),
+               light=(0.0, 0.0, 0.0), light_step=None, lights=None, resolution=(8, 8, 8),
                range=(0.0, 1.0), unit_distance=None, diffuse=0.7, specular=0.3,
                shininess=20.0, origin=None, spacing=None):
     """Build a ``miniapp.scene.Scene`` directly (no file, no validation).
 
     ``range=None`` is "auto"; ``unit_distance=None`` is min(spacing).
+    ``lights``: a list of dicts (position or direction, intensity, step) for
+    several lights; else one point light at ``light``.
     """
     from pathlib import Path
     from miniapp import scene as S
@@ -613,7 +662,23 @@ def make_scene(*, points, position, look_at, up=(0.0, 1.0, 0.0), fov=30.0,
             tuple(tuple(float(x) for x in p) for p in points)),
         camera=S.Camera(f3(position), f3(look_at), f3(up), float(fov), int(width), int(height)),
         render=S.RenderSpec(shading, float(step), float(ambient)),
-        light=S.Light(f3(light), float(step if light_step is None else light_step)),
+        lights=_make_lights(S, lights, light, step if light_step is None else light_step),
         shadow=S.ShadowSpec(tuple(int(r) for r in resolution)),
         phong=S.PhongSpec(float(diffuse), float(specular), float(shininess)),
     )
+
+
+def _make_lights(S, lights, light, light_step):
+    if lights is None:
+        return (S.Light(tuple(float(x) for x in light), float(light_step)),)
+    out = []
+    for item in lights:
+        d = item.get("direction")
+        if d is not None:
+            d = np.asarray(d, dtype=np.float64)
+            d = tuple(float(x) for x in d / np.linalg.norm(d))
+        pos = item.get("position")
+        out.append(S.Light(None if pos is None else tuple(float(x) for x in pos),
+                           float(item.get("step", light_step)), d,
+                           float(item.get("intensity", 1.0))))
+    return tuple(out)

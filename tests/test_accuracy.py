@@ -193,7 +193,7 @@ def test_exact_cache_key_follows_what_exact_uses(small_scene, override):
     assert acc.exact_cache_key(load_scene(small_scene, [override]), 1) != base
     # a replace()d scene: the same key as the parsed one
     scene = load_scene(small_scene)
-    changed = replace(scene, light=replace(scene.light, step=0.125))
+    changed = replace(scene, lights=(replace(scene.lights[0], step=0.125),))
     assert acc.exact_cache_key(changed, 1) == acc.exact_cache_key(
         load_scene(small_scene, ["light.step=0.125"]), 1) != base
 

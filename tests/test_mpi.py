@@ -286,7 +286,7 @@ def _reference_grids(work, light, bounds):
     sc = load_scene(work.root / "cube.toml")
     with h5py.File(work.root / "cube.h5") as f:
         field = R.Field(f["/data"][...], ORIGIN, SPACING)
-    return [R.shadow_grid(field, sc.transfer_function, np.asarray(light, float), sc.light.step,
+    return [R.shadow_grid(field, sc.transfer_function, np.asarray(light, float), sc.lights[0].step,
                           (10, 10, 10), b[:3], b[3:]) for b in bounds]
 
 

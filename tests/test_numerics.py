@@ -160,9 +160,14 @@ class Probe:
         x = np.asarray(x, F32).reshape(-1, 3)
         (T,) = self.call("p_light", (len(x),),
                          [self.inp(block.values.astype(F32)), vol_struct(block),
-                          *tf_args(self, points, srange), light_struct(light, step, r),
+                          *tf_args(self, points, srange), point_light(light, step, r),
                           self.inp(x)], [(len(x), F32)])
         return T
+
+
+def point_light(position, step, r):
+    from miniapp.scene import Light
+    return light_struct(Light(tuple(map(float, position)), float(step)), r, ((0, 0, 0), (1, 1, 1)))
 
 
 def vol_struct(b):

@@ -213,3 +213,78 @@ def test_empty_space_skipping_changes_nothing(device, shading):
     want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
     assert want[..., 3].max() > 0.3
     assert np.abs(img - want).max() <= MAX_ABS
+
+
+# ---------------------------------------------------------------------------
+# Several lights, directional lights (MODEL.md 4, 5, 6)
+
+LIGHTS = [dict(position=(-15.0, 40.0, 5.0), intensity=0.6, step=0.7),
+          dict(direction=(0.4, -1.0, -0.3), intensity=0.5, step=0.6),
+          dict(position=(30.0, 5.0, 35.0), intensity=0.3)]
+
+
+@pytest.mark.parametrize("shading", ["exact", "shadow", "phong"])
+def test_several_lights_match_reference(device, shading):
+    """S = sum_l intensity_l T_l (exact, shadow) and the Blinn-Phong sum over
+    the lights (phong), two point lights and a directional one, against the
+    float64 model."""
+    vol = blob_volume()
+    sc = scene_for(shading, lights=LIGHTS)
+    assert len(sc.lights) == 3 and sc.lights[1].directional
+    img, r = kernel_render(device, sc, vol)
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    m = ref.metrics(img, want)
+    assert want[..., 3].max() > 0.3
+    assert m["psnr"] >= PSNR_MIN, m
+    assert np.abs(img - want).max() <= MAX_ABS, m
+    # and not what one light alone gives: every light counts
+    one = ref.render(scene_for(shading, lights=LIGHTS[:1]), vol, (0, 0, 0), (1, 1, 1))
+    assert np.abs(one - want).max() > 100 * MAX_ABS
+    if shading == "shadow":
+        grids = r.read_shadows()
+        assert grids.shape == (3, 12, 12, 12)
+        field = ref.Field(vol)
+        for light, grid in zip(sc.lights, grids):
+            V = ref.grid_vertices(sc.shadow.resolution, field.lo, field.hi)
+            T = ref.light_transmittance(field, sc.transfer_function, light, V)
+            assert np.abs(grid - T).max() <= 3e-6
+
+
+@pytest.mark.parametrize("shading", ["exact", "shadow", "phong"])
+def test_two_half_lights_at_one_place_equal_one_light(device, shading):
+    """Two lights of intensity 0.5 at one place are one light of intensity 1:
+    0.5 T + 0.5 T = T in float arithmetic too, so to the bit."""
+    vol = blob_volume()
+    one = scene_for(shading, lights=[dict(position=(-15.0, 40.0, 5.0))])
+    two = scene_for(shading, lights=[dict(position=(-15.0, 40.0, 5.0), intensity=0.5)] * 2)
+    a, _ = kernel_render(device, one, vol)
+    b, _ = kernel_render(device, two, vol)
+    assert a[..., 3].max() > 0.3
+    np.testing.assert_array_equal(a, b)
+
+
+def test_directional_light_is_the_far_point_light_limit(device):
+    """MODEL.md 4: a point light R away along -d from the first corner, R a
+    whole number of light steps, tends to the directional light as R grows:
+    the mean |T_point - T_dir| over random points falls about tenfold per
+    decade of R (float64 model; measured 5.1e-3, 5.6e-4, 6.6e-5, 3.2e-6 for
+    R = 2e3 .. 2e6 steps).  The maximum does not: points whose D sits within
+    |x_perp|^2 / 2R of a sample keep a whole sample's difference, a set that
+    shrinks with R.  The kernels' directional light matches the model."""
+    vol = blob_volume()
+    d = np.array([0.3, -1.0, 0.2])
+    d /= np.linalg.norm(d)
+    step = 0.5
+    field = ref.Field(vol)
+    tf = scene_for("exact").transfer_function
+    X = np.random.default_rng(0).uniform(field.lo, field.hi, (2000, 3))
+    T_dir = ref.transmittance_directional(field, tf, d, step, X)
+    c = ref.first_corner(field, d)
+    means = [np.abs(ref.transmittance(field, tf, c - n * step * d, step, X) - T_dir).mean()
+             for n in (2e3, 2e4, 2e5, 2e6)]
+    assert all(a > 5 * b for a, b in zip(means, means[1:])) and means[-1] < 1e-5, means
+    sun = scene_for("exact", lights=[dict(direction=tuple(d), step=step)])
+    img, _ = kernel_render(device, sun, vol)
+    want = ref.render(sun, vol, (0, 0, 0), (1, 1, 1))
+    assert want[..., 3].max() > 0.3
+    assert np.abs(img - want).max() <= MAX_ABS

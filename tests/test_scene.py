@@ -201,7 +201,7 @@ def test_example_scene_values(tmp_path):
     assert s.camera == Camera((300.0, 200.0, 260.0), (63.5, 63.5, 63.5), (0.0, 1.0, 0.0),
                               30.0, 512, 512)
     assert s.render == RenderSpec("shadow", 0.5, 0.2)
-    assert s.light == Light((-100.0, 250.0, 60.0), 0.5)
+    assert s.lights == (Light((-100.0, 250.0, 60.0), 0.5),)
     assert s.shadow == ShadowSpec((64, 64, 64), "allreduce", "block-walk")
     assert s.phong == PhongSpec(0.7, 0.3, 20.0)
     assert s.device is None
@@ -219,7 +219,7 @@ def test_defaults(tmp_path):
     assert s.camera.fov == 30.0 and type(s.camera.fov) is float
     assert (s.camera.width, s.camera.height) == (320, 200)
     assert s.render == RenderSpec("exact", 0.25, 0.2)
-    assert s.light.step == 0.25                      # = render.step
+    assert s.lights[0].step == 0.25                      # = render.step
     assert s.shadow == ShadowSpec((32, 48, 64), "allreduce", "block-walk")
     assert s.phong == PhongSpec(0.7, 0.3, 20.0)
     assert s.device is None
@@ -328,7 +328,12 @@ BAD = [
     ("missing-tf.range", [("transfer_function.range", DELETE)], "transfer_function.range"),
     ("missing-shadow.resolution", [("shadow.resolution", DELETE)], "shadow.resolution"),
     ("missing-render.step", [("render.step", DELETE)], "render.step"),
-    ("missing-light.position", [("light.position", DELETE)], "light.position"),
+    ("missing-light.position", [("light.position", DELETE)], "light"),
+    ("light-both", [("light.direction", [0.0, -1.0, 0.0])], "light"),
+    ("light-direction-zero", [("light.position", DELETE), ("light.direction", [0, 0, 0])],
+     "light.direction"),
+    ("light-intensity-negative", [("light.intensity", -0.5)], "light.intensity"),
+    ("light-color", [("light.color", [1, 1, 1])], "light.color"),
     # wrong types
     ("fov-string", [("camera.fov", "wide")], "camera.fov"),
     ("width-float", [("camera.width", 512.0)], "camera.width"),
@@ -443,7 +448,13 @@ BAD_MESSAGES = {
     'missing-tf.range': 'transfer_function.range: missing required field',
     'missing-shadow.resolution': 'shadow.resolution: missing required field',
     'missing-render.step': 'render.step: missing required field',
-    'missing-light.position': 'light.position: missing required field',
+    'missing-light.position': 'light: give exactly one of position (a point light) and '
+                              'direction (a directional light), got neither',
+    'light-both': 'light: give exactly one of position (a point light) and direction '
+                  '(a directional light), got both',
+    'light-direction-zero': 'light.direction: must not be zero',
+    'light-intensity-negative': 'light.intensity: must be >= 0, got -0.5',
+    'light-color': 'light.color: unknown field (known: position, step, direction, intensity)',
     'fov-string': "camera.fov: must be a number, got 'wide'",
     'width-float': 'camera.width: must be an integer, got 512.0',
     'resolution-float': 'shadow.resolution[1]: must be an integer, got 64.0',
@@ -678,7 +689,8 @@ def test_kinds_return_typed_values(kind, raw, typed):
 
 def test_schema_matches_the_dataclasses():
     scene_fields = [f.name for f in dataclasses.fields(Scene)]
-    assert scene_fields == ["path", *S._SECTIONS]          # a section per Scene field
+    # a Scene field per section: its name, or the tuple's name for one that repeats
+    assert scene_fields == ["path", *(spec.many or sec for sec, spec in S._SECTIONS.items())]
     assert "table" not in scene_fields
     for sec, spec in S._SECTIONS.items():
         if spec.cls is not None:
@@ -752,7 +764,7 @@ def test_overrides_applied(tmp_path):
     assert s.camera.fov == 45.0 and s.camera.width == 640 and s.camera.height == 512
     assert s.camera.position == (10.0, 20.5, 30.0)
     assert s.render.shading == "exact" and s.render.step == 0.125
-    assert s.light.step == 0.5                    # set in the file: not re-defaulted
+    assert s.lights[0].step == 0.5                    # set in the file: not re-defaulted
     assert s.shadow.exchange == "exit-faces" and s.shadow.traversal == "all-domains"
     assert s.transfer_function.range is None
     assert s.phong == PhongSpec(0.4, 0.3, 20.0)
@@ -764,12 +776,12 @@ def test_override_new_optional_fields(tmp_path):
     path = _write(tmp_path, MINIMAL)
     s = load_scene(path, ["light.step=0.1", "phong.shininess=5", "volume.spacing=[1, 2, 3]",
                           "transfer_function.unit_distance=2"])
-    assert s.light.step == 0.1
+    assert s.lights[0].step == 0.1
     assert s.phong == PhongSpec(0.7, 0.3, 5.0)
     assert s.volume.spacing == (1.0, 2.0, 3.0)
     assert s.transfer_function.unit_distance == 2.0
     # without the override, light.step follows render.step
-    assert load_scene(path, ["render.step=2"]).light.step == 2.0
+    assert load_scene(path, ["render.step=2"]).lights[0].step == 2.0
 
 
 def test_later_override_wins(tmp_path):
@@ -885,14 +897,14 @@ def test_content_hash_of_a_replaced_scene(tmp_path):
     made = dataclasses.replace(
         base, camera=dataclasses.replace(base.camera, fov=45.0),
         shadow=dataclasses.replace(base.shadow, resolution=(8, 9, 10)),
-        light=dataclasses.replace(base.light, step=0.25))
+        lights=(dataclasses.replace(base.lights[0], step=0.25),))
     assert made == parsed and made.content_hash() == parsed.content_hash()
     assert made.content_hash() != base.content_hash()
     # equal values of another Python type hash the same: 45 == 45.0
     as_int = dataclasses.replace(made, camera=dataclasses.replace(made.camera, fov=45))
     assert as_int == parsed and as_int.content_hash() == made.content_hash()
     # and back again
-    undone = dataclasses.replace(made, camera=base.camera, shadow=base.shadow, light=base.light)
+    undone = dataclasses.replace(made, camera=base.camera, shadow=base.shadow, lights=base.lights)
     assert undone.content_hash() == base.content_hash()
 
 
@@ -917,6 +929,8 @@ def _all_fields():
         part = getattr(s, f.name)
         if f.name == "path":
             continue
+        if isinstance(part, tuple) and part and dataclasses.is_dataclass(part[0]):
+            part = part[0]                       # lights: the first one's fields
         if dataclasses.is_dataclass(part):
             for g in dataclasses.fields(part):
                 yield f.name, g.name
@@ -929,11 +943,15 @@ def _all_fields():
 def test_content_hash_changes_with_any_replaced_field(section, name):
     s = scene_from_table(example_table(), "x.toml")
     part = getattr(s, section)
+    many = isinstance(part, tuple)
+    if many:
+        part = part[0]
     if name is None:
         changed = dataclasses.replace(s, **{section: _other(part)})
     else:
         value = _other(getattr(part, name))
-        changed = dataclasses.replace(s, **{section: dataclasses.replace(part, **{name: value})})
+        new = dataclasses.replace(part, **{name: value})
+        changed = dataclasses.replace(s, **{section: (new,) if many else new})
     assert changed != s
     assert changed.content_hash() != s.content_hash()
     # the file's own name plays no part
@@ -945,7 +963,7 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     assert ("camera", "fov") in covered and ("device", None) in covered
     expected = sum(len(dataclasses.fields(spec.cls)) if spec.cls else 1
                    for spec in S._SECTIONS.values())
-    assert len(covered) == expected == 25
+    assert len(covered) == expected == 27
 
 
 @pytest.mark.parametrize("override", [
@@ -1082,8 +1100,8 @@ def _check_scene(s: Scene) -> None:
     view = [b - a for a, b in zip(cam.position, cam.look_at)]
     assert finite(*view) and any(view)
     assert s.render.shading in SHADING_MODES
-    assert finite(s.render.step, s.render.ambient, s.light.step, *s.light.position)
-    assert s.render.step > 0 and s.light.step > 0 and 0 <= s.render.ambient <= 1
+    assert finite(s.render.step, s.render.ambient, s.lights[0].step, *s.lights[0].position)
+    assert s.render.step > 0 and s.lights[0].step > 0 and 0 <= s.render.ambient <= 1
     assert all(type(r) is int and r >= 2 for r in s.shadow.resolution)
     assert s.shadow.exchange in EXCHANGE_MODES
     assert s.shadow.traversal in TRAVERSALS
@@ -1149,3 +1167,63 @@ def test_property_random_files(prop_dir, data, overrides):
     path.write_bytes(data)
     _scene_or_scene_error(lambda: load_scene(path), path)
     _scene_or_scene_error(lambda: load_scene(path, overrides), path)
+
+
+# ---------------------------------------------------------------------------
+# Several lights, directional lights (MODEL.md 0 and 4)
+
+LIGHTS_TOML = '''
+[[light]]
+position = [-100.0, 250.0, 60.0]
+intensity = 0.6
+
+[[light]]
+direction = [0.0, -2.0, 0.0]
+step = 0.25
+'''
+
+
+def test_several_lights_parse(tmp_path):
+    text = EXAMPLE[:EXAMPLE.index("[light]")] + LIGHTS_TOML + EXAMPLE[EXAMPLE.index("[shadow]"):]
+    s = load_scene(_write(tmp_path, text))
+    point, sun = s.lights
+    assert point == Light((-100.0, 250.0, 60.0), 0.5, None, 0.6)     # step = render.step
+    assert sun.position is None and sun.direction == (0.0, -1.0, 0.0)  # normalised
+    assert sun.step == 0.25 and sun.intensity == 1.0 and sun.directional
+    assert not point.directional
+    # --set reaches one table of a [[light]] list
+    s2 = load_scene(_write(tmp_path, text), ["light[1].intensity=0.5", "light[0].step=2"])
+    assert s2.lights[1].intensity == 0.5 and s2.lights[0].step == 2.0
+    assert s2.content_hash() != s.content_hash()
+
+
+@pytest.mark.parametrize("edit, message", [
+    ('[[light]]\nposition = [1, 2, 3]\n[[light]]\nposition = [1, 2]\n',
+     "light[1].position: must be a list of 3 numbers, got [1, 2]"),
+    ('[[light]]\nposition = [1, 2, 3]\n[[light]]\nposition = [1, 2, 3]\ndirection = [1, 0, 0]\n',
+     "light[1]: give exactly one of position (a point light) and direction (a directional "
+     "light), got both"),
+    ('[[light]]\ndirection = [0.0, 0.0, 0.0]\n', "light[0].direction: must not be zero"),
+    ('[[light]]\ndirection = [1, 0, 0]\nintensity = -1\n',
+     "light[0].intensity: must be >= 0, got -1.0"),
+    ('[[light]]\ndirection = [1, 0, 0]\nsize = 3\n',
+     "light[0].size: unknown field (known: position, step, direction, intensity)"),
+    ('light = []\n', "light: must be a table, or a non-empty list of tables ([[light]])"),
+])
+def test_bad_light_tables_are_one_clear_error(tmp_path, edit, message):
+    head = EXAMPLE[:EXAMPLE.index("[light]")]
+    if edit.startswith("light = "):      # a bare key must come before the first table
+        head = edit + head
+        edit = ""
+    text = head + edit + EXAMPLE[EXAMPLE.index("[shadow]"):]
+    path = _write(tmp_path, text)
+    with pytest.raises(SceneError) as ei:
+        load_scene(path)
+    assert str(ei.value) == f"{path}: {message}"
+
+
+def test_set_on_a_missing_light_index_is_one_clear_error(tmp_path):
+    path = _write(tmp_path, EXAMPLE)
+    with pytest.raises(SceneError) as ei:
+        load_scene(path, ["light[2].intensity=1"])
+    assert "light has 0 [[light]] table(s), no [2]" in str(ei.value)

@@ -57,13 +57,46 @@ typedef struct {
     float pad;
 } camera_t;
 
-/* One light (MODEL.md 4). */
+/* One light (MODEL.md 4): a point light at `position`, or a directional
+ * light travelling along the unit `direction`, whose rays start on the plane
+ * through `position` = the corner of the volume bounds it meets first. */
 typedef struct {
-    float4 position;
+    float4 position;                  /* point: the light; directional: the first corner */
+    float4 direction;                 /* directional: unit d                */
     float step;                       /* light.step, world units           */
     float r;                          /* step / unit_distance              */
-    float pad0, pad1;
+    float intensity;                  /* MODEL.md 4: S = sum intensity_l T_l */
+    int directional;
 } light_t;
+
+/* The light ray to x (MODEL.md 4): origin o, unit direction d, length dist;
+ * 0 where it has no length (x is the point light, or not past a directional
+ * light's start plane): then T = 1. */
+inline int light_ray(const light_t *l, float3 x, float3 *o, float3 *d, float *dist)
+{
+    if (l->directional) {
+        float3 dir = l->direction.xyz;
+        float D = dot(x - l->position.xyz, dir);
+        if (!(D > 0.0f)) return 0;
+        *o = x - D * dir;
+        *d = dir;
+        *dist = D;
+        return 1;
+    }
+    float3 dvec = x - l->position.xyz;
+    float len = length(dvec);
+    if (!(len > 0.0f)) return 0;
+    *o = l->position.xyz;
+    *d = dvec / len;
+    *dist = len;
+    return 1;
+}
+
+/* The direction from x towards the light (phong's l, MODEL.md 5). */
+inline float3 towards_light(const light_t *l, float3 x)
+{
+    return l->directional ? -l->direction.xyz : normalize(l->position.xyz - x);
+}
 
 /* A shadow grid of res vertices spanning the domain [lo, hi] (MODEL.md 6). */
 typedef struct {
@@ -314,25 +347,21 @@ inline int skip_empty(const skip_t *sk, const volume_t *v, float3 g, float3 o, f
     return max(k + 1, (int)floor(t1 / step) - 1);
 }
 
-/* Optical depth along the light ray from `light` to `x` through the owned
- * domain only (MODEL.md 4): samples s_k = k * step from the light, s_k < |x -
- * light|, owned by this block.  The clip only bounds the loop (one step of
- * slack each side); ownership is decided per sample.  Stops past ERT_TAU;
- * jumps over empty macrocells when sk->occ is given. */
-inline float light_depth_skip(__global const float *vol, const volume_t *v, const skip_t *sk,
-                              __constant const float *pts, const tf_t *tf,
-                              float3 light, float3 x, float step, float r)
+/* Optical depth along the light ray o + s dir, 0 <= s < dist, through the
+ * owned domain only (MODEL.md 4): samples s_k = k * step from o, owned by
+ * this block.  The clip only bounds the loop (one step of slack each side);
+ * ownership is decided per sample.  Stops past ERT_TAU; jumps over empty
+ * macrocells when sk->occ is given. */
+inline float ray_depth(__global const float *vol, const volume_t *v, const skip_t *sk,
+                       __constant const float *pts, const tf_t *tf,
+                       float3 o, float3 dir, float dist, float step, float r)
 {
-    float3 dvec = x - light;
-    float dist = length(dvec);
-    if (!(dist > 0.0f)) return 0.0f;
-    float3 dir = dvec / dist;
     float3 lo, hi, sp = 1.0f / v->inv_spacing.xyz;
     owned_box(v, &lo, &hi);
     float t0, t1;
     /* Widen by half a cell so that float rounding in the clip never drops an
      * owned sample; ownership is decided exactly below. */
-    if (!clip_ray(light, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)) return 0.0f;
+    if (!clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)) return 0.0f;
     t1 = fmin(t1, dist);
     if (t1 < 0.0f) return 0.0f;
     int k0 = max(0, (int)floor(t0 / step) - 1);
@@ -340,7 +369,7 @@ inline float light_depth_skip(__global const float *vol, const volume_t *v, cons
     float tau = 0.0f, comp = 0.0f;
     for (int k = k0; k <= k1;) {
         if (!((float)k * step < dist)) break;
-        float3 p = ray_point(light, dir, k, step);
+        float3 p = ray_point(o, dir, k, step);
         float3 g = world_to_index(v, p);
         if (!owns(v, g, dir)) { ++k; continue; }
         float a = tf_lookup(pts, tf, sample_volume(vol, v, g)).w;
@@ -349,18 +378,29 @@ inline float light_depth_skip(__global const float *vol, const volume_t *v, cons
             if (tau > ERT_TAU) break;
             ++k;
         } else {
-            k = skip_empty(sk, v, g, light, dir, step, k);
+            k = skip_empty(sk, v, g, o, dir, step, k);
         }
     }
     return tau;
 }
 
+/* Optical depth of light l's ray to x through the owned domain. */
+inline float light_depth_skip(__global const float *vol, const volume_t *v, const skip_t *sk,
+                              __constant const float *pts, const tf_t *tf,
+                              const light_t *l, float3 x)
+{
+    float3 o, dir;
+    float dist;
+    if (!light_ray(l, x, &o, &dir, &dist)) return 0.0f;
+    return ray_depth(vol, v, sk, pts, tf, o, dir, dist, l->step, l->r);
+}
+
 inline float light_depth(__global const float *vol, const volume_t *v,
                          __constant const float *pts, const tf_t *tf,
-                         float3 light, float3 x, float step, float r)
+                         const light_t *l, float3 x)
 {
     skip_t none = {0, (int4)(1)};
-    return light_depth_skip(vol, v, &none, pts, tf, light, x, step, r);
+    return light_depth_skip(vol, v, &none, pts, tf, l, x);
 }
 
 /* Trilinear interpolation in a shadow grid of res vertices spanning [lo, hi]

@@ -10,15 +10,17 @@
 #endif
 
 #if SHADING == 1
-/* shadow: the rank's shadow grid over its domain (MODEL.md 6) */
-#define SHADING_ARGS __global const float *shadow, grid_t sgrid,
+/* shadow: the rank's shadow grids over its domain, one per light (MODEL.md 6) */
+#define SHADING_ARGS __global const float *shadow, grid_t sgrid, \
+    __constant const light_t *lights, int nlights,
 #elif SHADING == 2
-/* exact: the whole volume, its macrocells, and the light to march towards */
+/* exact: the whole volume, its macrocells, and the lights to march towards */
 #define SHADING_ARGS __global const float *whole, volume_t w, \
-    __global const uchar *wocc, int4 wmdim, light_t light,
+    __global const uchar *wocc, int4 wmdim, __constant const light_t *lights, int nlights,
 #elif SHADING == 3
-/* phong: the gradient at the vertices held, the light, the coefficients */
-#define SHADING_ARGS __global const float4 *grad, light_t light, phong_t ph,
+/* phong: the gradient at the vertices held, the lights, the coefficients */
+#define SHADING_ARGS __global const float4 *grad, __constant const light_t *lights, \
+    int nlights, phong_t ph,
 #else
 #define SHADING_ARGS
 #endif
@@ -65,14 +67,25 @@ __kernel void render(
             }
             float3 rgb = c.xyz;
 #if SHADING == 1
-            float T = shadow_lookup(shadow, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p);
-            rgb *= cam.ambient + (1.0f - cam.ambient) * T;
+            /* MODEL.md 4-6: S = sum_l intensity_l T_l, T_l from light l's grid */
+            size_t n = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;
+            float S = 0.0f;
+            for (int l = 0; l < nlights; ++l)
+                S += lights[l].intensity
+                   * shadow_lookup(shadow + l * n, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p);
+            rgb *= cam.ambient + (1.0f - cam.ambient) * S;
 #elif SHADING == 2
-            float T = exp(-light_depth_skip(whole, &w, &wsk, tf_pts, &tf, light.position.xyz, p,
-                                            light.step, light.r));
-            rgb *= cam.ambient + (1.0f - cam.ambient) * T;
+            /* MODEL.md 5: each T_l by a light march through the whole volume */
+            float S = 0.0f;
+            for (int l = 0; l < nlights; ++l) {
+                light_t light = lights[l];
+                S += light.intensity * exp(-light_depth_skip(whole, &w, &wsk, tf_pts, &tf,
+                                                             &light, p));
+            }
+            rgb *= cam.ambient + (1.0f - cam.ambient) * S;
 #elif SHADING == 3
-            /* Trilinear gradient (MODEL.md 5), VTK's two-sided Blinn-Phong. */
+            /* Trilinear gradient (MODEL.md 5), VTK's two-sided Blinn-Phong
+             * summed over the lights. */
             cell_t cell = cell_at(&v, g);
             float3 n = (float3)(0.0f);
             for (int cc = 0; cc < 8; ++cc) {
@@ -82,11 +95,16 @@ __kernel void render(
             float nl = length(n);
             if (nl > 0.0f && isfinite(nl)) {
                 n /= nl;
-                float3 lv = normalize(light.position.xyz - p);
                 float3 vv = -dir;
-                float3 h = normalize(lv + vv);
-                float spec = ph.specular * pow(fabs(dot(n, h)), ph.shininess);
-                rgb = rgb * (cam.ambient + ph.diffuse * fabs(dot(n, lv))) + spec;
+                float diffuse = 0.0f, spec = 0.0f;
+                for (int l = 0; l < nlights; ++l) {
+                    light_t light = lights[l];
+                    float3 lv = towards_light(&light, p);
+                    float3 h = normalize(lv + vv);
+                    diffuse += light.intensity * fabs(dot(n, lv));
+                    spec += light.intensity * pow(fabs(dot(n, h)), ph.shininess);
+                }
+                rgb = rgb * (cam.ambient + ph.diffuse * diffuse) + ph.specular * spec;
             } else {
                 rgb *= cam.ambient;
             }

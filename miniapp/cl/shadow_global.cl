@@ -8,6 +8,9 @@
  * TRAVERSAL 1 (block-walk): step through the block grid from the vertex
  * towards the light, visiting only the domains on the ray (about P^(1/3)).
  *
+ * Every light in one launch: grid l of `transmittance` at l L W H, light l's
+ * face offsets at face_off + 6 P l.
+ *
  * Per domain d: bounds[6d .. 6d+5] = lo.xyz, hi.xyz; face_off[6d + f] the
  * offset of face f in `faces` (-1: not sent); faces f = 2 axis + side
  * (side 1: the upper face).  A face normal to x is W x H values (y fastest),
@@ -90,27 +93,17 @@ inline float domain_factor(__global const float *bounds, __global const int *fac
     return 1.0f;
 }
 
-__kernel void shadow_global(
-    __global float *transmittance, grid_t grid, float4 light,
-    /* the face exchange's result: every domain's bounds and sent faces */
-    int me, int ndomains,
-    __global const float *bounds, __global const int *face_off, __global const float *faces,
-    /* block-walk: the block grid */
-    int4 blocks, int4 me_index, __global const int *rank_of, __global const float *planes)
+/* The product of the other domains' factors for the light ray o + s dir,
+ * 0 <= s < dist, that ends at the vertex x of this rank's block (`me`). */
+inline float global_factor(__global const float *bounds, __global const int *face_off,
+                           __global const float *faces, int4 sres, int me, int ndomains,
+                           int4 blocks, int4 me_index, __global const int *rank_of,
+                           __global const float *planes,
+                           float3 o, float3 dir, float dist, float3 x, float T)
 {
-    int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
-    int4 sres = grid.res;
-    if (i >= sres.x || j >= sres.y || k >= sres.z) return;
-    float3 x = shadow_vertex(&grid, i, j, k);
-    size_t idx = i + sres.x * (j + sres.y * (size_t)k);
-    float3 dvec = x - light.xyz;
-    float dist = length(dvec);
-    if (!(dist > 0.0f)) return;                 /* the vertex is the light: T = 1 */
-    float3 dir = dvec / dist;
-    float T = transmittance[idx];
 #if TRAVERSAL == 0
     for (int d = 0; d < ndomains && T > 0.0f; ++d)
-        if (d != me) T *= domain_factor(bounds, face_off, faces, sres, d, light.xyz, dir, dist, x);
+        if (d != me) T *= domain_factor(bounds, face_off, faces, sres, d, o, dir, dist, x);
 #else
     /* Walk back from the vertex's block towards the light (Amanatides-Woo
      * over the block grid).  Axes that reach their plane at the same t step
@@ -131,7 +124,7 @@ __kernel void shadow_global(
         }
     if (shifted)
         T *= domain_factor(bounds, face_off, faces, sres, rank_of[c[0] + nb[0] * (c[1] + nb[1] * c[2])],
-                           light.xyz, dir, dist, x);
+                           o, dir, dist, x);
     for (int guard = 0; guard < nb[0] + nb[1] + nb[2] + 3 && T > 0.0f; ++guard) {
         float texit = INFINITY;
         for (int a = 0; a < 3; ++a) {
@@ -151,8 +144,35 @@ __kernel void shadow_global(
         }
         if (out) break;                         /* left the volume */
         int d = rank_of[c[0] + nb[0] * (c[1] + nb[1] * c[2])];
-        T *= domain_factor(bounds, face_off, faces, sres, d, light.xyz, dir, dist, x);
+        T *= domain_factor(bounds, face_off, faces, sres, d, o, dir, dist, x);
     }
 #endif
-    transmittance[idx] = T;
+    return T;
+}
+
+__kernel void shadow_global(
+    __global float *transmittance, grid_t grid,
+    __constant const light_t *lights, int nlights,
+    /* the face exchange's result: every domain's bounds and sent faces */
+    int me, int ndomains,
+    __global const float *bounds, __global const int *face_off, __global const float *faces,
+    /* block-walk: the block grid */
+    int4 blocks, int4 me_index, __global const int *rank_of, __global const float *planes)
+{
+    int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    int4 sres = grid.res;
+    if (i >= sres.x || j >= sres.y || k >= sres.z) return;
+    float3 x = shadow_vertex(&grid, i, j, k);
+    size_t n = (size_t)sres.x * sres.y * sres.z;
+    size_t idx = i + sres.x * (j + sres.y * (size_t)k);
+    for (int l = 0; l < nlights; ++l) {
+        light_t light = lights[l];
+        float3 o, dir;
+        float dist;
+        if (!light_ray(&light, x, &o, &dir, &dist)) continue;   /* T = 1: nothing between */
+        size_t at = l * n + idx;
+        transmittance[at] = global_factor(bounds, face_off + 6 * ndomains * l, faces, sres, me,
+                                          ndomains, blocks, me_index, rank_of, planes,
+                                          o, dir, dist, x, transmittance[at]);
+    }
 }

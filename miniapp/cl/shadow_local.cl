@@ -1,6 +1,7 @@
 /* Local shadow volume generation (paper 3.2.1, MODEL.md 6), the "march"
  * method: the light transmittance at every vertex of this rank's L x W x H
- * shadow grid, the light ray marched through this rank's own cells only.
+ * shadow grid, the light ray marched through this rank's own cells only,
+ * for every light in one launch (one grid per light, grid l at l L W H).
  * One work item per shadow-grid vertex; grid layout x fastest: i + L (j + W k). */
 #include "common.h"
 
@@ -8,14 +9,18 @@ __kernel void shadow_local(
     __global const float *vol, volume_t v,
     __constant const float *tf_pts, tf_t tf,
     __global const uchar *occ, int4 mdim,
-    light_t light, grid_t grid,
+    __constant const light_t *lights, int nlights, grid_t grid,
     __global float *transmittance)
 {
     int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
     if (i >= grid.res.x || j >= grid.res.y || k >= grid.res.z) return;
     float3 x = shadow_vertex(&grid, i, j, k);
     skip_t sk = {occ, mdim};
-    float tau = light_depth_skip(vol, &v, &sk, tf_pts, &tf, light.position.xyz, x,
-                                 light.step, light.r);
-    transmittance[i + grid.res.x * (j + grid.res.y * k)] = exp(-tau);
+    size_t n = (size_t)grid.res.x * grid.res.y * grid.res.z;
+    size_t idx = i + grid.res.x * (j + grid.res.y * (size_t)k);
+    for (int l = 0; l < nlights; ++l) {
+        light_t light = lights[l];
+        float tau = light_depth_skip(vol, &v, &sk, tf_pts, &tf, &light, x);
+        transmittance[l * n + idx] = exp(-tau);
+    }
 }

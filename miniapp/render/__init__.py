@@ -15,7 +15,7 @@ import pyopencl as cl
 from ..device import Device
 from ..device_block import DeviceBlock
 from ..errors import DeviceError
-from ..kernels import camera_struct, i4, f4, light_struct, phong_struct
+from ..kernels import camera_struct, i4, f4, phong_struct
 from ..scene import Camera, Scene
 from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
 
@@ -29,8 +29,8 @@ class Renderer:
     """`none`: the transfer function's colour (MODEL.md 5)."""
     shading = "none"
 
-    def __init__(self, dev: Device, db: DeviceBlock, scene: Scene, **_needs):
-        self.dev, self.db, self.scene = dev, db, scene
+    def __init__(self, dev: Device, db: DeviceBlock, scene: Scene, *, lights=None, **_needs):
+        self.dev, self.db, self.scene, self.lights = dev, db, scene, lights
         self.lo, self.hi = db.block.bounds()
         self.kernel = dev.kernel("render.cl", "render", {"SHADING": SHADING_CODES[self.shading]})
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
@@ -59,9 +59,6 @@ class Renderer:
         self.dev.queue.finish()
         return rect, img
 
-    def _light(self) -> np.ndarray:
-        light = self.scene.light
-        return light_struct(light.position, light.step, self.db.ratio(light.step))
 
 
 class ShadowRenderer(Renderer):
@@ -69,11 +66,11 @@ class ShadowRenderer(Renderer):
     shading = "shadow"
 
     def __init__(self, dev, db, scene, *, shadow, **needs):
-        super().__init__(dev, db, scene)
+        super().__init__(dev, db, scene, lights=shadow.lights)
         self.shadow = shadow
 
     def mode_args(self) -> list:
-        return [self.shadow.grid, self.shadow.grid_t]
+        return [self.shadow.grid, self.shadow.grid_t, *self.lights.args]
 
 
 class ExactRenderer(Renderer):
@@ -81,23 +78,23 @@ class ExactRenderer(Renderer):
     reference the shadow volume approximates (MODEL.md 5)."""
     shading = "exact"
 
-    def __init__(self, dev, db, scene, *, whole: DeviceBlock | None = None, **needs):
-        super().__init__(dev, db, scene)
+    def __init__(self, dev, db, scene, *, lights, whole: DeviceBlock | None = None, **needs):
+        super().__init__(dev, db, scene, lights=lights)
         self.whole = whole or db
         if self.whole.block.held != self.whole.block.dims:
             raise DeviceError("exact shading needs the whole volume on every rank")
 
     def mode_args(self) -> list:
         w = self.whole
-        return [w.vol, w.volume, w.occ, w.mdim, self._light()]
+        return [w.vol, w.volume, w.occ, w.mdim, *self.lights.args]
 
 
 class PhongRenderer(Renderer):
     """`phong`: VTK's two-sided Blinn-Phong on the trilinear gradient (MODEL.md 5)."""
     shading = "phong"
 
-    def __init__(self, dev, db, scene, **needs):
-        super().__init__(dev, db, scene)
+    def __init__(self, dev, db, scene, *, lights, **needs):
+        super().__init__(dev, db, scene, lights=lights)
         b = db.block
         k = dev.kernel("render.cl", "vertex_gradient", {"SHADING": SHADING_CODES[self.shading]})
         self.grad = dev.empty(16 * int(np.prod(b.held)))
@@ -107,7 +104,7 @@ class PhongRenderer(Renderer):
         self.phong_t = phong_struct(ph.diffuse, ph.specular, ph.shininess)
 
     def mode_args(self) -> list:
-        return [self.grad, self._light(), self.phong_t]
+        return [self.grad, *self.lights.args, self.phong_t]
 
 
 RENDERERS = {cls.shading: cls for cls in (Renderer, ShadowRenderer, ExactRenderer, PhongRenderer)}
@@ -115,5 +112,6 @@ RENDERERS = {cls.shading: cls for cls in (Renderer, ShadowRenderer, ExactRendere
 
 def make_renderer(dev: Device, db: DeviceBlock, scene: Scene, **needs) -> Renderer:
     """The renderer of the scene's shading mode; `needs` holds what a mode
-    reads beyond the block (shadow: the ShadowVolume; exact: the whole volume)."""
+    reads beyond the block (shadow: the ShadowVolume; exact and phong: the
+    DeviceLights; exact on P ranks: the whole volume)."""
     return RENDERERS[scene.render.shading](dev, db, scene, **needs)

@@ -15,7 +15,7 @@ import pyopencl as cl
 
 from ..decomposition import Decomposition
 from ..device import Device
-from ..device_block import DeviceBlock
+from ..device_block import DeviceBlock, DeviceLights
 from ..kernels import grid_struct
 from ..registry import SHADOW_METHODS
 from .exchange import ExchangeResult, exit_faces, face_exchange, face_sizes, face_slices
@@ -27,17 +27,19 @@ __all__ = ["ShadowVolume", "ExchangeResult", "exit_faces", "face_exchange", "fac
 
 
 class ShadowVolume:
-    """One light's shadow grid over this rank's domain, on the device."""
+    """Every light's shadow grid over this rank's domain, on the device: one
+    buffer, grid l at l L W H (MODEL.md 6: one shadow volume per light)."""
 
-    def __init__(self, dev: Device, db: DeviceBlock, scene, decomp: Decomposition, comm):
+    def __init__(self, dev: Device, db: DeviceBlock, scene, decomp: Decomposition, comm,
+                 lights: DeviceLights | None = None):
         self.dev, self.scene, self.decomp, self.comm = dev, scene, decomp, comm
-        self.light = scene.light
+        self.lights = lights or DeviceLights.upload(dev, scene.lights, db)
         res = scene.shadow.resolution
         lo, hi = db.block.bounds()
-        self.grid = dev.empty(4 * int(np.prod(res)))
+        self.grid = dev.empty(4 * int(np.prod(res)) * self.lights.count)
         self.grid_t = grid_struct(res, lo, hi)
         method = getattr(scene.shadow, "method", SHADOW_METHODS[0])
-        self.local = LOCAL_METHODS[method](dev, db, self.light)
+        self.local = LOCAL_METHODS[method](dev, db, self.lights)
         self.traversal = (GlobalTraversal(dev, scene.shadow.traversal, decomp)
                           if comm.size > 1 else None)
 
@@ -51,15 +53,15 @@ class ShadowVolume:
             return
         s = self.scene.shadow
         ex = face_exchange(self.comm, self.decomp, self.read(), s.resolution,
-                           self.light.position, s.exchange)
+                           self.scene.lights, s.exchange)
         timer.add("shadow.exchange", ex.seconds, wait_seconds=ex.wait_seconds,
                   bytes_sent=ex.bytes_sent, bytes_recv=ex.bytes_recv)
         with timer.phase("shadow.global"):
-            self.traversal.run(self.grid, self.grid_t, self.light.position, self.comm.rank, ex)
+            self.traversal.run(self.grid, self.grid_t, self.lights, self.comm.rank, ex)
 
     def read(self) -> np.ndarray:
-        """The shadow grid as numpy (H, W, L), x fastest."""
+        """The shadow grids as numpy (nlights, H, W, L), x fastest."""
         L, W, H = self.scene.shadow.resolution
-        out = np.empty((H, W, L), dtype=np.float32)
+        out = np.empty((self.lights.count, H, W, L), dtype=np.float32)
         cl.enqueue_copy(self.dev.queue, out, self.grid)
         return out

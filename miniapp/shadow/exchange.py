@@ -1,8 +1,11 @@
 """Face exchange (paper 3.2.2).
 
-A rank's shadow grid is numpy (H, W, L), x fastest.  Its six faces, in the
-order f = 2 axis + side (x-lo, x-hi, y-lo, y-hi, z-lo, z-hi), hold
-N = 2 (LW + WH + HL) values (paper equation 2).  Three ways to share them:
+A rank's shadow grids are numpy (nlights, H, W, L), x fastest, one per light.
+Each grid's six faces, in the order f = 2 axis + side (x-lo, x-hi, y-lo,
+y-hi, z-lo, z-hi), hold N = 2 (LW + WH + HL) values (paper equation 2).
+Every light's faces travel in the same collective (one per exchange, not one
+per light); the result's face_off is (nlights, P, 6).  Three ways to share
+them:
 
 - ``allreduce`` (the paper): every rank fills its slot of a P x N array of
   values and a P x N x 3 array of vertex positions, zeros elsewhere, and an
@@ -38,18 +41,26 @@ def face_sizes(res) -> list[int]:
 
 
 def exit_faces(decomp: Decomposition, rank: int, light) -> list[int]:
-    """Faces of `rank`'s domain through which light can leave towards another domain.
+    """Faces of `rank`'s domain through which `light` (a scene Light) can
+    leave towards another domain, none on the volume's own bound.
 
-    A lower face whose plane holds the light is one too: light rays in that
+    Point light: the light strictly on the inner side of the face's plane;
+    a lower face whose plane holds the light is one too: light rays in that
     plane run along the face, their samples are this domain's (lower faces
-    belong to the block), and the domain on the other side reads them there."""
+    belong to the block), and the domain on the other side reads them there.
+    Directional light d: the upper face where d[a] > 0, the lower face where
+    d[a] <= 0 (rays in its plane, d[a] == 0, likewise)."""
     lo, hi = decomp.bounds(rank)
     b = decomp.blocks[rank]
     out = []
     for a in range(3):
-        if b.lo[a] > 0 and light[a] >= lo[a]:
+        if light.directional:
+            down, up = light.direction[a] <= 0, light.direction[a] > 0
+        else:
+            down, up = light.position[a] >= lo[a], light.position[a] < hi[a]
+        if b.lo[a] > 0 and down:
             out.append(2 * a)
-        if b.hi[a] < decomp.dims[a] - 1 and light[a] < hi[a]:
+        if b.hi[a] < decomp.dims[a] - 1 and up:
             out.append(2 * a + 1)
     return out
 
@@ -57,7 +68,7 @@ def exit_faces(decomp: Decomposition, rank: int, light) -> list[int]:
 @dataclass
 class ExchangeResult:
     bounds: np.ndarray       # (P, 6) float32
-    face_off: np.ndarray     # (P, 6) int32, -1 where a face was not sent
+    face_off: np.ndarray     # (nlights, P, 6) int32, -1 where a face was not sent
     faces: np.ndarray        # flat float32
     bytes_sent: int
     bytes_recv: int
@@ -79,70 +90,99 @@ def _vertex_positions(lo, hi, res) -> list[np.ndarray]:
     return [f.reshape(-1, 3) for f in face_slices(P)]
 
 
-def face_exchange(comm, decomp: Decomposition, grid: np.ndarray, res, light, mode: str) -> ExchangeResult:
-    """Share this rank's faces with every rank (paper 3.2.2)."""
-    from mpi4py import MPI
+class _Collective:
+    """Times one exchange: packing, the wait for the other ranks (a barrier
+    before the collective), the collective itself."""
 
-    P, me = comm.size, comm.rank
+    def __init__(self, comm):
+        self.comm, self.t0 = comm, time.perf_counter()
+
+    def run(self, *calls):
+        t_pack = time.perf_counter() - self.t0
+        tw = time.perf_counter()
+        self.comm.Barrier()
+        self.wait = time.perf_counter() - tw
+        t1 = time.perf_counter()
+        for call in calls:
+            call()
+        self.seconds = t_pack + time.perf_counter() - t1
+
+
+def face_exchange(comm, decomp: Decomposition, grids: np.ndarray, res, lights,
+                  mode: str) -> ExchangeResult:
+    """Share this rank's faces, every light's, with every rank (paper 3.2.2).
+    `grids` is (nlights, H, W, L); `lights` the scene's Lights."""
+    if mode not in _MODES:
+        raise ValueError(f"unknown exchange mode {mode!r}")
     sizes = face_sizes(res)
-    N = sum(sizes)
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    t0 = time.perf_counter()
-    faces_own = np.concatenate([f.ravel() for f in face_slices(grid)]).astype(np.float32)
-    if mode == "allreduce":
-        vals = np.zeros((P, N), dtype=np.float32)
-        pos = np.zeros((P, N, 3), dtype=np.float32)
-        bnd = np.zeros((P, 6), dtype=np.float32)
-        vals[me] = faces_own
-        lo, hi = decomp.bounds(me)
-        pos[me] = np.concatenate(_vertex_positions(lo, hi, res))
-        bnd[me] = np.concatenate([lo, hi])
-        t_pack = time.perf_counter() - t0
-        tw = time.perf_counter()
-        comm.Barrier()
-        wait = time.perf_counter() - tw
-        t1 = time.perf_counter()
-        for buf in (vals, pos, bnd):
-            comm.Allreduce(MPI.IN_PLACE, buf, op=MPI.SUM)
-        seconds = t_pack + time.perf_counter() - t1
-        nbytes = vals.nbytes + pos.nbytes + bnd.nbytes
-        face_off = (np.arange(P, dtype=np.int64)[:, None] * N + starts[None, :]).astype(np.int32)
-        return ExchangeResult(bnd, face_off, vals.ravel(), nbytes, nbytes, seconds, wait)
-    if mode == "allgather":
-        lo, hi = decomp.bounds(me)
-        send = np.concatenate([np.concatenate([lo, hi]).astype(np.float32), faces_own])
-        recv = np.empty((P, N + 6), dtype=np.float32)
-        t_pack = time.perf_counter() - t0
-        tw = time.perf_counter()
-        comm.Barrier()
-        wait = time.perf_counter() - tw
-        t1 = time.perf_counter()
-        comm.Allgather(send, recv)
-        seconds = t_pack + time.perf_counter() - t1
-        face_off = (np.arange(P, dtype=np.int64)[:, None] * (N + 6) + 6 + starts[None, :]).astype(np.int32)
-        return ExchangeResult(recv[:, :6].copy(), face_off, recv.ravel(), send.nbytes,
-                              send.nbytes * (P - 1), seconds, wait)
-    if mode == "exit-faces":
-        chosen = [exit_faces(decomp, r, light) for r in range(P)]
-        counts = np.array([sum(sizes[f] for f in c) for c in chosen], dtype=np.int64)
-        displs = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-        own = face_slices(grid)
-        send = (np.concatenate([own[f].ravel() for f in chosen[me]]).astype(np.float32)
-                if chosen[me] else np.zeros(0, dtype=np.float32))
-        recv = np.empty(max(int(counts.sum()), 1), dtype=np.float32)
-        face_off = np.full((P, 6), -1, dtype=np.int32)
-        for r, c in enumerate(chosen):
-            o = int(displs[r])
-            for f in c:
-                face_off[r, f] = o
+    return _MODES[mode](comm, decomp, grids, res, lights, sizes, starts)
+
+
+def _own_faces(grids) -> np.ndarray:
+    """(nlights, N): every light's six faces, flattened in the kernel's order."""
+    return np.stack([np.concatenate([f.ravel() for f in face_slices(g)]) for g in grids]
+                    ).astype(np.float32)
+
+
+def _allreduce(comm, decomp, grids, res, lights, sizes, starts) -> ExchangeResult:
+    """The paper's: every rank fills its slot of P x (nlights N) values and of
+    P x N x 3 positions, zeros elsewhere; MPI_Allreduce sums them."""
+    from mpi4py import MPI
+    P, me, nl, N = comm.size, comm.rank, len(grids), sum(sizes)
+    c = _Collective(comm)
+    vals = np.zeros((P, nl * N), dtype=np.float32)
+    pos = np.zeros((P, N, 3), dtype=np.float32)
+    bnd = np.zeros((P, 6), dtype=np.float32)
+    vals[me] = _own_faces(grids).ravel()
+    lo, hi = decomp.bounds(me)
+    pos[me] = np.concatenate(_vertex_positions(lo, hi, res))
+    bnd[me] = np.concatenate([lo, hi])
+    c.run(*(lambda b=b: comm.Allreduce(MPI.IN_PLACE, b, op=MPI.SUM) for b in (vals, pos, bnd)))
+    nbytes = vals.nbytes + pos.nbytes + bnd.nbytes
+    face_off = (np.arange(P)[None, :, None] * (nl * N) + np.arange(nl)[:, None, None] * N
+                + starts[None, None, :]).astype(np.int32)
+    return ExchangeResult(bnd, face_off, vals.ravel(), nbytes, nbytes, c.seconds, c.wait)
+
+
+def _allgather(comm, decomp, grids, res, lights, sizes, starts) -> ExchangeResult:
+    """The paper's reviewer's: each rank's bounds and faces, gathered, no padding."""
+    P, me, nl, N = comm.size, comm.rank, len(grids), sum(sizes)
+    c = _Collective(comm)
+    lo, hi = decomp.bounds(me)
+    send = np.concatenate([np.concatenate([lo, hi]).astype(np.float32), _own_faces(grids).ravel()])
+    recv = np.empty((P, 6 + nl * N), dtype=np.float32)
+    c.run(lambda: comm.Allgather(send, recv))
+    face_off = (np.arange(P)[None, :, None] * (6 + nl * N) + 6 + np.arange(nl)[:, None, None] * N
+                + starts[None, None, :]).astype(np.int32)
+    return ExchangeResult(recv[:, :6].copy(), face_off, recv.ravel(), send.nbytes,
+                          send.nbytes * (P - 1), c.seconds, c.wait)
+
+
+def _exit_faces(comm, decomp, grids, res, lights, sizes, starts) -> ExchangeResult:
+    """Ours: only the faces through which each light leaves a domain; every rank
+    knows every rank's from the decomposition and the lights (Allgatherv)."""
+    from mpi4py import MPI
+    P, me, nl = comm.size, comm.rank, len(grids)
+    c = _Collective(comm)
+    chosen = [[exit_faces(decomp, r, light) for light in lights] for r in range(P)]
+    counts = np.array([sum(sizes[f] for per_light in chosen[r] for f in per_light)
+                       for r in range(P)], dtype=np.int64)
+    displs = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    own = [face_slices(g) for g in grids]
+    parts = [own[l][f].ravel() for l in range(nl) for f in chosen[me][l]]
+    send = np.concatenate(parts).astype(np.float32) if parts else np.zeros(0, np.float32)
+    recv = np.empty(max(int(counts.sum()), 1), dtype=np.float32)
+    face_off = np.full((nl, P, 6), -1, dtype=np.int32)
+    for r in range(P):
+        o = int(displs[r])
+        for l in range(nl):
+            for f in chosen[r][l]:
+                face_off[l, r, f] = o
                 o += sizes[f]
-        t_pack = time.perf_counter() - t0
-        tw = time.perf_counter()
-        comm.Barrier()
-        wait = time.perf_counter() - tw
-        t1 = time.perf_counter()
-        comm.Allgatherv(send, [recv, (counts, displs), MPI.FLOAT])
-        seconds = t_pack + time.perf_counter() - t1
-        return ExchangeResult(_bounds_table(decomp), face_off, recv, send.nbytes,
-                              int(counts.sum() - counts[me]) * 4, seconds, wait)
-    raise ValueError(f"unknown exchange mode {mode!r}")
+    c.run(lambda: comm.Allgatherv(send, [recv, (counts, displs), MPI.FLOAT]))
+    return ExchangeResult(_bounds_table(decomp), face_off, recv, send.nbytes,
+                          int(counts.sum() - counts[me]) * 4, c.seconds, c.wait)
+
+
+_MODES = {"allreduce": _allreduce, "allgather": _allgather, "exit-faces": _exit_faces}

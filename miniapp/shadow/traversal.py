@@ -9,7 +9,7 @@ import numpy as np
 
 from ..decomposition import Decomposition
 from ..device import Device
-from ..kernels import f4, i4
+from ..kernels import i4
 from .exchange import ExchangeResult
 
 TRAVERSAL_CODES = {"all-domains": 0, "block-walk": 1}     # cl/shadow_global.cl TRAVERSAL
@@ -40,11 +40,12 @@ class GlobalTraversal:
         rank_of, planes = block_grid_tables(decomp)
         self.rank_of, self.planes = dev.buffer(rank_of), dev.buffer(planes)
 
-    def run(self, grid, grid_t, light_position, me: int, ex: ExchangeResult) -> None:
-        """Multiply the other domains' factors into rank `me`'s grid."""
+    def run(self, grid, grid_t, lights, me: int, ex: ExchangeResult) -> None:
+        """Multiply the other domains' factors into rank `me`'s grids, every
+        light's (`lights`: DeviceLights) in one launch."""
         d, dev = self.decomp, self.dev
         res = tuple(int(r) for r in grid_t["res"].item()[:3])
-        self.kernel(dev.queue, res, None, grid, grid_t, f4(light_position),
+        self.kernel(dev.queue, res, None, grid, grid_t, *lights.args,
                     np.int32(me), np.int32(ex.bounds.shape[0]),
                     dev.buffer(ex.bounds.astype(np.float32).ravel()),
                     dev.buffer(ex.face_off.astype(np.int32).ravel()),

@@ -99,11 +99,11 @@ __kernel void p_tf(__constant const float *pts, tf_t tf, __global const float *s
     out[i] = tf_lookup(pts, &tf, s[i]);
 }
 
-/* exp(-light_depth) from a light to points x through the owned domain. */
+/* exp(-light_depth) from a light (point or directional) to points x
+ * through the owned domain. */
 __kernel void p_light(__global const float *vol, volume_t v, __constant const float *pts,
                       tf_t tf, light_t light, __global const float *x, __global float *T)
 {
     int i = get_global_id(0);
-    T[i] = exp(-light_depth(vol, &v, pts, &tf, light.position.xyz, vload3(i, x),
-                            light.step, light.r));
+    T[i] = exp(-light_depth(vol, &v, pts, &tf, &light, vload3(i, x)));
 }
