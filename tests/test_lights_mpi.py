@@ -1,0 +1,188 @@
+"""Several lights on P ranks (MODEL.md 4-6): a point light outside, one inside
+a block, a directional light, and a directional light whose rays lie in the
+block planes, in one scene.
+
+- `exact` on 8 ranks equals one rank (PSNR >= 60 dB, MODEL.md 7);
+- the three exchanges x two traversals give one set of shadow grids, every
+  light's (all in one collective, one launch of the global phase);
+- every light's grid on 8 ranks is near the exact T at its vertices, and the
+  8-rank `shadow` image near the reference's 8-rank model.
+
+One mpiexec launch per rank count runs every configuration (tests/mpi_job.py).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import reference as R  # noqa: E402
+from test_mpi import CUBE, JOB, ORIGIN, SPACING, blobs, mpirun, write_scene  # noqa: E402
+
+from miniapp.decomposition import decompose
+from miniapp.scene import load_scene
+
+pytestmark = pytest.mark.mpi
+
+MODES = [("allreduce", "all-domains"), ("allgather", "block-walk"),
+         ("exit-faces", "block-walk"), ("exit-faces", "all-domains")]
+LIGHTS_TOML = """
+[[light]]
+position = [-20.0, 40.0, 30.0]
+intensity = 0.5
+
+[[light]]
+direction = [0.35, -1.0, 0.25]
+intensity = 0.4
+step = 0.6
+
+[[light]]
+position = {inside}
+intensity = 0.3
+
+[[light]]
+direction = [1.0, 0.0, 0.0]
+intensity = 0.2
+"""
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    root = tmp_path_factory.mktemp("lights")
+    with h5py.File(root / "cube.h5", "w") as f:
+        f["/data"] = blobs(CUBE, 11, dense_at=(12, 11, 13))
+    d = decompose(CUBE, 8, ORIGIN, SPACING)
+    lo4, hi4 = d.bounds(4)
+    inside = lo4 + np.array([0.31, 0.62, 0.45]) * (hi4 - lo4)
+    scene = write_scene(root / "lights.toml", "cube.h5", position=(40.0, 30.0, 45.0),
+                        look_at=(9.0, 14.75, 12.4), light=(0.0, 0.0, 0.0), fov=40.0,
+                        width=40, height=40)
+    text = scene.read_text()
+    text = text[:text.index("[light]")] + LIGHTS_TOML.format(
+        inside=json.dumps([float(v) for v in inside])) + text[text.index("[shadow]"):]
+    scene.write_text(text)
+    configs = {8: [{"name": "exact", "set": ['render.shading="exact"']}]
+               + [{"name": f"shadow/{ex}/{tr}",
+                   "set": ['render.shading="shadow"', f'shadow.exchange="{ex}"',
+                           f'shadow.traversal="{tr}"']} for ex, tr in MODES],
+               1: [{"name": "exact", "set": ['render.shading="exact"']}]}
+    out = {}
+    for n, cfg in configs.items():
+        path = root / f"job{n}.npz"
+        p = mpirun(n, [sys.executable, JOB, scene, "--out", path, "--configs", json.dumps(cfg)])
+        assert p.returncode == 0, p.stderr + p.stdout
+        out[n] = np.load(path)
+    with h5py.File(root / "cube.h5") as f:
+        vol = f["/data"][...]
+    return load_scene(scene), vol, out
+
+
+def _grids(z, name, rank, nlights):
+    return [z[f"{name}/grid{rank}"]] + [z[f"{name}/grid{rank}.{l}"] for l in range(1, nlights)]
+
+
+def test_exact_on_eight_ranks_equals_one_rank(job):
+    sc, _, out = job
+    assert len(sc.lights) == 4 and sc.lights[1].directional and sc.lights[3].directional
+    a, b = out[8]["exact/image"], out[1]["exact/image"]
+    assert b[..., 3].max() > 0.3
+    assert R.metrics(a, b)["psnr"] >= 60.0
+
+
+def test_exchanges_and_traversals_agree_for_every_light(job):
+    sc, _, out = job
+    z = out[8]
+    base = [_grids(z, "shadow/allreduce/all-domains", r, 4) for r in range(8)]
+    for ex, tr in MODES[1:]:
+        for r in range(8):
+            for li, (g, b) in enumerate(zip(_grids(z, f"shadow/{ex}/{tr}", r, 4), base[r])):
+                assert g.shape == (10, 10, 10)
+                diff = float(np.abs(g - b).max())
+                assert diff <= 1e-5, f"{ex}/{tr} rank {r} light {li}: {diff:.3g}"
+
+
+def _ray_origins(light, field, V):
+    """Where each vertex's light ray starts (MODEL.md 4)."""
+    if light.directional:
+        d = np.asarray(light.direction)
+        D = (V - R.first_corner(field, d)) @ d
+        return V - D[..., None] * d
+    return np.broadcast_to(np.asarray(light.position, float), V.shape)
+
+
+def _stays_in_box(o, x, lo, hi, field):
+    """Whether the part of the segment o -> x inside the volume lies in the
+    box [lo, hi], strictly away from the faces it shares with other blocks
+    (then the local phase
+    alone takes every light sample, and only float rounding is left)."""
+    d = x - o
+    t_in, _ = R._slab(o, d, field.lo, field.hi)
+    t_in = np.clip(t_in, 0.0, 1.0)
+    entry = o + t_in[..., None] * d
+    eps = 1e-6 * (hi - lo)
+    # on the volume's own bounds a face is no neighbour's: closed there
+    lo_ok = np.where(np.isclose(lo, field.lo), lo - eps, lo + eps)
+    hi_ok = np.where(np.isclose(hi, field.hi), hi + eps, hi - eps)
+    return np.all((entry > lo_ok) & (entry < hi_ok), axis=-1) | (t_in >= 1.0)
+
+
+# Measured on 8 ranks (PoCL CPU), vertices whose light ray crosses another
+# block: largest |T - exact T| and the mean, per light (point outside,
+# directional, point inside block 4, directional in the block planes); the
+# bounds are 1.5x those.  Vertices whose ray stays in their own block are
+# exact to float rounding (measured <= 1.13e-6; bound 3e-6).
+CROSS_MEASURED = {0: (0.0794, 0.00492), 1: (0.235, 0.00921), 2: (0.0798, 0.00710),
+                  3: (0.0386, 0.00037)}
+
+
+def test_every_lights_grid_near_exact_transmittance(job):
+    sc, vol, out = job
+    z = out[8]
+    field = R.Field(vol, ORIGIN, SPACING)
+    d = decompose(CUBE, 8, ORIGIN, SPACING)
+    own = {l: [] for l in range(4)}
+    cross = {l: [] for l in range(4)}
+    for r in range(8):
+        lo, hi = d.bounds(r)
+        V = R.grid_vertices(sc.shadow.resolution, lo, hi)
+        grids = _grids(z, "shadow/allreduce/all-domains", r, 4)
+        for l, (light, g) in enumerate(zip(sc.lights, grids)):
+            e = np.abs(g - R.light_transmittance(field, sc.transfer_function, light, V))
+            stays = _stays_in_box(_ray_origins(light, field, V), V, lo, hi, field)
+            own[l].append(e[stays])
+            cross[l].append(e[~stays])
+    for l in range(4):
+        eo, ec = np.concatenate(own[l]), np.concatenate(cross[l])
+        assert eo.size > 200 and ec.size > 1000, (l, eo.size, ec.size)
+        mx, mean = float(ec.max()), float(ec.mean())
+        assert float(eo.max()) <= 3e-6, (l, float(eo.max()))
+        bmx, bmean = CROSS_MEASURED[l]
+        assert mx <= 1.5 * bmx and mean <= 1.5 * bmean, (l, mx, mean)
+
+
+# Measured: RMSE and largest pixel difference of the 8-rank shadow image
+# from the reference's 8-rank model; bounds 3x and 2x.
+SHADOW_MEASURED = (0.000905, 0.0134)
+
+
+def test_shadow_image_near_the_reference_p_rank_model(job):
+    sc, vol, out = job
+    d = decompose(CUBE, 8, ORIGIN, SPACING)
+    want = R.render(sc, vol, ORIGIN, SPACING, shading="shadow",
+                    shadow_boxes=[d.bounds(r) for r in range(8)])
+    img = out[8]["shadow/allreduce/all-domains/image"]
+    m = R.metrics(img, want)
+    worst = float(np.abs(img[..., :3] - want[..., :3]).max())
+    assert want[..., 3].max() > 0.3
+    assert m["rmse"] <= 3 * SHADOW_MEASURED[0] and worst <= 2 * SHADOW_MEASURED[1]
+    assert m["max_alpha_diff"] <= 1e-5
+    exact = out[1]["exact/image"]
+    assert R.metrics(img, exact)["rmse"] < 0.5 * R.metrics(
+        R.render(sc, vol, ORIGIN, SPACING, shading="none"), exact)["rmse"]
