@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .composite import COMPOSITORS
+from .composite import compositor
 from .decomposition import Block, Decomposition, decompose
 from .device import Device, describe, open_device, pick_device
 from .device_block import DeviceBlock
@@ -92,7 +92,9 @@ class Plan:
                 "device": describe(self.cl_device), "shading": self.shading,
                 "exchange": s.shadow.exchange if self.distributed_shadow else "",
                 "traversal": s.shadow.traversal if self.distributed_shadow else "",
-                "width": s.camera.width, "height": s.camera.height}
+                "width": s.camera.width, "height": s.camera.height,
+                "composite": s.composite.method,
+                "radix": s.composite.radix if s.composite.method == "radix-k" else 0}
 
 
 def agree(comm, fn, *args, **kwargs):
@@ -200,7 +202,7 @@ def _frames(p: Plan, timer: PhaseTimer, renderer, setup_seconds: float):
     """Render, composite and write every frame (paper 3.3); returns the root's
     last image and the files written."""
     comm, opt = p.comm, p.options
-    composite = COMPOSITORS["direct-send"]
+    composite = compositor(p.scene.composite)
     cams = [c for c in orbit_cameras(p.scene.camera, opt.frames) for _ in range(max(1, opt.repeat))]
     image, written = None, []
     for f, cam in enumerate(cams):
@@ -212,6 +214,7 @@ def _frames(p: Plan, timer: PhaseTimer, renderer, setup_seconds: float):
             res = composite(comm, rect, partial, order, cam.width, cam.height)
             rec.wait_seconds = res.wait_seconds
             rec.bytes_sent, rec.bytes_recv = res.bytes_sent, res.bytes_recv
+            rec.messages = res.messages
         with timer.phase("write", f):
             if comm.rank == 0:
                 image = res.image

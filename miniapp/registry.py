@@ -16,7 +16,7 @@ TRAVERSALS = ("all-domains", "block-walk")
 # shadow.method: how the local phase fills a rank's shadow grid (paper 3.2.1)
 SHADOW_METHODS = ("march",)
 # composite.method (paper 3.3.2)
-COMPOSITORS = ("direct-send",)
+COMPOSITORS = ("direct-send", "binary-swap", "radix-k")
 
 # Timed phases, in the order a frame runs them (timings CSV `phase`).
 SHADOW_PHASES = ("shadow.local", "shadow.exchange", "shadow.global")

@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from .errors import SceneError
-from .registry import EXCHANGE_MODES, SHADING_MODES, TRAVERSALS
+from .registry import COMPOSITORS, EXCHANGE_MODES, SHADING_MODES, TRAVERSALS
 
 
 @dataclass(frozen=True)
@@ -101,6 +101,12 @@ class PhongSpec:
 
 
 @dataclass(frozen=True)
+class CompositeSpec:
+    method: str = "direct-send"           # registry.COMPOSITORS
+    radix: int = 8                        # k of radix-k (IceT's default)
+
+
+@dataclass(frozen=True)
 class Scene:
     path: Path
     volume: VolumeSpec
@@ -111,6 +117,7 @@ class Scene:
     shadow: ShadowSpec
     phong: PhongSpec
     device: str | None = None             # [device] select = "0:0" (PYOPENCL_CTX syntax)
+    composite: CompositeSpec = CompositeSpec()
 
     def content_hash(self) -> str:
         """16 hex digits over every parsed value but ``path`` (the file's name
@@ -266,6 +273,7 @@ _unit = _limit(lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
 _fov = _limit(lambda v: 0.0 < v < 180.0, "in (0, 180)")
 _pixels = _limit(lambda v: v >= 1, ">= 1")
 _vertices = _limit(lambda v: v >= 2, ">= 2 vertices")
+_radix = _limit(lambda v: v >= 2, ">= 2")
 
 
 # ---------------------------------------------------------------------------
@@ -352,6 +360,9 @@ _SECTIONS: dict[str, Section] = {
         "diffuse": _opt("float", _non_negative), "specular": _opt("float", _non_negative),
         "shininess": _opt("float", _non_negative)}, optional=True),
     "device": Section(None, {"select": _opt("str")}, lambda c, v: v["select"], optional=True),
+    "composite": Section(CompositeSpec, {
+        "method": _opt("choice", choices=COMPOSITORS),
+        "radix": _opt("int", _radix)}, optional=True),
 }
 
 

@@ -58,6 +58,10 @@ COLUMNS: dict[str, Column] = {
     "traversal": Column("run", str, "`shadow.traversal`; empty unless shading is shadow on P > 1"),
     "width": Column("run", int, "image width, pixels"),
     "height": Column("run", int, "image height, pixels"),
+    "composite": Column("run", str, "`composite.method`: direct-send, binary-swap or radix-k",
+                        default="direct-send"),
+    "radix": Column("run", int, "`composite.radix` (k) for radix-k; 0 for the other methods",
+                    default=0),
     "rank": Column("row", int, "the rank that recorded the row, 0 .. P-1"),
     "frame": Column("row", int, "the frame, 0 .. N-1 (`--frames` x `--repeat`); the set-up "
                                 "phases are recorded once, at frame 0"),
@@ -68,7 +72,8 @@ COLUMNS: dict[str, Column] = {
                                     "`queue.finish()`, its waits excluded"),
     "wait_seconds": Column("row", float, "time the rank spent waiting for others in the "
                                          "phase's collectives"),
-    "bytes_sent": Column("row", int, "bytes the rank sent in the phase (exchange, compositing)"),
+    "bytes_sent": Column("row", int, "bytes the rank sent in the phase (exchange, compositing: "
+                                     "the sparse partial images and its part of the gather)"),
     "bytes_recv": Column("row", int, "bytes the rank received in the phase"),
     "host_peak_bytes": Column("row", int, "the rank's peak resident host memory over the run "
                                           "(getrusage ru_maxrss), the same on all its rows",
@@ -76,6 +81,9 @@ COLUMNS: dict[str, Column] = {
     "device_bytes": Column("row", int, "bytes the run allocated on the rank's OpenCL device "
                                        "(volume, macrocells, shadow grid, images), the same on "
                                        "all its rows", default=0),
+    "messages": Column("row", int, "point-to-point messages the rank sent in the phase "
+                                   "(`composite`: its partial images and its part of the "
+                                   "gather at the root; 0 for the other phases)", default=0),
 }
 
 RUN_COLUMNS = tuple(n for n, c in COLUMNS.items() if c.kind == "run")
@@ -103,6 +111,7 @@ class PhaseRecord:
     bytes_recv: int = 0
     host_peak_bytes: int = 0
     device_bytes: int = 0
+    messages: int = 0
 
 
 def host_peak_bytes() -> int:

@@ -102,7 +102,9 @@ def test_runs_and_repeats(synth):
     assert all(len(g) == 3 for g in groups.values())
     assert all(r.frames == [0, 1] and r.steady_frames == [1] for r in runs)
     # the back-to-back repeats are three runs, each with its own ranks' rows
-    b2b = [r for r in runs if r.key == tuple(run_params(*BACK_TO_BACK)[c] for c in R.RUN_COLUMNS)]
+    params = run_params(*BACK_TO_BACK)    # columns it lacks (composite, radix): their defaults
+    b2b = [r for r in runs if r.key == tuple(params.get(c, R.timing.COLUMNS[c].default)
+                                             for c in R.RUN_COLUMNS)]
     assert [r.slowest("shadow.local") for r in b2b] == pytest.approx(
         [BASE["shadow.local"] * 5 * 8 * f for f in FACTOR])
     # two files: the same configurations again are more repeats of them

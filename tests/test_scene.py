@@ -430,9 +430,9 @@ BAD_MESSAGES = {
         'camera.zoom: unknown field (known: position, look_at, up, fov, width, height)',
     'unknown-field-nested-table': 'render.extra: unknown field (known: shading, step, ambient)',
     'unknown-section':
-        'lights: unknown section (known: volume, transfer_function, camera, render, light, shadow, phong, device)',
+        'lights: unknown section (known: volume, transfer_function, camera, render, light, shadow, phong, device, composite)',
     'unknown-top-level-key':
-        'fov: unknown section (known: volume, transfer_function, camera, render, light, shadow, phong, device)',
+        'fov: unknown section (known: volume, transfer_function, camera, render, light, shadow, phong, device, composite)',
     'section-not-table': 'camera: must be a table',
     'missing-section-light': 'light: missing section',
     'missing-section-volume': 'volume: missing section',
@@ -781,6 +781,25 @@ def test_override_new_optional_fields(tmp_path):
     assert load_scene(path, ["render.step=2"]).light.step == 2.0
 
 
+def test_composite_section(tmp_path):
+    """[composite] is optional: direct-send, k = 8 by default; --set picks a
+    method and k; an unknown method or k < 2 is refused, naming the field."""
+    from miniapp.registry import COMPOSITORS
+    from miniapp.scene import CompositeSpec
+    path = _write(tmp_path, MINIMAL)
+    assert load_scene(path).composite == CompositeSpec("direct-send", 8)
+    for m in COMPOSITORS:
+        assert load_scene(path, [f"composite.method={m}"]).composite.method == m
+    s = load_scene(path, ["composite.method=radix-k", "composite.radix=4"])
+    assert s.composite == CompositeSpec("radix-k", 4)
+    with pytest.raises(SceneError, match=r"composite\.method"):
+        load_scene(path, ["composite.method=tree"])
+    with pytest.raises(SceneError, match=r"composite\.radix: must be >= 2, got 1"):
+        load_scene(path, ["composite.radix=1"])
+    with pytest.raises(SceneError, match=r"composite\.radix"):
+        load_scene(path, ["composite.radix=2.5"])
+
+
 def test_later_override_wins(tmp_path):
     path = _write(tmp_path, EXAMPLE)
     assert load_scene(path, ["camera.fov=40", "camera.fov=50"]).camera.fov == 50.0
@@ -954,7 +973,7 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     assert ("camera", "fov") in covered and ("device", None) in covered
     expected = sum(len(dataclasses.fields(spec.cls)) if spec.cls else 1
                    for spec in S._SECTIONS.values())
-    assert len(covered) == expected == 25
+    assert len(covered) == expected == 27
 
 
 @pytest.mark.parametrize("override", [

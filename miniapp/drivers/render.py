@@ -60,6 +60,7 @@ def banner(planned) -> list[str]:
             ("device", d["device"]),
             ("shading", f"{d['shading']}, step {s.render.step}, ambient {s.render.ambient}"),
             ("image", f"{d['width']}x{d['height']}"),
+            ("composite", d["composite"] + (f", k = {d['radix']}" if d["radix"] else "")),
             ("shadow grid", shadow)]
     return [rule, "miniapp-render: distributed-memory volume rendering with shadows", rule,
             *(f"{k:<12} {v}" for k, v in rows), rule]
