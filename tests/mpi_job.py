@@ -4,14 +4,18 @@
         [--set KEY=VALUE ...] [--blocks BX BY BZ] --configs configs.json
 
 configs.json is a list of {"name": str, "set": [KEY=VALUE, ...]} (optional
-"blocks": [BX, BY, BZ]); each one is the scene with the base --set overrides
-and then its own, run by miniapp.pipeline.run with keep_shadow=True.  The root
-saves with numpy.savez, for every configuration NAME:
+"blocks": [BX, BY, BZ], and "ranks": P to run on the launch's first P ranks
+only, a communicator split off for it); each one is the scene with the base
+--set overrides and then its own, run by miniapp.pipeline.run with
+keep_shadow=True.  The root saves with numpy.savez, for every configuration
+NAME:
 
     NAME/image          the composited image (H, W, 4)
     NAME/grid<r>        rank r's shadow grid (H, W, L), where shading = "shadow"
     NAME/bounds<r>      rank r's domain, lo.xyz and hi.xyz
     NAME/blocks         the block grid (BX, BY, BZ)
+    NAME/composite      per rank and frame of `composite`: rank, frame,
+                        bytes_sent, bytes_recv, messages
 
 and "__configs__" (the names, in order).  One launch runs them all, so that
 the tests pay for MPI start-up and device set-up once.  Any failure prints one
@@ -27,6 +31,36 @@ import sys
 import numpy as np
 
 
+def _one(cfg, name, comm, args, out, opened_box) -> None:
+    from miniapp.pipeline import RunOptions, run
+    from miniapp.scene import load_scene
+    root = comm.rank == 0
+    scene = load_scene(args.scene, list(args.overrides) + list(cfg.get("set", [])))
+    blocks = cfg.get("blocks", args.blocks)
+    opts = RunOptions(blocks=tuple(blocks) if blocks else None, keep_shadow=True,
+                      opened=opened_box[0])
+    res = run(scene, comm, opts)
+    opened_box[0] = res.opened
+    if root:
+        out[f"{name}/image"] = res.image
+        out[f"{name}/blocks"] = np.array([int(v) for v in res.run["blocks"].split("x")])
+        out[f"{name}/composite"] = np.array(
+            [(r["rank"], r["frame"], r["bytes_sent"], r["bytes_recv"], r["messages"])
+             for r in res.records if r["phase"] == "composite"], dtype=np.int64)
+        if res.shadow_grids is not None:
+            for r, g in enumerate(res.shadow_grids):
+                out[f"{name}/grid{r}"] = g
+    # Every rank's domain, for the caller's checks.
+    from miniapp import volume as io
+    from miniapp.decomposition import decompose
+    info = io.volume_info(scene.volume.file, scene.volume.dataset)
+    d = decompose(info.dims, comm.size, scene.volume.origin or info.origin,
+                  scene.volume.spacing or info.spacing, tuple(blocks) if blocks else None)
+    if root:
+        for r in range(comm.size):
+            out[f"{name}/bounds{r}"] = np.concatenate(d.bounds(r))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("scene")
@@ -38,8 +72,6 @@ def main(argv=None) -> int:
 
     from mpi4py import MPI
     from miniapp.errors import MiniappError
-    from miniapp.pipeline import RunOptions, run
-    from miniapp.scene import load_scene
 
     comm = MPI.COMM_WORLD
     root = comm.rank == 0
@@ -55,35 +87,26 @@ def main(argv=None) -> int:
     configs = json.loads(text)
     out: dict[str, np.ndarray] = {}
     opened = None                    # the device, reused from run to run
-    try:
-        for cfg in configs:
-            name = cfg["name"]
-            scene = load_scene(args.scene, list(args.overrides) + list(cfg.get("set", [])))
-            blocks = cfg.get("blocks", args.blocks)
-            opts = RunOptions(blocks=tuple(blocks) if blocks else None, keep_shadow=True,
-                              opened=opened)
-            res = run(scene, comm, opts)
-            opened = res.opened
+    for cfg in configs:
+        name = cfg["name"]
+        n = int(cfg.get("ranks", comm.size))
+        sub = comm if n == comm.size else comm.Split(0 if comm.rank < n else MPI.UNDEFINED,
+                                                     comm.rank)
+        err = None
+        try:
+            if sub != MPI.COMM_NULL:
+                box = [opened]             # the device, reused from run to run
+                _one(cfg, name, sub, args, out, box)
+                opened = box[0]
+        except MiniappError as e:
+            err = str(e)
+        if sub not in (comm, MPI.COMM_NULL):
+            sub.Free()
+        errs = [e for e in comm.allgather(err) if e]     # every rank stops together
+        if errs:
             if root:
-                out[f"{name}/image"] = res.image
-                out[f"{name}/blocks"] = np.array([int(v) for v in res.run["blocks"].split("x")])
-                if res.shadow_grids is not None:
-                    for r, g in enumerate(res.shadow_grids):
-                        out[f"{name}/grid{r}"] = g
-            # Every rank's domain, for the caller's checks.
-            from miniapp import volume as io
-            from miniapp.decomposition import decompose
-            info = io.volume_info(scene.volume.file, scene.volume.dataset)
-            d = decompose(info.dims, comm.size, scene.volume.origin or info.origin,
-                          scene.volume.spacing or info.spacing,
-                          tuple(blocks) if blocks else None)
-            if root:
-                for r in range(comm.size):
-                    out[f"{name}/bounds{r}"] = np.concatenate(d.bounds(r))
-    except MiniappError as e:
-        if root:
-            print(f"mpi_job: error: {e}", file=sys.stderr)
-        return 1
+                print(f"mpi_job: error: {errs[0]}", file=sys.stderr)
+            return 1
     if root:
         out["__configs__"] = np.array([c["name"] for c in configs])
         np.savez(args.out, **out)

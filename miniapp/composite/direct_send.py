@@ -17,8 +17,8 @@ from .rounds import composite_in_rounds
 
 
 def schedule(n: int) -> tuple[int, list[int]]:
-    """No fold; one round of all n."""
-    return n, [n]
+    """No fold; one round of all n (none for one)."""
+    return n, [n] if n > 1 else []
 
 
 def direct_send(comm, rect, partial, order: list[int], width: int, height: int,
