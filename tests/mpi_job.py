@@ -34,7 +34,13 @@ import numpy as np
 def _one(cfg, name, comm, args, out, opened_box) -> None:
     from miniapp.pipeline import RunOptions, run
     from miniapp.scene import load_scene
+    from mpi4py import MPI
     root = comm.rank == 0
+    # Reuse the open device only where every rank of this run has one (a
+    # rank left out of an earlier, smaller run has not): else plan() would
+    # pick a device on some ranks only, a collective that the others skip.
+    if not comm.allreduce(int(opened_box[0] is not None), op=MPI.MIN):
+        opened_box[0] = None
     scene = load_scene(args.scene, list(args.overrides) + list(cfg.get("set", [])))
     blocks = cfg.get("blocks", args.blocks)
     opts = RunOptions(blocks=tuple(blocks) if blocks else None, keep_shadow=True,

@@ -204,7 +204,8 @@ def test_synthetic_traffic(synthetic):
 # The pipeline: every method against direct send, one launch
 
 METHODS = [("direct-send", 8), ("binary-swap", 8), ("radix-k", 8), ("radix-k", 3)]
-LAYOUTS = [(2, None), (3, None), (5, None), (6, None), (8, None), (3, (1, 1, 3)),
+# P = 8 first: every rank opens its device once, the smaller runs reuse it.
+LAYOUTS = [(8, None), (2, None), (3, None), (5, None), (6, None), (3, (1, 1, 3)),
            (5, (1, 1, 5)), (8, (1, 1, 8))]
 
 
@@ -276,7 +277,8 @@ def test_pipeline_every_method_gives_direct_send(pipeline):
             # one round over <= 8 ranks, or two layers: direct send's order, to the bit
             assert np.array_equal(img.view(np.uint32), ds.view(np.uint32)), name
             same += 1
-    assert same >= 6 * 3
+    # radix-k, k = 8, in every case; every method on P = 2
+    assert same == len(LAYOUTS) + 2 + 1 + (len(METHODS) - 1) * 1
 
 
 def _composite_rows(z, name):
