@@ -38,7 +38,7 @@ from .atomic import atomic_write
 from .errors import MiniappError
 from .scene import parse_resolution as scene_parse_resolution
 from . import timing
-from .registry import EXCHANGE_MODES, FRAME_PHASES, SETUP_PHASES, SHADOW_PHASES
+from .registry import COMPOSITORS, EXCHANGE_MODES, FRAME_PHASES, SETUP_PHASES, SHADOW_PHASES
 from .timing import ROW_COLUMNS, RUN_COLUMNS  # noqa: F401  (re-exported)
 
 EXCHANGE_ORDER = EXCHANGE_MODES
@@ -258,6 +258,19 @@ def run_metrics(run: Run) -> dict:
         m.update(exchange_bytes_sent_median=math.nan, exchange_bytes_sent_max=math.nan,
                  exchange_bytes_recv_median=math.nan, exchange_bytes_recv_max=math.nan)
     m["composite_bytes_sent_max"] = _steady(run, lambda f: max(run.values("composite", f, "bytes_sent")))
+    # Compositing per rank (issue 11): own work median / max, elapsed max,
+    # bytes moved (sent + received) and messages sent, median / max over ranks.
+    m["composite_median_s"] = _steady(run, lambda f: statistics.median(run.values("composite", f)))
+    m["composite_elapsed_s"] = _steady(run, lambda f: run.elapsed("composite", f))
+
+    def moved(f):
+        return [a + b for a, b in zip(run.values("composite", f, "bytes_sent"),
+                                      run.values("composite", f, "bytes_recv"))]
+    m["composite_bytes_median"] = _steady(run, lambda f: statistics.median(moved(f)))
+    m["composite_bytes_max"] = _steady(run, lambda f: max(moved(f)))
+    m["composite_messages_median"] = _steady(
+        run, lambda f: statistics.median(run.values("composite", f, "messages")))
+    m["composite_messages_max"] = _steady(run, lambda f: max(run.values("composite", f, "messages")))
     for p in IMBALANCE_PHASES:
         key = f"imbalance_{p}"
         if p in SETUP_PHASES:
@@ -276,13 +289,15 @@ def run_metrics(run: Run) -> dict:
 
 SUMMARY_COLUMNS = (
     "dataset", "dims", "resolution", "ranks", "blocks", "exchange", "traversal", "shading",
-    "width", "height", "device", "runs", "frames",
+    "width", "height", "device", "composite", "radix", "runs", "frames",
     *(f"{p}_s" for p in SETUP_PHASES), "shadow_s",
     *(f"{p}_s" for p in FRAME_PHASES), "frame0_s", "frame_s", "render_composite_s",
     "exchange_bytes_sent_median", "exchange_bytes_sent_max",
     "exchange_bytes_recv_median", "exchange_bytes_recv_max",
     "paper_N", "paper_values_bytes", "paper_values_positions_bytes",
-    "composite_bytes_sent_max",
+    "composite_bytes_sent_max", "composite_median_s", "composite_elapsed_s",
+    "composite_bytes_median", "composite_bytes_max", "composite_messages_median",
+    "composite_messages_max",
     *(f"imbalance_{p}" for p in IMBALANCE_PHASES),
     *(f"wait_{p}_s" for p in WAIT_PHASES), "wait_total0_s",
 )
@@ -292,7 +307,9 @@ def _sort_key(row: dict):
     ex = row["exchange"]
     return (row["dataset"], row["dims"], row["shading"], parse_resolution(row["resolution"]),
             row["ranks"], EXCHANGE_ORDER.index(ex) if ex in EXCHANGE_ORDER else -1 if not ex else 99,
-            ex, row["traversal"], row["width"], row["height"], row["device"], row["blocks"])
+            ex, row["traversal"], row["width"], row["height"], row["device"], row["blocks"],
+            COMPOSITORS.index(row["composite"]) if row["composite"] in COMPOSITORS else 99,
+            row["composite"], row["radix"])
 
 
 def summarize(runs: Sequence[Run]) -> list[dict]:
@@ -307,7 +324,8 @@ def summarize(runs: Sequence[Run]) -> list[dict]:
         row = {"dataset": p["dataset"], "dims": p["dims"], "resolution": p["shadow_resolution"],
                "ranks": p["ranks"], "blocks": p["blocks"], "exchange": p["exchange"],
                "traversal": p["traversal"], "shading": p["shading"], "width": p["width"],
-               "height": p["height"], "device": p["device"], "runs": len(group)}
+               "height": p["height"], "device": p["device"], "composite": p["composite"],
+               "radix": p["radix"], "runs": len(group)}
         for k in metrics[0]:
             row[k] = _median(m[k] for m in metrics)
         row["frames"] = int(row["frames"])
@@ -355,7 +373,7 @@ def read_summary_csv(path: str | Path) -> list[dict]:
             row = {}
             for k, v in raw.items():
                 if k in ("dataset", "dims", "resolution", "blocks", "exchange", "traversal",
-                         "shading", "device"):
+                         "shading", "device", "composite"):
                     row[k] = v
                 elif v == "":
                     row[k] = math.nan
@@ -402,6 +420,20 @@ def summary_markdown(rows: Sequence[dict], title: str | None = None) -> str:
             f"| {_ms(r['shadow_s'])} | {_ms(r['render_s'])} | {_ms(r['composite_s'])} "
             f"| {_ms(r['frame0_s'])} | {_ms(r['render_composite_s'])} | {sent} "
             f"| {_bytes(r['paper_values_bytes'])} |")
+    lines.append("")
+    lines += ["Compositing: the composite phase per rank, own work (median / slowest rank), "
+              "elapsed with waits (slowest), bytes sent + received and messages sent per rank "
+              "(median / max over ranks).", ""]
+    head = ("| ranks | image | res | method | composite median / max | elapsed max "
+            "| bytes (median / max) | messages (median / max) |")
+    lines += [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        lines.append(
+            f"| {r['ranks']} | {r['width']}x{r['height']} | {r['resolution']} | {_method(r)} "
+            f"| {_ms(r['composite_median_s'])} / {_ms(r['composite_s'])} "
+            f"| {_ms(r['composite_elapsed_s'])} "
+            f"| {_bytes(r['composite_bytes_median'])} / {_bytes(r['composite_bytes_max'])} "
+            f"| {r['composite_messages_median']:g} / {r['composite_messages_max']:g} |")
     lines.append("")
     return "\n".join(lines)
 
@@ -656,7 +688,56 @@ def plot_imbalance(rows: Sequence[dict], path: str | Path, resolution: str | Non
     return _save(fig, path)
 
 
-REPORT_FILES = ("summary.csv", "summary.md", "shadow_phases.png", "scaling.png",
+def _method(r) -> str:
+    return r["composite"] + (f" k={r['radix']}" if r["composite"] == "radix-k" else "")
+
+
+COMPOSITE_STYLE = {"direct-send": ("#333333", "o"), "binary-swap": ("#c44e52", "s"),
+                   "radix-k": ("#4c72b0", "^")}
+
+
+def plot_composite(rows: Sequence[dict], path: str | Path, title: str | None = None) -> Path:
+    """Compositing against ranks, one line per method (and k): left, the
+    composite phase's time per rank (median over ranks, solid; the slowest,
+    dotted; own work, waits excluded); right, bytes a rank moves (sent +
+    received, median solid, max dotted).  The first dataset, image size and
+    shading only."""
+    rows = [r for r in rows if r["ranks"] > 1]
+    if not rows:
+        raise ReportError("no multi-rank runs: nothing for the composite figure")
+    r0 = rows[0]
+    rows = [r for r in rows if (r["dataset"], r["dims"], r["width"], r["height"], r["shading"])
+            == (r0["dataset"], r0["dims"], r0["width"], r0["height"], r0["shading"])]
+    fig = _figure(10, 4.2)
+    a1, a2 = fig.subplots(1, 2)
+    methods = []
+    for r in rows:
+        if _method(r) not in methods:
+            methods.append(_method(r))
+    for i, m in enumerate(methods):
+        pts = {}
+        for r in rows:                       # median over other parameters at one P
+            if _method(r) == m:
+                pts.setdefault(r["ranks"], []).append(r)
+        P = sorted(pts)
+        col, mk = COMPOSITE_STYLE.get(m.split()[0], ("#000000", "x"))
+        if m.startswith("radix-k") and i % 2:
+            col = "#55a868"
+        for ax, med, mx, scale in ((a1, "composite_median_s", "composite_s", 1e3),
+                                   (a2, "composite_bytes_median", "composite_bytes_max", 1.0)):
+            ax.plot(P, [scale * _median(r[med] for r in pts[p]) for p in P], marker=mk,
+                    color=col, label=f"{m} median")
+            ax.plot(P, [scale * _median(r[mx] for r in pts[p]) for p in P], marker=mk, color=col,
+                    linestyle=":", mfc="none", label=f"{m} max")
+    _ranks_axes(a1, rows, "composite per rank (ms, own work)", "composite time")
+    _ranks_axes(a2, rows, "bytes sent + received per rank", "composite bytes")
+    a1.legend(fontsize=7)
+    _title(title or f"{r0['dataset']} ({r0['dims']}), {r0['width']}x{r0['height']}, "
+           f"{r0['shading']}: compositing", fig)
+    return _save(fig, path)
+
+
+REPORT_FILES = ("summary.csv", "summary.md", "composite.png", "shadow_phases.png", "scaling.png",
                 "exchange_bytes.png", "imbalance.png")
 
 
@@ -674,6 +755,8 @@ def write_report(paths: Iterable[str | Path], outdir: str | Path, title: str | N
     out = Path(outdir)
     written = [write_summary_csv(rows, out / "summary.csv"),
                write_text(out / "summary.md", summary_markdown(rows, title))]
+    if any(r["ranks"] > 1 for r in rows):
+        written.append(plot_composite(rows, out / "composite.png"))
     if not _shadow_rows(rows):
         return written
     written.append(plot_shadow_phases(rows, out / "shadow_phases.png", title))
