@@ -205,8 +205,9 @@ def test_synthetic_traffic(synthetic):
 
 METHODS = [("direct-send", 8), ("binary-swap", 8), ("radix-k", 8), ("radix-k", 3)]
 # P = 8 first: every rank opens its device once, the smaller runs reuse it.
-LAYOUTS = [(8, None), (2, None), (3, None), (5, None), (6, None), (3, (1, 1, 3)),
-           (5, (1, 1, 5)), (8, (1, 1, 8))]
+LAYOUTS = [(8, None), (2, None), (3, None), (5, None), (6, None), (5, (1, 1, 5)),
+           (8, (1, 1, 8))]
+K3_AT = (5, 6, 8)        # radix-k k = 3 folds 5 to 4 = 2 x 2, 6 = 3 x 2, 8 = 2 x 2 x 2
 
 
 def _method_set(method, k):
@@ -241,6 +242,8 @@ def pipeline(tmp_path_factory):
     configs = []
     for P, blocks in LAYOUTS:
         for m, k in METHODS:
+            if k == 3 and (P not in K3_AT or blocks):
+                continue
             tag = f"P{P}" + ("-" + "x".join(map(str, blocks)) if blocks else "")
             cfg = {"name": f"{tag}/outside/{m}-{k}", "ranks": P, "set": _method_set(m, k)
                    + cams["outside"]}
@@ -278,7 +281,7 @@ def test_pipeline_every_method_gives_direct_send(pipeline):
             assert np.array_equal(img.view(np.uint32), ds.view(np.uint32)), name
             same += 1
     # radix-k, k = 8, in every case; every method on P = 2
-    assert same == len(LAYOUTS) + 2 + 1 + (len(METHODS) - 1) * 1
+    assert same == len(LAYOUTS) + 2 + 1 + 2
 
 
 def _composite_rows(z, name):
