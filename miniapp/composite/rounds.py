@@ -41,7 +41,7 @@ from typing import Callable
 
 import numpy as np
 
-from .image import (EMPTY, CompositeResult, Rect, bounding, crop, decode, encode, intersect,
+from .image import (CompositeResult, Rect, bounding, crop, decode, encode, intersect,
                     is_empty, opaque_bounds, over, split)
 
 # (n positions) -> (m participants after the fold, factors with product m)
@@ -176,4 +176,4 @@ def composite_in_rounds(comm, rect, partial: np.ndarray, order: list[int], width
                            traffic.messages)
 
 
-__all__ = ["Schedule", "composite_in_rounds", "EMPTY"]
+__all__ = ["Schedule", "composite_in_rounds"]
