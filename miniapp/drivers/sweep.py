@@ -1,0 +1,136 @@
+"""miniapp-sweep SWEEP.toml: scaling studies from a sweep file.
+
+    miniapp-sweep scaling/laptop.toml --local -o laptop.csv      # run here, resumable
+    miniapp-sweep scaling/paper.toml --emit slurm -o jobs/        # batch scripts
+    miniapp-sweep scaling/laptop.toml --list                      # the configurations
+    mpiexec -n 4 miniapp-sweep scaling/paper.toml --generate perlin   # one data set, in parallel
+
+--set section.key=VALUE overrides any field (TOML value, bare words are strings):
+--set sweep.ranks=[1,2] --set datasets.perlin.dims=[64,64,64] --set batch.queue=debug.
+
+Thin: the work is in miniapp.sweep, miniapp.datasets and miniapp.model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+PROG = "miniapp-sweep"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="\n".join(__doc__.splitlines()[2:]))
+    p.add_argument("sweep", help="sweep file (TOML; scaling/paper.toml, scaling/laptop.toml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("-o", "--output", metavar="OUT", help="the CSV (--local) or folder (--emit)")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--local", action="store_true", help="run the sweep here with mpiexec")
+    g.add_argument("--emit", choices=("slurm", "lsf", "pbs", "flux"), help="write batch scripts")
+    g.add_argument("--list", action="store_true", help="list the configurations (and which are done)")
+    g.add_argument("--generate", metavar="DATASET", help="generate one data set (under mpiexec)")
+    g.add_argument("--figure9", metavar="DIR", help="render the [figure9] images into DIR")
+    g.add_argument("--is-done", metavar="CONFIG", help=argparse.SUPPRESS)
+    g.add_argument("--collect", metavar="CONFIG", help=argparse.SUPPRESS)
+    p.add_argument("--raw", help=argparse.SUPPRESS)
+    p.add_argument("--data-dir", help="where the data sets are (default: sweep.data_dir)")
+    p.add_argument("--launcher", help="MPI launcher for --local (default: this venv's mpiexec); "
+                                      "'-n P' is appended")
+    p.add_argument("--csv", help="with --emit: the CSV the jobs append to (default DIR/NAME.csv)")
+    return p
+
+
+def _fmt_s(s) -> str:
+    if s is None:
+        return "?"
+    s = int(round(s))
+    return f"{s // 60}:{s % 60:02d}"
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from miniapp import sweep as S
+    from miniapp.errors import MiniappError
+    try:
+        if args.generate:
+            from mpi4py import MPI
+            from miniapp import datasets as D
+            sw = S.load_sweep(args.sweep, args.overrides, args.data_dir)
+            if args.generate not in sw.datasets:
+                raise S.SweepError(f"{args.generate}: not a data set of {args.sweep} "
+                                   f"(have: {', '.join(sw.datasets)})")
+            spec = sw.datasets[args.generate]
+            comm = MPI.COMM_WORLD
+            r = D.generate(sw.data_dir, spec, comm, sw.width, sw.height)
+            n = comm.reduce(r["written"], root=0)
+            if comm.rank == 0:
+                print(f"{PROG}: {D.describe(spec)}: "
+                      + ("complete already" if r["skipped"] else
+                         f"{n} block files written by {comm.size} rank(s)")
+                      + f" in {D.folder(sw.data_dir, spec)}")
+            return 0
+        sw = S.load_sweep(args.sweep, args.overrides, args.data_dir)
+        if args.is_done:
+            return 0 if args.output and args.is_done in S.done_configs(args.output) else 1
+        if args.collect:
+            if not (args.raw and args.output):
+                raise S.SweepError("--collect needs --raw and -o")
+            n = S.collect(sw, args.collect, args.raw, args.output, args.launcher or "")
+            print(f"{PROG}: {args.collect}: {n} rows into {args.output}")
+            return 0
+        if args.list:
+            done = S.done_configs(args.output) if args.output else set()
+            cs = sw.configs()
+            for c in cs:
+                print(f"{'done ' if c.key in done else 'todo '}{c.key}")
+            print(f"{len(cs)} configurations, {sum(c.key in done for c in cs)} done")
+            return 0
+        if args.emit:
+            if not args.output:
+                raise S.SweepError("--emit needs -o DIR")
+            written = S.emit(sw, args.emit, args.output, args.csv)
+            for w in written:
+                print(f"{PROG}: wrote {w}")
+            return 0
+        if args.figure9:
+            def prog9(p):
+                print(f"{PROG}: figure9 {p.note} ({p.index}/{p.total})" if p.what == "figure9"
+                      else f"{PROG}: generating {p.note}", file=sys.stderr, flush=True)
+            out = S.run_figure9(sw, args.figure9, args.launcher, prog9)
+            print(f"{PROG}: figure9 images in {out}")
+            return 0
+        if not args.output:
+            raise S.SweepError("--local needs -o OUT.csv")
+
+        def progress(p):
+            if p.what == "generate":
+                print(f"{PROG}: generating {p.note}", file=sys.stderr, flush=True)
+            elif p.what == "done":
+                print(f"{PROG}: {p.total} configuration(s) run in {_fmt_s(p.elapsed)}"
+                      + (f", {p.skipped} already in the CSV" if p.skipped else ""),
+                      file=sys.stderr, flush=True)
+            else:
+                width = 24
+                fill = int(width * (p.index - 1) / max(p.total, 1))
+                print(f"[{'#' * fill}{'.' * (width - fill)}] {p.index}/{p.total} {p.config.key}  "
+                      f"elapsed {_fmt_s(p.elapsed)}, left ~{_fmt_s(p.remaining)}",
+                      file=sys.stderr, flush=True)
+        r = S.run_local(sw, args.output, args.launcher, progress)
+        if r["ran"] == 0:
+            print(f"{PROG}: nothing to run: all {r['skipped']} configurations are in {args.output}")
+        else:
+            print(f"{PROG}: {r['ran']} configuration(s) run, {r['rows']} rows appended to "
+                  f"{args.output}" + (f" ({r['skipped']} were there)" if r["skipped"] else ""))
+        return 0
+    except MiniappError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 1
+    except OSError as e:
+        print(f"{PROG}: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

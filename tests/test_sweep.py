@@ -1,0 +1,238 @@
+"""miniapp-sweep: sweep files, overrides, data sets written block by block in
+parallel, the resumable local runner, and the emitted batch scripts (issue 9)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from miniapp import datasets as D
+from miniapp import inputs
+from miniapp import sweep as S
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+LAPTOP = ROOT / "scaling" / "laptop.toml"
+PAPER = ROOT / "scaling" / "paper.toml"
+
+# A sweep small enough for a test: one 40^3 data set, 1 and 2 ranks, 48^2 image.
+TINY = ["sweep.ranks=[1,2]", "sweep.resolutions=[8]", "sweep.repeats=1", "sweep.frames=2",
+        'sweep.datasets=["perlin"]', "datasets.perlin.dims=[40,40,40]",
+        "sweep.width=48", "sweep.height=48"]
+
+
+def tiny(tmp_path, *more):
+    return TINY + [f"sweep.data_dir={json.dumps(str(tmp_path / 'data'))}", *more]
+
+
+def test_sweep_files_and_overrides():
+    sw = S.load_sweep(PAPER)
+    assert sw.ranks == [8, 16, 32, 64, 128, 256]
+    assert sw.resolutions == [32, 64, 128, 256]
+    assert list(sw.datasets) == ["rayleigh-taylor", "richtmyer-meshkov", "perlin", "turbulence"]
+    assert sw.datasets["richtmyer-meshkov"].dims == (2048, 2048, 1920)
+    assert sw.datasets["turbulence"].dims == (4096, 4096, 4096)
+    # 4 data sets x 6 rank counts x 4 resolutions x 3 repeats
+    assert len(sw.configs()) == 4 * 6 * 4 * 3
+    sw = S.load_sweep(LAPTOP, ["sweep.ranks=[1,2]", "sweep.exchange=[\"allreduce\",\"exit-faces\"]",
+                               "sweep.repeats=2", "batch.queue=debug", "scene.render.step=0.25"])
+    cs = sw.configs()
+    # one rank exchanges nothing: run once, not once per exchange
+    assert sum(c.ranks == 1 for c in cs) == 4 * 3 * 2
+    assert sum(c.ranks == 2 for c in cs) == 4 * 3 * 2 * 2
+    assert len({c.key for c in cs}) == len(cs)
+    assert sw.batch["queue"] == "debug"
+    assert "render.step=0.25" in sw.scene_sets()
+    with pytest.raises(S.SweepError, match="unknown field"):
+        S.load_sweep(LAPTOP, ["sweep.rank=[1]"])
+    with pytest.raises(S.SweepError, match="no \\[datasets.nope\\]"):
+        S.load_sweep(LAPTOP, ['sweep.datasets=["nope"]'])
+
+
+def test_fields_are_split_invariant_and_perlin_is_the_papers():
+    spec = D.DatasetSpec.from_table("p", {"kind": "perlin", "dims": [21, 19, 17], "seed": 3})
+    whole = D.field_values(spec, (0, 0, 0), (20, 18, 16))
+    assert np.array_equal(whole, inputs.perlin((21, 19, 17), 3))
+    for kind in D.KINDS:
+        spec = D.DatasetSpec.from_table(kind, {"kind": kind, "dims": [21, 19, 17]})
+        whole = D.field_values(spec, (0, 0, 0), (20, 18, 16))
+        part = D.field_values(spec, (5, 7, 9), (12, 18, 16))
+        assert np.array_equal(part, whole[9:17, 7:19, 5:13])
+        assert whole.min() >= 0 and whole.max() <= 1 and whole.std() > 0.05
+
+
+def test_stand_ins_differ_in_opacity():
+    """Perlin's transfer function is opaque where RM's is transparent (the paper's
+    97 ms against 753 ms): mean per-sample opacity, from the data and the TF."""
+    def mean_alpha(kind, dims):
+        spec = D.DatasetSpec.from_table(kind, {"kind": kind, "dims": dims})
+        v = D.field_values(spec, (0, 0, 0), tuple(d - 1 for d in dims))
+        tf = np.array(D.TRANSFER_FUNCTIONS[kind])
+        return float(np.interp(v, tf[:, 0], tf[:, 4]).mean())
+    assert mean_alpha("perlin", [32, 32, 32]) > 5 * mean_alpha("richtmyer-meshkov", [32, 32, 30])
+
+
+@pytest.mark.mpi
+def test_generate_in_parallel_one_file_per_block(tmp_path):
+    sets = tiny(tmp_path, "datasets.perlin.blocks=[2,2,1]")
+    p = subprocess.run([str(BIN / "mpiexec"), "-n", "2", str(BIN / "miniapp-sweep"), str(LAPTOP),
+                        "--generate", "perlin", *sum((["--set", s] for s in sets), [])],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "4 block files written by 2 rank(s)" in p.stdout
+    sw = S.load_sweep(LAPTOP, sets)
+    spec = sw.datasets["perlin"]
+    assert D.is_complete(sw.data_dir, spec)
+    files = sorted((tmp_path / "data" / "perlin").glob("perlin-b*.h5"))
+    assert len(files) == 4
+    whole = inputs.perlin((40, 40, 40), 1).astype(np.float32)
+    seen = np.zeros((40, 40, 40), dtype=int)
+    for f in files:
+        with h5py.File(f) as h:
+            d = h["data"]
+            x0, x1, y0, y1, z0, z1 = d.attrs["extent"]
+            assert list(d.attrs["dims"]) == [40, 40, 40]
+            assert np.array_equal(d[...], whole[z0:z1 + 1, y0:y1 + 1, x0:x1 + 1])
+            seen[z0:z1 + 1, y0:y1 + 1, x0:x1 + 1] += 1
+    assert seen.min() >= 1                       # every vertex in a block
+    # the renderer's reader takes the pattern (the layout of miniapp.io)
+    from miniapp import io
+    info = io.volume_info(D.pattern(sw.data_dir, spec), "/data")
+    assert info.dims == (40, 40, 40) and info.layout == "blocks"
+    # a second generation finds it complete and writes nothing
+    assert D.generate(sw.data_dir, spec)["skipped"]
+
+
+@pytest.mark.mpi
+def test_local_sweep_runs_then_resumes_with_nothing_to_do(tmp_path):
+    out = tmp_path / "out.csv"
+    args = [str(BIN / "miniapp-sweep"), str(LAPTOP), "--local", "-o", str(out),
+            *sum((["--set", s] for s in tiny(tmp_path)), [])]
+    p = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert re.search(r"\] 2/2 perlin\.P2\.R8\.", p.stderr), p.stderr      # progress line
+    assert "elapsed" in p.stderr
+    rows = list(csv.DictReader(open(out)))
+    keys = {r["config"] for r in rows}
+    assert keys == {"perlin.P1.R8.allreduce.all-domains.shadow.48x48.f2.rep1",
+                    "perlin.P2.R8.allreduce.all-domains.shadow.48x48.f2.rep1"}
+    for r in rows:                                   # every row carries its configuration
+        assert r["sweep"] == "laptop" and r["dataset"] == "perlin" and r["resolution"] == "8"
+        assert r["shadow_resolution"] == "8x8x8" and r["kind"] == "perlin"
+        assert r["pin_threads"] == "1" and int(r["host_peak_rss_bytes"]) > 10 << 20
+    by = {(r["config"], r["rank"], r["frame"], r["phase"]) for r in rows}
+    for P in (1, 2):
+        k = f"perlin.P{P}.R8.allreduce.all-domains.shadow.48x48.f2.rep1"
+        for rank in range(P):
+            for ph in ("shadow.local", "render", "composite", "total"):
+                assert (k, str(rank), "0", ph) in by
+    # the report reads the sweep CSV as it is
+    from miniapp.report import load_timings, summarize
+    summ = summarize(load_timings([out]))
+    assert sorted(r["ranks"] for r in summ) == [1, 2]
+    assert all(r["shadow.local_s"] > 0 for r in summ)
+    n = len(rows)
+    p = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "nothing to run: all 2 configurations" in p.stdout
+    assert len(list(csv.DictReader(open(out)))) == n
+    # one more rank count: only the new configuration runs
+    p = subprocess.run(args + ["--set", "sweep.ranks=[1,2,3]"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "1 configuration(s) run" in p.stdout and "(2 were there)" in p.stdout
+
+
+def test_append_widens_for_new_columns(tmp_path):
+    out = tmp_path / "o.csv"
+    S.append_rows(out, [{"a": 1, "config": "x"}])
+    S.append_rows(out, [{"a": 2, "config": "y", "host_peak_bytes": 7}])
+    rows = list(csv.DictReader(open(out)))
+    assert [r["host_peak_bytes"] for r in rows] == ["", "7"]
+    assert S.done_configs(out) == {"x", "y"}
+
+
+# ----------------------------------------------------------------------------- batch scripts
+
+def _emit(tmp_path, sched, path=PAPER, sets=()):
+    sw = S.load_sweep(path, list(sets), data_dir=str(tmp_path / "data"))
+    return sw, S.emit(sw, sched, tmp_path / sched)
+
+
+@pytest.mark.parametrize("sched", S.SCHEDULERS)
+def test_emitted_scripts_for_the_paper_matrix(tmp_path, sched):
+    sw, written = _emit(tmp_path, sched)
+    for p in written:
+        r = subprocess.run(["bash", "-n", str(p)], capture_output=True, text=True)
+        assert r.returncode == 0, (p, r.stderr)
+    runs = {p.name: p.read_text() for p in written if re.search(r"-P\d+\.sh$", p.name)}
+    assert len(runs) == 4 * 6
+    # 256 ranks on 6-GPU Summit nodes: 43 nodes; 8 ranks: 2 nodes
+    want = {8: 2, 16: 3, 32: 6, 64: 11, 128: 22, 256: 43}
+    for P, nodes in want.items():
+        text = runs[f"miniapp-paper-perlin-P{P}.sh"]
+        head = {"slurm": [f"#SBATCH --nodes={nodes}", f"#SBATCH --ntasks={P}",
+                          "#SBATCH --gpus-per-task=1", "#SBATCH --time=01:00:00",
+                          "#SBATCH --partition=batch", "#SBATCH --account=CSC000"],
+                "lsf": [f"#BSUB -nnodes {nodes}", "#BSUB -W 60", "#BSUB -q batch", "#BSUB -P CSC000"],
+                "pbs": [f"#PBS -l select={nodes}:ncpus=42:mpiprocs=6:ngpus=6",
+                        "#PBS -l walltime=01:00:00", "#PBS -q batch", "#PBS -A CSC000"],
+                "flux": [f"# flux: -N {nodes}", f"# flux: -n {P}", "# flux: -t 60m", "# flux: -g 1"],
+                }[sched]
+        for line in head:
+            assert line in text.splitlines(), (sched, P, line)
+        launch = {"slurm": f"srun -N {nodes} -n {P} ", "lsf": f"jsrun -n {P} -a 1 -c 7 -g 1",
+                  "pbs": f"mpiexec -n {P} --ppn 6", "flux": f"flux run -N {nodes} -n {P} -g 1"}[sched]
+        assert launch in text
+        assert text.count("--is-done") == 4 * 3          # resolutions x repeats
+        assert "module load gcc cuda python" in text
+    sub = (tmp_path / sched / "submit_all.sh").read_text()
+    assert sub.count("\n") >= 4 + 24
+    dep = {"slurm": "--dependency=afterok:", "lsf": "-w \"done(", "pbs": "depend=afterok:",
+           "flux": "--dependency=afterok:"}[sched]
+    assert sub.count(dep) == 24
+    cfg = json.loads((tmp_path / sched / "configs.json").read_text())
+    assert len(cfg) == 4 * 6 * 4 * 3
+
+
+def test_nodes_from_ranks_and_gpus():
+    sw = S.load_sweep(PAPER)
+    assert S.nodes_for(sw, 256) == (43, 6)
+    sw = S.load_sweep(PAPER, ["batch.gpus_per_node=4"])          # Polaris
+    assert S.nodes_for(sw, 256) == (64, 4)
+    sw = S.load_sweep(PAPER, ["batch.n_gpus=2"])
+    assert S.nodes_for(sw, 30) == (10, 3)
+    sw = S.load_sweep(PAPER, ["batch.n_nodes=5"])
+    assert S.nodes_for(sw, 20) == (5, 4)
+    sw = S.load_sweep(LAPTOP)
+    assert S.nodes_for(sw, 4) == (1, 4)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("sched", ["lsf"])
+def test_emitted_script_runs_here_with_local_mpiexec(tmp_path, sched):
+    """The LSF script (jsrun) runs here with MINIAPP_LAUNCH mapped to mpiexec;
+    a second run of the same script skips its configurations."""
+    sw, written = _emit(tmp_path, sched, LAPTOP, tiny(tmp_path, "sweep.ranks=[2]"))
+    gen = next(p for p in written if "-gen-" in p.name)
+    run = next(p for p in written if p.name.endswith("-perlin-P2.sh"))
+    env = dict(os.environ, MINIAPP_LAUNCH=str(BIN / "mpiexec"))
+    for p in (gen, run):
+        r = subprocess.run(["bash", str(p)], capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, (p.name, r.stdout, r.stderr)
+    out = tmp_path / sched / "laptop.csv"
+    rows = list(csv.DictReader(open(out)))
+    assert {r["config"] for r in rows} == {"perlin.P2.R8.allreduce.all-domains.shadow.48x48.f2.rep1"}
+    assert {r["rank"] for r in rows} == {"0", "1"}
+    assert rows[0]["launcher"].startswith("jsrun -n 2 -a 1")
+    r = subprocess.run(["bash", str(run)], capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0 and len(list(csv.DictReader(open(out)))) == len(rows)
