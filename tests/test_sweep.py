@@ -236,3 +236,41 @@ def test_emitted_script_runs_here_with_local_mpiexec(tmp_path, sched):
     assert rows[0]["launcher"].startswith("jsrun -n 2 -a 1")
     r = subprocess.run(["bash", str(run)], capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 0 and len(list(csv.DictReader(open(out)))) == len(rows)
+
+
+def _slurm_reason() -> str | None:
+    """None when a Slurm with an idle node answers here, else why not."""
+    import shutil
+    if not shutil.which("sbatch") or not shutil.which("sinfo"):
+        return "no Slurm here (sbatch/sinfo not on PATH; scaling/slurm/start.sh starts one as root)"
+    try:
+        r = subprocess.run(["sinfo", "-h", "-o", "%T"], capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"sinfo failed: {e}"
+    if r.returncode != 0:
+        return f"Slurm does not answer (sinfo: {r.stderr.strip()[:200]}); run scaling/slurm/start.sh"
+    if not re.search(r"^(idle|mixed)", r.stdout, re.M):
+        return f"no idle Slurm node (sinfo says {r.stdout.strip()!r})"
+    return None
+
+
+@pytest.mark.mpi
+def test_emitted_slurm_script_runs_under_slurm(tmp_path):
+    """sbatch --wait an emitted laptop-sized script on the one-node Slurm of
+    scaling/slurm/start.sh (srun --mpi=pmi2), then check the CSV it wrote."""
+    why = _slurm_reason()
+    if why:
+        pytest.skip(why)
+    sw, written = _emit(tmp_path, "slurm", LAPTOP, tiny(tmp_path, "sweep.ranks=[2]"))
+    D.generate(sw.data_dir, sw.datasets["perlin"])          # the generation job's work, here
+    run = next(p for p in written if p.name.endswith("-perlin-P2.sh"))
+    r = subprocess.run(["sbatch", "--wait", str(run)], capture_output=True, text=True,
+                       timeout=240, cwd=tmp_path)
+    logs = "\n".join(p.read_text() for p in (tmp_path / "slurm" / "logs").glob("*.out"))
+    assert r.returncode == 0, (r.stdout, r.stderr, logs)
+    rows = list(csv.DictReader(open(tmp_path / "slurm" / "laptop.csv")))
+    assert {r["config"] for r in rows} == {"perlin.P2.R8.allreduce.all-domains.shadow.48x48.f2.rep1"}
+    assert {r["rank"] for r in rows} == {"0", "1"} and {r["ranks"] for r in rows} == {"2"}
+    assert rows[0]["launcher"].startswith("srun -N 1 -n 2")
+    tot = [float(r["seconds"]) for r in rows if r["phase"] == "total"]
+    assert len(tot) == 2 * 2 and min(tot) > 0
