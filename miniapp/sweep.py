@@ -48,7 +48,7 @@ from .errors import MiniappError
 
 SCHEDULERS = ("slurm", "lsf", "pbs", "flux")
 CONFIG_COLUMNS = ("sweep", "config", "repeat", "resolution", "frames", "volume", "kind",
-                  "stand_in", "pin_threads", "scene_overrides", "launcher", "host_peak_rss_bytes")
+                  "stand_in", "pin_threads", "scene_overrides", "launcher", "host_peak_rss_bytes", "load_average")
 _SWEEP_KEYS = {"name", "ranks", "resolutions", "repeats", "frames", "datasets", "exchange",
                "traversal", "shading", "width", "height", "data_dir", "pin_threads",
                "generate_ranks", "timeout"}
@@ -305,7 +305,8 @@ def config_columns(sw: Sweep, c: Config, launcher: str, peak_rss=None) -> dict:
             "frames": c.frames, "volume": ds.pattern(sw.data_dir, spec), "kind": spec.kind,
             "stand_in": int(spec.kind != "perlin"), "pin_threads": sw.pin_threads or "",
             "scene_overrides": " ".join(sw.scene_sets()), "launcher": launcher,
-            "host_peak_rss_bytes": "" if peak_rss is None else int(peak_rss)}
+            "host_peak_rss_bytes": "" if peak_rss is None else int(peak_rss),
+            "load_average": f"{os.getloadavg()[0]:.2f}"}     # the machine's 1-min load after the run
 
 
 # ----------------------------------------------------------------------------- the CSV

@@ -274,3 +274,83 @@ def test_emitted_slurm_script_runs_under_slurm(tmp_path):
     assert rows[0]["launcher"].startswith("srun -N 1 -n 2")
     tot = [float(r["seconds"]) for r in rows if r["phase"] == "total"]
     assert len(tot) == 2 * 2 and min(tot) > 0
+
+
+# ----------------------------------------------------------------------------- the model
+
+def test_exchange_bytes_model_matches_the_measured_csv():
+    """The model's bytes per exchange mode against what the renderer counted
+    (reports/scaling/perlin-128.csv: three modes, 2..8 ranks, 16^3..64^3)."""
+    from miniapp import model as M
+    seen = 0
+    for r in csv.DictReader(open(ROOT / "reports" / "scaling" / "perlin-128.csv")):
+        if r["phase"] != "shadow.exchange" or int(r["ranks"]) < 2:
+            continue
+        R, P, sent = int(r["shadow_resolution"].split("x")[0]), int(r["ranks"]), int(r["bytes_sent"])
+        want = M.exchange_bytes(r["exchange"], R, P)
+        if r["exchange"] == "exit-faces":
+            assert sent <= want          # the model is the most-loaded rank's
+        else:
+            assert abs(sent - want) <= 0.01 * want, (r["exchange"], R, P, sent, want)
+        seen += 1
+    assert seen > 50
+
+
+def _synthetic_sweep_csv(path, model, kinds=("perlin", "richtmyer-meshkov")):
+    rows = []
+    for kind in kinds:
+        for P in (1, 2, 4):
+            for R in (16, 32, 64):
+                p = model.predict(kind, (128, 128, 128), P, R, 192, 192)
+                for rank in range(P):
+                    for ph in ("shadow.local", "shadow.exchange", "shadow.global"):
+                        rows.append(dict(config=f"{kind}.P{P}.R{R}.rep1", repeat=1, kind=kind,
+                                         dataset=kind, dims="128x128x128", ranks=P,
+                                         shadow_resolution=f"{R}x{R}x{R}", width=192, height=192,
+                                         traversal="all-domains", exchange="allreduce", frame=0,
+                                         phase=ph, seconds=p[ph], rank=rank))
+                    for f in (0, 1, 2):
+                        for ph in ("render", "composite"):
+                            rows.append(dict(rows[-1], frame=f, phase=ph, seconds=p[ph]))
+    S.append_rows(path, rows)
+
+
+def test_model_fit_recovers_known_costs_and_predicts(tmp_path):
+    from miniapp import model as M
+    net = {"alpha": 2e-6, "beta": 5e9}
+    truth = M.Model(network=net, consts={
+        "shadow.local": {"perlin": [0.01, 2e-9], "richtmyer-meshkov": [0.01, 9e-9]},
+        "shadow.global": {"*": [0.002, 3e-9]}, "render": {"perlin": [0.004, 4e-9],
+                                                           "richtmyer-meshkov": [0.004, 8e-9]},
+        "composite": {"*": [0.001, 1e-8]}, "shadow.exchange": {"*": [0.0005, 1e-10]}})
+    _synthetic_sweep_csv(tmp_path / "s.csv", truth)
+    m = M.fit([tmp_path / "s.csv"], net, max_ranks=2)
+    for ph in ("shadow.local", "render"):
+        for k in ("perlin", "richtmyer-meshkov"):
+            assert m.consts[ph][k] == pytest.approx(truth.consts[ph][k], rel=1e-3)
+    val = M.validate(m, [tmp_path / "s.csv"])
+    assert max(abs(v["error"]) for v in val) < 1e-3          # P=4 held out, predicted exactly
+    paper = S.load_sweep(PAPER)
+    pred = M.paper_predictions(m, paper)
+    check = {c["dataset"]: c for c in pred["checks"]}
+    assert check["perlin"]["model_s"][8] == pytest.approx(0.097, rel=1e-6)    # calibrated
+    assert check["richtmyer-meshkov"]["model_s"][8] > 2 * check["perlin"]["model_s"][8]
+    # allreduce's bytes grow with P: its exchange stops scaling before exit-faces'
+    stops = {(s["exchange"], s["phase"]): s["stops_at"] for s in pred["stops"]
+             if s["dataset"] == "perlin" and s["resolution"] == 256 and s["traversal"] == "block-walk"}
+    assert stops[("allreduce", "shadow.exchange")] == 16
+
+
+@pytest.mark.mpi
+def test_mpi_benchmark_and_network_fit(tmp_path):
+    from miniapp import model as M
+    out = tmp_path / "bench.csv"
+    p = subprocess.run([str(BIN / "mpiexec"), "-n", "2", str(BIN / "miniapp-sweep"), str(LAPTOP),
+                        "--bench-mpi", str(out)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    rows = list(csv.DictReader(open(out)))
+    assert {r["op"] for r in rows} == {"sendrecv", "allreduce", "allgather", "alltoall"}
+    t = {(r["op"], int(r["bytes"])): float(r["seconds"]) for r in rows}
+    assert t[("allreduce", 1048576)] > t[("allreduce", 8)] > 0
+    net = M.fit_network(out)
+    assert 1e-8 <= net["alpha"] < 1e-3 and 1e7 < net["beta"] < 1e12

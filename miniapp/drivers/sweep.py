@@ -32,13 +32,21 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--list", action="store_true", help="list the configurations (and which are done)")
     g.add_argument("--generate", metavar="DATASET", help="generate one data set (under mpiexec)")
     g.add_argument("--figure9", metavar="DIR", help="render the [figure9] images into DIR")
+    g.add_argument("--bench-mpi", metavar="CSV", help="time the MPI collectives (run under mpiexec)")
+    g.add_argument("--model", metavar="DIR", help="fit the performance model from --csv and "
+                   "predict --paper's matrix into DIR (runs the MPI benchmark first if needed)")
     g.add_argument("--is-done", metavar="CONFIG", help=argparse.SUPPRESS)
     g.add_argument("--collect", metavar="CONFIG", help=argparse.SUPPRESS)
     p.add_argument("--raw", help=argparse.SUPPRESS)
     p.add_argument("--data-dir", help="where the data sets are (default: sweep.data_dir)")
     p.add_argument("--launcher", help="MPI launcher for --local (default: this venv's mpiexec); "
                                       "'-n P' is appended")
-    p.add_argument("--csv", help="with --emit: the CSV the jobs append to (default DIR/NAME.csv)")
+    p.add_argument("--csv", action="append", help="with --emit: the CSV the jobs append to "
+                   "(default DIR/NAME.csv); with --model: the sweep CSV(s) to fit")
+    p.add_argument("--paper", default=None, help="with --model: the sweep file to predict "
+                   "(default scaling/paper.toml beside SWEEP)")
+    p.add_argument("--fit-max-ranks", type=int, default=2, help="with --model: fit on the "
+                   "configurations with at most this many ranks, validate on the rest")
     return p
 
 
@@ -71,7 +79,34 @@ def main(argv=None) -> int:
                          f"{n} block files written by {comm.size} rank(s)")
                       + f" in {D.folder(sw.data_dir, spec)}")
             return 0
+        if args.bench_mpi:
+            from mpi4py import MPI
+            from miniapp import model as M
+            rows = M.bench_collectives(MPI.COMM_WORLD)
+            if MPI.COMM_WORLD.rank == 0:
+                M.write_bench(rows, args.bench_mpi)
+                print(f"{PROG}: {len(rows)} timings on {MPI.COMM_WORLD.size} ranks into {args.bench_mpi}")
+            return 0
         sw = S.load_sweep(args.sweep, args.overrides, args.data_dir)
+        if args.model:
+            import subprocess
+            from pathlib import Path
+            from miniapp import model as M
+            if not args.csv:
+                raise S.SweepError("--model needs --csv SWEEP.csv (the local runs to fit)")
+            bench = Path(args.model) / "mpi_bench.csv"
+            Path(args.model).mkdir(parents=True, exist_ok=True)
+            if not bench.exists():
+                for P in (2, 4):
+                    r = subprocess.run(S.launcher_cmd(args.launcher or S.venv_bin("mpiexec"), P)
+                                       + [sys.executable, "-m", "miniapp.drivers.sweep", args.sweep,
+                                          "--bench-mpi", str(bench)], env=S.run_env(sw))
+                    if r.returncode:
+                        raise S.SweepError(f"the MPI benchmark on {P} ranks failed (exit {r.returncode})")
+            paper = S.load_sweep(args.paper or Path(args.sweep).with_name("paper.toml"))
+            for w in M.write_model_report(args.csv, bench, paper, args.model, args.fit_max_ranks):
+                print(f"{PROG}: wrote {w}")
+            return 0
         if args.is_done:
             return 0 if args.output and args.is_done in S.done_configs(args.output) else 1
         if args.collect:
@@ -90,7 +125,7 @@ def main(argv=None) -> int:
         if args.emit:
             if not args.output:
                 raise S.SweepError("--emit needs -o DIR")
-            written = S.emit(sw, args.emit, args.output, args.csv)
+            written = S.emit(sw, args.emit, args.output, args.csv[0] if args.csv else None)
             for w in written:
                 print(f"{PROG}: wrote {w}")
             return 0
