@@ -667,3 +667,305 @@ def write_report(paths: Iterable[str | Path], outdir: str | Path, title: str | N
         written.append(plot_bytes(rows, out / "exchange_bytes.png"))
         written.append(plot_imbalance(rows, out / "imbalance.png", resolution))
     return written
+
+
+# == Studies (issue 9): Figure 9, speed against error, spread over repeats, the
+# machine stamp, a Thicket/Hatchet export and a README.md that shows them. ==========
+
+def machine_stamp(devices: Sequence[str] = ()) -> dict:
+    """The machine, the device(s) and the versions, for every report."""
+    import os
+    import platform
+    import subprocess
+    from importlib import metadata
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    vers = {}
+    for pkg in ("miniapp-shadows", "numpy", "pyopencl", "pocl-binary-distribution", "mpi4py",
+                "mpich", "h5py", "matplotlib", "scikit-image"):
+        try:
+            vers[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    try:
+        from mpi4py import MPI
+        mpi = MPI.Get_library_version().splitlines()[0].strip()
+    except Exception:          # noqa: BLE001 - a stamp never fails a report
+        mpi = "?"
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, cwd=Path(__file__).parent, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return {"host": platform.node(), "os": platform.platform(), "cpu": cpu,
+            "cores": os.cpu_count(), "python": platform.python_version(), "mpi": mpi,
+            "versions": vers, "commit": commit, "devices": sorted(set(devices))}
+
+
+def stamp_markdown(stamp: dict) -> str:
+    v = ", ".join(f"{k} {x}" for k, x in stamp["versions"].items())
+    return (f"Machine: `{stamp['host']}`, {stamp['cpu']}, {stamp['cores']} cores, {stamp['os']}. "
+            f"Device(s): {'; '.join(f'`{d}`' for d in stamp['devices']) or '-'}. "
+            f"MPI: {stamp['mpi']}. Python {stamp['python']}; {v}."
+            + (f" Commit `{stamp['commit']}`." if stamp["commit"] else ""))
+
+
+def figure9_metrics(fig9_dir) -> list[dict]:
+    """Per shadow resolution of a `miniapp-sweep --figure9` folder: PSNR, SSIM,
+    RMSE against `exact`, and the run's seconds (shadow phases, a frame's
+    render + composite, slowest rank) from its timings."""
+    import json as _json
+    import numpy as np
+    from .accuracy import image_error
+    d = Path(fig9_dir)
+    try:
+        meta = _json.loads((d / "figure9.json").read_text())
+        ref = np.load(d / "exact.npy")
+    except (OSError, ValueError) as e:
+        raise ReportError(f"{d}: not a figure9 folder ({e})") from None
+
+    def secs(name):
+        runs = read_runs(d / f"{name}.timings.csv")
+        m = run_metrics(runs[-1])
+        return m
+    out = []
+    ex = secs("exact")
+    for r in meta["resolutions"]:
+        img = np.load(d / f"shadow-{r}.npy")
+        e = image_error(img, ref)
+        m = secs(f"shadow-{r}")
+        out.append({"resolution": r, **e, "shadow_s": m["shadow_s"],
+                    "frame_s": m["render_composite_s"], "frame0_s": m["frame0_s"]})
+    out.append({"resolution": "exact", "rmse": 0.0, "psnr": math.inf, "ssim": 1.0,
+                "max_alpha_diff": 0.0, "shadow_s": 0.0, "frame_s": ex["render_composite_s"],
+                "frame0_s": ex["frame0_s"]})
+    return out
+
+
+def plot_figure9(fig9_dir, path, title: str | None = None) -> Path:
+    """Figure 9's kind: one image per shadow resolution with PSNR and SSIM against
+    `exact` (not a finer shadow volume, as the paper did), a close-up crop in the
+    upper left of each, and `exact` last."""
+    import json as _json
+    import numpy as np
+    d = Path(fig9_dir)
+    meta = _json.loads((d / "figure9.json").read_text())
+    mets = {m["resolution"]: m for m in figure9_metrics(d)}
+    names = [f"shadow-{r}" for r in meta["resolutions"]] + ["exact"]
+    fig = _figure(2.7 * len(names), 3.1)
+    axes = fig.subplots(1, len(names), squeeze=False)[0]
+    cx, cy, cs = meta.get("crop", [0.3, 0.3, 0.3])
+    for ax, name in zip(axes, names):
+        img = np.load(d / f"{name}.npy")
+        rgb = np.clip(img[..., :3], 0, 1)
+        h, w = rgb.shape[:2]
+        ax.imshow(rgb, origin="upper")
+        x0, y0, s = int(cx * w), int(cy * h), max(4, int(cs * min(w, h)))
+        crop = rgb[y0:y0 + s, x0:x0 + s]
+        ins = ax.inset_axes([0.0, 0.6, 0.4, 0.4])
+        ins.imshow(crop, interpolation="nearest")
+        ins.set_xticks([]); ins.set_yticks([])
+        for sp in ins.spines.values():
+            sp.set_color("yellow")
+        ax.add_patch(__import__("matplotlib.patches", fromlist=["Rectangle"]).Rectangle(
+            (x0, y0), s, s, fill=False, edgecolor="yellow", linewidth=0.8))
+        ax.set_xticks([]); ax.set_yticks([])
+        if name == "exact":
+            ax.set_title("exact (reference)", fontsize=9)
+        else:
+            r = int(name.split("-")[1])
+            m = mets[r]
+            ax.set_title(f"{r}³: PSNR {m['psnr']:.1f} dB, SSIM {m['ssim']:.3f}", fontsize=9)
+    _title(title or f"{meta['dataset']} ({meta['kind']}), {meta['ranks']} rank(s): shadow "
+           "resolution against exact", fig)
+    return _save(fig, path)
+
+
+def pareto_front(points: Sequence[tuple[float, float]]) -> list[int]:
+    """Indices of the points no other point beats on both axes (lower is better
+    on both), in order of the first axis."""
+    idx = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
+    front, best = [], math.inf
+    for i in idx:
+        if points[i][1] < best:
+            front.append(i)
+            best = points[i][1]
+    return front
+
+
+def plot_speed_error(fig9_dir, path, title: str | None = None) -> Path:
+    """Speed against error: the shadow phases' seconds against RMSE to `exact`
+    per shadow resolution, and `exact`'s frame beside; the Pareto front drawn."""
+    mets = figure9_metrics(fig9_dir)
+    pts = [m for m in mets if m["resolution"] != "exact"]
+    ex = next(m for m in mets if m["resolution"] == "exact")
+    fig = _figure(6.4, 4.4)
+    ax = fig.subplots()
+    xy = [(m["shadow_s"] + m["frame_s"], m["rmse"]) for m in pts] + [(ex["frame_s"], 1e-6)]
+    labels = [f"{m['resolution']}³" for m in pts] + ["exact"]
+    front = pareto_front(xy)
+    for i, ((x, y), lab) in enumerate(zip(xy, labels)):
+        ax.scatter([1e3 * x], [y], color="#c44e52" if i in front else "#4c72b0", zorder=3)
+        ax.annotate(lab, (1e3 * x, y), fontsize=8, xytext=(4, 3), textcoords="offset points")
+    fx = [1e3 * xy[i][0] for i in front]
+    fy = [xy[i][1] for i in front]
+    ax.step(fx, fy, where="post", color="#c44e52", linewidth=1, label="Pareto front")
+    ax.set_xscale("log"); ax.set_yscale("log")
+    ax.set_xlabel("shadow volume + one frame (ms, slowest rank); exact: its frame")
+    ax.set_ylabel("RMSE against exact (exact drawn at 1e-6)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    _title(title or "speed against error", fig)
+    return _save(fig, path)
+
+
+def plot_spread(runs: Sequence[Run], path, title: str | None = None) -> Path:
+    """Medians over repeats with the min-max spread: the shadow phases against
+    the shadow resolution (one line per ranks) and frame 0 total against ranks
+    (one line per resolution), per data set; shadow runs only."""
+    groups = group_runs([r for r in runs if r.params["shading"] == "shadow"])
+    if not groups:
+        raise ReportError("no shadow runs: nothing for the spread figure")
+    per: dict = {}
+    for key, g in groups.items():
+        p = g[0].params
+        ms = [run_metrics(r) for r in g]
+        per.setdefault(p["dataset"], []).append({
+            "ranks": p["ranks"], "res": max(parse_resolution(p["shadow_resolution"])),
+            "exchange": p["exchange"],
+            **{k: (statistics.median(v), min(v), max(v)) for k, v in
+               (("shadow", [m["shadow_s"] for m in ms]), ("frame0", [m["frame0_s"] for m in ms]),
+                ("rc", [m["render_composite_s"] for m in ms]))}})
+    sets = list(per)
+    fig = _figure(11, 3.4 * len(sets))
+    axes = fig.subplots(len(sets), 2, squeeze=False)
+    for (a1, a2), ds in zip(axes, sets):
+        pts = per[ds]
+        for P in sorted({p["ranks"] for p in pts}):
+            s = sorted((p for p in pts if p["ranks"] == P), key=lambda p: p["res"])
+            for key, ls, lab in (("shadow", "-", "shadow phases"), ("rc", "--", "render+composite")):
+                med = [1e3 * p[key][0] for p in s]
+                err = [[1e3 * (p[key][0] - p[key][1]) for p in s], [1e3 * (p[key][2] - p[key][0]) for p in s]]
+                a1.errorbar([p["res"] for p in s], med, yerr=err, linestyle=ls, marker="o",
+                            markersize=3, capsize=2, label=f"{lab}, {P} rank{'s' if P > 1 else ''}")
+        a1.set_xscale("log", base=2); a1.set_yscale("log")
+        res = sorted({p["res"] for p in pts})
+        a1.set_xticks(res, [f"{r}³" for r in res])
+        a1.set_xlabel("shadow resolution per rank"); a1.set_ylabel("ms (median, min-max bars)")
+        a1.set_title(f"{ds}: against the shadow resolution", fontsize=10)
+        a1.grid(alpha=0.3, which="both"); a1.legend(fontsize=6)
+        for R in res:
+            s = sorted((p for p in pts if p["res"] == R), key=lambda p: p["ranks"])
+            med = [1e3 * p["frame0"][0] for p in s]
+            err = [[1e3 * (p["frame0"][0] - p["frame0"][1]) for p in s],
+                   [1e3 * (p["frame0"][2] - p["frame0"][0]) for p in s]]
+            a2.errorbar([p["ranks"] for p in s], med, yerr=err, marker="o", markersize=3, capsize=2,
+                        label=f"frame 0 total, {R}³")
+        Ps = sorted({p["ranks"] for p in pts})
+        base = [p for p in pts if p["ranks"] == Ps[0] and p["res"] == res[0]]
+        if base:
+            t0 = 1e3 * base[0]["frame0"][0]
+            a2.plot(Ps, [t0 * Ps[0] / P for P in Ps], color="black", linestyle=":", label="ideal")
+        _ranks_axes(a2, [{"ranks": P} for P in Ps], "ms (median, min-max bars)",
+                    f"{ds}: frame 0 total against ranks")
+        a2.legend(fontsize=6)
+    _title(title, fig)
+    return _save(fig, path)
+
+
+def export_thicket(runs: Sequence[Run], path) -> Path:
+    """The timings in Hatchet's literal format, which hatchet.GraphFrame.from_literal
+    and thicket.Thicket.from_literal read: a JSON object whose "profiles" hold
+    one {"metadata": the run's parameters, "literal": [tree]} per run; the tree's
+    root `frame` has the phases as children (shadow.* under `shadow`), metrics
+    `time` (the slowest rank's own seconds: frame 0 for the set-up phases, the
+    median of the later frames for the per-frame ones) and `time (inc)`.
+    `read_thicket` makes them one Thicket ensemble."""
+    import json as _json
+    profiles = []
+    for i, run in enumerate(runs):
+        m = run_metrics(run)
+
+        def node(name, secs, children=()):
+            secs = 0.0 if secs is None or (isinstance(secs, float) and math.isnan(secs)) else float(secs)
+            inc = secs + sum(c["metrics"]["time (inc)"] for c in children)
+            return {"frame": {"name": name, "type": "phase"},
+                    "metrics": {"time": secs, "time (inc)": inc}, "children": list(children)}
+        shadow = node("shadow", 0.0, [node(p, m[f"{p}_s"]) for p in SHADOW_PHASES])
+        kids = [node("build", m["build_s"]), node("load", m["load_s"]), shadow,
+                node("render", m["render_s"]), node("composite", m["composite_s"]),
+                node("write", m["write_s"])]
+        profiles.append({"metadata": {"run": i, "source": run.source, "line": run.line,
+                                      **run.params}, "literal": [node("frame", 0.0, kids)]})
+    data = _json.dumps({"format": "hatchet-literal", "profiles": profiles}, indent=1).encode()
+    return _atomic_write(Path(path), lambda f: f.write(data))
+
+
+def read_thicket(path):
+    """An export_thicket file as one thicket.Thicket (needs llnl-thicket: the
+    `thicket` extra); each run a profile, its parameters in the metadata."""
+    import json as _json
+    import pandas as pd
+    import thicket as th
+    doc = _json.loads(Path(path).read_text())
+    tks = []
+    for p in doc["profiles"]:
+        tk = th.Thicket.from_literal(p["literal"])
+        tk.metadata = pd.DataFrame([p["metadata"]], index=pd.Index(tk.profile, name="profile"))
+        tks.append(tk)
+    return th.Thicket.concat_thickets(tks) if len(tks) > 1 else tks[0]
+
+
+def write_study_readme(out_dir, rows: Sequence[dict], files: Sequence[str], title: str | None,
+                       stamp: dict, fig9: list[dict] | None = None, extra_md: str = "") -> Path:
+    """README.md of a report folder: the figures with their numbers, stamped."""
+    L = [f"# {title or 'Scaling study'}", "", stamp_markdown(stamp), ""]
+    caps = {"shadow_phases.png": "Figure 5's kind: shadow sub-phases against render + composite "
+                                 "per resolution x ranks, per data set",
+            "scaling.png": "Figure 6's kind: frame time against ranks",
+            "spread.png": "Medians over repeats with the min-max spread, and the ideal strong-scaling line",
+            "imbalance.png": "Per-rank imbalance per sub-phase, and the waits",
+            "exchange_bytes.png": "Exchange bytes per rank against the paper's N",
+            "figure9.png": "Figure 9's kind: images per shadow resolution against exact, with a close-up",
+            "speed_error.png": "Speed against error, with the Pareto front"}
+    for f in files:
+        if f.endswith(".png"):
+            L += [f"## {caps.get(f, f)}", "", f"![{f}]({f})", ""]
+    if fig9:
+        L += ["### Figure 9's numbers", "", "| shadow resolution | PSNR (dB) | SSIM | RMSE | shadow (ms) | frame (ms) |",
+              "|---|---|---|---|---|---|"]
+        for m in fig9:
+            L.append(f"| {m['resolution']} | {m['psnr']:.2f} | {m['ssim']:.4f} | {m['rmse']:.4f} "
+                     f"| {_ms(m['shadow_s'])} | {_ms(m['frame_s'])} |")
+        L.append("")
+    L += ["## Numbers", "", summary_markdown(rows, None).split("\n", 2)[2], extra_md]
+    return write_text(Path(out_dir) / "README.md", "\n".join(L))
+
+
+def write_study(paths, outdir, title: str | None = None, resolution: str | None = None,
+                figure9_dir=None, thicket: bool = True, extra_md: str = "") -> list[Path]:
+    """write_report's files, and spread.png, figure9.png and speed_error.png
+    (with a figure9 folder), timings.hatchet.json and a stamped README.md."""
+    written = write_report(paths, outdir, title, resolution)
+    runs = load_timings(paths)
+    rows = summarize(runs)
+    out = Path(outdir)
+    if any(r.params["shading"] == "shadow" for r in runs):
+        written.append(plot_spread(runs, out / "spread.png", title))
+    fig9 = None
+    if figure9_dir is not None:
+        written.append(plot_figure9(figure9_dir, out / "figure9.png"))
+        written.append(plot_speed_error(figure9_dir, out / "speed_error.png"))
+        fig9 = figure9_metrics(figure9_dir)
+    if thicket:
+        written.append(export_thicket(runs, out / "timings.hatchet.json"))
+    stamp = machine_stamp([r["device"] for r in rows])
+    written.append(write_study_readme(out, rows, [p.name for p in written], title, stamp, fig9,
+                                      extra_md))
+    return written

@@ -354,3 +354,50 @@ def test_mpi_benchmark_and_network_fit(tmp_path):
     assert t[("allreduce", 1048576)] > t[("allreduce", 8)] > 0
     net = M.fit_network(out)
     assert 1e-8 <= net["alpha"] < 1e-3 and 1e7 < net["beta"] < 1e12
+
+
+# ----------------------------------------------------------------------------- reports
+
+def test_pareto_front():
+    from miniapp.report import pareto_front
+    pts = [(1.0, 5.0), (2.0, 3.0), (2.5, 4.0), (3.0, 1.0), (4.0, 1.0), (0.5, 9.0)]
+    assert pareto_front(pts) == [5, 0, 1, 3]
+
+
+@pytest.mark.mpi
+def test_study_report_with_figure9_and_thicket_export(tmp_path):
+    sets = tiny(tmp_path, "figure9.resolutions=[4,16]", "figure9.ranks=1",
+                "figure9.width=40", "figure9.height=40")
+    p = subprocess.run([str(BIN / "miniapp-sweep"), str(LAPTOP), "--figure9", str(tmp_path / "f9"),
+                        *sum((["--set", s] for s in sets), [])],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    from miniapp import report as Rp
+    m = {x["resolution"]: x for x in Rp.figure9_metrics(tmp_path / "f9")}
+    assert set(m) == {4, 16, "exact"}
+    assert m[16]["rmse"] < m[4]["rmse"] and m[16]["ssim"] > m[4]["ssim"]
+    assert 0 < m[4]["ssim"] <= 1 and m[4]["shadow_s"] > 0
+    # a sweep CSV to report on: the figure9 runs' own timings will do
+    csvs = [tmp_path / "f9" / "shadow-4.timings.csv", tmp_path / "f9" / "shadow-16.timings.csv"]
+    out = tmp_path / "rep"
+    written = Rp.write_study(csvs, out, "test", figure9_dir=tmp_path / "f9")
+    names = {w.name for w in written}
+    assert {"figure9.png", "speed_error.png", "spread.png", "timings.hatchet.json",
+            "README.md", "summary.csv"} <= names
+    readme = (out / "README.md").read_text()
+    assert "![figure9.png](figure9.png)" in readme and "Machine:" in readme and "numpy" in readme
+    assert f"{m[16]['psnr']:.2f}" in readme
+    doc = json.loads((out / "timings.hatchet.json").read_text())
+    assert len(doc["profiles"]) == 2
+    local = [c for c in doc["profiles"][1]["literal"][0]["children"] if c["frame"]["name"] == "shadow"][0]
+    runs = Rp.load_timings(csvs)
+    assert local["children"][0]["metrics"]["time"] == pytest.approx(runs[1].slowest("shadow.local"))
+    try:
+        import thicket  # noqa: F401
+    except ImportError:
+        return                       # the optional `thicket` extra: read back where installed
+    tk = Rp.read_thicket(out / "timings.hatchet.json")
+    assert len(tk.profile) == 2
+    assert sorted(tk.metadata["shadow_resolution"]) == ["16x16x16", "4x4x4"]
+    df = tk.dataframe.reset_index()
+    assert len(df[df["name"] == "shadow.local"]) == 2

@@ -38,6 +38,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", metavar="N|LxWxH",
                    help="shadow resolution of the scaling and imbalance figures "
                         "(default 64^3 when measured, as the paper's Figure 6)")
+    # Studies (issue 9): the extra figures, the export and a stamped README.md.
+    p.add_argument("--study", action="store_true",
+                   help="also spread.png (medians, min-max over repeats, ideal line), "
+                        "timings.hatchet.json (Hatchet/Thicket literal) and a README.md "
+                        "showing every figure with its numbers, machine and versions stamped")
+    p.add_argument("--figure9", metavar="DIR", help="with --study: a miniapp-sweep --figure9 "
+                   "folder: figure9.png (PSNR/SSIM against exact, close-ups) and speed_error.png")
+    p.add_argument("--notes", metavar="FILE.md", help="with --study: Markdown appended to README.md")
     return p
 
 
@@ -50,7 +58,13 @@ def main(argv=None) -> int:
     from miniapp.errors import MiniappError
     from miniapp.report import write_report
     try:
-        written = write_report(args.csv, args.out_dir, args.title, args.resolution)
+        if args.study or args.figure9:
+            from miniapp.report import write_study
+            notes = open(args.notes).read() if args.notes else ""
+            written = write_study(args.csv, args.out_dir, args.title, args.resolution,
+                                  args.figure9, extra_md=notes)
+        else:
+            written = write_report(args.csv, args.out_dir, args.title, args.resolution)
     except MiniappError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
