@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Reproduces reports/sweep/: the laptop sweep (data sets generated into
+# sweep-data/laptop, outside git), the Figure 9 images, the MPI benchmark and
+# the model, then the report. Resumable: what is done is not run again.
+#   reports/sweep/run.sh            # from the repository root, after the README's install
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+bin=${VENV:-.venv}/bin
+here=reports/sweep
+"$bin/miniapp-sweep" scaling/laptop.toml --local -o $here/laptop.csv "$@"
+"$bin/miniapp-sweep" scaling/laptop.toml --figure9 $here/figure9 "$@"
+"$bin/miniapp-sweep" scaling/laptop.toml --model $here/model --csv $here/laptop.csv "$@"
+"$bin/miniapp-report" $here/laptop.csv -o $here --study --figure9 $here/figure9 \
+  --notes $here/reading.md --title "Laptop sweep: four data sets, 1-4 ranks, PoCL (one thread per rank) on 2 shared cores"
