@@ -322,8 +322,10 @@ def _locked(path: Path):
             fcntl.flock(lk, fcntl.LOCK_UN)
 
 
-def done_configs(out) -> set[str]:
-    """The `config` values already in a sweep CSV."""
+def done_configs(out, sw: Sweep | None = None) -> set[str]:
+    """The `config` values already in a sweep CSV. With `sw`, a configuration
+    held for other volume dims than the sweep's is an error (the key names the
+    data set, not its size)."""
     p = Path(out)
     if not p.exists() or p.stat().st_size == 0:
         return set()
@@ -331,7 +333,17 @@ def done_configs(out) -> set[str]:
         r = csv.DictReader(f)
         if "config" not in (r.fieldnames or []):
             raise SweepError(f"{out}: not a sweep CSV (no config column); write to a new file")
-        return {row["config"] for row in r}
+        seen = {}
+        for row in r:
+            seen.setdefault(row["config"], row.get("dims", ""))
+    if sw is not None:
+        for key, dims in seen.items():
+            name = key.split(".P", 1)[0]
+            spec = sw.datasets.get(name)
+            if spec is not None and dims and dims != "x".join(map(str, spec.dims)):
+                raise SweepError(f"{out}: holds {key} for a {dims} volume, but this sweep's "
+                                 f"{name} is {'x'.join(map(str, spec.dims))}; write to a new file")
+    return set(seen)
 
 
 def append_rows(out, rows: list[dict], columns_first=()) -> None:
@@ -431,8 +443,9 @@ def generate_missing(sw: Sweep, launcher: str | None = None, names=None,
 
 
 def _overrides_of(sw: Sweep) -> list[str]:
-    """The sweep's own table as overrides, so that a child sees what --set changed."""
-    return [f"{k}={ds._toml_value(v)}" for k, v in _flatten({"datasets": sw.table.get("datasets", {})})]
+    """The sweep's data sets as overrides, so that a child sees what --set changed."""
+    return ([f"sweep.datasets={ds._toml_value(list(sw.datasets))}"]
+            + [f"{k}={ds._toml_value(v)}" for k, v in _flatten({"datasets": sw.table.get("datasets", {})})])
 
 
 def _tail(path, n=15) -> str:
@@ -449,7 +462,7 @@ def run_local(sw: Sweep, out, launcher: str | None = None,
     {"ran": n, "skipped": n, "rows": n, "seconds": s}."""
     launcher = launcher or venv_bin("mpiexec")
     configs = sw.configs()
-    have = done_configs(out)
+    have = done_configs(out, sw)
     todo = [c for c in configs if c.key not in have]
     skipped = len(configs) - len(todo)
     if dry_run or not todo:

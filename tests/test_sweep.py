@@ -47,8 +47,9 @@ def test_sweep_files_and_overrides():
                                "sweep.repeats=2", "batch.queue=debug", "scene.render.step=0.25"])
     cs = sw.configs()
     # one rank exchanges nothing: run once, not once per exchange
-    assert sum(c.ranks == 1 for c in cs) == 4 * 3 * 2
-    assert sum(c.ranks == 2 for c in cs) == 4 * 3 * 2 * 2
+    nres = len(sw.resolutions)
+    assert sum(c.ranks == 1 for c in cs) == 4 * nres * 2
+    assert sum(c.ranks == 2 for c in cs) == 4 * nres * 2 * 2
     assert len({c.key for c in cs}) == len(cs)
     assert sw.batch["queue"] == "debug"
     assert "render.step=0.25" in sw.scene_sets()
@@ -401,3 +402,14 @@ def test_study_report_with_figure9_and_thicket_export(tmp_path):
     assert sorted(tk.metadata["shadow_resolution"]) == ["16x16x16", "4x4x4"]
     df = tk.dataframe.reset_index()
     assert len(df[df["name"] == "shadow.local"]) == 2
+
+
+def test_resume_refuses_a_csv_of_other_dims(tmp_path):
+    out = tmp_path / "o.csv"
+    key = "perlin.P1.R8.allreduce.all-domains.shadow.48x48.f2.rep1"
+    S.append_rows(out, [{"config": key, "dims": "40x40x40"}])
+    sw = S.load_sweep(LAPTOP, tiny(tmp_path))
+    assert S.run_local(sw, out, dry_run=True)["skipped"] == 1
+    sw = S.load_sweep(LAPTOP, tiny(tmp_path, "datasets.perlin.dims=[32,32,32]"))
+    with pytest.raises(S.SweepError, match="for a 40x40x40 volume"):
+        S.run_local(sw, out, dry_run=True)
