@@ -219,10 +219,10 @@ def test_nodes_from_ranks_and_gpus():
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("sched", ["lsf"])
+@pytest.mark.parametrize("sched", ["lsf", "pbs", "flux"])
 def test_emitted_script_runs_here_with_local_mpiexec(tmp_path, sched):
-    """The LSF script (jsrun) runs here with MINIAPP_LAUNCH mapped to mpiexec;
-    a second run of the same script skips its configurations."""
+    """The LSF (jsrun), PBS (mpiexec --ppn) and Flux (flux run) scripts run here
+    with MINIAPP_LAUNCH mapped to mpiexec; a second run skips its configurations."""
     sw, written = _emit(tmp_path, sched, LAPTOP, tiny(tmp_path, "sweep.ranks=[2]"))
     gen = next(p for p in written if "-gen-" in p.name)
     run = next(p for p in written if p.name.endswith("-perlin-P2.sh"))
@@ -234,7 +234,8 @@ def test_emitted_script_runs_here_with_local_mpiexec(tmp_path, sched):
     rows = list(csv.DictReader(open(out)))
     assert {r["config"] for r in rows} == {"perlin.P2.R8.allreduce.all-domains.shadow.48x48.f2.rep1"}
     assert {r["rank"] for r in rows} == {"0", "1"}
-    assert rows[0]["launcher"].startswith("jsrun -n 2 -a 1")
+    assert rows[0]["launcher"].startswith({"lsf": "jsrun -n 2 -a 1", "pbs": "mpiexec -n 2 --ppn",
+                                           "flux": "flux run -N 1 -n 2"}[sched])
     r = subprocess.run(["bash", str(run)], capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 0 and len(list(csv.DictReader(open(out)))) == len(rows)
 
