@@ -1,7 +1,7 @@
 """Input volumes: Perlin noise, raw importer, block splitter.
 
 All writers work in z-slabs, so no volume ever sits whole in memory, and write
-the layouts that ``miniapp.io`` reads (MODEL.md sections 0 and 1: shape
+the layouts that ``miniapp.volume`` reads (MODEL.md sections 0 and 1: shape
 (nz, ny, nx), x fastest, origin/spacing as (x, y, z) attributes).
 """
 
@@ -224,7 +224,7 @@ def import_raw(raw_path, out_path, dims=None, dtype=None, spacing=None,
 
 def write_blocks(in_path, dataset: str, out_path, blocks=(2, 2, 2), per_file: bool = False,
                  compression: str | None = None) -> tuple[str, str]:
-    """Split a volume into pre-partitioned blocks (the ``blocks`` layout of miniapp.io).
+    """Split a volume into pre-partitioned blocks (the ``blocks`` layout of miniapp.volume).
 
     Blocks come from miniapp.decomposition.decompose: block vertex extents lo..hi
     that share their boundary planes. One file: a group named like the input

@@ -1,4 +1,4 @@
-"""miniapp.io: every layout reads the same vertices; every bad input is one clear error."""
+"""miniapp.volume: every layout reads the same vertices; every bad input is one clear error."""
 
 import re
 
