@@ -196,3 +196,106 @@ def decompose(dims, nranks: int, origin, spacing, blocks=None, ghost: int = 1) -
         ghi = tuple(min(hi[a] + ghost, dims[a] - 1) for a in range(3))
         out.append(Block(rank, idx, lo, hi, glo, ghi, dims, origin, spacing))
     return Decomposition(dims, blocks, tuple(out), origin, spacing)
+
+
+def _show_extent(e) -> str:
+    return f"x {e[0]}..{e[1]}, y {e[2]}..{e[3]}, z {e[4]}..{e[5]}"
+
+
+def from_extents(extents, origin, spacing, ghost: int = 1) -> Decomposition:
+    """The decomposition that a simulation's blocks already form (in situ).
+
+    ``extents[r]`` is rank r's block, ``(x0, x1, y0, y1, z0, z1)``: global
+    vertex indices, inclusive (VTK's convention), neighbouring blocks
+    sharing their boundary plane.  The blocks must tile a box as a grid of
+    boxes: no gap, no overlap, every block between neighbouring planes of
+    the grid on every axis.  A whole extent that does not start at vertex 0
+    is moved there, and ``origin`` with it (world positions are kept:
+    vertex i of the simulation's grid lies at origin + i * spacing)."""
+    origin, spacing = tuple(map(float, origin)), tuple(map(float, spacing))
+    ext = _check_extents(extents)
+    lo, hi = ext[:, 0::2], ext[:, 1::2]                     # (P, 3) each, x y z
+    _check_no_overlap(ext, lo, hi)
+    start, end = lo.min(axis=0), hi.max(axis=0)
+    cells = np.prod(hi - lo, axis=1, dtype=np.int64)
+    box = int(np.prod(end - start, dtype=np.int64))
+    if int(cells.sum()) != box:
+        raise DecompositionError(
+            f"extents: the {len(ext)} blocks leave a gap: they hold {int(cells.sum())} of the "
+            f"{box} cells of x {start[0]}..{end[0]}, y {start[1]}..{end[1]}, "
+            f"z {start[2]}..{end[2]}{_first_gap(lo, hi)} "
+            "(neighbouring blocks share their boundary plane)")
+    planes = [np.unique(np.concatenate([lo[:, a], hi[:, a]])) for a in range(3)]
+    index = np.zeros_like(lo)
+    for r in range(len(ext)):
+        for a in range(3):
+            i = int(np.searchsorted(planes[a], lo[r, a]))
+            if planes[a][i + 1] != hi[r, a]:
+                raise DecompositionError(
+                    f"extents: the blocks do not form a grid of boxes: rank {r}'s block "
+                    f"({_show_extent(ext[r])}) spans the plane {'xyz'[a]} = "
+                    f"{int(planes[a][i + 1])}, where other blocks end")
+            index[r, a] = i
+    # The grid's first vertex is vertex 0 of the decomposition.
+    origin = tuple(o + int(s0) * s for o, s0, s in zip(origin, start, spacing))
+    lo, hi, dims = lo - start, hi - start, tuple(int(n) for n in end - start + 1)
+    out = []
+    for r in range(len(ext)):
+        glo = tuple(max(int(lo[r, a]) - ghost, 0) for a in range(3))
+        ghi = tuple(min(int(hi[r, a]) + ghost, dims[a] - 1) for a in range(3))
+        out.append(Block(r, tuple(map(int, index[r])), tuple(map(int, lo[r])),
+                         tuple(map(int, hi[r])), glo, ghi, dims, origin, spacing))
+    return Decomposition(dims, tuple(len(p) - 1 for p in planes), tuple(out), origin, spacing)
+
+
+def _check_extents(extents) -> np.ndarray:
+    """(P, 6) int64, every extent six integers with at least one cell an axis."""
+    out = []
+    for r, e in enumerate(extents):
+        try:
+            v = [int(x) for x in e]
+            ok = len(v) == 6 and all(int(x) == x for x in e)
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise DecompositionError(f"extent of rank {r}: must be six integers "
+                                     f"(x0, x1, y0, y1, z0, z1), got {e!r}")
+        for a in range(3):
+            if v[2 * a] < 0 or v[2 * a + 1] <= v[2 * a]:
+                raise DecompositionError(
+                    f"extent of rank {r}: {'xyz'[a]} {v[2 * a]}..{v[2 * a + 1]} must satisfy "
+                    f"0 <= {'xyz'[a]}0 < {'xyz'[a]}1 (at least one cell), got {tuple(v)}")
+        out.append(v)
+    if not out:
+        raise DecompositionError("extents: no block")
+    return np.asarray(out, dtype=np.int64)
+
+
+def _check_no_overlap(ext: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Two blocks overlap where their cells do: sharing a plane is not overlap."""
+    for r in range(len(ext) - 1):
+        a0, a1 = np.maximum(lo[r], lo[r + 1:]), np.minimum(hi[r], hi[r + 1:])
+        hit = np.flatnonzero(np.all(a0 < a1, axis=1))
+        if hit.size:
+            s = r + 1 + int(hit[0])
+            c0, c1 = a0[hit[0]], a1[hit[0]]
+            raise DecompositionError(
+                f"extents: rank {r}'s block ({_show_extent(ext[r])}) and rank {s}'s "
+                f"({_show_extent(ext[s])}) overlap in x {c0[0]}..{c1[0]}, y {c0[1]}..{c1[1]}, "
+                f"z {c0[2]}..{c1[2]} (neighbouring blocks share only their boundary plane)")
+
+
+def _first_gap(lo: np.ndarray, hi: np.ndarray, limit: int = 1 << 21) -> str:
+    """"; no block holds the cells x a..b, ...": the first cell of the planes'
+    grid that no block holds (empty when that grid is too large to mark)."""
+    planes = [np.unique(np.concatenate([lo[:, a], hi[:, a]])) for a in range(3)]
+    n = [len(p) - 1 for p in planes]
+    if int(np.prod(n, dtype=np.int64)) > limit:
+        return ""
+    held = np.zeros(n[::-1], dtype=bool)
+    for r in range(len(lo)):
+        i = [np.searchsorted(planes[a], (lo[r, a], hi[r, a])) for a in range(3)]
+        held[i[2][0]:i[2][1], i[1][0]:i[1][1], i[0][0]:i[0][1]] = True
+    k, j, i = (int(x[0]) for x in np.nonzero(~held))
+    return (f"; no block holds the cells x {planes[0][i]}..{planes[0][i + 1]}, "
+            f"y {planes[1][j]}..{planes[1][j + 1]}, z {planes[2][k]}..{planes[2][k + 1]}")

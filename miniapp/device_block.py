@@ -77,15 +77,17 @@ class DeviceBlock:
 
     @classmethod
     def upload(cls, dev: Device, block: Block, tf, tf_range, skip_empty: bool = True,
-               tf_points: cl.Buffer | None = None) -> "DeviceBlock":
+               tf_points: cl.Buffer | None = None, vol: cl.Buffer | None = None) -> "DeviceBlock":
         """`tf` is the scene's TransferFunction; `tf_range` its resolved range
         (auto ranges come from the data).  skip_empty=False gives one
-        occupied macrocell: the plain march."""
+        occupied macrocell: the plain march.  `vol`: the block's values
+        already on the device (a new transfer function for the same values)."""
         occ = (occupancy(block.values, tf.points, tf_range) if skip_empty
                else np.ones((1, 1, 1), np.uint8))
         pts = tf_points or dev.buffer(np.asarray(tf.points, dtype=np.float32).ravel())
         unit = tf.unit_distance if tf.unit_distance is not None else min(block.spacing)
-        return cls(block, dev.buffer(block.values), _volume_t(block), pts,
+        vol = vol if vol is not None else dev.buffer(block.values)
+        return cls(block, vol, _volume_t(block), pts,
                    tf_struct(len(tf.points), tf_range), dev.buffer(occ), i4(occ.shape[::-1]),
                    1.0 - float(occ.mean()), unit)
 

@@ -31,8 +31,10 @@ from .scene import Camera, Scene
 from .shadow import ShadowVolume
 from .timing import PhaseTimer
 from .volume import VolumeInfo, load_block, open_source
+from .volume.ghosts import gather_whole
 
-__all__ = ["RunOptions", "RunResult", "Plan", "plan", "execute", "run", "agree",
+__all__ = ["RunOptions", "RunResult", "Plan", "plan", "execute", "run", "agree", "RenderState",
+           "run_columns", "field_stats",
            "orbit_cameras", "EXACT_WHOLE_LIMIT"]
 
 # `exact` on P ranks needs the whole volume on every rank; above this it refuses.
@@ -85,14 +87,20 @@ class Plan:
 
     def describe(self) -> dict:
         """The run's parameters (the banner, and the CSV's run columns)."""
-        s, d = self.scene, self.decomp
-        return {"dataset": self.source.name, "dims": "x".join(map(str, d.dims)),
-                "shadow_resolution": "x".join(map(str, s.shadow.resolution)),
-                "ranks": self.comm.size, "blocks": "x".join(map(str, d.blocks_per_axis)),
-                "device": describe(self.cl_device), "shading": self.shading,
-                "exchange": s.shadow.exchange if self.distributed_shadow else "",
-                "traversal": s.shadow.traversal if self.distributed_shadow else "",
-                "width": s.camera.width, "height": s.camera.height}
+        return run_columns(self.scene, self.comm.size, self.decomp, self.cl_device,
+                           self.source.name)
+
+
+def run_columns(s: Scene, ranks: int, d: Decomposition, cl_device, dataset: str) -> dict:
+    """A run's parameters: the timings CSV's run columns (miniapp.timing)."""
+    distributed = s.render.shading == "shadow" and ranks > 1
+    return {"dataset": dataset, "dims": "x".join(map(str, d.dims)),
+            "shadow_resolution": "x".join(map(str, s.shadow.resolution)),
+            "ranks": ranks, "blocks": "x".join(map(str, d.blocks_per_axis)),
+            "device": describe(cl_device), "shading": s.render.shading,
+            "exchange": s.shadow.exchange if distributed else "",
+            "traversal": s.shadow.traversal if distributed else "",
+            "width": s.camera.width, "height": s.camera.height}
 
 
 def agree(comm, fn, *args, **kwargs):
@@ -139,20 +147,20 @@ def execute(p: Plan) -> RunResult:
     comm, timer = p.comm, PhaseTimer(p.comm.rank)
     t0 = time.perf_counter()
     block, whole = agree(comm, _load, p)
-    nonfinite, tf_range = field_stats(comm, block, p.scene)
+    state = RenderState(comm, p.scene, p.cl_device, p.options.opened)
+    nonfinite = state.load(p.decomp, block, whole)
     timer.add("load", p.seconds + time.perf_counter() - t0)
-    allocated0 = p.options.opened.allocated_bytes if p.options.opened else 0
-    with timer.phase("build"):
-        dev, renderer, shadow = agree(comm, _build, p, block, whole, tf_range)
-    if shadow is not None:
-        shadow.compute(timer)
+    state.prepare(timer)
+    shadow = state.shadow
     grids = comm.gather(shadow.read(), root=0) if shadow and p.options.keep_shadow else None
-    image, written = _frames(p, timer, renderer, time.perf_counter() - p.t_start)
-    timer.memory(dev.allocated_bytes - allocated0)
+    cams = [c for c in orbit_cameras(p.scene.camera, p.options.frames)
+            for _ in range(max(1, p.options.repeat))]
+    image, written = state.frames(timer, cams, p.options.outputs, time.perf_counter() - p.t_start)
+    timer.memory(state.dev.allocated_bytes - state.allocated0)
     records = comm.gather(timer.rows(), root=0)
     flat = [r for rank_rows in records for r in rank_rows] if comm.rank == 0 else []
-    return RunResult(image, flat, p.describe(), describe(dev.device), written, nonfinite,
-                     grids, dev)
+    return RunResult(image, flat, p.describe(), describe(state.dev.device), written, nonfinite,
+                     grids, state.dev)
 
 
 def _load(p: Plan) -> tuple[Block, Block | None]:
@@ -165,61 +173,155 @@ def _load(p: Plan) -> tuple[Block, Block | None]:
     return load_block(p.source, b), None
 
 
-def field_stats(comm, block: Block, scene: Scene) -> tuple[int, tuple[float, float]]:
-    """NaN/Inf count over all ranks, and the transfer function's range
-    ("auto": the finite min and max over all ranks)."""
+class RenderState:
+    """One rank's part of the render, kept from frame to frame: the device,
+    the block on it (DeviceBlock: values, macrocell occupancy, transfer
+    function), the shadow volume and the renderer.  `load` hands it a block
+    and `update` a changed scene; each drops what the change invalidates,
+    and `prepare` builds again only what was dropped (the paper's
+    amortisation: the shadow volume outlives camera moves):
+
+        new values           everything but the device
+        transfer function    occupancy, shadow volume, renderer
+        light, [shadow]      shadow volume, renderer
+        [render], [phong]    renderer
+        camera               nothing
+
+    miniapp-render (execute) and miniapp.InSitu share it.  `built` names
+    what the last `prepare` built: "block", "occupancy", "shadow", "renderer"."""
+
+    def __init__(self, comm, scene: Scene, cl_device, opened: Device | None = None):
+        self.comm, self.scene, self.cl_device = comm, scene, cl_device
+        self.dev: Device | None = opened
+        self.allocated0 = opened.allocated_bytes if opened else 0
+        self.decomp: Decomposition | None = None
+        self.block = self.whole = None
+        self.data_range: tuple[float, float] | None = None   # finite min, max over all ranks
+        self.vol = None                      # the values on the device (DeviceBlock.vol)
+        self.db = self.wdb = self.shadow = self.renderer = None
+        self.shadow_stale = True
+        self.built: tuple[str, ...] = ()
+
+    def load(self, decomp: Decomposition, block: Block, whole: Block | None = None) -> int:
+        """New values (and, for `exact` on P ranks, the whole volume, else
+        gathered when first needed); returns the NaN/Inf count over all ranks."""
+        nonfinite, self.data_range = field_stats(self.comm, block)
+        self.decomp, self.block, self.whole = decomp, block, whole
+        self.vol = self.db = self.wdb = self.shadow = self.renderer = None
+        self.shadow_stale = True
+        return nonfinite
+
+    def update(self, scene: Scene) -> None:
+        """A new scene for the same data; drops what its changes invalidate."""
+        old, self.scene = self.scene, scene
+        tf = old.transfer_function != scene.transfer_function
+        shadow = tf or (old.light, old.shadow) != (scene.light, scene.shadow)
+        if tf:
+            self.db = self.wdb = None            # occupancy and tf; `vol` keeps the values
+        if shadow:
+            self.shadow, self.shadow_stale = None, True
+        if shadow or (old.render, old.phong) != (scene.render, scene.phong):
+            self.renderer = None
+
+    @property
+    def shading(self) -> str:
+        return self.scene.render.shading
+
+    def tf_range(self) -> tuple[float, float]:
+        """The transfer function's range: the scene's, or ("auto") the data's."""
+        tf = self.scene.transfer_function
+        if tf.range is not None:
+            return tf.range
+        lo, hi = self.data_range
+        if not hi > lo:
+            what = f"all finite values are {lo}" if math.isfinite(lo) else "it has no finite value"
+            raise MiniappError(f"{self.scene.path}: transfer_function.range: \"auto\" needs a "
+                               f"field that is not constant ({what}); give a range")
+        return lo, hi
+
+    def prepare(self, timer: PhaseTimer) -> None:
+        """Build what is missing (one `build` record if anything is), then
+        compute the shadow volume if it is stale (the `shadow.*` records)."""
+        comm, built = self.comm, []
+        if self.shading == "exact" and comm.size > 1 and self.whole is None:
+            agree(comm, _check_exact_fits, self.scene, comm.size, self.decomp.dims)
+            with timer.phase("load"):            # exact's light marches: the whole volume
+                self.whole, self.wdb = gather_whole(comm, self.decomp, self.block), None
+        if self._missing():
+            with timer.phase("build"):
+                agree(comm, self._build, built)
+        else:
+            agree(comm, _check_image_fits, self.dev, self.scene.camera)
+        if self.shading == "shadow" and self.shadow_stale:
+            self.shadow.compute(timer)
+            self.shadow_stale = False
+        self.built = tuple(built)
+
+    def _missing(self) -> bool:
+        return (self.dev is None or self.db is None or self.renderer is None
+                or (self.shading == "shadow" and self.shadow is None)
+                or (self.shading == "exact" and self.whole is not None and self.wdb is None))
+
+    def _build(self, built: list) -> None:
+        """The device, the block on it, the shadow volume's and the renderer's kernels."""
+        s = self.scene
+        if self.dev is None:
+            self.dev = open_device(device=self.cl_device)
+        _check_image_fits(self.dev, s.camera)
+        tf_range = self.tf_range()
+        if self.db is None:
+            built.append("block" if self.vol is None else "occupancy")
+            self.db = DeviceBlock.upload(self.dev, self.block, s.transfer_function, tf_range,
+                                         vol=self.vol)
+            self.vol = self.db.vol
+        if self.whole is not None and self.wdb is None and self.shading == "exact":
+            self.wdb = DeviceBlock.upload(self.dev, self.whole, s.transfer_function, tf_range,
+                                          tf_points=self.db.tf_points)
+        if self.shading == "shadow" and self.shadow is None:
+            self.shadow = ShadowVolume(self.dev, self.db, s, self.decomp, self.comm)
+            self.shadow_stale = True
+            built.append("shadow")
+        if self.renderer is None:
+            self.renderer = make_renderer(self.dev, self.db, s, shadow=self.shadow,
+                                          whole=self.wdb)
+            built.append("renderer")
+
+    def frames(self, timer: PhaseTimer, cams, outputs=(), setup_seconds: float = 0.0):
+        """Render, composite and write one frame per camera (paper 3.3);
+        returns the root's last image and the files written."""
+        comm = self.comm
+        composite = COMPOSITORS["direct-send"]
+        image, written = None, []
+        for f, cam in enumerate(cams):
+            tf0 = time.perf_counter()
+            with timer.phase("render", f):
+                rect, partial = self.renderer.render(cam)
+            with timer.phase("composite", f) as rec:
+                order = self.decomp.visibility_order(cam.position)
+                res = composite(comm, rect, partial, order, cam.width, cam.height)
+                rec.wait_seconds = res.wait_seconds
+                rec.bytes_sent, rec.bytes_recv = res.bytes_sent, res.bytes_recv
+            with timer.phase("write", f):
+                if comm.rank == 0:
+                    image = res.image
+                written += _write_frame(comm, outputs, image, f, f == len(cams) - 1)
+            waits = sum(r.wait_seconds for r in timer.records if r.frame == f and r.phase != "total")
+            total = time.perf_counter() - tf0 + (setup_seconds if f == 0 else 0.0)
+            timer.add("total", total - waits, f, wait_seconds=waits)
+        return image, written
+
+
+def field_stats(comm, block: Block) -> tuple[int, tuple[float, float]]:
+    """NaN/Inf count over all ranks, and the finite min and max over all
+    ranks (the transfer function's "auto" range; +-inf where none is finite)."""
     from mpi4py import MPI
     own = block.owned_values()
     finite = np.isfinite(own)
     nonfinite = comm.allreduce(int(own.size - np.count_nonzero(finite)))
-    if scene.transfer_function.range is not None:
-        return nonfinite, scene.transfer_function.range
     lo = float(own[finite].min()) if finite.any() else math.inf
     hi = float(own[finite].max()) if finite.any() else -math.inf
     lo, hi = comm.allreduce(lo, op=MPI.MIN), comm.allreduce(hi, op=MPI.MAX)
-    if not hi > lo:
-        what = f"all finite values are {lo}" if math.isfinite(lo) else "it has no finite value"
-        agree(comm, _raise, f"{scene.path}: transfer_function.range: \"auto\" needs a "
-              f"field that is not constant ({what}); give a range")
     return nonfinite, (lo, hi)
-
-
-def _build(p: Plan, block: Block, whole: Block | None, tf_range):
-    """The device, the block on it, the shadow volume's and the renderer's kernels."""
-    s = p.scene
-    dev = p.options.opened or open_device(device=p.cl_device)
-    _check_image_fits(dev, s.camera)
-    db = DeviceBlock.upload(dev, block, s.transfer_function, tf_range)
-    wdb = (DeviceBlock.upload(dev, whole, s.transfer_function, tf_range, tf_points=db.tf_points)
-           if whole is not None else None)
-    shadow = ShadowVolume(dev, db, s, p.decomp, p.comm) if p.shading == "shadow" else None
-    return dev, make_renderer(dev, db, s, shadow=shadow, whole=wdb), shadow
-
-
-def _frames(p: Plan, timer: PhaseTimer, renderer, setup_seconds: float):
-    """Render, composite and write every frame (paper 3.3); returns the root's
-    last image and the files written."""
-    comm, opt = p.comm, p.options
-    composite = COMPOSITORS["direct-send"]
-    cams = [c for c in orbit_cameras(p.scene.camera, opt.frames) for _ in range(max(1, opt.repeat))]
-    image, written = None, []
-    for f, cam in enumerate(cams):
-        tf0 = time.perf_counter()
-        with timer.phase("render", f):
-            rect, partial = renderer.render(cam)
-        with timer.phase("composite", f) as rec:
-            order = p.decomp.visibility_order(cam.position)
-            res = composite(comm, rect, partial, order, cam.width, cam.height)
-            rec.wait_seconds = res.wait_seconds
-            rec.bytes_sent, rec.bytes_recv = res.bytes_sent, res.bytes_recv
-        with timer.phase("write", f):
-            if comm.rank == 0:
-                image = res.image
-            written += _write_frame(comm, opt.outputs, image, f, f == len(cams) - 1)
-        waits = sum(r.wait_seconds for r in timer.records if r.frame == f and r.phase != "total")
-        total = time.perf_counter() - tf0 + (setup_seconds if f == 0 else 0.0)
-        timer.add("total", total - waits, f, wait_seconds=waits)
-    return image, written
 
 
 def _write_frame(comm, outputs, image, frame: int, last: bool) -> list[str]:

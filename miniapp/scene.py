@@ -103,7 +103,7 @@ class PhongSpec:
 @dataclass(frozen=True)
 class Scene:
     path: Path
-    volume: VolumeSpec
+    volume: VolumeSpec | None             # None: an in situ scene (the caller hands the values)
     transfer_function: TransferFunction
     camera: Camera
     render: RenderSpec
@@ -117,8 +117,9 @@ class Scene:
         plays no part; the volume file counts as its absolute path)."""
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         del values["path"]
-        values["volume"] = dataclasses.replace(
-            self.volume, file=os.path.abspath(self.volume.file))
+        if self.volume is not None:
+            values["volume"] = dataclasses.replace(
+                self.volume, file=os.path.abspath(self.volume.file))
         blob = json.dumps(_canonical(values), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
@@ -413,8 +414,18 @@ def apply_overrides(table: dict, overrides: Sequence[str]) -> dict:
     return table
 
 
-def load_scene(path: str | Path, overrides: Sequence[str] = ()) -> Scene:
-    """Read, override and validate a scene file."""
+def load_scene(path: str | Path, overrides: Sequence[str] = (), *, volume: bool = True) -> Scene:
+    """Read, override and validate a scene file (volume=False: an in situ
+    scene, without [volume]; see scene_from_table)."""
+    path = Path(path)
+    table = read_table(path)
+    table = apply_overrides(table, overrides)
+    return scene_from_table(table, path, volume=volume)
+
+
+def read_table(path: str | Path) -> dict:
+    """A scene file's TOML table, unvalidated (the errors load_scene gives
+    for a file that cannot be read or is not TOML)."""
     path = Path(path)
     try:
         text = path.read_bytes().decode("utf-8")
@@ -423,27 +434,38 @@ def load_scene(path: str | Path, overrides: Sequence[str] = ()) -> Scene:
     except UnicodeDecodeError as e:
         raise SceneError(f"{path}: not valid TOML: not UTF-8 ({e.reason} at byte {e.start})") from None
     try:
-        table = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{path}: not valid TOML: {e}") from None
     except RecursionError:
         raise SceneError(f"{path}: not valid TOML: nested too deeply") from None
-    table = apply_overrides(table, overrides)
-    return scene_from_table(table, path)
 
 
-def scene_from_table(table: dict, path: str | Path) -> Scene:
-    """Validate a TOML table (MODEL.md section 0) into a Scene."""
+IN_SITU_NO_VOLUME = ("an in situ scene has no [volume] section: the simulation hands "
+                     "its values to InSitu.render")
+
+
+def scene_from_table(table: dict, path: str | Path, *, volume: bool = True) -> Scene:
+    """Validate a TOML table (MODEL.md section 0) into a Scene.
+
+    volume=False parses an in situ scene: every section but [volume], which
+    it must not have; the Scene's ``volume`` is then None."""
     c = _Checker(Path(path))
-    _check_layout(c, table)
+    if not volume and "volume" in table:
+        raise c.fail("volume", IN_SITU_NO_VOLUME)
+    _check_layout(c, table, skip=() if volume else ("volume",))
     for sec, spec in _SECTIONS.items():
+        if not volume and sec == "volume":
+            c.parts[sec] = None
+            continue
         values = _read_fields(c, sec, spec, table.get(sec, {}))
         c.parts[sec] = spec.build(c, values) if spec.build else spec.cls(**values)
     return Scene(c.path, **c.parts)
 
 
-def _check_layout(c: _Checker, table: dict) -> None:
-    """Known sections that are tables, known fields, required ones present."""
+def _check_layout(c: _Checker, table: dict, skip: tuple[str, ...] = ()) -> None:
+    """Known sections that are tables, known fields, required ones present
+    (the sections in `skip` are not asked for)."""
     for sec in table:
         if sec not in _SECTIONS:
             raise c.fail(sec, f"unknown section (known: {', '.join(_SECTIONS)})")
@@ -452,7 +474,7 @@ def _check_layout(c: _Checker, table: dict) -> None:
     for sec, spec in _SECTIONS.items():
         t = table.get(sec)
         if t is None:
-            if spec.optional:
+            if spec.optional or sec in skip:
                 continue
             raise c.fail(sec, "missing section")
         for k in t:

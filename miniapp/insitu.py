@@ -1,0 +1,217 @@
+"""In situ rendering: a simulation hands its own blocks over in memory, on
+every rank, with no file (issue 10, part 2).
+
+    import miniapp
+    viz = miniapp.InSitu(comm, "scene.toml")       # or a dict of the tables; no [volume]
+    img = viz.render(values, extent, origin=(0, 0, 0), spacing=(1, 1, 1))
+    img = viz.render(camera={"position": [...]})   # same data, new camera
+    viz.timings                                    # the last call's rows, as in the CSV
+
+`values` is this rank's block of vertices, numpy (nz, ny, nx); `extent` is
+(x0, x1, y0, y1, z0, z1), global vertex indices, inclusive (VTK's
+convention), neighbouring blocks sharing their boundary plane.  The
+decomposition is the one the extents form (decomposition.from_extents), the
+ghost layer comes from the neighbours (volume/ghosts.py), and the render is
+miniapp-render's own (pipeline.RenderState): every shading mode and option
+of the scene, the shadow volume computed once per data and reused while
+only the camera moves (the paper's amortisation).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .decomposition import Decomposition, from_extents
+from .device import pick_device
+from .errors import MiniappError, SceneError
+from .pipeline import RenderState, _node_rank, agree, run_columns
+from .scene import Scene, read_table, scene_from_table
+from .timing import PhaseTimer
+from .volume.ghosts import check_owned, exchange_ghosts
+
+__all__ = ["InSitu"]
+
+DICT_SCENE = Path("in situ scene")      # the name errors give a scene handed over as a dict
+
+
+class InSitu:
+    """The in situ entry point: one per simulation, made on every rank of `comm`.
+
+    `scene` is a scene file's path or a dict of its tables, without [volume]
+    (MODEL.md 0).  `device` selects the OpenCL device as --device does;
+    `name` is the run's `dataset` column in `timings`.  Every method is
+    collective: call it on every rank.  Errors are one MiniappError, the
+    same on every rank."""
+
+    def __init__(self, comm, scene, *, device: str | None = None, name: str = "in situ"):
+        self.comm, self.name = comm, name
+        if isinstance(scene, dict):
+            self._path, table = DICT_SCENE, copy.deepcopy(scene)
+        else:
+            self._path = Path(scene)
+            table = agree(comm, read_table, self._path)
+        self._table = agree(comm, _one_light, table, self._path)
+        scene = agree(comm, scene_from_table, self._table, self._path, volume=False)
+        cl_device = agree(comm, pick_device, device or scene.device, _node_rank(comm))
+        self._state = RenderState(comm, scene, cl_device)
+        self.timings: list[dict] = []      # the last render's rows (every rank's), as in the CSV
+        self.run: dict = {}                # the last render's run columns
+        self.nonfinite = 0                 # NaN/Inf among the last values handed over
+
+    @property
+    def scene(self) -> Scene:
+        """The scene the next render uses (the file's, with every change made so far)."""
+        return self._state.scene
+
+    @property
+    def decomposition(self) -> Decomposition | None:
+        return self._state.decomp
+
+    @property
+    def built(self) -> tuple[str, ...]:
+        """What the last render (re)built: "block" (values uploaded),
+        "occupancy" (a new transfer function for the same values), "shadow"
+        (the shadow volume recomputed), "renderer"; empty when it reused all."""
+        return self._state.built
+
+    def render(self, values=None, extent=None, origin=(0.0, 0.0, 0.0), spacing=(1.0, 1.0, 1.0),
+               camera=None, light=None, transfer_function=None):
+        """One frame; the float32 (H, W, 4) image on rank 0, None elsewhere.
+
+        With `values` (on every rank): this rank's block at `extent` (None:
+        the whole grid, one rank), with `origin` and `spacing` (the same on
+        every rank), replacing the data held.  Without: the data of the last
+        call.  `camera`, `light`, `transfer_function`: tables of the scene's
+        sections; a dict changes the fields it names, and the change stays
+        for later calls.  `light` may also be a list of light tables, as
+        [[light]] will be (today of one light).  Only what a change
+        invalidates is rebuilt (pipeline.RenderState)."""
+        comm, state = self.comm, self._state
+        timer = PhaseTimer(comm.rank)
+        t0 = time.perf_counter()
+        allocated0 = state.dev.allocated_bytes if state.dev else 0
+        table = agree(comm, self._changed, camera=camera, light=light,
+                      transfer_function=transfer_function)
+        scene = (agree(comm, scene_from_table, table, self._path, volume=False)
+                 if table is not self._table else state.scene)
+        handed = comm.allgather(None if values is None else
+                                (_extent_of(values, extent), origin, spacing))
+        if all(h is None for h in handed) and state.block is None:
+            raise MiniappError("InSitu.render: the first call needs values and extent")
+        if any(h is None for h in handed) and any(h is not None for h in handed):
+            none = [r for r, h in enumerate(handed) if h is None]
+            raise MiniappError(f"InSitu.render: values on some ranks but not on rank(s) "
+                               f"{_ranks(none)}: hand every rank's block, or none")
+        state.update(scene)
+        self._table = table
+        if values is not None:
+            self._load(timer, handed, values)
+        state.prepare(timer)
+        image, _ = state.frames(timer, [scene.camera], (), time.perf_counter() - t0)
+        timer.memory(state.dev.allocated_bytes - allocated0)
+        self.run = run_columns(scene, comm.size, state.decomp, state.cl_device, self.name)
+        self.timings = [{**self.run, **r} for rows in comm.allgather(timer.rows()) for r in rows]
+        return image if comm.rank == 0 else None
+
+    def _load(self, timer: PhaseTimer, handed: list, values) -> None:
+        """The decomposition the extents form, this rank's block with its
+        ghost layer, handed to the render state (the `load` record)."""
+        comm = self.comm
+        t0 = time.perf_counter()
+        decomp = agree(comm, _decompose, handed)
+        owned = agree(comm, check_owned, decomp.blocks[comm.rank], values)
+        block, sent, recv = exchange_ghosts(comm, decomp, owned)
+        self.nonfinite = self._state.load(decomp, block)
+        timer.add("load", time.perf_counter() - t0, bytes_sent=sent, bytes_recv=recv)
+
+    def _changed(self, camera=None, light=None, transfer_function=None) -> dict:
+        """The scene table with this call's changes (the same table if none)."""
+        if camera is None and light is None and transfer_function is None:
+            return self._table
+        table = copy.deepcopy(self._table)
+        for sec, change in (("camera", camera), ("light", light),
+                            ("transfer_function", transfer_function)):
+            if change is None:
+                continue
+            if dataclasses.is_dataclass(change) and not isinstance(change, type):
+                change = dataclasses.asdict(change)
+            if sec == "light" and isinstance(change, list):
+                table[sec] = change                       # a [[light]] list replaces
+            elif isinstance(change, dict):
+                table[sec] = {**table.get(sec, {}), **_toml_ready(change)}
+            else:
+                raise SceneError(f"{self._path}: {sec}: a change must be a table (dict), "
+                                 f"got {type(change).__name__}")
+        return _one_light(table, self._path)
+
+
+def _one_light(table: dict, path: Path) -> dict:
+    """A [[light]] list of one light as the [light] table it equals.
+
+    Several lights (MODEL.md 4 and 5, issue 10 part 1) are not rendered yet;
+    where they are, the scene parser takes the list and this goes."""
+    lights = table.get("light")
+    if not isinstance(lights, list):
+        return table
+    if len(lights) != 1:
+        raise SceneError(f"{path}: light: {len(lights)} lights given; this build renders one "
+                         "light: a [light] table, or a [[light]] list of one")
+    return {**table, "light": lights[0]}
+
+
+def _toml_ready(d: dict) -> dict:
+    """Tuples and numpy values as the lists and numbers a TOML table holds."""
+    def conv(v):
+        if isinstance(v, (tuple, list, np.ndarray)):
+            return [conv(x) for x in v]
+        if isinstance(v, np.generic):
+            return v.item()
+        return v
+    return {k: conv(v) for k, v in d.items()}
+
+
+def _extent_of(values, extent):
+    """The extent a rank hands over; None: the whole grid of `values`."""
+    if extent is not None:
+        return extent
+    shape = np.shape(values)
+    if len(shape) != 3:
+        return None
+    nz, ny, nx = shape
+    return (0, nx - 1, 0, ny - 1, 0, nz - 1)
+
+
+def _decompose(handed: list) -> Decomposition:
+    """from_extents over every rank's (extent, origin, spacing), the same on every rank."""
+    geometry = []
+    for r, (_, origin, spacing) in enumerate(handed):
+        g = (_vec3(r, "origin", origin), _vec3(r, "spacing", spacing))
+        if any(s <= 0 for s in g[1]):
+            raise MiniappError(f"rank {r}: spacing must be > 0 on every axis, got {g[1]}")
+        geometry.append(g)
+    if any(g != geometry[0] for g in geometry):
+        r = next(r for r, g in enumerate(geometry) if g != geometry[0])
+        raise MiniappError(f"origin and spacing must be the same on every rank: rank 0 has "
+                           f"{geometry[0][0]}, {geometry[0][1]}, rank {r} {geometry[r][0]}, "
+                           f"{geometry[r][1]}")
+    return from_extents([h[0] for h in handed], *geometry[0])
+
+
+def _vec3(rank: int, name: str, v) -> tuple[float, float, float]:
+    try:
+        t = tuple(float(x) for x in v)
+    except (TypeError, ValueError):
+        t = ()
+    if len(t) != 3 or not all(math.isfinite(x) for x in t):
+        raise MiniappError(f"rank {rank}: {name} must be three finite numbers, got {v!r}")
+    return t
+
+
+def _ranks(rs: list[int]) -> str:
+    return ", ".join(map(str, rs[:8])) + (", ..." if len(rs) > 8 else "")
