@@ -162,11 +162,13 @@ class Decomposition:
         for a in range(3):
             starts = np.array(sorted({b.lo[a] for b in self.blocks}), dtype=np.float32)
             slab.append(int(np.searchsorted(starts, g[a], side="right")) - 1)
+        # Ties: by block index (z, y, x), which is rank order for `decompose`'s
+        # blocks; so the order, and the image's rounding, do not depend on
+        # which rank holds which block (from_extents takes any mapping).
         def key(r):
-            b = self.blocks[r]
-            idx = b.index
+            idx = self.blocks[r].index
             return (sum(abs(idx[a] - min(max(slab[a], 0), self.blocks_per_axis[a] - 1))
-                        for a in range(3)), r)
+                        for a in range(3)), idx[::-1])
         return sorted(range(self.nblocks), key=key)
 
 

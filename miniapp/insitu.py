@@ -38,6 +38,8 @@ from .volume.ghosts import check_owned, exchange_ghosts
 __all__ = ["InSitu"]
 
 DICT_SCENE = Path("in situ scene")      # the name errors give a scene handed over as a dict
+# The sections a render may change ([volume] is the values; [device] is chosen once).
+CHANGEABLE = ("transfer_function", "camera", "render", "light", "shadow", "phong")
 
 
 class InSitu:
@@ -96,10 +98,7 @@ class InSitu:
         timer = PhaseTimer(comm.rank)
         t0 = time.perf_counter()
         allocated0 = state.dev.allocated_bytes if state.dev else 0
-        table = agree(comm, self._changed, camera=camera, light=light,
-                      transfer_function=transfer_function)
-        scene = (agree(comm, scene_from_table, table, self._path, volume=False)
-                 if table is not self._table else state.scene)
+        self.change(camera=camera, light=light, transfer_function=transfer_function)
         handed = comm.allgather(None if values is None else
                                 (_extent_of(values, extent), origin, spacing))
         if all(h is None for h in handed) and state.block is None:
@@ -108,16 +107,28 @@ class InSitu:
             none = [r for r, h in enumerate(handed) if h is None]
             raise MiniappError(f"InSitu.render: values on some ranks but not on rank(s) "
                                f"{_ranks(none)}: hand every rank's block, or none")
-        state.update(scene)
-        self._table = table
         if values is not None:
             self._load(timer, handed, values)
         state.prepare(timer)
+        scene = state.scene
         image, _ = state.frames(timer, [scene.camera], (), time.perf_counter() - t0)
         timer.memory(state.dev.allocated_bytes - allocated0)
         self.run = run_columns(scene, comm.size, state.decomp, state.cl_device, self.name)
         self.timings = [{**self.run, **r} for rows in comm.allgather(timer.rows()) for r in rows]
         return image if comm.rank == 0 else None
+
+    def change(self, **sections) -> None:
+        """Change sections of the scene for this and later renders, e.g.
+        ``viz.change(render={"shading": "phong"}, shadow={"exchange": "exit-faces"})``:
+        each a table (dict) of the fields it changes (`light` also a list of
+        light tables); checked as a scene file is.  Sections: CHANGEABLE."""
+        changed = {k: v for k, v in sections.items() if v is not None}
+        if not changed:
+            return
+        table = agree(self.comm, self._changed, changed)
+        scene = agree(self.comm, scene_from_table, table, self._path, volume=False)
+        self._state.update(scene)
+        self._table = table
 
     def _load(self, timer: PhaseTimer, handed: list, values) -> None:
         """The decomposition the extents form, this rank's block with its
@@ -130,19 +141,17 @@ class InSitu:
         self.nonfinite = self._state.load(decomp, block)
         timer.add("load", time.perf_counter() - t0, bytes_sent=sent, bytes_recv=recv)
 
-    def _changed(self, camera=None, light=None, transfer_function=None) -> dict:
-        """The scene table with this call's changes (the same table if none)."""
-        if camera is None and light is None and transfer_function is None:
-            return self._table
+    def _changed(self, changes: dict) -> dict:
+        """The scene table with `changes` made."""
         table = copy.deepcopy(self._table)
-        for sec, change in (("camera", camera), ("light", light),
-                            ("transfer_function", transfer_function)):
-            if change is None:
-                continue
+        for sec, change in changes.items():
+            if sec not in CHANGEABLE:
+                raise SceneError(f"{self._path}: {sec}: not a section InSitu can change "
+                                 f"(these can: {', '.join(CHANGEABLE)})")
             if dataclasses.is_dataclass(change) and not isinstance(change, type):
                 change = dataclasses.asdict(change)
             if sec == "light" and isinstance(change, list):
-                table[sec] = change                       # a [[light]] list replaces
+                table[sec] = [_toml_ready(t) if isinstance(t, dict) else t for t in change]
             elif isinstance(change, dict):
                 table[sec] = {**table.get(sec, {}), **_toml_ready(change)}
             else:
