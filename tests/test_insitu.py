@@ -280,3 +280,43 @@ def test_import_miniapp_is_light():
             "'mpi4py' not in sys.modules; c = miniapp.InSitu; "
             "assert c.__module__ == 'miniapp.insitu' and 'pyopencl' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+# ---------------------------------------------------------------------------
+# The example simulation on 4 ranks
+
+@pytest.mark.mpi
+def test_example_heat_shadows(tmp_path):
+    """A few steps on 4 ranks: the frames are written, a second view reuses
+    the shadow volume, and the last frame equals miniapp-render's image of
+    the field the example saved, on the same blocks (8-bit PNGs, equal)."""
+    from miniapp.output import read_image
+    frames = tmp_path / "frames"
+    p = mpirun(4, [sys.executable, ROOT / "examples" / "heat_shadows.py", "--size", 24,
+                   "--steps", 6, "--every", 3, "--views", 2, "--out", frames,
+                   "--save", tmp_path / "field.h5"])
+    assert p.returncode == 0, p.stderr + p.stdout
+    names = sorted(f.name for f in frames.iterdir())
+    assert names == ["frame-0003-0.png", "frame-0003-1.png", "frame-0006-0.png",
+                     "frame-0006-1.png"]
+    lines = p.stdout.splitlines()
+    assert len(lines) == 4 and all("shadow 0.000 s" in ln for ln in lines[1::2]), p.stdout
+    assert all("shadow 0.000 s" not in ln for ln in lines[0::2]), p.stdout
+    img = {n: read_image(frames / n) for n in names}
+    for n, a in img.items():
+        assert a.shape == (256, 256, 3) and a.max() > 0.2, n
+    assert np.abs(img["frame-0003-0.png"] - img["frame-0006-0.png"]).max() > 0.02
+    assert np.abs(img["frame-0006-0.png"] - img["frame-0006-1.png"]).max() > 0.02
+    # The same data through miniapp-render.
+    with h5py.File(tmp_path / "field.h5", "r") as f:
+        blocks = [int(b) for b in f["/data"].attrs["blocks"]]
+        assert f["/data"].shape == (24, 24, 24)
+    scene = tmp_path / "heat.toml"
+    h = 1.0 / 23
+    scene.write_text(f'[volume]\nfile = "field.h5"\ndataset = "/data"\n'
+                     f"spacing = {toml_vec((h, h, h))}\n\n"
+                     + (ROOT / "examples" / "heat_shadows.toml").read_text())
+    p = mpirun(4, [BIN / "miniapp-render", scene, "--blocks", *blocks,
+                   "--output", tmp_path / "ref.png"])
+    assert p.returncode == 0, p.stderr + p.stdout
+    assert np.array_equal(read_image(tmp_path / "ref.png"), img["frame-0006-0.png"])
