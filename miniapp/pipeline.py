@@ -6,7 +6,11 @@
     shadow      local -> face exchange -> global        (shadow/, once: paper 3.1)
     frames      render -> composite -> write            (render/, composite/, output.py)
 
-The shadow volume is computed once and reused by every frame (only the camera
+`RenderState` holds build, shadow and frames for one rank: the device, the
+block on it, the shadow volume and the renderer, kept from frame to frame
+and rebuilt only where a change invalidates them.  `execute` (miniapp-render)
+and `miniapp.InSitu` (a simulation's blocks, in memory) both drive it.  The
+shadow volume is computed once and reused by every frame (only the camera
 moves).  Any failure on any rank is turned into the same MiniappError on
 every rank at the next agreement point (`agree`), so no rank is left waiting
 in a collective.
