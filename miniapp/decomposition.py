@@ -5,6 +5,9 @@ A block that owns cells [c0, c1) along an axis holds the vertices c0..c1
 (inclusive), so neighbouring blocks share one vertex plane and trilinear
 sampling inside a block needs nothing beyond it; central differences (phong)
 need one ghost vertex more on each side that is not a global bound.
+
+`decompose` splits a volume into a block count; `from_extents` takes the
+blocks a simulation already has (in situ: VTK-style extents, one per rank).
 """
 
 from __future__ import annotations

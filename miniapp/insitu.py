@@ -123,12 +123,19 @@ class InSitu:
         each a table (dict) of the fields it changes (`light` also a list of
         light tables); checked as a scene file is.  Sections: CHANGEABLE."""
         changed = {k: v for k, v in sections.items() if v is not None}
-        if not changed:
-            return
-        table = agree(self.comm, self._changed, changed)
-        scene = agree(self.comm, scene_from_table, table, self._path, volume=False)
-        self._state.update(scene)
-        self._table = table
+        table, scene = agree(self.comm, self._changed_scene, changed)
+        if len(set(self.comm.allgather(scene.content_hash()))) > 1:
+            raise MiniappError("InSitu: the scene differs between ranks; make the same "
+                               "change (camera, light, ...) on every rank")
+        if table is not self._table:
+            self._state.update(scene)
+            self._table = table
+
+    def _changed_scene(self, changes: dict) -> tuple[dict, Scene]:
+        if not changes:
+            return self._table, self._state.scene
+        table = self._changed(changes)
+        return table, scene_from_table(table, self._path, volume=False)
 
     def _load(self, timer: PhaseTimer, handed: list, values) -> None:
         """The decomposition the extents form, this rank's block with its
@@ -188,7 +195,10 @@ def _toml_ready(d: dict) -> dict:
 def _extent_of(values, extent):
     """The extent a rank hands over; None: the whole grid of `values`."""
     if extent is not None:
-        return extent
+        try:                    # something every rank can receive (allgather)
+            return tuple(x.item() if isinstance(x, np.generic) else x for x in extent)
+        except TypeError:
+            return repr(extent)
     shape = np.shape(values)
     if len(shape) != 3:
         return None

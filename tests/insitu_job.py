@@ -109,6 +109,8 @@ def main(argv=None) -> int:
             kw = {}
         elif case["values"] == "wrong-shape" and me == 2:
             kw["values"] = kw["values"][:, :, :-1]
+        elif case["values"] == "camera-on-rank-0":
+            kw = {"camera": {"position": [1.0, 2.0, 3.0]}} if me == 0 else {}
         try:
             viz.render(**kw)
             msg = None

@@ -9,9 +9,9 @@
   shadow volume, a light change no upload, a transfer function change no
   upload of the values;
 - the ghost layer each rank receives equals the whole volume's slice;
-- the bad extents (gap, overlap, not a grid), values on some ranks only, and
-  values of the wrong shape: one line, the same on every rank, and the next
-  render works;
+- the bad extents (gap, overlap, not a grid), values on some ranks only,
+  values of the wrong shape, a camera change on one rank only: one line, the
+  same on every rank, and the next render works;
 - decomposition.from_extents against decompose; scenes without [volume];
   `import miniapp` imports neither pyopencl nor mpi4py;
 - the example simulation (examples/heat_shadows.py) on 4 ranks.
@@ -91,10 +91,12 @@ BAD = [
                                        [0, 12, 11, 22, 0, 26], [12, 24, 14, 22, 0, 26]]},
     {"name": "values-on-some-ranks", "values": "none-on-rank-1"},
     {"name": "wrong-shape", "values": "wrong-shape"},
+    {"name": "camera-on-rank-0", "values": "camera-on-rank-0"},
 ]
 BAD_WORDS = {"gap": ["gap", "x 12..13"], "overlap": ["overlap", "rank 0", "rank 1", "x 10..12"],
              "not-a-grid": ["grid of boxes", "rank 1", "y = 11"],
-             "values-on-some-ranks": ["rank(s) 1"], "wrong-shape": ["rank 2", "shape"]}
+             "values-on-some-ranks": ["rank(s) 1"], "wrong-shape": ["rank 2", "shape"],
+             "camera-on-rank-0": ["differs between ranks"]}
 
 
 @pytest.fixture(scope="module")
