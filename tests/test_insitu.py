@@ -322,3 +322,79 @@ def test_example_heat_shadows(tmp_path):
                    "--output", tmp_path / "ref.png"])
     assert p.returncode == 0, p.stderr + p.stdout
     assert np.array_equal(read_image(tmp_path / "ref.png"), img["frame-0006-0.png"])
+
+
+# ---------------------------------------------------------------------------
+# In process, one rank: the whole grid, scene changes, [[light]]
+
+def _small_table():
+    t = _table()
+    del t["volume"]
+    t["camera"].update(width=40, height=40)
+    t["shadow"]["resolution"] = [12, 12, 12]
+    return t
+
+
+@pytest.fixture(scope="module")
+def one_rank():
+    from mpi4py import MPI
+    import miniapp
+    return MPI.COMM_WORLD, miniapp.InSitu(MPI.COMM_WORLD, _small_table())
+
+
+def test_one_rank_whole_grid_equals_miniapp_render(one_rank):
+    """extent=None: the whole array, on one rank; against pipeline.run of
+    the file it came from (miniapp-render's code) with the same scene."""
+    from miniapp.pipeline import run
+    comm, viz = one_rank
+    with h5py.File(ROOT / "inputs" / "perlin-64.h5", "r") as f:
+        values = f["/data"][...]
+    img = viz.render(values)
+    assert viz.built == ("block", "shadow", "renderer")
+    assert viz.decomposition.dims == (64, 64, 64) and viz.decomposition.nblocks == 1
+    ref = run(load_scene(ROOT / "inputs" / "default.toml",
+                         ["camera.width=40", "camera.height=40", "shadow.resolution=[12,12,12]"]),
+              comm).image
+    assert ref[..., 3].max() > 0.2 and _bits_equal(img, ref)
+    assert viz.nonfinite == 0 and viz.run["dataset"] == "in situ"
+
+
+def test_changes_merge_persist_and_are_checked(one_rank):
+    comm, viz = one_rank
+    before = viz.scene
+    viz.change(camera={"fov": 40.0})
+    assert viz.scene.camera.fov == 40.0
+    assert viz.scene.camera.position == before.camera.position        # the others kept
+    # a [[light]] list of one is the [light] table; the step left out
+    # defaults to render.step, as in a file
+    viz.change(light=[{"position": [1.0, 2.0, 3.0]}])
+    assert viz.scene.light.position == (1.0, 2.0, 3.0)
+    assert viz.scene.light.step == viz.scene.render.step
+    good = viz.scene
+    bad = [({"light": [{"position": [0, 0, 0]}, {"position": [1, 1, 1]}]}, "2 lights given"),
+           ({"camera": {"fov": 200.0}}, "camera.fov: must be in (0, 180)"),
+           ({"camera": 3}, "camera: a change must be a table"),
+           ({"volume": {"file": "x.h5"}}, "volume: not a section InSitu can change"),
+           ({"device": {"select": "0"}}, "device: not a section InSitu can change")]
+    from miniapp.errors import MiniappError
+    for kw, words in bad:
+        with pytest.raises(MiniappError) as e:
+            viz.change(**kw)
+        assert str(e.value).startswith("in situ scene: ") and words in str(e.value), str(e.value)
+        assert viz.scene == good                                        # unchanged
+
+
+def test_scene_file_with_a_light_list_of_one(tmp_path):
+    from mpi4py import MPI
+    import miniapp
+    from miniapp.errors import MiniappError
+    text = (ROOT / "inputs" / "default.toml").read_text()
+    text = text[text.index("[transfer_function]"):].replace("[light]", "[[light]]")
+    (tmp_path / "one.toml").write_text(text)
+    viz = miniapp.InSitu(MPI.COMM_WORLD, tmp_path / "one.toml")
+    assert viz.scene.light == load_scene(ROOT / "inputs" / "default.toml").light
+    with pytest.raises(MiniappError, match="the first call needs values"):
+        viz.render()
+    (tmp_path / "two.toml").write_text(text + '\n[[light]]\nposition = [0.0, 0.0, 0.0]\n')
+    with pytest.raises(MiniappError, match=r"two\.toml: light: 2 lights given"):
+        miniapp.InSitu(MPI.COMM_WORLD, tmp_path / "two.toml")
