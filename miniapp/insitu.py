@@ -98,7 +98,8 @@ class InSitu:
         timer = PhaseTimer(comm.rank)
         t0 = time.perf_counter()
         allocated0 = state.dev.allocated_bytes if state.dev else 0
-        self.change(camera=camera, light=light, transfer_function=transfer_function)
+        table, scene = self._agreed(camera=camera, light=light,
+                                    transfer_function=transfer_function)
         handed = comm.allgather(None if values is None else
                                 (_extent_of(values, extent), origin, spacing))
         if all(h is None for h in handed) and state.block is None:
@@ -109,6 +110,7 @@ class InSitu:
                                f"{_ranks(none)}: hand every rank's block, or none")
         if values is not None:
             self._load(timer, handed, values)
+        self._commit(table, scene)
         state.prepare(timer)
         scene = state.scene
         image, _ = state.frames(timer, [scene.camera], (), time.perf_counter() - t0)
@@ -122,11 +124,18 @@ class InSitu:
         ``viz.change(render={"shading": "phong"}, shadow={"exchange": "exit-faces"})``:
         each a table (dict) of the fields it changes (`light` also a list of
         light tables); checked as a scene file is.  Sections: CHANGEABLE."""
+        self._commit(*self._agreed(**sections))
+
+    def _agreed(self, **sections) -> tuple[dict, Scene]:
+        """The changed table and its scene, checked and the same on every rank."""
         changed = {k: v for k, v in sections.items() if v is not None}
         table, scene = agree(self.comm, self._changed_scene, changed)
         if len(set(self.comm.allgather(scene.content_hash()))) > 1:
             raise MiniappError("InSitu: the scene differs between ranks; make the same "
                                "change (camera, light, ...) on every rank")
+        return table, scene
+
+    def _commit(self, table: dict, scene: Scene) -> None:
         if table is not self._table:
             self._state.update(scene)
             self._table = table

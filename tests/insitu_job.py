@@ -111,6 +111,8 @@ def main(argv=None) -> int:
             kw["values"] = kw["values"][:, :, :-1]
         elif case["values"] == "camera-on-rank-0":
             kw = {"camera": {"position": [1.0, 2.0, 3.0]}} if me == 0 else {}
+        if "camera" in case:
+            kw["camera"] = case["camera"]
         try:
             viz.render(**kw)
             msg = None

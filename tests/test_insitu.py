@@ -85,6 +85,9 @@ SAME_AS = {"again": "shadow", "shadow-back": "tf", "shifted": "allgather"}
 BAD = [
     {"name": "gap", "extents": [[0, 12, 0, 11, 0, 26], [13, 24, 0, 11, 0, 26],
                                 [0, 12, 11, 22, 0, 26], [12, 24, 11, 22, 0, 26]]},
+    {"name": "gap-with-camera", "camera": {"position": [1.0, 2.0, 3.0]},
+     "extents": [[0, 12, 0, 11, 0, 26], [13, 24, 0, 11, 0, 26],
+                 [0, 12, 11, 22, 0, 26], [12, 24, 11, 22, 0, 26]]},
     {"name": "overlap", "extents": [[0, 12, 0, 11, 0, 26], [10, 24, 0, 11, 0, 26],
                                     [0, 12, 11, 22, 0, 26], [12, 24, 11, 22, 0, 26]]},
     {"name": "not-a-grid", "extents": [[0, 12, 0, 11, 0, 26], [12, 24, 0, 14, 0, 26],
@@ -93,7 +96,7 @@ BAD = [
     {"name": "wrong-shape", "values": "wrong-shape"},
     {"name": "camera-on-rank-0", "values": "camera-on-rank-0"},
 ]
-BAD_WORDS = {"gap": ["gap", "x 12..13"], "overlap": ["overlap", "rank 0", "rank 1", "x 10..12"],
+BAD_WORDS = {"gap": ["gap", "x 12..13"], "gap-with-camera": ["gap"], "overlap": ["overlap", "rank 0", "rank 1", "x 10..12"],
              "not-a-grid": ["grid of boxes", "rank 1", "y = 11"],
              "values-on-some-ranks": ["rank(s) 1"], "wrong-shape": ["rank 2", "shape"],
              "camera-on-rank-0": ["differs between ranks"]}
@@ -205,7 +208,8 @@ def test_bad_extents_one_line_on_every_rank(job):
         assert "\n" not in msgs[0]
         for w in BAD_WORDS[case["name"]]:
             assert w in msgs[0], (case["name"], msgs[0])
-    # The state survives: render() after them is the last good image.
+    # The state survives (the data, and the scene: a refused call's camera
+    # change is not kept): render() after them is the last good image.
     assert _bits_equal(job["insitu"]["__after_bad__"], job["insitu"]["reversed/image"])
 
 
