@@ -442,27 +442,34 @@ def write_model_report(sweep_csvs, bench_csv, paper_sweep, out_dir, fit_max_rank
     model = fit(sweep_csvs, local_net, step, max_ranks=fit_max_ranks)
     val = validate(model, sweep_csvs)
     pred = paper_predictions(model, paper_sweep)
-    written = []
     p = out / "model.json"
     p.write_text(json.dumps({"model": asdict(model), "network_fit": netfit,
                              "speedup": pred["speedup"], "network": pred["network"]}, indent=1))
+    written = [p, _write_rows(out / "validation.csv", val),
+               _write_rows(out / "paper_predictions.csv", pred["rows"])]
+    L = (_validation_lines(netfit, val, fit_max_ranks) + _paper_lines(pred, paper_sweep)
+         + _stops_lines(pred, paper_sweep))
+    p = out / "model.md"
+    p.write_text("\n".join(L))
     written.append(p)
-    p = out / "validation.csv"
-    with open(p, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(val[0]), lineterminator="\n")
-        w.writeheader()
-        w.writerows(val)
-    written.append(p)
-    p = out / "paper_predictions.csv"
-    with open(p, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(pred["rows"][0]), lineterminator="\n")
-        w.writeheader()
-        w.writerows(pred["rows"])
-    written.append(p)
+    written.append(_plot_model(val, pred, paper_sweep, out / "model.png", fit_max_ranks))
+    return written
 
-    def err_stats(sel):
-        e = [abs(v["error"]) for v in sel if not math.isnan(v["error"])]
-        return (statistics.median(e), max(e), len(e)) if e else (math.nan, math.nan, 0)
+
+def _write_rows(path: Path, rows) -> Path:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    return path
+
+
+def _err_stats(sel):
+    e = [abs(v["error"]) for v in sel if not math.isnan(v["error"])]
+    return (statistics.median(e), max(e), len(e)) if e else (math.nan, math.nan, 0)
+
+
+def _validation_lines(netfit, val, fit_max_ranks) -> list[str]:
     held = [v for v in val if v["ranks"] > fit_max_ranks]
     inside = [v for v in val if v["ranks"] <= fit_max_ranks]
     L = ["# Performance model: fitted here, predicting the paper's matrix", "",
@@ -479,15 +486,19 @@ def write_model_report(sweep_csvs, bench_csv, paper_sweep, out_dir, fit_max_rank
          "| phase | fitted configs: median / max abs error | held out (more ranks): median / max |",
          "|---|---|---|"]
     for ph in ("shadow.local", "shadow.exchange", "shadow.global", "render", "composite"):
-        a = err_stats([v for v in inside if v["phase"] == ph])
-        b = err_stats([v for v in held if v["phase"] == ph])
+        a = _err_stats([v for v in inside if v["phase"] == ph])
+        b = _err_stats([v for v in held if v["phase"] == ph])
         L.append(f"| {ph} | {100 * a[0]:.0f}% / {100 * a[1]:.0f}% (n={a[2]}) "
                  f"| {100 * b[0]:.0f}% / {100 * b[1]:.0f}% (n={b[2]}) |")
-    L += ["", "## The paper's matrix", "",
-          f"Network assumed: {pred['network']['what']}. Device speed-up S = "
-          f"{pred['speedup']:.0f} (a V100 against one PoCL thread of this machine), calibrated "
-          "on the paper's Perlin 97 ms alone; every other number below is a prediction.", "",
-          "| paper's figure | paper | model (shadow phases) |", "|---|---|---|"]
+    return L
+
+
+def _paper_lines(pred, paper_sweep) -> list[str]:
+    L = ["", "## The paper's matrix", "",
+         f"Network assumed: {pred['network']['what']}. Device speed-up S = "
+         f"{pred['speedup']:.0f} (a V100 against one PoCL thread of this machine), calibrated "
+         "on the paper's Perlin 97 ms alone; every other number below is a prediction.", "",
+         "| paper's figure | paper | model (shadow phases) |", "|---|---|---|"]
     for c in pred["checks"]:
         ms = ", ".join(f"{P} ranks: {_ms(v)} ms" for P, v in c["model_s"].items())
         L.append(f"| {c['text']} | {_ms(c['seconds'])} ms | {ms} |")
@@ -503,11 +514,15 @@ def write_model_report(sweep_csvs, bench_csv, paper_sweep, out_dir, fit_max_rank
         L.append(f"| {name} | " + " | ".join(
             f"{_ms(v['shadow'])} (x {_ms(v['shadow.exchange'])}, g {_ms(v['shadow.global'])})"
             for v in vals) + " |")
-    L += ["", "(x: the exchange, g: the global phase, both inside the total.)", "",
-          "Where each phase stops scaling (the first P in the matrix at which it no longer "
-          "falls), 256^3 grid, Perlin:", "",
-          "| exchange | traversal | shadow.local | shadow.exchange | shadow.global | render | composite | shadow total |",
-          "|---|---|---|---|---|---|---|---|"]
+    return L
+
+
+def _stops_lines(pred, paper_sweep) -> list[str]:
+    L = ["", "(x: the exchange, g: the global phase, both inside the total.)", "",
+         "Where each phase stops scaling (the first P in the matrix at which it no longer "
+         "falls), 256^3 grid, Perlin:", "",
+         "| exchange | traversal | shadow.local | shadow.exchange | shadow.global | render | composite | shadow total |",
+         "|---|---|---|---|---|---|---|---|"]
     name0 = next((n for n, s in paper_sweep.datasets.items() if s.kind == "perlin"),
                  next(iter(paper_sweep.datasets)))
     for ex in ("allreduce", "allgather", "exit-faces"):
@@ -520,11 +535,7 @@ def write_model_report(sweep_csvs, bench_csv, paper_sweep, out_dir, fit_max_rank
                                                        "shadow.global", "render", "composite",
                                                        "shadow")) + " |")
     L.append("")
-    p = out / "model.md"
-    p.write_text("\n".join(L))
-    written.append(p)
-    written.append(_plot_model(val, pred, paper_sweep, out / "model.png", fit_max_ranks))
-    return written
+    return L
 
 
 def _plot_model(val, pred, paper_sweep, path, fit_max_ranks) -> Path:

@@ -117,7 +117,7 @@ class CompositeSpec:
 @dataclass(frozen=True)
 class Scene:
     path: Path
-    volume: VolumeSpec
+    volume: VolumeSpec | None             # None: an in situ scene (the caller hands the values)
     transfer_function: TransferFunction
     camera: Camera
     render: RenderSpec
@@ -132,8 +132,9 @@ class Scene:
         plays no part; the volume file counts as its absolute path)."""
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         del values["path"]
-        values["volume"] = dataclasses.replace(
-            self.volume, file=os.path.abspath(self.volume.file))
+        if self.volume is not None:
+            values["volume"] = dataclasses.replace(
+                self.volume, file=os.path.abspath(self.volume.file))
         blob = json.dumps(_canonical(values), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
@@ -463,8 +464,18 @@ def _override_node(text: str, node: dict, part: str):
     return items[i]
 
 
-def load_scene(path: str | Path, overrides: Sequence[str] = ()) -> Scene:
-    """Read, override and validate a scene file."""
+def load_scene(path: str | Path, overrides: Sequence[str] = (), *, volume: bool = True) -> Scene:
+    """Read, override and validate a scene file (volume=False: an in situ
+    scene, without [volume]; see scene_from_table)."""
+    path = Path(path)
+    table = read_table(path)
+    table = apply_overrides(table, overrides)
+    return scene_from_table(table, path, volume=volume)
+
+
+def read_table(path: str | Path) -> dict:
+    """A scene file's TOML table, unvalidated (the errors load_scene gives
+    for a file that cannot be read or is not TOML)."""
     path = Path(path)
     try:
         text = path.read_bytes().decode("utf-8")
@@ -473,20 +484,30 @@ def load_scene(path: str | Path, overrides: Sequence[str] = ()) -> Scene:
     except UnicodeDecodeError as e:
         raise SceneError(f"{path}: not valid TOML: not UTF-8 ({e.reason} at byte {e.start})") from None
     try:
-        table = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{path}: not valid TOML: {e}") from None
     except RecursionError:
         raise SceneError(f"{path}: not valid TOML: nested too deeply") from None
-    table = apply_overrides(table, overrides)
-    return scene_from_table(table, path)
 
 
-def scene_from_table(table: dict, path: str | Path) -> Scene:
-    """Validate a TOML table (MODEL.md section 0) into a Scene."""
+IN_SITU_NO_VOLUME = ("an in situ scene has no [volume] section: the simulation hands "
+                     "its values to InSitu.render")
+
+
+def scene_from_table(table: dict, path: str | Path, *, volume: bool = True) -> Scene:
+    """Validate a TOML table (MODEL.md section 0) into a Scene.
+
+    volume=False parses an in situ scene: every section but [volume], which
+    it must not have; the Scene's ``volume`` is then None."""
     c = _Checker(Path(path))
-    _check_layout(c, table)
+    if not volume and "volume" in table:
+        raise c.fail("volume", IN_SITU_NO_VOLUME)
+    _check_layout(c, table, skip=() if volume else ("volume",))
     for sec, spec in _SECTIONS.items():
+        if not volume and sec == "volume":
+            c.parts[sec] = None
+            continue
         if spec.many:
             c.parts[spec.many] = tuple(
                 spec.build(c, _read_fields(c, name, spec, t), name)
@@ -505,8 +526,9 @@ def _items(sec: str, t) -> list[tuple[str, dict]]:
     return [(f"{sec}[{i}]", x) for i, x in enumerate(t)]
 
 
-def _check_layout(c: _Checker, table: dict) -> None:
-    """Known sections that are tables, known fields, required ones present."""
+def _check_layout(c: _Checker, table: dict, skip: tuple[str, ...] = ()) -> None:
+    """Known sections that are tables, known fields, required ones present
+    (the sections in `skip` are not asked for)."""
     for sec in table:
         if sec not in _SECTIONS:
             raise c.fail(sec, f"unknown section (known: {', '.join(_SECTIONS)})")
@@ -519,7 +541,7 @@ def _check_layout(c: _Checker, table: dict) -> None:
     for sec, spec in _SECTIONS.items():
         t = table.get(sec)
         if t is None:
-            if spec.optional:
+            if spec.optional or sec in skip:
                 continue
             raise c.fail(sec, "missing section")
         for name, item in (_items(sec, t) if spec.many else [(sec, t)]):

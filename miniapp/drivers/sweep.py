@@ -57,108 +57,135 @@ def _fmt_s(s) -> str:
     return f"{s // 60}:{s % 60:02d}"
 
 
+def _generate(args, S) -> int:
+    from mpi4py import MPI
+    from miniapp import datasets as D
+    sw = S.load_sweep(args.sweep, args.overrides, args.data_dir)
+    if args.generate not in sw.datasets:
+        raise S.SweepError(f"{args.generate}: not a data set of {args.sweep} "
+                           f"(have: {', '.join(sw.datasets)})")
+    spec = sw.datasets[args.generate]
+    comm = MPI.COMM_WORLD
+    r = D.generate(sw.data_dir, spec, comm, sw.width, sw.height)
+    n = comm.reduce(r["written"], root=0)
+    if comm.rank == 0:
+        print(f"{PROG}: {D.describe(spec)}: "
+              + ("complete already" if r["skipped"] else
+                 f"{n} block files written by {comm.size} rank(s)")
+              + f" in {D.folder(sw.data_dir, spec)}")
+    return 0
+
+
+def _bench_mpi(args, S) -> int:
+    from mpi4py import MPI
+    from miniapp import model as M
+    rows = M.bench_collectives(MPI.COMM_WORLD)
+    if MPI.COMM_WORLD.rank == 0:
+        M.write_bench(rows, args.bench_mpi)
+        print(f"{PROG}: {len(rows)} timings on {MPI.COMM_WORLD.size} ranks into {args.bench_mpi}")
+    return 0
+
+
+def _model(args, S, sw) -> int:
+    import subprocess
+    from pathlib import Path
+    from miniapp import model as M
+    if not args.csv:
+        raise S.SweepError("--model needs --csv SWEEP.csv (the local runs to fit)")
+    bench = Path(args.model) / "mpi_bench.csv"
+    Path(args.model).mkdir(parents=True, exist_ok=True)
+    if not bench.exists():
+        for P in (2, 4):
+            r = subprocess.run(S.launcher_cmd(args.launcher or S.venv_bin("mpiexec"), P)
+                               + [sys.executable, "-m", "miniapp.drivers.sweep", args.sweep,
+                                  "--bench-mpi", str(bench)], env=S.run_env(sw))
+            if r.returncode:
+                raise S.SweepError(f"the MPI benchmark on {P} ranks failed (exit {r.returncode})")
+    paper = S.load_sweep(args.paper or Path(args.sweep).with_name("paper.toml"))
+    for w in M.write_model_report(args.csv, bench, paper, args.model, args.fit_max_ranks):
+        print(f"{PROG}: wrote {w}")
+    return 0
+
+
+def _collect(args, S, sw) -> int:
+    if not (args.raw and args.output):
+        raise S.SweepError("--collect needs --raw and -o")
+    n = S.collect(sw, args.collect, args.raw, args.output, args.launcher or "")
+    print(f"{PROG}: {args.collect}: {n} rows into {args.output}")
+    return 0
+
+
+def _list(args, S, sw) -> int:
+    done = S.done_configs(args.output) if args.output else set()
+    cs = sw.configs()
+    for c in cs:
+        print(f"{'done ' if c.key in done else 'todo '}{c.key}")
+    print(f"{len(cs)} configurations, {sum(c.key in done for c in cs)} done")
+    return 0
+
+
+def _emit(args, S, sw) -> int:
+    if not args.output:
+        raise S.SweepError("--emit needs -o DIR")
+    for w in S.emit(sw, args.emit, args.output, args.csv[0] if args.csv else None):
+        print(f"{PROG}: wrote {w}")
+    return 0
+
+
+def _figure9(args, S, sw) -> int:
+    def prog9(p):
+        print(f"{PROG}: figure9 {p.note} ({p.index}/{p.total})" if p.what == "figure9"
+              else f"{PROG}: generating {p.note}", file=sys.stderr, flush=True)
+    out = S.run_figure9(sw, args.figure9, args.launcher, prog9)
+    print(f"{PROG}: figure9 images in {out}")
+    return 0
+
+
+def _progress(p) -> None:
+    """The local runner's progress line (stderr)."""
+    if p.what == "generate":
+        print(f"{PROG}: generating {p.note}", file=sys.stderr, flush=True)
+    elif p.what == "done":
+        print(f"{PROG}: {p.total} configuration(s) run in {_fmt_s(p.elapsed)}"
+              + (f", {p.skipped} already in the CSV" if p.skipped else ""),
+              file=sys.stderr, flush=True)
+    else:
+        width = 24
+        fill = int(width * (p.index - 1) / max(p.total, 1))
+        print(f"[{'#' * fill}{'.' * (width - fill)}] {p.index}/{p.total} {p.config.key}  "
+              f"elapsed {_fmt_s(p.elapsed)}, left ~{_fmt_s(p.remaining)}",
+              file=sys.stderr, flush=True)
+
+
+def _local(args, S, sw) -> int:
+    if not args.output:
+        raise S.SweepError("--local needs -o OUT.csv")
+    r = S.run_local(sw, args.output, args.launcher, _progress)
+    if r["ran"] == 0:
+        print(f"{PROG}: nothing to run: all {r['skipped']} configurations are in {args.output}")
+    else:
+        print(f"{PROG}: {r['ran']} configuration(s) run, {r['rows']} rows appended to "
+              f"{args.output}" + (f" ({r['skipped']} were there)" if r["skipped"] else ""))
+    return 0
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from miniapp import sweep as S
     from miniapp.errors import MiniappError
     try:
         if args.generate:
-            from mpi4py import MPI
-            from miniapp import datasets as D
-            sw = S.load_sweep(args.sweep, args.overrides, args.data_dir)
-            if args.generate not in sw.datasets:
-                raise S.SweepError(f"{args.generate}: not a data set of {args.sweep} "
-                                   f"(have: {', '.join(sw.datasets)})")
-            spec = sw.datasets[args.generate]
-            comm = MPI.COMM_WORLD
-            r = D.generate(sw.data_dir, spec, comm, sw.width, sw.height)
-            n = comm.reduce(r["written"], root=0)
-            if comm.rank == 0:
-                print(f"{PROG}: {D.describe(spec)}: "
-                      + ("complete already" if r["skipped"] else
-                         f"{n} block files written by {comm.size} rank(s)")
-                      + f" in {D.folder(sw.data_dir, spec)}")
-            return 0
+            return _generate(args, S)
         if args.bench_mpi:
-            from mpi4py import MPI
-            from miniapp import model as M
-            rows = M.bench_collectives(MPI.COMM_WORLD)
-            if MPI.COMM_WORLD.rank == 0:
-                M.write_bench(rows, args.bench_mpi)
-                print(f"{PROG}: {len(rows)} timings on {MPI.COMM_WORLD.size} ranks into {args.bench_mpi}")
-            return 0
+            return _bench_mpi(args, S)
         sw = S.load_sweep(args.sweep, args.overrides, args.data_dir)
-        if args.model:
-            import subprocess
-            from pathlib import Path
-            from miniapp import model as M
-            if not args.csv:
-                raise S.SweepError("--model needs --csv SWEEP.csv (the local runs to fit)")
-            bench = Path(args.model) / "mpi_bench.csv"
-            Path(args.model).mkdir(parents=True, exist_ok=True)
-            if not bench.exists():
-                for P in (2, 4):
-                    r = subprocess.run(S.launcher_cmd(args.launcher or S.venv_bin("mpiexec"), P)
-                                       + [sys.executable, "-m", "miniapp.drivers.sweep", args.sweep,
-                                          "--bench-mpi", str(bench)], env=S.run_env(sw))
-                    if r.returncode:
-                        raise S.SweepError(f"the MPI benchmark on {P} ranks failed (exit {r.returncode})")
-            paper = S.load_sweep(args.paper or Path(args.sweep).with_name("paper.toml"))
-            for w in M.write_model_report(args.csv, bench, paper, args.model, args.fit_max_ranks):
-                print(f"{PROG}: wrote {w}")
-            return 0
         if args.is_done:
             return 0 if args.output and args.is_done in S.done_configs(args.output) else 1
-        if args.collect:
-            if not (args.raw and args.output):
-                raise S.SweepError("--collect needs --raw and -o")
-            n = S.collect(sw, args.collect, args.raw, args.output, args.launcher or "")
-            print(f"{PROG}: {args.collect}: {n} rows into {args.output}")
-            return 0
-        if args.list:
-            done = S.done_configs(args.output) if args.output else set()
-            cs = sw.configs()
-            for c in cs:
-                print(f"{'done ' if c.key in done else 'todo '}{c.key}")
-            print(f"{len(cs)} configurations, {sum(c.key in done for c in cs)} done")
-            return 0
-        if args.emit:
-            if not args.output:
-                raise S.SweepError("--emit needs -o DIR")
-            written = S.emit(sw, args.emit, args.output, args.csv[0] if args.csv else None)
-            for w in written:
-                print(f"{PROG}: wrote {w}")
-            return 0
-        if args.figure9:
-            def prog9(p):
-                print(f"{PROG}: figure9 {p.note} ({p.index}/{p.total})" if p.what == "figure9"
-                      else f"{PROG}: generating {p.note}", file=sys.stderr, flush=True)
-            out = S.run_figure9(sw, args.figure9, args.launcher, prog9)
-            print(f"{PROG}: figure9 images in {out}")
-            return 0
-        if not args.output:
-            raise S.SweepError("--local needs -o OUT.csv")
-
-        def progress(p):
-            if p.what == "generate":
-                print(f"{PROG}: generating {p.note}", file=sys.stderr, flush=True)
-            elif p.what == "done":
-                print(f"{PROG}: {p.total} configuration(s) run in {_fmt_s(p.elapsed)}"
-                      + (f", {p.skipped} already in the CSV" if p.skipped else ""),
-                      file=sys.stderr, flush=True)
-            else:
-                width = 24
-                fill = int(width * (p.index - 1) / max(p.total, 1))
-                print(f"[{'#' * fill}{'.' * (width - fill)}] {p.index}/{p.total} {p.config.key}  "
-                      f"elapsed {_fmt_s(p.elapsed)}, left ~{_fmt_s(p.remaining)}",
-                      file=sys.stderr, flush=True)
-        r = S.run_local(sw, args.output, args.launcher, progress)
-        if r["ran"] == 0:
-            print(f"{PROG}: nothing to run: all {r['skipped']} configurations are in {args.output}")
-        else:
-            print(f"{PROG}: {r['ran']} configuration(s) run, {r['rows']} rows appended to "
-                  f"{args.output}" + (f" ({r['skipped']} were there)" if r["skipped"] else ""))
-        return 0
+        for flag, action in (("model", _model), ("collect", _collect), ("list", _list),
+                             ("emit", _emit), ("figure9", _figure9)):
+            if getattr(args, flag):
+                return action(args, S, sw)
+        return _local(args, S, sw)
     except MiniappError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
