@@ -724,30 +724,24 @@ def _abs_bin(name: str) -> str:
     return str(Path(p).absolute()) if os.sep in p else p
 
 
+# Per scheduler: submit a generation job (keeping its id in $v), and a run job
+# that waits for it to succeed.
+_SUBMIT = {"slurm": ("{v}=$(sbatch --parsable {job})", "sbatch --dependency=afterok:${v} {job}"),
+           "lsf": ("{v}={stem}; bsub < {job}", 'bsub -w "done(${v})" < {job}'),
+           "pbs": ("{v}=$(qsub {job})", "qsub -W depend=afterok:${v} {job}"),
+           "flux": ("{v}=$(flux batch {job})", "flux batch --dependency=afterok:${v} {job}")}
+
+
 def _submit_all(sched: str, out: Path, gens: dict, runs: list) -> Path:
     lines = ["#!/usr/bin/env bash",
              f"# Submit the generation jobs, then each run job after its data set's ({sched}).",
              "set -euo pipefail", f"cd {shlex.quote(str(out))}"]
-    for d, p in gens.items():
-        v = "gen_" + "".join(ch if ch.isalnum() else "_" for ch in d)
-        if sched == "slurm":
-            lines.append(f"{v}=$(sbatch --parsable {p.name})")
-        elif sched == "lsf":
-            lines.append(f"{v}={p.stem}; bsub < {p.name}")
-        elif sched == "pbs":
-            lines.append(f"{v}=$(qsub {p.name})")
-        else:
-            lines.append(f"{v}=$(flux batch {p.name})")
-    for d, p in runs:
-        v = "$gen_" + "".join(ch if ch.isalnum() else "_" for ch in d)
-        if sched == "slurm":
-            lines.append(f"sbatch --dependency=afterok:{v} {p.name}")
-        elif sched == "lsf":
-            lines.append(f"bsub -w \"done({v})\" < {p.name}")
-        elif sched == "pbs":
-            lines.append(f"qsub -W depend=afterok:{v} {p.name}")
-        else:
-            lines.append(f"flux batch --dependency=afterok:{v} {p.name}")
+    first, then = _SUBMIT[sched]
+
+    def var(d):
+        return "gen_" + "".join(ch if ch.isalnum() else "_" for ch in d)
+    lines += [first.format(v=var(d), job=p.name, stem=p.stem) for d, p in gens.items()]
+    lines += [then.format(v=var(d), job=p.name, stem=p.stem) for d, p in runs]
     p = out / "submit_all.sh"
     p.write_text("\n".join(lines) + "\n")
     p.chmod(0o755)
