@@ -109,6 +109,38 @@ class Device:
             k = self._kernels[kkey] = getattr(prg, name)
         return k
 
+    def local_size(self, kernel: cl.Kernel, name: str, ndim: int) -> tuple[int, ...]:
+        """The work-group shape for kernel `name` (tuning.py: remembered by
+        measurement on this device, else the default), cut to what this
+        kernel may launch on this device."""
+        from .tuning import local_size
+        shape = list(local_size(self, name, ndim))
+        limit = min(int(kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE,
+                                                   self.device)),
+                    int(self.device.max_work_group_size))
+        item = list(self.device.max_work_item_sizes)
+        shape = [min(s, item[a]) for a, s in enumerate(shape)]
+        a = 0
+        while int(np.prod(shape)) > limit:      # halve the largest axis until it fits
+            a = int(np.argmax(shape))
+            shape[a] = max(1, shape[a] // 2)
+        return tuple(shape)
+
+    def launch(self, kernel: cl.Kernel, shape, local, *args) -> None:
+        """Enqueue `kernel` over at least `shape` work items in groups of
+        `local` (the global size rounded up: every kernel checks its bounds).
+        A fixed group shape means one PoCL compilation per kernel, done by
+        `warm` in the build step, whatever the image or grid size."""
+        gs = tuple(-(-int(g) // int(l)) * int(l) for g, l in zip(shape, local))
+        kernel(self.queue, gs, tuple(int(l) for l in local), *args)
+
+    def warm(self, kernel: cl.Kernel, local, *args) -> None:
+        """Launch once, one work group, so that a device compiling per group
+        shape at the first launch (PoCL) does it now; the arguments must make
+        every work item return at its bounds check."""
+        kernel(self.queue, tuple(int(l) for l in local), tuple(int(l) for l in local), *args)
+        self.queue.finish()
+
     def buffer(self, array: np.ndarray) -> cl.Buffer:
         mf = cl.mem_flags
         a = np.ascontiguousarray(array)

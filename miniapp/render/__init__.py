@@ -33,7 +33,19 @@ class Renderer:
         self.dev, self.db, self.scene = dev, db, scene
         self.lo, self.hi = db.block.bounds()
         self.kernel = dev.kernel("render.cl", "render", {"SHADING": SHADING_CODES[self.shading]})
+        self.local = dev.local_size(self.kernel, "render", 2)
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
+
+    def warm(self) -> None:
+        """Compile the kernel for its launch shape now (build), not in the
+        first frame's render: one group over an empty rectangle."""
+        s = self.scene
+        camera = camera_struct(camera_frame(s.camera), (0, 0, 0, 0), s.render.step,
+                               self.db.ratio(s.render.step), s.render.ambient)
+        if self._out is None:
+            self._out = (self.dev.empty(16), 16)
+        self.dev.warm(self.kernel, self.local, *self.db.args, camera, *self.mode_args(),
+                      self._out[0])
 
     def mode_args(self) -> list:
         """The arguments after the camera that this mode's kernel takes."""
@@ -53,8 +65,8 @@ class Renderer:
             self._out = (self.dev.empty(img.nbytes), img.nbytes)
         camera = camera_struct(frame, rect, s.render.step, self.db.ratio(s.render.step),
                                s.render.ambient)
-        self.kernel(self.dev.queue, (w, h), None, *self.db.args, camera, *self.mode_args(),
-                    self._out[0])
+        self.dev.launch(self.kernel, (w, h), self.local, *self.db.args, camera,
+                        *self.mode_args(), self._out[0])
         cl.enqueue_copy(self.dev.queue, img, self._out[0])
         self.dev.queue.finish()
         return rect, img
@@ -101,7 +113,8 @@ class PhongRenderer(Renderer):
         b = db.block
         k = dev.kernel("render.cl", "vertex_gradient", {"SHADING": SHADING_CODES[self.shading]})
         self.grad = dev.empty(16 * int(np.prod(b.held)))
-        k(dev.queue, b.held, None, db.vol, i4(b.held), f4(b.spacing), self.grad)
+        dev.launch(k, b.held, dev.local_size(k, "vertex_gradient", 3),
+                   db.vol, i4(b.held), f4(b.spacing), self.grad)
         dev.queue.finish()
         ph = scene.phong
         self.phong_t = phong_struct(ph.diffuse, ph.specular, ph.shininess)
@@ -116,4 +129,6 @@ RENDERERS = {cls.shading: cls for cls in (Renderer, ShadowRenderer, ExactRendere
 def make_renderer(dev: Device, db: DeviceBlock, scene: Scene, **needs) -> Renderer:
     """The renderer of the scene's shading mode; `needs` holds what a mode
     reads beyond the block (shadow: the ShadowVolume; exact: the whole volume)."""
-    return RENDERERS[scene.render.shading](dev, db, scene, **needs)
+    r = RENDERERS[scene.render.shading](dev, db, scene, **needs)
+    r.warm()
+    return r

@@ -40,6 +40,11 @@ class ShadowVolume:
         self.local = LOCAL_METHODS[method](dev, db, self.light)
         self.traversal = (GlobalTraversal(dev, scene.shadow.traversal, decomp)
                           if comm.size > 1 else None)
+        # Every kernel compiled for its launch shape here, in build (PoCL
+        # compiles per group shape at the first launch).
+        self.local.warm(self.grid, self.grid_t)
+        if self.traversal is not None:
+            self.traversal.warm(self.grid, self.grid_t, self.light.position, comm.rank)
 
     def compute(self, timer) -> None:
         """Local, face exchange, global: the grid then holds T (MODEL.md 6)."""

@@ -12,6 +12,13 @@ from ..device_block import DeviceBlock
 from ..kernels import light_struct
 
 
+def empty_grid(grid_t):
+    """grid_t with no vertices: every work item returns at its bounds check."""
+    g = grid_t.copy()
+    g["res"] = (0, 0, 0, 0)
+    return g
+
+
 class MarchLocal:
     """"march", the paper's: a light ray marched to every vertex (cl/shadow_local.cl)."""
     method = "march"
@@ -20,10 +27,16 @@ class MarchLocal:
         self.dev, self.db = dev, db
         self.light_t = light_struct(light.position, light.step, db.ratio(light.step))
         self.kernel = dev.kernel("shadow_local.cl", "shadow_local")
+        self.local = dev.local_size(self.kernel, "shadow_local", 3)
+
+    def warm(self, grid, grid_t) -> None:
+        """Compile for the launch shape now (build): a grid of no vertices."""
+        self.dev.warm(self.kernel, self.local, *self.db.args, self.light_t, empty_grid(grid_t),
+                      grid)
 
     def run(self, grid, grid_t) -> None:
         res = tuple(int(r) for r in grid_t["res"].item()[:3])
-        self.kernel(self.dev.queue, res, None, *self.db.args, self.light_t, grid_t, grid)
+        self.dev.launch(self.kernel, res, self.local, *self.db.args, self.light_t, grid_t, grid)
         self.dev.queue.finish()
 
 

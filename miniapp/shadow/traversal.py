@@ -37,14 +37,24 @@ class GlobalTraversal:
         self.dev, self.decomp = dev, decomp
         self.kernel = dev.kernel("shadow_global.cl", "shadow_global",
                                  {"TRAVERSAL": TRAVERSAL_CODES[traversal]})
+        self.local = dev.local_size(self.kernel, "shadow_global", 3)
         rank_of, planes = block_grid_tables(decomp)
         self.rank_of, self.planes = dev.buffer(rank_of), dev.buffer(planes)
+
+    def warm(self, grid, grid_t, light_position, me: int) -> None:
+        """Compile for the launch shape now (build): a grid of no vertices."""
+        from .local import empty_grid
+        d, dev = self.decomp, self.dev
+        one = dev.buffer(np.zeros(6, np.float32))
+        dev.warm(self.kernel, self.local, grid, empty_grid(grid_t), f4(light_position),
+                 np.int32(me), np.int32(1), one, dev.buffer(np.full(6, -1, np.int32)), one,
+                 i4(d.blocks_per_axis), i4(d.blocks[me].index), self.rank_of, self.planes)
 
     def run(self, grid, grid_t, light_position, me: int, ex: ExchangeResult) -> None:
         """Multiply the other domains' factors into rank `me`'s grid."""
         d, dev = self.decomp, self.dev
         res = tuple(int(r) for r in grid_t["res"].item()[:3])
-        self.kernel(dev.queue, res, None, grid, grid_t, f4(light_position),
+        dev.launch(self.kernel, res, self.local, grid, grid_t, f4(light_position),
                     np.int32(me), np.int32(ex.bounds.shape[0]),
                     dev.buffer(ex.bounds.astype(np.float32).ravel()),
                     dev.buffer(ex.face_off.astype(np.int32).ravel()),

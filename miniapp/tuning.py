@@ -1,0 +1,92 @@
+"""Work-group shapes: one per kernel, fixed, so that a device that compiles a
+kernel per group shape at its first launch (PoCL) does so once, in `build`
+(Device.warm), and never inside a timed phase.
+
+The shape is the one measured fastest on this device by ``miniapp-bench
+--tune`` (drivers/bench.py), remembered in a JSON file keyed by the device's
+description; without a measurement, DEFAULTS (measured on PoCL, a 2-core x86
+CPU: docs/performance.md).  The file is ``$MINIAPP_TUNING`` if set, else
+``~/.cache/miniapp/workgroups.json``.  The shape changes how fast a kernel
+runs, never what it computes (every work item does the same arithmetic in
+any group): tests/test_golden.py holds the images to the bit whatever the
+shape.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from .atomic import atomic_write
+
+# kernel name -> group shape (x, y, z); launches use the first ndim axes.
+DEFAULTS: dict[str, tuple[int, int, int]] = {
+    "render": (8, 8, 1),
+    "vertex_gradient": (16, 4, 1),
+    "shadow_local": (8, 8, 1),
+    "shadow_global": (8, 8, 1),
+    "sweep_level": (64, 1, 1),
+    "sweep_finish": (64, 1, 1),
+    "fetch_march": (8, 8, 1),
+    "stream_copy": (64, 1, 1),
+}
+
+# What --tune tries per kernel (2D kernels ignore z).
+CANDIDATES: dict[str, list[tuple[int, int, int]]] = {
+    "render": [(4, 4, 1), (8, 4, 1), (8, 8, 1), (16, 8, 1), (16, 16, 1), (32, 4, 1), (64, 1, 1)],
+    "shadow_local": [(4, 4, 4), (8, 8, 1), (16, 4, 1), (32, 2, 1), (64, 1, 1)],
+}
+
+
+def tuning_path() -> Path:
+    env = os.environ.get("MINIAPP_TUNING")
+    if env:
+        return Path(env)
+    return Path.home() / ".cache" / "miniapp" / "workgroups.json"
+
+
+def _device_key(dev) -> str:
+    from .device import describe
+    return f"{describe(dev.device)} | driver {dev.device.driver_version.strip()}"
+
+
+_LOADED: dict[str, dict] = {}
+
+
+def remembered(dev) -> dict[str, tuple[int, int, int]]:
+    """The shapes measured on this device, or {} (no file, unreadable, other device)."""
+    path = tuning_path()
+    key = str(path)
+    if key not in _LOADED:
+        try:
+            _LOADED[key] = json.loads(path.read_text())
+        except (OSError, ValueError):
+            _LOADED[key] = {}
+    entry = _LOADED[key].get(_device_key(dev), {})
+    out = {}
+    for name, shape in entry.items():
+        if (isinstance(shape, list) and len(shape) == 3
+                and all(isinstance(v, int) and v >= 1 for v in shape)):
+            out[name] = tuple(shape)
+    return out
+
+
+def local_size(dev, name: str, ndim: int) -> tuple[int, ...]:
+    shape = remembered(dev).get(name) or DEFAULTS[name]
+    return tuple(shape[:ndim])
+
+
+def remember(dev, shapes: dict[str, tuple[int, int, int]]) -> Path:
+    """Store measured shapes for this device (merged with the file's others)."""
+    path = tuning_path()
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        data = {}
+    entry = data.setdefault(_device_key(dev), {})
+    entry.update({k: list(v) for k, v in shapes.items()})
+    text = json.dumps(data, indent=1, sort_keys=True) + "\n"
+    atomic_write(path, lambda f: f.write(text), mode="w")
+    _LOADED.pop(str(path), None)
+    return path
