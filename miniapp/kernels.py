@@ -87,3 +87,18 @@ def camera_struct(frame, rect, step: float, r_view, ambient: float) -> np.ndarra
                 width=frame.width, height=frame.height,
                 rect=np.array([*rect], dtype=np.int32).view(ct.int4)[0],
                 step=np.float32(step), r_view=np.float32(r_view), ambient=np.float32(ambient))
+
+
+DEFAULT_TERMINATION = 1e-6     # cl/common.h's ERT_TAU = -ln(1e-6), as built by default
+
+
+def termination_defines(termination: float) -> dict:
+    """Build defines for render.termination (a ray stops once T < termination):
+    none for the default, so the default build is the one cl/common.h states;
+    ERT_TAU = -ln(termination) in float32 otherwise, INFINITY for 0 (never)."""
+    import math
+    if termination == DEFAULT_TERMINATION:
+        return {}
+    if termination <= 0.0:
+        return {"ERT_TAU": "INFINITY"}
+    return {"ERT_TAU": f"{float(np.float32(-math.log(termination)))!r}f"}

@@ -189,8 +189,10 @@ def _build(p: Plan, block: Block, whole: Block | None, tf_range):
     s = p.scene
     dev = p.options.opened or open_device(device=p.cl_device)
     _check_image_fits(dev, s.camera)
-    db = DeviceBlock.upload(dev, block, s.transfer_function, tf_range)
-    wdb = (DeviceBlock.upload(dev, whole, s.transfer_function, tf_range, tf_points=db.tf_points)
+    skip = s.render.skip_empty
+    db = DeviceBlock.upload(dev, block, s.transfer_function, tf_range, skip)
+    wdb = (DeviceBlock.upload(dev, whole, s.transfer_function, tf_range, skip,
+                              tf_points=db.tf_points)
            if whole is not None else None)
     shadow = ShadowVolume(dev, db, s, p.decomp, p.comm) if p.shading == "shadow" else None
     return dev, make_renderer(dev, db, s, shadow=shadow, whole=wdb), shadow

@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from .errors import SceneError
-from .registry import EXCHANGE_MODES, SHADING_MODES, TRAVERSALS
+from .registry import EXCHANGE_MODES, SHADING_MODES, SHADOW_METHODS, TRAVERSALS
 
 
 @dataclass(frozen=True)
@@ -78,6 +78,9 @@ class RenderSpec:
     shading: str
     step: float
     ambient: float = 0.2
+    skip_empty: bool = True        # macrocell skipping (device_block.py), same image
+    termination: float = 1e-6      # a ray stops once its transmittance is below this
+                                   # (0: never; docs/numerics.md 2 gives the error bound)
 
 
 @dataclass(frozen=True)
@@ -91,6 +94,7 @@ class ShadowSpec:
     resolution: tuple[int, int, int]      # L, W, H vertices per rank
     exchange: str = "allreduce"
     traversal: str = "block-walk"
+    method: str = "march"                 # local phase: march (the paper's) or sweep
 
 
 @dataclass(frozen=True)
@@ -195,6 +199,12 @@ def _string(c: _Checker, name: str, v: Any, f: Field) -> str:
     return v
 
 
+def _boolean(c: _Checker, name: str, v: Any, f: Field) -> bool:
+    if not isinstance(v, bool):
+        raise c.fail(name, f"must be true or false, got {_show(v)}")
+    return v
+
+
 def _choice(c: _Checker, name: str, v: Any, f: Field) -> str:
     if v not in f.choices:
         raise c.fail(name, f"must be one of {', '.join(f.choices)}, got {_show(v)}")
@@ -228,6 +238,7 @@ def _points(c: _Checker, name: str, v: Any, f: Field) -> tuple[tuple[float, ...]
 _KINDS: dict[str, Callable[[_Checker, str, Any, "Field"], Any]] = {
     "str": _string,                                          # non-empty
     "choice": _choice,                                       # one of Field.choices
+    "bool": _boolean,                                        # true | false
     "float": lambda c, name, v, f: c.number(name, v),        # finite
     "int": lambda c, name, v, f: c.integer(name, v),
     "vec3": lambda c, name, v, f: c.vec(name, v, 3, c.number),
@@ -263,6 +274,7 @@ def _increasing(c: _Checker, name: str, v: tuple[float, float]) -> None:
 _positive = _limit(lambda v: v > 0, "> 0")
 _non_negative = _limit(lambda v: v >= 0, ">= 0")
 _unit = _limit(lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
+_below_one = _limit(lambda v: 0.0 <= v < 1.0, "in [0, 1)")
 _fov = _limit(lambda v: 0.0 < v < 180.0, "in (0, 180)")
 _pixels = _limit(lambda v: v >= 1, ">= 1")
 _vertices = _limit(lambda v: v >= 2, ">= 2 vertices")
@@ -341,13 +353,15 @@ _SECTIONS: dict[str, Section] = {
         "width": Field("int", check=_pixels), "height": Field("int", check=_pixels)}, _camera),
     "render": Section(RenderSpec, {
         "shading": Field("choice", choices=SHADING_MODES),
-        "step": Field("float", check=_positive), "ambient": _opt("float", _unit)}),
+        "step": Field("float", check=_positive), "ambient": _opt("float", _unit),
+        "skip_empty": _opt("bool"), "termination": _opt("float", _below_one)}),
     "light": Section(Light, {
         "position": Field("vec3"), "step": _opt("float", _positive)}, _light),   # default render.step
     "shadow": Section(ShadowSpec, {
         "resolution": Field("ivec3", check=_each(_vertices)),
         "exchange": _opt("choice", choices=EXCHANGE_MODES),
-        "traversal": _opt("choice", choices=TRAVERSALS)}),
+        "traversal": _opt("choice", choices=TRAVERSALS),
+        "method": _opt("choice", choices=SHADOW_METHODS)}),
     "phong": Section(PhongSpec, {
         "diffuse": _opt("float", _non_negative), "specular": _opt("float", _non_negative),
         "shininess": _opt("float", _non_negative)}, optional=True),

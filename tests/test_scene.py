@@ -420,6 +420,10 @@ BAD = [
      "transfer_function.points[0][4]"),
     # a number too large for a float
     ("position-huge-int", [("camera.position", [10 ** 400, 0, 0])], "camera.position[0]"),
+    ("termination-one", [("render.termination", 1.0)], "render.termination"),
+    ("termination-negative", [("render.termination", -1e-3)], "render.termination"),
+    ("skip-empty-string", [("render.skip_empty", "yes")], "render.skip_empty"),
+    ("shadow-method-unknown", [("shadow.method", "raytrace")], "shadow.method"),
 ]
 
 
@@ -428,7 +432,7 @@ BAD = [
 BAD_MESSAGES = {
     'unknown-field':
         'camera.zoom: unknown field (known: position, look_at, up, fov, width, height)',
-    'unknown-field-nested-table': 'render.extra: unknown field (known: shading, step, ambient)',
+    'unknown-field-nested-table': 'render.extra: unknown field (known: shading, step, ambient, skip_empty, termination)',
     'unknown-section':
         'lights: unknown section (known: volume, transfer_function, camera, render, light, shadow, phong, device)',
     'unknown-top-level-key':
@@ -520,6 +524,10 @@ BAD_MESSAGES = {
     'points-alpha-above-1': 'transfer_function.points[0][4]: must be in [0, 1], got 1.01',
     'position-huge-int':
         'camera.position[0]: is out of range, got 100000000000000000000000000000000000000000000000000000000...',
+    'termination-one': 'render.termination: must be in [0, 1), got 1.0',
+    'termination-negative': 'render.termination: must be in [0, 1), got -0.001',
+    'skip-empty-string': "render.skip_empty: must be true or false, got 'yes'",
+    'shadow-method-unknown': "shadow.method: must be one of march, got 'raytrace'",
 }
 
 
@@ -629,6 +637,7 @@ def test_scene_file_too_deeply_nested(tmp_path):
 WRONG_TYPE = {
     "str": (3, "must be a non-empty string, got 3"),
     "choice": (3, "must be one of {choices}, got 3"),
+    "bool": (1, "must be true or false, got 1"),
     "float": ("x", "must be a number, got 'x'"),
     "int": (1.5, "must be an integer, got 1.5"),
     "vec3": ("x", "must be a list of 3 numbers, got 'x'"),
@@ -674,7 +683,7 @@ def test_kinds_check_every_element(kind, value, index, problem):
 
 
 @pytest.mark.parametrize("kind, raw, typed", [
-    ("str", "a", "a"), ("float", 2, 2.0), ("int", 3, 3), ("vec3", [1, 2, 3.5], (1.0, 2.0, 3.5)),
+    ("str", "a", "a"), ("bool", False, False), ("float", 2, 2.0), ("int", 3, 3), ("vec3", [1, 2, 3.5], (1.0, 2.0, 3.5)),
     ("ivec3", [2, 3, 4], (2, 3, 4)), ("range", "auto", None), ("range", [0, 2], (0.0, 2.0)),
     ("points", [[0, 0, 0, 0, 0], [1, 1, 1, 1, 1]], ((0.0,) * 5, (1.0,) * 5)),
 ])
@@ -954,7 +963,7 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     assert ("camera", "fov") in covered and ("device", None) in covered
     expected = sum(len(dataclasses.fields(spec.cls)) if spec.cls else 1
                    for spec in S._SECTIONS.values())
-    assert len(covered) == expected == 25
+    assert len(covered) == expected == 28
 
 
 @pytest.mark.parametrize("override", [
@@ -962,6 +971,7 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     "render.shading=exact", "render.step=0.25", "render.ambient=0.3",
     "light.position=[-100, 250, 61]", "light.step=0.25", "shadow.resolution=[64, 64, 65]",
     "shadow.exchange=allgather", "shadow.traversal=all-domains",
+    "render.skip_empty=false", "render.termination=0.001", "render.termination=0",
     "transfer_function.range=auto", "transfer_function.unit_distance=2",
     "transfer_function.points=[[0, 0, 0, 0, 0], [1, 1, 1, 1, 0.7]]",
     "volume.file=inputs/other.h5", "volume.dataset=/other", "volume.spacing=[1, 1, 2]",
@@ -979,7 +989,7 @@ KNOWN_NAMES = sorted({"volume", "transfer_function", "camera", "render", "light"
                       "phong", "device", "file", "dataset", "origin", "spacing", "range",
                       "unit_distance", "points", "position", "look_at", "up", "fov", "width",
                       "height", "shading", "step", "ambient", "resolution", "exchange",
-                      "traversal", "diffuse", "specular", "shininess", "select"})
+                      "traversal", "method", "skip_empty", "termination", "diffuse", "specular", "shininess", "select"})
 KNOWN_WORDS = [*SHADING_MODES, "auto", *EXCHANGE_MODES, *TRAVERSALS, "0:0", "", "/data", "x.h5"]
 
 _text = st.text(st.characters(exclude_categories=("Cs",)), max_size=12)

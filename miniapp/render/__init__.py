@@ -15,7 +15,7 @@ import pyopencl as cl
 from ..device import Device
 from ..device_block import DeviceBlock
 from ..errors import DeviceError
-from ..kernels import camera_struct, i4, f4, light_struct, phong_struct
+from ..kernels import camera_struct, i4, f4, light_struct, phong_struct, termination_defines
 from ..scene import Camera, Scene
 from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
 
@@ -32,7 +32,10 @@ class Renderer:
     def __init__(self, dev: Device, db: DeviceBlock, scene: Scene, **_needs):
         self.dev, self.db, self.scene = dev, db, scene
         self.lo, self.hi = db.block.bounds()
-        self.kernel = dev.kernel("render.cl", "render", {"SHADING": SHADING_CODES[self.shading]})
+        # render.termination: ERT_TAU for the view rays (and exact's light rays).
+        self.defines = {"SHADING": SHADING_CODES[self.shading],
+                        **termination_defines(scene.render.termination)}
+        self.kernel = dev.kernel("render.cl", "render", self.defines)
         self.local = dev.local_size(self.kernel, "render", 2)
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
 
@@ -111,7 +114,7 @@ class PhongRenderer(Renderer):
     def __init__(self, dev, db, scene, **needs):
         super().__init__(dev, db, scene)
         b = db.block
-        k = dev.kernel("render.cl", "vertex_gradient", {"SHADING": SHADING_CODES[self.shading]})
+        k = dev.kernel("render.cl", "vertex_gradient", self.defines)
         self.grad = dev.empty(16 * int(np.prod(b.held)))
         dev.launch(k, b.held, dev.local_size(k, "vertex_gradient", 3),
                    db.vol, i4(b.held), f4(b.spacing), self.grad)

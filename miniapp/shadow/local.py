@@ -23,10 +23,12 @@ class MarchLocal:
     """"march", the paper's: a light ray marched to every vertex (cl/shadow_local.cl)."""
     method = "march"
 
-    def __init__(self, dev: Device, db: DeviceBlock, light):
+    def __init__(self, dev: Device, db: DeviceBlock, light, defines: dict | None = None):
+        """`defines`: build defines shared by the local methods (ERT_TAU,
+        render.termination: the light rays stop there too)."""
         self.dev, self.db = dev, db
         self.light_t = light_struct(light.position, light.step, db.ratio(light.step))
-        self.kernel = dev.kernel("shadow_local.cl", "shadow_local")
+        self.kernel = dev.kernel("shadow_local.cl", "shadow_local", defines)
         self.local = dev.local_size(self.kernel, "shadow_local", 3)
 
     def warm(self, grid, grid_t) -> None:

@@ -1,0 +1,74 @@
+"""Scene options that trade work for error (issue 8): render.termination and
+render.skip_empty, against the float64 model (tests/reference.py) and the
+error bound docs/numerics.md states."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import reference as ref
+from test_render import MAX_ABS, blob_volume, kernel_render, scene_for
+
+
+def _with_render(sc, **kw):
+    return dataclasses.replace(sc, render=dataclasses.replace(sc.render, **kw))
+
+
+def _opaque_scene(shading):
+    # Opaque enough that many rays fall below T = 0.05 before they leave.
+    pts = ((0.0, 0.0, 0.0, 0.0, 0.0), (0.3, 0.9, 0.5, 0.1, 0.3),
+           (0.6, 0.2, 0.8, 0.4, 0.7), (1.0, 1.0, 1.0, 1.0, 0.95))
+    return scene_for(shading, points=pts)
+
+
+@pytest.mark.parametrize("shading", ["none", "exact", "shadow"])
+def test_termination_error_within_the_stated_bound(device, shading):
+    """A ray stops once T < termination: every channel and alpha is then off by
+    less than termination (colours <= 1 here), plus the kernels' rounding;
+    termination = 0 never stops, and the default 1e-6 is within rounding."""
+    vol = blob_volume()
+    base = _opaque_scene(shading)
+    want = ref.render(base, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    assert (1.0 - want[..., 3]).min() < 0.01, "some rays must become nearly opaque"
+    errs = {}
+    for t in (0.0, 1e-6, 1e-3, 0.05):
+        img, _ = kernel_render(device, _with_render(base, termination=t), vol)
+        assert np.isfinite(img).all()
+        errs[t] = float(np.abs(img - want).max())
+        assert errs[t] <= t + MAX_ABS, (t, errs[t])
+    # The option reaches the kernels: stopping at 5 % changes the image.
+    assert errs[0.05] > 10 * MAX_ABS, errs
+    assert errs[0.0] <= MAX_ABS and errs[1e-6] <= MAX_ABS, errs
+
+
+def test_skip_empty_option_reaches_the_device_and_keeps_the_image(device, monkeypatch):
+    """render.skip_empty through the pipeline: false uploads no macrocell
+    table (the plain march), true the occupancy; the images are the same
+    to the bit."""
+    from mpi4py import MPI
+    from miniapp import pipeline
+    from miniapp.device_block import DeviceBlock
+    from miniapp.scene import load_scene
+    seen = []
+    real = DeviceBlock.upload.__func__
+
+    def spy(cls, *a, **kw):
+        db = real(cls, *a, **kw)
+        seen.append(db.empty_fraction)
+        return db
+
+    monkeypatch.setattr(DeviceBlock, "upload", classmethod(spy))
+    images = []
+    for skip in ("true", "false"):
+        sc = load_scene(pipeline.__file__.replace("miniapp/pipeline.py", "inputs/default.toml"),
+                        ["camera.width=48", "camera.height=48", "shadow.resolution=[12,12,12]",
+                         "transfer_function.points=[[0,0,0,0,0],[0.7,0,0,0,0],[0.8,1,0.5,0.2,0.8],[1,1,1,1,0.9]]",
+                         f"render.skip_empty={skip}"])
+        res = pipeline.run(sc, MPI.COMM_SELF, pipeline.RunOptions(opened=device))
+        images.append(res.image)
+    assert seen[0] > 0.2 and seen[1] == 0.0, seen
+    assert images[0][..., 3].max() > 0.2
+    np.testing.assert_array_equal(images[0], images[1])
