@@ -161,18 +161,35 @@ inline size_t corner_index(const cell_t *c, int k)
     return c->base + (size_t)(k & 1) + (size_t)((k >> 1) & 1) * c->sy + (size_t)(k >> 2) * c->sz;
 }
 
-inline float sample_volume(__global const float *vol, const volume_t *v, float3 g)
+/* The exact rule, corner by corner: a zero weight is skipped, a NaN vertex
+ * with non-zero weight gives NaN. */
+inline float sample_cell_exact(__global const float *vol, const cell_t *c)
 {
-    cell_t c = cell_at(v, g);
     float acc = 0.0f;
     for (int k = 0; k < 8; ++k) {
-        float w = corner_weight(&c, k);
+        float w = corner_weight(c, k);
         if (w != 0.0f) {
-            float s = vol[corner_index(&c, k)];
+            float s = vol[corner_index(c, k)];
             if (isnan(s)) return NAN;
             acc += w * s;
         }
     }
+    return acc;
+}
+
+/* The same sum without branches: all eight corners, in the same order, with
+ * the same weights.  For finite data a zero weight adds w * s = +-0, which
+ * leaves the sum unchanged (it is never -0), so the result is bit-identical;
+ * only a NaN or an Inf among the eight (0 * Inf is NaN) can make it NaN, and
+ * then the exact rule decides (taken only then: the slow path). */
+inline float sample_volume(__global const float *vol, const volume_t *v, float3 g)
+{
+    cell_t c = cell_at(v, g);
+    float acc = 0.0f;
+#pragma unroll
+    for (int k = 0; k < 8; ++k)
+        acc += corner_weight(&c, k) * vol[corner_index(&c, k)];
+    if (isnan(acc)) return sample_cell_exact(vol, &c);
     return acc;
 }
 
