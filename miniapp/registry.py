@@ -14,7 +14,7 @@ EXCHANGE_MODES = ("allreduce", "allgather", "exit-faces")
 # shadow.traversal (paper 3.2.3)
 TRAVERSALS = ("all-domains", "block-walk")
 # shadow.method: how the local phase fills a rank's shadow grid (paper 3.2.1)
-SHADOW_METHODS = ("march",)
+SHADOW_METHODS = ("march", "sweep")
 # composite.method (paper 3.3.2)
 COMPOSITORS = ("direct-send",)
 

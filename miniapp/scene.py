@@ -95,6 +95,7 @@ class ShadowSpec:
     exchange: str = "allreduce"
     traversal: str = "block-walk"
     method: str = "march"                 # local phase: march (the paper's) or sweep
+    sweep_span: int = 4                   # sweep: grid planes per step back (cl/shadow_sweep.cl)
 
 
 @dataclass(frozen=True)
@@ -361,7 +362,8 @@ _SECTIONS: dict[str, Section] = {
         "resolution": Field("ivec3", check=_each(_vertices)),
         "exchange": _opt("choice", choices=EXCHANGE_MODES),
         "traversal": _opt("choice", choices=TRAVERSALS),
-        "method": _opt("choice", choices=SHADOW_METHODS)}),
+        "method": _opt("choice", choices=SHADOW_METHODS),
+        "sweep_span": _opt("int", _pixels)}),
     "phong": Section(PhongSpec, {
         "diffuse": _opt("float", _non_negative), "specular": _opt("float", _non_negative),
         "shininess": _opt("float", _non_negative)}, optional=True),

@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     cache = Path(os.environ["POCL_CACHE_DIR"])
     result = {}
     for mode, sets in (("none", []), ("phong", []), ("exact", []),
-                       ("shadow", [])):
+                       ("shadow", []), ("shadow-sweep", ["shadow.method=sweep"])):
         shading = mode.split("-")[0]
         scene = load_scene(scene_path, [f"render.shading={shading}", *extra, *sets])
         src = open_source(scene.volume)

@@ -32,7 +32,7 @@ def test_cold_cache_compiles_in_build_only(tmp_path):
                     "shadow.resolution=[12,12,12]"],
                    check=True, timeout=600, env=env)
     listing = json.loads(out.read_text())
-    assert set(listing) == {"none", "phong", "exact", "shadow"}
+    assert set(listing) == {"none", "phong", "exact", "shadow", "shadow-sweep"}
     seen = set()
     for mode, lists in listing.items():
         built, after = lists["after_build"], lists["after_run"]
@@ -44,4 +44,4 @@ def test_cold_cache_compiles_in_build_only(tmp_path):
         assert after == built, f"{mode}: compiled outside build: {sorted(set(after) - set(built))}"
         seen |= set(after)
     kernels = {p.split("/")[-3] for p in seen}
-    assert {"render", "shadow_local", "shadow_global", "vertex_gradient"} <= kernels, kernels
+    assert {"render", "shadow_local", "shadow_global", "vertex_gradient", "sweep_level"} <= kernels, kernels

@@ -25,6 +25,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -258,6 +259,13 @@ def shadow_job(work):
                             "set": [f"light.position={toml_vec(lp)}", f'shadow.exchange="{ex}"',
                                     f'shadow.traversal="{tr}"', 'render.shading="shadow"',
                                     "camera.width=8", "camera.height=8"]})
+        if ln != "near-corner":
+            # shadow.method = "sweep" (issue 8), through the same exchanges
+            for ex, tr in (MODES[0], MODES[-1]):
+                configs.append({"name": f"{ln}/{ex}/{tr}/sweep",
+                                "set": [f"light.position={toml_vec(lp)}", f'shadow.exchange="{ex}"',
+                                        f'shadow.traversal="{tr}"', 'render.shading="shadow"',
+                                        'shadow.method="sweep"', "camera.width=8", "camera.height=8"]})
     cfg = work.root / "shadow-configs.json"
     cfg.write_text(json.dumps(configs))
     out = work.root / "shadow-job.npz"
@@ -361,6 +369,35 @@ def test_light_at_block_corner_exact_at_every_vertex(work, shadow_job):
         assert not _crosses_others(lights["corner"], bounds[r][:3], bounds[r][3:]).any()
         err = float(np.abs(g[r].astype(np.float64) - ref[r]).max())
         assert err <= LOCAL_BOUND, f"corner light, rank {r}: max |T - exact T| {err:.3g}"
+
+
+# The sweep (shadow.method = "sweep", sweep_span 4) on the same 8 ranks: its
+# local phase approximates the local T (tests/test_sweep.py), the face
+# exchange and the global phase carry it as they carry the march's.  Every
+# vertex against the reference's exact T, measured (max / 99th percentile /
+# mean over all 8000 vertices; the bounds are 1.5x); the two exchanges agree
+# to float rounding, and the error stays of the order of the march's own.
+#   outside  0.0818 / 0.0427 / 0.00553    inside  0.108 / 0.0553 / 0.00734
+#   face     0.344  / 0.105  / 0.00956    corner  0.0205 / 0.0102 / 0.00040
+# (the march's, over its crossing vertices, are above: of the same order).
+SWEEP_MEASURED = {"outside": (0.0818, 0.0427, 0.00553), "inside": (0.108, 0.0553, 0.00734),
+                  "face": (0.344, 0.105, 0.00956), "corner": (0.0205, 0.0102, 0.00040)}
+
+
+@pytest.mark.parametrize("light", list(SWEEP_MEASURED))
+def test_sweep_on_p_ranks_near_exact_transmittance(work, shadow_job, light):
+    lights, grids, bounds = shadow_job
+    ref = _reference_grids(work, lights[light], bounds)
+    sweep = grids[f"{light}/allreduce/all-domains/sweep"]
+    other = grids[f"{light}/exit-faces/block-walk/sweep"]
+    err = np.concatenate([np.abs(sweep[r].astype(np.float64) - ref[r]).ravel() for r in range(8)])
+    for r in range(8):
+        assert float(np.abs(other[r] - sweep[r]).max()) <= 1e-5, f"rank {r}: exchanges differ"
+    got = (float(err.max()), float(np.percentile(err, 99)), float(err.mean()))
+    if os.environ.get("MINIAPP_MEASURE"):
+        print("sweep", light, got)
+    for name, v, m in zip(("max", "99th percentile", "mean"), got, SWEEP_MEASURED[light]):
+        assert v <= 1.5 * m, f"{light}: sweep {name} of |T - exact T| {v:.3g} > 1.5 x {m:.3g}"
 
 
 # ---------------------------------------------------------------------------

@@ -424,6 +424,7 @@ BAD = [
     ("termination-negative", [("render.termination", -1e-3)], "render.termination"),
     ("skip-empty-string", [("render.skip_empty", "yes")], "render.skip_empty"),
     ("shadow-method-unknown", [("shadow.method", "raytrace")], "shadow.method"),
+    ("sweep-span-zero", [("shadow.sweep_span", 0)], "shadow.sweep_span"),
 ]
 
 
@@ -527,7 +528,8 @@ BAD_MESSAGES = {
     'termination-one': 'render.termination: must be in [0, 1), got 1.0',
     'termination-negative': 'render.termination: must be in [0, 1), got -0.001',
     'skip-empty-string': "render.skip_empty: must be true or false, got 'yes'",
-    'shadow-method-unknown': "shadow.method: must be one of march, got 'raytrace'",
+    'shadow-method-unknown': "shadow.method: must be one of march, sweep, got 'raytrace'",
+    'sweep-span-zero': 'shadow.sweep_span: must be >= 1, got 0',
 }
 
 
@@ -963,7 +965,7 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     assert ("camera", "fov") in covered and ("device", None) in covered
     expected = sum(len(dataclasses.fields(spec.cls)) if spec.cls else 1
                    for spec in S._SECTIONS.values())
-    assert len(covered) == expected == 28
+    assert len(covered) == expected == 29
 
 
 @pytest.mark.parametrize("override", [
@@ -972,6 +974,7 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     "light.position=[-100, 250, 61]", "light.step=0.25", "shadow.resolution=[64, 64, 65]",
     "shadow.exchange=allgather", "shadow.traversal=all-domains",
     "render.skip_empty=false", "render.termination=0.001", "render.termination=0",
+    "shadow.method=sweep", "shadow.sweep_span=4",
     "transfer_function.range=auto", "transfer_function.unit_distance=2",
     "transfer_function.points=[[0, 0, 0, 0, 0], [1, 1, 1, 1, 0.7]]",
     "volume.file=inputs/other.h5", "volume.dataset=/other", "volume.spacing=[1, 1, 2]",
@@ -989,7 +992,7 @@ KNOWN_NAMES = sorted({"volume", "transfer_function", "camera", "render", "light"
                       "phong", "device", "file", "dataset", "origin", "spacing", "range",
                       "unit_distance", "points", "position", "look_at", "up", "fov", "width",
                       "height", "shading", "step", "ambient", "resolution", "exchange",
-                      "traversal", "method", "skip_empty", "termination", "diffuse", "specular", "shininess", "select"})
+                      "traversal", "method", "sweep_span", "skip_empty", "termination", "diffuse", "specular", "shininess", "select"})
 KNOWN_WORDS = [*SHADING_MODES, "auto", *EXCHANGE_MODES, *TRAVERSALS, "0:0", "", "/data", "x.h5"]
 
 _text = st.text(st.characters(exclude_categories=("Cs",)), max_size=12)

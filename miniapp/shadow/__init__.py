@@ -38,7 +38,8 @@ class ShadowVolume:
         self.grid_t = grid_struct(res, lo, hi)
         method = getattr(scene.shadow, "method", SHADOW_METHODS[0])
         self.local = LOCAL_METHODS[method](dev, db, self.light,
-                                           termination_defines(scene.render.termination))
+                                           termination_defines(scene.render.termination),
+                                           scene.shadow)
         self.traversal = (GlobalTraversal(dev, scene.shadow.traversal, decomp)
                           if comm.size > 1 else None)
         # Every kernel compiled for its launch shape here, in build (PoCL

@@ -7,6 +7,9 @@ fills the grid buffer (x fastest) with the local T of the owned cells.
 
 from __future__ import annotations
 
+import numpy as np
+import pyopencl as cl
+
 from ..device import Device
 from ..device_block import DeviceBlock
 from ..kernels import light_struct
@@ -23,9 +26,11 @@ class MarchLocal:
     """"march", the paper's: a light ray marched to every vertex (cl/shadow_local.cl)."""
     method = "march"
 
-    def __init__(self, dev: Device, db: DeviceBlock, light, defines: dict | None = None):
+    def __init__(self, dev: Device, db: DeviceBlock, light, defines: dict | None = None,
+                 spec=None):
         """`defines`: build defines shared by the local methods (ERT_TAU,
-        render.termination: the light rays stop there too)."""
+        render.termination: the light rays stop there too); `spec` the
+        scene's ShadowSpec (a method's own parameters)."""
         self.dev, self.db = dev, db
         self.light_t = light_struct(light.position, light.step, db.ratio(light.step))
         self.kernel = dev.kernel("shadow_local.cl", "shadow_local", defines)
@@ -42,4 +47,70 @@ class MarchLocal:
         self.dev.queue.finish()
 
 
-LOCAL_METHODS = {cls.method: cls for cls in (MarchLocal,)}
+def sweep_levels(res, lo, hi, light) -> np.ndarray:
+    """Each vertex's level (int32, x fastest) for cl/shadow_sweep.cl:
+    sum over axes of ceil(|v_a - l_a|), l the light's fractional grid index;
+    the vertices a vertex reads are at lower levels."""
+    res = np.asarray(res, dtype=np.int64)
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    l = (np.asarray(light, np.float64) - lo) / (hi - lo) * (res - 1)
+    per = [np.ceil(np.abs(np.arange(n) - l[a])).astype(np.int32) for a, n in enumerate(res)]
+    L, W, H = res
+    lev = per[2][:, None, None] + per[1][None, :, None] + per[0][None, None, :]
+    return np.ascontiguousarray(lev, dtype=np.int32).ravel()
+
+
+class SweepLocal:
+    """"sweep": transmittance propagated level by level away from the light,
+    each vertex from four vertices of an earlier level and a short segment
+    (cl/shadow_sweep.cl).  The levels and the order are the light's and the
+    grid's, made once."""
+    method = "sweep"
+
+    def __init__(self, dev: Device, db: DeviceBlock, light, defines: dict | None = None,
+                 spec=None):
+        self.dev, self.db, self.light = dev, db, light
+        self.light_t = light_struct(light.position, light.step, db.ratio(light.step))
+        span = getattr(spec, "sweep_span", 4)
+        self.kernel = dev.kernel("shadow_sweep.cl", "sweep_level",
+                                 {**(defines or {}), "SWEEP_SPAN": int(span)})
+        self.local = dev.local_size(self.kernel, "sweep_level", 1)
+        self._tables = None
+
+    def _order(self, grid_t):
+        res = tuple(int(r) for r in grid_t["res"].item()[:3])
+        lo = [float(x) for x in grid_t["lo"].item()[:3]]
+        hi = [float(x) for x in grid_t["hi"].item()[:3]]
+        key = (res, tuple(lo), tuple(hi))
+        if self._tables is None or self._tables[0] != key:
+            lev = sweep_levels(res, lo, hi, self.light.position)
+            order = np.argsort(lev, kind="stable").astype(np.int32)
+            counts = np.bincount(lev)
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            runs = [(int(s), int(c)) for s, c in zip(starts, counts) if c > 0]
+            self._tables = (key, self.dev.buffer(order), self.dev.buffer(lev), runs)
+        return self._tables
+
+    def _launch(self, grid, grid_t, order, level, runs) -> None:
+        k, q, loc = self.kernel, self.dev.queue, self.local[0]
+        k.set_args(*self.db.args, self.light_t, grid_t, order, level, np.int32(0), np.int32(0),
+                   grid)
+        n_args = len(self.db.args) + 2
+        for start, count in runs:
+            k.set_arg(n_args + 2, np.int32(start))
+            k.set_arg(n_args + 3, np.int32(count))
+            cl.enqueue_nd_range_kernel(q, k, (max(1, -(-count // loc)) * loc,), (loc,))
+
+    def warm(self, grid, grid_t) -> None:
+        """Compile for the launch shape now (build), and make the tables."""
+        _, order, level, _ = self._order(grid_t)
+        self._launch(grid, grid_t, order, level, [(0, 0)])
+        self.dev.queue.finish()
+
+    def run(self, grid, grid_t) -> None:
+        _, order, level, runs = self._order(grid_t)
+        self._launch(grid, grid_t, order, level, runs)
+        self.dev.queue.finish()
+
+
+LOCAL_METHODS = {cls.method: cls for cls in (MarchLocal, SweepLocal)}

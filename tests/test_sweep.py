@@ -1,0 +1,80 @@
+"""shadow.method = "sweep" (cl/shadow_sweep.cl, issue 8) on one rank: the
+shadow grid against the float64 model's exact T at its vertices
+(tests/reference.py shadow_grid, MODEL.md 4), and the image against the
+model's `exact` shading, side by side with the paper's "march"."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+
+import reference as ref
+from blocks import OneBlock, whole_block
+from test_render import blob_volume, scene_for
+
+LIGHTS = {"outside": (-15.0, 40.0, 5.0), "inside": (6.3, 11.2, 8.7),
+          "axis": (9.5, -30.0, 10.5)}      # straight below: rays in the grid's planes
+
+
+def _grids(device, light, span=4, res=(16, 16, 16)):
+    vol = blob_volume()
+    sc = scene_for("shadow", light=light, resolution=res)
+    out = {}
+    for method in ("march", "sweep"):
+        s = dataclasses.replace(sc, shadow=dataclasses.replace(sc.shadow, method=method,
+                                                                sweep_span=span))
+        r = OneBlock(device, s, whole_block(vol), (0.0, 1.0))
+        r.shadow_local()
+        out[method] = r.read_shadow().astype(np.float64)
+    field = ref.Field(vol)
+    exact = ref.shadow_grid(field, sc.transfer_function, np.asarray(light, float),
+                            sc.light.step, res, field.lo, field.hi)
+    return out, exact
+
+
+# |T - exact T| over the 16^3 vertices, sweep_span 4, the default (max / 99th
+# percentile / mean), measured; the bounds are 1.5x.  The march takes the model's own light
+# samples: float rounding only (measured < 1e-6).  The sweep interpolates T in
+# a grid plane every fourth plane along the ray and samples the segment
+# between at its own points: a smoothing of sharp shadow edges.
+SWEEP_MEASURED = {"outside": (0.0731, 0.0419, 0.00473), "inside": (0.0667, 0.0611, 0.00687),
+                  "axis": (0.0703, 0.0421, 0.00636)}
+
+
+@pytest.mark.parametrize("light", list(LIGHTS))
+def test_sweep_grid_near_exact_transmittance(device, light):
+    got, exact = _grids(device, LIGHTS[light])
+    assert exact.min() < 0.3, "the light must cast shadows"
+    assert np.abs(got["march"] - exact).max() <= 3e-6
+    err = np.abs(got["sweep"] - exact)
+    m = (float(err.max()), float(np.percentile(err, 99)), float(err.mean()))
+    if os.environ.get("MINIAPP_MEASURE"):
+        print(light, m)
+    for name, v, bound in zip(("max", "p99", "mean"), m, SWEEP_MEASURED[light]):
+        assert v <= 1.5 * bound, f"{light}: {name} |T - exact T| {v:.3g} > 1.5 x {bound:.3g}"
+    assert np.isfinite(got["sweep"]).all() and got["sweep"].min() >= 0.0
+    assert got["sweep"].max() <= 1.0
+
+
+@pytest.mark.parametrize("light", ["outside", "inside"])
+def test_sweep_image_within_1db_of_march(device, light):
+    """The issue's bar: sweep's PSNR against exact shading within 1 dB of march's."""
+    vol = blob_volume()
+    sc = scene_for("shadow", light=LIGHTS[light], resolution=(16, 16, 16))
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), shading="exact")
+    psnr = {}
+    for method in ("march", "sweep"):
+        s = dataclasses.replace(sc, shadow=dataclasses.replace(sc.shadow, method=method))
+        r = OneBlock(device, s, whole_block(vol), (0.0, 1.0))
+        r.shadow_local()
+        (x, y, w, h), part = r.render()
+        img = np.zeros((sc.camera.height, sc.camera.width, 4), np.float32)
+        img[y:y + h, x:x + w] = part
+        psnr[method] = ref.metrics(img, want)["psnr"]
+    if os.environ.get("MINIAPP_MEASURE"):
+        print(light, psnr)
+    assert psnr["march"] >= 30.0, psnr
+    assert psnr["sweep"] >= psnr["march"] - 1.0, psnr
