@@ -1,7 +1,8 @@
 /* Ray casting of one block into its partial image (paper 3.3.1, MODEL.md 3
  * and 5).  SHADING is fixed at build time: 0 none, 1 shadow, 2 exact, 3 phong;
  * each mode's kernel takes only the arguments it reads (SHADING_ARGS) and
- * shades a sample in its own shade() (MODEL.md 5).  One work item per pixel
+ * shades a sample in its own shade() (MODEL.md 5).  Built with COUNT_SAMPLES
+ * (miniapp-bench only) alpha holds the number of samples the pixel took.  One work item per pixel
  * of the block's screen rectangle. */
 #include "common.h"
 
@@ -53,11 +54,17 @@ __kernel void render(
 #endif
         skip_t sk = {occ, mdim};
         ray_acc_t acc = ray_acc_init();
+#ifdef COUNT_SAMPLES
+        int nsamp = 0;                           /* miniapp-bench: samples taken */
+#endif
         for (int k = k0, next = k0; k <= k1; k = next) {
             next = k + 1;
             float3 p = ray_point(o, dir, k, cam.step);
             float3 g = world_to_index(&v, p);
             if (!owns(&v, g, dir)) continue;
+#ifdef COUNT_SAMPLES
+            ++nsamp;
+#endif
             float4 c = tf_lookup(tf_pts, &tf, sample_volume(vol, &v, g));
             if (!(c.w > 0.0f)) {                 /* transparent: no shading work, */
                 next = skip_empty(&sk, &v, g, o, dir, cam.step, k);   /* and skip empty space */
@@ -94,6 +101,9 @@ __kernel void render(
             if (ray_acc_add(&acc, optical_depth(c.w, cam.r_view), rgb)) break;
         }
         result = ray_acc_result(&acc);
+#ifdef COUNT_SAMPLES
+        result.w = (float)nsamp;                 /* a counting build only */
+#endif
     }
     out[py * cam.rect.z + px] = result;
 }

@@ -17,8 +17,10 @@
  * little: docs/performance.md measures it).
  *
  * Order: level(v) = sum over axes of ceil(|v_a - l_a|), l the light's
- * fractional grid index (shadow/local.py); the four face vertices have a
- * level at least one lower, so levels run one launch each, in order.  Where
+ * fractional grid index (shadow/local.py); the four vertices read have a
+ * level at least SWEEP_SPAN lower (SWEEP_SPAN lower on the dominant axis, no
+ * higher on the others), so SWEEP_SPAN consecutive levels run in one launch,
+ * the launches in order; this launch's levels start at `first`.  Where
  * the light lies inside the cell (the segment light -> x crosses no grid
  * plane), or a face vertex is not of a lower level (float rounding at the
  * light's own planes), the vertex is marched directly (light_depth_skip,
@@ -28,7 +30,7 @@
  * local T is discontinuous there).
  *
  * Vertices are processed through `order` (flat indices sorted by level):
- * this launch takes order[start .. start + count). */
+ * this launch takes order[start .. start + count), of levels >= first. */
 #include "common.h"
 
 #ifndef SWEEP_SPAN
@@ -67,7 +69,7 @@ __kernel void sweep_level(
     __constant const float *tf_pts, tf_t tf,
     __global const uchar *occ, int4 mdim,
     light_t light, grid_t grid,
-    __global const int *order, __global const int *level, int start, int count,
+    __global const int *order, __global const int *level, int start, int count, int first,
     __global float *transmittance)
 {
     int w = get_global_id(0);
@@ -138,7 +140,6 @@ __kernel void sweep_level(
                 base[b] = n0;
                 f[b] = rr[b] < 2 ? 0.0f : clamp(g - (float)n0, 0.0f, 1.0f);
             }
-            int my = level[idx];
             float acc = 0.0f;
             for (int c = 0; c < 8 && !direct; ++c) {
                 int o[3] = {c & 1, (c >> 1) & 1, c >> 2};
@@ -151,7 +152,7 @@ __kernel void sweep_level(
                 }
                 if (wgt == 0.0f) continue;
                 int m = vi[0] + res.x * (vi[1] + res.y * vi[2]);
-                if (level[m] >= my) { direct = 1; break; }   /* not computed yet */
+                if (level[m] >= first) { direct = 1; break; }   /* not computed yet */
                 /* A vertex whose ray runs in a bounding face holds only this
                  * domain's share of that ray (ownership): not this ray's T. */
                 for (int b = 0; b < 3; ++b)

@@ -2,10 +2,19 @@
 
     miniapp-bench inputs/default.toml --modes none shadow exact phong --runs 5
     mpiexec -n 4 miniapp-bench inputs/default.toml --modes shadow --csv bench.csv
+    miniapp-bench inputs/default.toml --devices 0:0 1:0      # two devices, alternating
+    miniapp-bench inputs/default.toml --tune                 # pick and remember group shapes
 
 Each mode is run --runs times in one process, side by side (kernels built
-once, so `build` is the first run's); the table gives the median over runs of
-the slowest rank's seconds per phase, with the device and package versions.
+once per device, so `build` is the first run's and is reported apart, as is
+the first frame's `total`, which pays for the set-up; the rest are medians of
+the later runs).  With two --devices the runs alternate between them and the
+last table gives the ratio (first / second).  Then the ceilings (cl/bench.cl):
+the streaming copy bandwidth and a fetch-only trilinear march along the same
+rays, and per mode the samples the render kernel takes (after skipping) per
+second and the ratio of the ceiling's rate to it; shadow local and global in
+vertices per second.  Timings are wall seconds of the slowest rank; on a
+machine shared with other work, compare only numbers from one run.
 """
 
 from __future__ import annotations
@@ -17,6 +26,8 @@ from dataclasses import replace
 
 from miniapp.registry import SHADING_MODES
 
+PHASES = ["shadow.local", "shadow.exchange", "shadow.global", "render", "composite"]
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="miniapp-bench", description=__doc__.splitlines()[0])
@@ -25,7 +36,13 @@ def main(argv=None) -> int:
     p.add_argument("--modes", nargs="+", default=["none", "shadow", "phong"],
                    choices=SHADING_MODES)
     p.add_argument("--runs", type=int, default=5)
-    p.add_argument("--device")
+    p.add_argument("--device", help="one OpenCL device (as miniapp-render --device)")
+    p.add_argument("--devices", nargs=2, metavar=("A", "B"),
+                   help="two devices, runs alternating between them; reports A / B")
+    p.add_argument("--no-ceilings", action="store_true", help="skip the ceilings and rates")
+    p.add_argument("--tune", action="store_true",
+                   help="time the candidate work-group shapes of render and shadow_local "
+                        "on this scene and remember the fastest (tuning.py)")
     p.add_argument("--csv", help="append every run's timing rows (miniapp-render's columns)")
     args = p.parse_args(argv)
     from mpi4py import MPI
@@ -40,45 +57,170 @@ def main(argv=None) -> int:
 
     comm = MPI.COMM_WORLD
     root = comm.rank == 0
+    devices = args.devices or [args.device]
     try:
         scene = load_scene(args.scene, args.overrides)
-        table = {}
-        device, opened = "", None
+        if args.tune:
+            return _tune(comm, scene, devices[0])
+        table: dict[tuple[int, str], dict[str, list[float]]] = {}
+        names = [""] * len(devices)
+        opened = [None] * len(devices)
         for mode in args.modes:
             sc = replace(scene, render=replace(scene.render, shading=mode))
-            per_phase: dict[str, list[float]] = {}
             for i in range(args.runs):
-                res = run(sc, comm, RunOptions(device=args.device, opened=opened))
-                device, opened = res.device, res.opened
-                if root:
+                for d, sel in enumerate(devices):
+                    res = run(sc, comm, RunOptions(device=sel, opened=opened[d]))
+                    names[d], opened[d] = res.device, res.opened
+                    if not root:
+                        continue
                     if args.csv:
                         append_csv(args.csv, {**res.run}, res.records)
+                    per = table.setdefault((d, mode), {})
                     slowest: dict[str, float] = {}
                     for r in res.records:
-                        slowest[r["phase"]] = max(slowest.get(r["phase"], 0.0), r["seconds"])
+                        key = r["phase"]
+                        if key == "total" and i == 0:
+                            key = "first frame"
+                        if key == "build" and i > 0:
+                            continue
+                        slowest[key] = max(slowest.get(key, 0.0), r["seconds"])
                     for ph, v in slowest.items():
-                        per_phase.setdefault(ph, []).append(v)
-            table[mode] = per_phase
+                        per.setdefault(ph, []).append(v)
+        rates = None
+        if not args.no_ceilings:
+            rates = [_rates(comm, scene, args.modes, opened[d]) for d in range(len(devices))]
     except (MiniappError, OSError, ValueError) as e:
         if root:
             print(f"miniapp-bench: error: {e}", file=sys.stderr)
         return 1
-    if root:
-        print(f"device: {device}; ranks: {comm.size}; pyopencl {pyopencl.VERSION_TEXT}; "
-              f"numpy {np.__version__}; MPI: {MPI.Get_library_version().splitlines()[0].strip()}")
-        print(f"scene: {scene.path} ({scene.camera.width}x{scene.camera.height}, "
-              f"step {scene.render.step}, shadow {scene.shadow.resolution}); "
-              f"median of {args.runs} runs, slowest rank, seconds")
-        phases = ["shadow.local", "shadow.exchange", "shadow.global", "render", "composite", "total"]
-        print(f"{'mode':<8}" + "".join(f"{ph:>17}" for ph in phases))
-        for mode, per in table.items():
-            # The first run pays the JIT build inside its total; later runs do not.
+    if not root:
+        return 0
+    print(f"ranks: {comm.size}; pyopencl {pyopencl.VERSION_TEXT}; numpy {np.__version__}; "
+          f"MPI: {MPI.Get_library_version().splitlines()[0].strip()}")
+    print(f"scene: {scene.path} ({scene.camera.width}x{scene.camera.height}, step "
+          f"{scene.render.step}, shadow {scene.shadow.resolution} {scene.shadow.method}, "
+          f"skip_empty {scene.render.skip_empty}, termination {scene.render.termination}); "
+          f"median of {args.runs} runs (later frames: runs 2..{args.runs}), slowest rank, seconds")
+    cols = ["build", "first frame", *PHASES, "total"]
+    med = {}
+    for d, name in enumerate(names):
+        print(f"\ndevice {d}: {name}")
+        print(f"{'mode':<8}" + "".join(f"{c:>17}" for c in cols))
+        for mode in args.modes:
+            per = table[(d, mode)]
+            row = []
+            for c in cols:
+                v = per.get(c, [0.0])
+                med[(d, mode, c)] = statistics.median(v)
+                row.append(f"{med[(d, mode, c)]:>17.4f}")
+            print(f"{mode:<8}" + "".join(row))
+        if rates:
+            _print_rates(rates[d], args.modes, med, d, scene)
+    if len(devices) == 2:
+        print("\nratio device 0 / device 1 (seconds; below 1: device 0 is faster)")
+        print(f"{'mode':<8}" + "".join(f"{c:>17}" for c in cols))
+        for mode in args.modes:
             cells = []
-            for ph in phases:
-                v = per.get(ph, [0.0])
-                v = v[1:] if ph == "total" and len(v) > 1 else v
-                cells.append(f"{statistics.median(v):>17.4f}")
+            for c in cols:
+                a, b = med[(0, mode, c)], med[(1, mode, c)]
+                cells.append(f"{a / b:>17.3f}" if b > 0 else f"{'-':>17}")
             print(f"{mode:<8}" + "".join(cells))
+    return 0
+
+
+def _blocks(comm, scene, dev):
+    """This rank's block on `dev`, as the pipeline's build step makes it."""
+    from miniapp.decomposition import decompose
+    from miniapp.device_block import DeviceBlock
+    from miniapp.pipeline import field_stats
+    from miniapp.volume import load_block, open_source
+    src = open_source(scene.volume)
+    info = src.info
+    d = decompose(info.dims, comm.size, scene.volume.origin or info.origin,
+                  scene.volume.spacing or info.spacing, None, ghost=1)
+    block = load_block(src, d.blocks[comm.rank])
+    _, rng = field_stats(comm, block, scene)
+    return d, DeviceBlock.upload(dev, block, scene.transfer_function, rng, scene.render.skip_empty)
+
+
+def _rates(comm, scene, modes, dev) -> dict:
+    """Ceilings on `dev` and, per mode, the samples its render kernel takes."""
+    from miniapp.ceilings import fetch_march, stream_bandwidth
+    from miniapp.render import make_renderer
+    from miniapp.shadow import ShadowVolume
+    import numpy as np
+    d, db = _blocks(comm, scene, dev)
+    out = {"bandwidth": stream_bandwidth(dev)}
+    n, secs = fetch_march(dev, db, scene)
+    out["fetch"] = (comm.allreduce(n), comm.allreduce(secs))
+    for mode in modes:
+        sc = replace(scene, render=replace(scene.render, shading=mode))
+        whole = db if mode == "exact" and comm.size == 1 else None
+        if mode == "exact" and comm.size > 1:
+            continue                         # exact's whole volume per rank: not counted here
+        sh = ShadowVolume(dev, db, sc, d, comm) if mode == "shadow" else None
+        r = make_renderer(dev, db, sc, shadow=sh, whole=whole)
+        out[mode] = comm.allreduce(r.count_samples())
+    out["vertices"] = comm.allreduce(int(np.prod(scene.shadow.resolution)))
+    return out
+
+
+def _print_rates(rates, modes, med, d, scene) -> None:
+    n, secs = rates["fetch"]
+    fetch = n / secs if secs > 0 else float("nan")
+    print(f"ceilings: streaming copy {rates['bandwidth'] / 1e9:.2f} GB/s; fetch-only trilinear "
+          f"march along the same rays {fetch / 1e6:.1f} M samples/s ({n} samples, {secs:.4f} s)")
+    print(f"{'mode':<8}{'samples':>14}{'M samples/s':>14}{'ceiling/this':>14}"
+          f"{'local Mvert/s':>15}{'global Mvert/s':>16}")
+    for mode in modes:
+        if mode not in rates:
+            continue
+        s = rates[mode]
+        t = med[(d, mode, "render")]
+        rate = s / t if t > 0 else float("nan")
+        line = f"{mode:<8}{s:>14}{rate / 1e6:>14.1f}{fetch / rate if rate else float('nan'):>14.2f}"
+        if mode == "shadow":
+            v = rates["vertices"]
+            tl, tg = med[(d, mode, "shadow.local")], med[(d, mode, "shadow.global")]
+            line += f"{v / tl / 1e6:>15.3f}" if tl else f"{'-':>15}"
+            line += f"{v / tg / 1e6:>16.3f}" if tg else f"{'-':>16} (one rank: no global phase)"
+        print(line)
+
+
+def _tune(comm, scene, select) -> int:
+    """Time each candidate group shape of render and shadow_local on this
+    scene (alternating, medians of 3) and remember the fastest."""
+    import time
+    from miniapp import tuning
+    from miniapp.device import open_device
+    from miniapp.render import make_renderer
+    from miniapp.shadow import ShadowVolume
+    dev = open_device(select)
+    d, db = _blocks(comm, scene, dev)
+    sc = replace(scene, render=replace(scene.render, shading="shadow"),
+                 shadow=replace(scene.shadow, method="march"))
+    sh = ShadowVolume(dev, db, sc, d, comm)
+    r = make_renderer(dev, db, sc, shadow=sh)
+    best = {}
+    for name, obj in (("render", r), ("shadow_local", sh.local)):
+        ndim = 2 if name == "render" else 3
+        times: dict[tuple, list[float]] = {c: [] for c in tuning.CANDIDATES[name]}
+        for _ in range(3):
+            for c in times:
+                obj.local = c[:ndim]
+                (obj.warm() if name == "render" else obj.warm(sh.grid, sh.grid_t))
+                t = time.perf_counter()
+                (r.render() if name == "render" else obj.run(sh.grid, sh.grid_t))
+                times[c].append(time.perf_counter() - t)
+        med = {c: statistics.median(v) for c, v in times.items()}
+        best[name] = min(med, key=med.get)
+        if comm.rank == 0:
+            print(f"{name}: " + ", ".join(f"{'x'.join(map(str, c[:ndim]))} {m:.4f} s"
+                                          for c, m in med.items()) +
+                  f"  -> {'x'.join(map(str, best[name][:ndim]))}")
+    if comm.rank == 0:
+        path = tuning.remember(dev, best)
+        print(f"remembered in {path}")
     return 0
 
 

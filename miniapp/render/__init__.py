@@ -74,6 +74,26 @@ class Renderer:
         self.dev.queue.finish()
         return rect, img
 
+    def count_samples(self, cam: Camera | None = None) -> int:
+        """The samples this mode's kernel takes for the frame (after empty
+        space skipping and early termination): the same kernel built with
+        COUNT_SAMPLES, for miniapp-bench's rates."""
+        k = self.dev.kernel("render.cl", "render", {**self.defines, "COUNT_SAMPLES": 1})
+        s = self.scene
+        frame = camera_frame(cam or s.camera)
+        rect = screen_rect(frame, self.lo, self.hi)
+        x, y, w, h = rect
+        if w == 0 or h == 0:
+            return 0
+        img = np.zeros((h, w, 4), dtype=np.float32)
+        out = self.dev.empty(img.nbytes)
+        camera = camera_struct(frame, rect, s.render.step, self.db.ratio(s.render.step),
+                               s.render.ambient)
+        self.dev.launch(k, (w, h), self.local, *self.db.args, camera, *self.mode_args(), out)
+        cl.enqueue_copy(self.dev.queue, img, out)
+        self.dev.queue.finish()
+        return int(img[..., 3].astype(np.int64).sum())
+
     def _light(self) -> np.ndarray:
         light = self.scene.light
         return light_struct(light.position, light.step, self.db.ratio(light.step))

@@ -63,15 +63,15 @@ def sweep_levels(res, lo, hi, light) -> np.ndarray:
 class SweepLocal:
     """"sweep": transmittance propagated level by level away from the light,
     each vertex from four vertices of an earlier level and a short segment
-    (cl/shadow_sweep.cl).  The levels and the order are the light's and the
-    grid's, made once."""
+    (cl/shadow_sweep.cl), sweep_span levels per launch.  The levels and the
+    order are the light's and the grid's, made once."""
     method = "sweep"
 
     def __init__(self, dev: Device, db: DeviceBlock, light, defines: dict | None = None,
                  spec=None):
         self.dev, self.db, self.light = dev, db, light
         self.light_t = light_struct(light.position, light.step, db.ratio(light.step))
-        span = getattr(spec, "sweep_span", 4)
+        span = self.span = int(getattr(spec, "sweep_span", 4))
         self.kernel = dev.kernel("shadow_sweep.cl", "sweep_level",
                                  {**(defines or {}), "SWEEP_SPAN": int(span)})
         self.local = dev.local_size(self.kernel, "sweep_level", 1)
@@ -85,26 +85,29 @@ class SweepLocal:
         if self._tables is None or self._tables[0] != key:
             lev = sweep_levels(res, lo, hi, self.light.position)
             order = np.argsort(lev, kind="stable").astype(np.int32)
-            counts = np.bincount(lev)
+            # SWEEP_SPAN consecutive levels per launch (cl/shadow_sweep.cl).
+            counts = np.bincount(lev // self.span)
             starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-            runs = [(int(s), int(c)) for s, c in zip(starts, counts) if c > 0]
+            runs = [(int(s), int(c), b * self.span)
+                    for b, (s, c) in enumerate(zip(starts, counts)) if c > 0]
             self._tables = (key, self.dev.buffer(order), self.dev.buffer(lev), runs)
         return self._tables
 
     def _launch(self, grid, grid_t, order, level, runs) -> None:
         k, q, loc = self.kernel, self.dev.queue, self.local[0]
         k.set_args(*self.db.args, self.light_t, grid_t, order, level, np.int32(0), np.int32(0),
-                   grid)
+                   np.int32(0), grid)
         n_args = len(self.db.args) + 2
-        for start, count in runs:
+        for start, count, first in runs:
             k.set_arg(n_args + 2, np.int32(start))
             k.set_arg(n_args + 3, np.int32(count))
+            k.set_arg(n_args + 4, np.int32(first))
             cl.enqueue_nd_range_kernel(q, k, (max(1, -(-count // loc)) * loc,), (loc,))
 
     def warm(self, grid, grid_t) -> None:
         """Compile for the launch shape now (build), and make the tables."""
         _, order, level, _ = self._order(grid_t)
-        self._launch(grid, grid_t, order, level, [(0, 0)])
+        self._launch(grid, grid_t, order, level, [(0, 0, 0)])
         self.dev.queue.finish()
 
     def run(self, grid, grid_t) -> None:

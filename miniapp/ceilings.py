@@ -1,0 +1,65 @@
+"""The device's ceilings and the kernels' work, for miniapp-bench (issue 8):
+small kernels of the project's own (cl/bench.cl) that say what the real
+kernels' work costs at the least on this device, and counts of the work the
+real kernels do (samples taken after skipping, vertices).  Nothing here is
+part of a run; the library never prints.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+import pyopencl as cl
+
+from .device import Device
+from .device_block import DeviceBlock
+from .kernels import camera_struct
+from .render.camera import camera_frame, screen_rect
+
+
+def stream_bandwidth(dev: Device, nbytes: int = 64 << 20, runs: int = 5) -> float:
+    """Streaming copy bandwidth in bytes/s (read + write), median of `runs`."""
+    n = max(1, nbytes // 16)
+    src = dev.buffer(np.ones(4 * n, np.float32))
+    dst = dev.empty(16 * n)
+    k = dev.kernel("bench.cl", "stream_copy")
+    loc = dev.local_size(k, "stream_copy", 1)
+    dev.warm(k, loc, src, dst, np.int32(0))
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        dev.launch(k, (n,), loc, src, dst, np.int32(n))
+        dev.queue.finish()
+        times.append(time.perf_counter() - t)
+    return 2.0 * 16 * n / statistics.median(times)
+
+
+def fetch_march(dev: Device, db: DeviceBlock, scene, runs: int = 3) -> tuple[int, float]:
+    """(samples, seconds): the render kernel's rays over this block, every
+    sample a trilinear fetch and nothing else; seconds the median of `runs`."""
+    k = dev.kernel("bench.cl", "fetch_march")
+    loc = dev.local_size(k, "fetch_march", 2)
+    frame = camera_frame(scene.camera)
+    lo, hi = db.block.bounds()
+    rect = screen_rect(frame, lo, hi)
+    x, y, w, h = rect
+    if w == 0 or h == 0:
+        return 0, 0.0
+    cam = camera_struct(frame, rect, scene.render.step, db.ratio(scene.render.step),
+                        scene.render.ambient)
+    out = dev.empty(8 * w * h)
+    empty = camera_struct(frame, (0, 0, 0, 0), scene.render.step, db.ratio(scene.render.step),
+                          scene.render.ambient)
+    dev.warm(k, loc, db.vol, db.volume, empty, out)
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        dev.launch(k, (w, h), loc, db.vol, db.volume, cam, out)
+        dev.queue.finish()
+        times.append(time.perf_counter() - t)
+    res = np.empty((h, w, 2), np.float32)
+    cl.enqueue_copy(dev.queue, res, out)
+    dev.queue.finish()
+    return int(res[..., 1].astype(np.int64).sum()), statistics.median(times)
