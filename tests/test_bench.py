@@ -1,0 +1,58 @@
+"""miniapp-bench's counts (issue 8): the samples a render kernel takes, as
+its COUNT_SAMPLES build reports them, against the float64 model's own
+samples (tests/reference.py: the sample points inside the volume); and the
+fetch-only ceiling kernel takes the same samples.  No timing is asserted
+anywhere."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import reference as ref
+from blocks import OneBlock, whole_block
+from test_render import blob_volume, scene_for
+
+
+def _model_samples(sc, vol):
+    """The points the model samples (MODEL.md 3), as ref.render forms them."""
+    field = ref.Field(vol)
+    o, dirs = ref.camera_rays(sc.camera)
+    D = dirs.reshape(-1, 3)
+    step = float(sc.render.step)
+    cap = float(ref._far_distance(o, field.lo, field.hi)) + step
+    kmin, kmax = ref._candidate_k(o, D, field.lo, field.hi, step, cap)
+    pts = []
+    for r in range(D.shape[0]):
+        k = np.arange(kmin[r], kmax[r] + 1)
+        p = o + (k * step)[:, None] * D[r]
+        pts.append(p[field.inside(p)])
+    return field, np.concatenate(pts)
+
+
+@pytest.mark.parametrize("shading", ["none", "phong"])
+def test_count_samples_is_the_models_sample_count(device, shading):
+    """No skipping, no termination: the kernel takes every sample the model
+    does (float rounding at the volume's faces may move one, no more than
+    1 in 10^4); with skipping and termination it takes fewer."""
+    vol = blob_volume()
+    sc = scene_for(shading)
+    _, pts = _model_samples(sc, vol)
+    full = dataclasses.replace(sc, render=dataclasses.replace(sc.render, termination=0.0))
+    n = OneBlock(device, full, whole_block(vol), (0.0, 1.0), skip_empty=False).renderer.count_samples()
+    assert abs(n - len(pts)) <= max(2, len(pts) // 10_000), (n, len(pts))
+    fewer = OneBlock(device, sc, whole_block(vol), (0.0, 1.0)).renderer.count_samples()
+    assert 0 < fewer <= n
+
+
+def test_fetch_ceiling_fetches_the_models_values(device):
+    from miniapp.ceilings import fetch_march, stream_bandwidth
+    vol = blob_volume()
+    sc = scene_for("none")
+    r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0), skip_empty=False)
+    n, secs = fetch_march(device, r.db, sc, runs=1)
+    field, pts = _model_samples(sc, vol)
+    assert abs(n - len(pts)) <= max(2, len(pts) // 10_000), (n, len(pts))
+    assert secs > 0 and stream_bandwidth(device, 1 << 20, runs=1) > 0
