@@ -95,7 +95,7 @@ class ShadowSpec:
     exchange: str = "allreduce"
     traversal: str = "block-walk"
     method: str = "march"                 # local phase: march (the paper's) or sweep
-    sweep_span: int = 4                   # sweep: grid planes per step back (cl/shadow_sweep.cl)
+    sweep_span: int = 2                   # sweep: grid planes per step back (cl/shadow_sweep.cl)
 
 
 @dataclass(frozen=True)

@@ -371,17 +371,17 @@ def test_light_at_block_corner_exact_at_every_vertex(work, shadow_job):
         assert err <= LOCAL_BOUND, f"corner light, rank {r}: max |T - exact T| {err:.3g}"
 
 
-# The sweep (shadow.method = "sweep", sweep_span 4) on the same 8 ranks: its
-# local phase approximates the local T (tests/test_sweep.py), the face
-# exchange and the global phase carry it as they carry the march's.  Every
-# vertex against the reference's exact T, measured (max / 99th percentile /
-# mean over all 8000 vertices; the bounds are 1.5x); the two exchanges agree
-# to float rounding, and the error stays of the order of the march's own.
-#   outside  0.0818 / 0.0427 / 0.00553    inside  0.108 / 0.0553 / 0.00734
-#   face     0.344  / 0.105  / 0.00956    corner  0.0205 / 0.0102 / 0.00040
-# (the march's, over its crossing vertices, are above: of the same order).
-SWEEP_MEASURED = {"outside": (0.0818, 0.0427, 0.00553), "inside": (0.108, 0.0553, 0.00734),
-                  "face": (0.344, 0.105, 0.00956), "corner": (0.0205, 0.0102, 0.00040)}
+# The sweep (shadow.method = "sweep", its default sweep_span 2) on the same
+# 8 ranks: its local phase approximates the local T (tests/test_sweep.py),
+# the face exchange and the global phase carry it as they carry the march's.
+# Every vertex against the reference's exact T, measured (max / 99th
+# percentile / mean over all 8000 vertices; the bounds are 1.5x); the two
+# exchanges agree to float rounding, and the error stays of the order of the
+# march's own:
+#   outside  0.141  / 0.0580 / 0.00789    inside  0.130  / 0.0744 / 0.00984
+#   face     0.345  / 0.114  / 0.0121     corner  0.0195 / 0.00381 / 0.00030
+SWEEP_MEASURED = {"outside": (0.141, 0.0580, 0.00789), "inside": (0.130, 0.0744, 0.00984),
+                  "face": (0.345, 0.114, 0.0121), "corner": (0.0195, 0.00381, 0.00030)}
 
 
 @pytest.mark.parametrize("light", list(SWEEP_MEASURED))

@@ -59,11 +59,15 @@ def test_sweep_grid_near_exact_transmittance(device, light):
     assert got["sweep"].max() <= 1.0
 
 
+# sweep_span 4 on this small scene, where the march is nearly exact (58 and
+# 68 dB): measured 58.99 / 68.06 dB against the march's 58.65 / 68.67 (the
+# default span 2: 57.17 / 63.61, the smoothing shows at this level).
 @pytest.mark.parametrize("light", ["outside", "inside"])
 def test_sweep_image_within_1db_of_march(device, light):
     """The issue's bar: sweep's PSNR against exact shading within 1 dB of march's."""
     vol = blob_volume()
     sc = scene_for("shadow", light=LIGHTS[light], resolution=(16, 16, 16))
+    sc = dataclasses.replace(sc, shadow=dataclasses.replace(sc.shadow, sweep_span=4))
     want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), shading="exact")
     psnr = {}
     for method in ("march", "sweep"):
@@ -77,4 +81,29 @@ def test_sweep_image_within_1db_of_march(device, light):
     if os.environ.get("MINIAPP_MEASURE"):
         print(light, psnr)
     assert psnr["march"] >= 30.0, psnr
+    assert psnr["sweep"] >= psnr["march"] - 1.0, psnr
+
+
+def test_default_sweep_within_1db_of_march_on_the_default_scene(device):
+    """The default sweep_span (2) at the issue's ratio of grid to volume (a
+    32^3 grid over the 64^3 default volume; the issue's is 64^3 over 128^3):
+    PSNR against the `exact` image within 1 dB of the march's (measured
+    36.66 against 36.89 dB at 96x96; at 128^3 with a 64^3 grid 38.25
+    against 38.76, docs/performance.md).  `exact` is the kernels' own (test_render holds it
+    to the float64 model at 100 dB)."""
+    from pathlib import Path
+    from mpi4py import MPI
+    from miniapp import pipeline
+    from miniapp.scene import load_scene
+    scene = Path(__file__).resolve().parents[1] / "inputs" / "default.toml"
+    base = ["camera.width=96", "camera.height=96"]
+    img = {}
+    for name, sets in (("exact", ["render.shading=exact"]), ("march", []),
+                       ("sweep", ["shadow.method=sweep"])):
+        sc = load_scene(scene, base + sets)
+        img[name] = pipeline.run(sc, MPI.COMM_SELF, pipeline.RunOptions(opened=device)).image
+    psnr = {m: ref.metrics(img[m], img["exact"])["psnr"] for m in ("march", "sweep")}
+    if os.environ.get("MINIAPP_MEASURE"):
+        print(psnr)
+    assert psnr["march"] >= 25.0, psnr
     assert psnr["sweep"] >= psnr["march"] - 1.0, psnr

@@ -34,7 +34,7 @@
 #include "common.h"
 
 #ifndef SWEEP_SPAN
-#define SWEEP_SPAN 4
+#define SWEEP_SPAN 2
 #endif
 
 /* Grid coordinate of index n on an axis of `res` vertices over [lo, hi],

@@ -71,7 +71,7 @@ class SweepLocal:
                  spec=None):
         self.dev, self.db, self.light = dev, db, light
         self.light_t = light_struct(light.position, light.step, db.ratio(light.step))
-        span = self.span = int(getattr(spec, "sweep_span", 4))
+        span = self.span = int(getattr(spec, "sweep_span", 2))
         self.kernel = dev.kernel("shadow_sweep.cl", "sweep_level",
                                  {**(defines or {}), "SWEEP_SPAN": int(span)})
         self.local = dev.local_size(self.kernel, "sweep_level", 1)
