@@ -3,17 +3,20 @@
     miniapp-bench inputs/default.toml --modes none shadow exact phong --runs 5
     mpiexec -n 4 miniapp-bench inputs/default.toml --modes shadow --csv bench.csv
     miniapp-bench inputs/default.toml --devices 0:0 1:0      # two devices, alternating
+    miniapp-bench inputs/default.toml --modes shadow --vs shadow.method=sweep   # two variants
     miniapp-bench inputs/default.toml --tune                 # pick and remember group shapes
 
 Each mode is run --runs times in one process, side by side (kernels built
 once per device, so `build` is the first run's and is reported apart, as is
 the first frame's `total`, which pays for the set-up; the rest are medians of
-the later runs).  With two --devices the runs alternate between them and the
-last table gives the ratio (first / second).  Then the ceilings (cl/bench.cl):
+the later runs).  With two --devices, or --vs (a second variant of the scene
+on the same device), the runs alternate between the two and the last table
+gives the ratio (first / second).  Then the ceilings (cl/bench.cl):
 the streaming copy bandwidth and a fetch-only trilinear march along the same
 rays, and per mode the samples the render kernel takes (after skipping) per
-second and the ratio of the ceiling's rate to it; shadow local and global in
-vertices per second.  Timings are wall seconds of the slowest rank; on a
+second, timed alternating with the ceiling, and the ratio of the ceiling's
+rate to it (fetch/render: 1.25 means the kernel's samples cost 1.25x a bare
+fetch); shadow local and global in vertices per second.  Timings are wall seconds of the slowest rank; on a
 machine shared with other work, compare only numbers from one run.
 """
 
@@ -39,6 +42,9 @@ def main(argv=None) -> int:
     p.add_argument("--device", help="one OpenCL device (as miniapp-render --device)")
     p.add_argument("--devices", nargs=2, metavar=("A", "B"),
                    help="two devices, runs alternating between them; reports A / B")
+    p.add_argument("--vs", nargs="+", metavar="KEY=VALUE",
+                   help="a second variant of the scene (these overrides on top), runs "
+                        "alternating with the first on the same device; reports first / second")
     p.add_argument("--no-ceilings", action="store_true", help="skip the ceilings and rates")
     p.add_argument("--tune", action="store_true",
                    help="time the candidate work-group shapes of render and shadow_local "
@@ -57,19 +63,24 @@ def main(argv=None) -> int:
 
     comm = MPI.COMM_WORLD
     root = comm.rank == 0
-    devices = args.devices or [args.device]
+    if args.devices and args.vs:
+        p.error("--devices and --vs: one comparison at a time")
+    devices = args.devices or [args.device] * (2 if args.vs else 1)
     try:
         scene = load_scene(args.scene, args.overrides)
+        scenes = [scene] + ([load_scene(args.scene, args.overrides + args.vs)] if args.vs else [])
+        scenes += [scene] * (len(devices) - len(scenes))
         if args.tune:
             return _tune(comm, scene, devices[0])
         table: dict[tuple[int, str], dict[str, list[float]]] = {}
         names = [""] * len(devices)
         opened = [None] * len(devices)
         for mode in args.modes:
-            sc = replace(scene, render=replace(scene.render, shading=mode))
             for i in range(args.runs):
                 for d, sel in enumerate(devices):
-                    res = run(sc, comm, RunOptions(device=sel, opened=opened[d]))
+                    sc = replace(scenes[d], render=replace(scenes[d].render, shading=mode))
+                    # Two frames: frame 0 pays for the set-up, frame 1 does not.
+                    res = run(sc, comm, RunOptions(device=sel, opened=opened[d], repeat=2))
                     names[d], opened[d] = res.device, res.opened
                     if not root:
                         continue
@@ -79,16 +90,21 @@ def main(argv=None) -> int:
                     slowest: dict[str, float] = {}
                     for r in res.records:
                         key = r["phase"]
-                        if key == "total" and i == 0:
-                            key = "first frame"
-                        if key == "build" and i > 0:
+                        if r["frame"] == 1 and key not in ("render", "composite", "total"):
                             continue
+                        if r["frame"] == 0 and key in ("render", "composite"):
+                            key = f"{key} (frame 0)"
+                        if key == "total":
+                            key = ("later frame" if r["frame"] == 1 else
+                                   "first frame (JIT)" if i == 0 else "first frame")
+                        if key == "build" and i == 0:
+                            key = "build (JIT)"
                         slowest[key] = max(slowest.get(key, 0.0), r["seconds"])
                     for ph, v in slowest.items():
                         per.setdefault(ph, []).append(v)
         rates = None
         if not args.no_ceilings:
-            rates = [_rates(comm, scene, args.modes, opened[d]) for d in range(len(devices))]
+            rates = [_rates(comm, scenes[d], args.modes, opened[d]) for d in range(len(devices))]
     except (MiniappError, OSError, ValueError) as e:
         if root:
             print(f"miniapp-bench: error: {e}", file=sys.stderr)
@@ -100,30 +116,33 @@ def main(argv=None) -> int:
     print(f"scene: {scene.path} ({scene.camera.width}x{scene.camera.height}, step "
           f"{scene.render.step}, shadow {scene.shadow.resolution} {scene.shadow.method}, "
           f"skip_empty {scene.render.skip_empty}, termination {scene.render.termination}); "
-          f"median of {args.runs} runs (later frames: runs 2..{args.runs}), slowest rank, seconds")
-    cols = ["build", "first frame", *PHASES, "total"]
+          f"median of {args.runs} runs, slowest rank, seconds; (JIT): the first run, whose "
+          f"build compiles the kernels; build, first frame: the later runs' (programs kept); "
+          f"render, composite, later frame: frame 1 of each run (frame 0 pays the set-up)")
+    cols = ["build (JIT)", "build", "first frame (JIT)", "first frame", *PHASES, "later frame"]
     med = {}
     for d, name in enumerate(names):
-        print(f"\ndevice {d}: {name}")
-        print(f"{'mode':<8}" + "".join(f"{c:>17}" for c in cols))
+        print(f"\nvariant {d}: device {name}" +
+              (f"; --set {' '.join(args.vs)}" if args.vs and d == 1 else ""))
+        print(f"{'mode':<8}" + "".join(f"{c:>19}" for c in cols))
         for mode in args.modes:
             per = table[(d, mode)]
             row = []
             for c in cols:
                 v = per.get(c, [0.0])
                 med[(d, mode, c)] = statistics.median(v)
-                row.append(f"{med[(d, mode, c)]:>17.4f}")
+                row.append(f"{med[(d, mode, c)]:>19.4f}")
             print(f"{mode:<8}" + "".join(row))
         if rates:
             _print_rates(rates[d], args.modes, med, d, scene)
     if len(devices) == 2:
-        print("\nratio device 0 / device 1 (seconds; below 1: device 0 is faster)")
-        print(f"{'mode':<8}" + "".join(f"{c:>17}" for c in cols))
+        print("\nratio variant 0 / variant 1 (seconds; below 1: variant 0 is faster)")
+        print(f"{'mode':<8}" + "".join(f"{c:>19}" for c in cols))
         for mode in args.modes:
             cells = []
             for c in cols:
                 a, b = med[(0, mode, c)], med[(1, mode, c)]
-                cells.append(f"{a / b:>17.3f}" if b > 0 else f"{'-':>17}")
+                cells.append(f"{a / b:>19.3f}" if b > 0 else f"{'-':>19}")
             print(f"{mode:<8}" + "".join(cells))
     return 0
 
@@ -149,10 +168,9 @@ def _rates(comm, scene, modes, dev) -> dict:
     from miniapp.render import make_renderer
     from miniapp.shadow import ShadowVolume
     import numpy as np
+    import time
     d, db = _blocks(comm, scene, dev)
     out = {"bandwidth": stream_bandwidth(dev)}
-    n, secs = fetch_march(dev, db, scene)
-    out["fetch"] = (comm.allreduce(n), comm.allreduce(secs))
     for mode in modes:
         sc = replace(scene, render=replace(scene.render, shading=mode))
         whole = db if mode == "exact" and comm.size == 1 else None
@@ -160,25 +178,34 @@ def _rates(comm, scene, modes, dev) -> dict:
             continue                         # exact's whole volume per rank: not counted here
         sh = ShadowVolume(dev, db, sc, d, comm) if mode == "shadow" else None
         r = make_renderer(dev, db, sc, shadow=sh, whole=whole)
-        out[mode] = comm.allreduce(r.count_samples())
+        # The render kernel and the fetch ceiling alternating, 3 each, medians.
+        rt, ft = [], []
+        for _ in range(3):
+            t = time.perf_counter()
+            r.render()
+            rt.append(time.perf_counter() - t)
+            n, secs = fetch_march(dev, db, scene, runs=1)
+            ft.append(secs)
+        out[mode] = (comm.allreduce(r.count_samples()), comm.allreduce(statistics.median(rt)),
+                     comm.allreduce(n), comm.allreduce(statistics.median(ft)))
     out["vertices"] = comm.allreduce(int(np.prod(scene.shadow.resolution)))
     return out
 
 
 def _print_rates(rates, modes, med, d, scene) -> None:
-    n, secs = rates["fetch"]
-    fetch = n / secs if secs > 0 else float("nan")
     print(f"ceilings: streaming copy {rates['bandwidth'] / 1e9:.2f} GB/s; fetch-only trilinear "
-          f"march along the same rays {fetch / 1e6:.1f} M samples/s ({n} samples, {secs:.4f} s)")
-    print(f"{'mode':<8}{'samples':>14}{'M samples/s':>14}{'ceiling/this':>14}"
-          f"{'local Mvert/s':>15}{'global Mvert/s':>16}")
+          f"march along the same rays (every sample, no skipping), timed alternating with "
+          f"each mode's render kernel (medians of 3)")
+    print(f"{'mode':<8}{'samples':>12}{'render s':>10}{'M samples/s':>13}{'fetch M/s':>11}"
+          f"{'fetch/render':>14}{'local Mvert/s':>15}{'global Mvert/s':>16}")
     for mode in modes:
         if mode not in rates:
             continue
-        s = rates[mode]
-        t = med[(d, mode, "render")]
+        s, t, n, ft = rates[mode]
         rate = s / t if t > 0 else float("nan")
-        line = f"{mode:<8}{s:>14}{rate / 1e6:>14.1f}{fetch / rate if rate else float('nan'):>14.2f}"
+        fetch = n / ft if ft > 0 else float("nan")
+        line = (f"{mode:<8}{s:>12}{t:>10.3f}{rate / 1e6:>13.2f}{fetch / 1e6:>11.2f}"
+                f"{fetch / rate if rate else float('nan'):>14.2f}")
         if mode == "shadow":
             v = rates["vertices"]
             tl, tg = med[(d, mode, "shadow.local")], med[(d, mode, "shadow.global")]
