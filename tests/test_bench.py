@@ -56,3 +56,23 @@ def test_fetch_ceiling_fetches_the_models_values(device):
     field, pts = _model_samples(sc, vol)
     assert abs(n - len(pts)) <= max(2, len(pts) // 10_000), (n, len(pts))
     assert secs > 0 and stream_bandwidth(device, 1 << 20, runs=1) > 0
+
+
+def test_remembered_group_shape_is_used_and_changes_nothing(device, tmp_path, monkeypatch):
+    """tuning.remember stores a shape per device; the next renderer launches
+    with it (cut to what the device allows), and the image is the same to
+    the bit as with the default shape."""
+    from miniapp import tuning
+    vol = blob_volume()
+    sc = scene_for("shadow")
+    r0 = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
+    r0.shadow_local()
+    want = r0.render()[1]
+    assert r0.renderer.local == tuning.DEFAULTS["render"][:2]
+    monkeypatch.setenv("MINIAPP_TUNING", str(tmp_path / "wg.json"))
+    tuning.remember(device, {"render": (16, 2, 1), "shadow_local": (2, 2, 2)})
+    r1 = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
+    assert r1.renderer.local == (16, 2) and r1.shadow.local.local == (2, 2, 2)
+    r1.shadow_local()
+    got = r1.render()[1]
+    assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
