@@ -60,6 +60,36 @@ def occupancy(values: np.ndarray, points, tf_range) -> np.ndarray:
     return occ.astype(np.uint8)
 
 
+def tf_lookup(points, u: np.ndarray) -> np.ndarray:
+    """The transfer function (MODEL.md 2) at u in [0, 1], float64 (n, 4):
+    piecewise linear, end values held, the later point at a repeated u
+    (cl/common.h tf_lookup)."""
+    pts = np.asarray(points, dtype=np.float64)
+    uu = np.asarray(u, dtype=np.float64)
+    k = np.searchsorted(pts[:, 0], uu, side="right") - 1      # last point with u_k <= u
+    out = np.empty((uu.size, 4))
+    below, last = k < 0, k >= len(pts) - 1
+    out[below] = pts[0, 1:]
+    out[last] = pts[-1, 1:]
+    mid = ~below & ~last
+    km = k[mid]
+    u0, u1 = pts[km, 0], pts[km + 1, 0]
+    t = ((uu[mid] - u0) / (u1 - u0))[:, None]
+    out[mid] = pts[km, 1:] + t * (pts[km + 1, 1:] - pts[km, 1:])
+    return out
+
+
+def tf_table(points, n: int) -> np.ndarray:
+    """transfer_function.table: n float4 entries (r, g, b, tau1) at u = i / (n
+    - 1), tau1 = -log1p(-a) the optical depth per unit distance (inf at a =
+    1), flattened float32 (cl/common.h TF_TABLE)."""
+    c = tf_lookup(points, np.linspace(0.0, 1.0, n))
+    a = np.clip(c[:, 3], 0.0, 1.0)
+    with np.errstate(divide="ignore"):
+        tau1 = np.where(a >= 1.0, np.inf, -np.log1p(-a))
+    return np.column_stack([c[:, :3], tau1]).astype(np.float32).ravel()
+
+
 @dataclass
 class DeviceBlock:
     """The kernels' common arguments for one block: `args` is
@@ -83,11 +113,14 @@ class DeviceBlock:
         occupied macrocell: the plain march."""
         occ = (occupancy(block.values, tf.points, tf_range) if skip_empty
                else np.ones((1, 1, 1), np.uint8))
-        pts = tf_points or dev.buffer(np.asarray(tf.points, dtype=np.float32).ravel())
+        n_table = getattr(tf, "table", 0)
+        host = (tf_table(tf.points, n_table) if n_table
+                else np.asarray(tf.points, dtype=np.float32).ravel())
+        pts = tf_points or dev.buffer(host)
         unit = tf.unit_distance if tf.unit_distance is not None else min(block.spacing)
         return cls(block, dev.buffer(block.values), _volume_t(block), pts,
-                   tf_struct(len(tf.points), tf_range), dev.buffer(occ), i4(occ.shape[::-1]),
-                   1.0 - float(occ.mean()), unit)
+                   tf_struct(n_table or len(tf.points), tf_range), dev.buffer(occ),
+                   i4(occ.shape[::-1]), 1.0 - float(occ.mean()), unit)
 
     @property
     def args(self) -> list:

@@ -102,3 +102,13 @@ def termination_defines(termination: float) -> dict:
     if termination <= 0.0:
         return {"ERT_TAU": "INFINITY"}
     return {"ERT_TAU": f"{float(np.float32(-math.log(termination)))!r}f"}
+
+
+def scene_defines(scene) -> dict:
+    """The build defines a scene's options ask of every kernel that samples
+    the volume: render.termination (ERT_TAU) and transfer_function.table
+    (TF_TABLE); none for the defaults."""
+    d = termination_defines(scene.render.termination)
+    if getattr(scene.transfer_function, "table", 0):
+        d["TF_TABLE"] = 1
+    return d

@@ -61,6 +61,8 @@ class TransferFunction:
     range: tuple[float, float] | None     # None: "auto", the data's min and max
     unit_distance: float | None           # None: min(spacing)
     points: tuple[tuple[float, float, float, float, float], ...]
+    table: int = 0                        # 0: the exact function per sample; N: a table
+                                          # of N entries (docs/performance.md 2)
 
 
 @dataclass(frozen=True)
@@ -347,7 +349,8 @@ _SECTIONS: dict[str, Section] = {
         "origin": _opt("vec3"), "spacing": _opt("vec3", _each(_positive))}, _volume),
     "transfer_function": Section(TransferFunction, {
         "range": Field("range", check=_increasing),
-        "unit_distance": _opt("float", _positive), "points": Field("points")}),
+        "unit_distance": _opt("float", _positive), "points": Field("points"),
+        "table": _opt("int", _limit(lambda v: v == 0 or v >= 2, "0 or >= 2"))}),
     "camera": Section(Camera, {
         "position": Field("vec3"), "look_at": Field("vec3"), "up": Field("vec3"),
         "fov": Field("float", check=_fov),

@@ -72,3 +72,35 @@ def test_skip_empty_option_reaches_the_device_and_keeps_the_image(device, monkey
     assert seen[0] > 0.2 and seen[1] == 0.0, seen
     assert images[0][..., 3].max() > 0.2
     np.testing.assert_array_equal(images[0], images[1])
+
+
+def _with_tf(sc, **kw):
+    return dataclasses.replace(sc, transfer_function=dataclasses.replace(sc.transfer_function, **kw))
+
+
+# transfer_function.table = N against the float64 model (which evaluates the
+# exact function per sample): the largest |RGBA difference| over none, shadow
+# and phong, measured on this scene (the exact function: about 1e-6, float
+# rounding): 256 entries 2.7e-4, 1024 1.8e-5, 4096 1.1e-5 (none is the
+# largest; shadow and phong 1.4e-4, 1e-5, 4e-6).
+TABLE_MEASURED = {256: 2.7e-4, 1024: 1.8e-5, 4096: 1.1e-5}
+
+
+@pytest.mark.parametrize("shading", ["none", "shadow", "phong"])
+def test_tf_table_error_shrinks_with_its_resolution(device, shading):
+    """A table of N entries with the opacity correction folded in: its
+    error against the model falls with N (linear interpolation of the
+    depth per unit distance, about 1/N^2), within 1.5x of what was measured."""
+    vol = blob_volume()
+    base = _opaque_scene(shading)
+    want = ref.render(base, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    errs = {}
+    for n in TABLE_MEASURED:
+        img, _ = kernel_render(device, _with_tf(base, table=n), vol)
+        assert np.isfinite(img).all()
+        errs[n] = float(np.abs(img - want).max())
+    if __import__("os").environ.get("MINIAPP_MEASURE"):
+        print(shading, errs)
+    for n, e in errs.items():
+        assert e <= 1.5 * TABLE_MEASURED[n] + MAX_ABS, (n, errs)
+    assert errs[4096] < errs[256], errs

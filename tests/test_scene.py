@@ -425,6 +425,7 @@ BAD = [
     ("skip-empty-string", [("render.skip_empty", "yes")], "render.skip_empty"),
     ("shadow-method-unknown", [("shadow.method", "raytrace")], "shadow.method"),
     ("sweep-span-zero", [("shadow.sweep_span", 0)], "shadow.sweep_span"),
+    ("tf-table-one", [("transfer_function.table", 1)], "transfer_function.table"),
 ]
 
 
@@ -530,6 +531,7 @@ BAD_MESSAGES = {
     'skip-empty-string': "render.skip_empty: must be true or false, got 'yes'",
     'shadow-method-unknown': "shadow.method: must be one of march, sweep, got 'raytrace'",
     'sweep-span-zero': 'shadow.sweep_span: must be >= 1, got 0',
+    'tf-table-one': 'transfer_function.table: must be 0 or >= 2, got 1',
 }
 
 
@@ -965,7 +967,7 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     assert ("camera", "fov") in covered and ("device", None) in covered
     expected = sum(len(dataclasses.fields(spec.cls)) if spec.cls else 1
                    for spec in S._SECTIONS.values())
-    assert len(covered) == expected == 29
+    assert len(covered) == expected == 30
 
 
 @pytest.mark.parametrize("override", [
@@ -974,7 +976,7 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     "light.position=[-100, 250, 61]", "light.step=0.25", "shadow.resolution=[64, 64, 65]",
     "shadow.exchange=allgather", "shadow.traversal=all-domains",
     "render.skip_empty=false", "render.termination=0.001", "render.termination=0",
-    "shadow.method=sweep", "shadow.sweep_span=4",
+    "shadow.method=sweep", "shadow.sweep_span=4", "transfer_function.table=1024",
     "transfer_function.range=auto", "transfer_function.unit_distance=2",
     "transfer_function.points=[[0, 0, 0, 0, 0], [1, 1, 1, 1, 0.7]]",
     "volume.file=inputs/other.h5", "volume.dataset=/other", "volume.spacing=[1, 1, 2]",
@@ -992,7 +994,7 @@ KNOWN_NAMES = sorted({"volume", "transfer_function", "camera", "render", "light"
                       "phong", "device", "file", "dataset", "origin", "spacing", "range",
                       "unit_distance", "points", "position", "look_at", "up", "fov", "width",
                       "height", "shading", "step", "ambient", "resolution", "exchange",
-                      "traversal", "method", "sweep_span", "skip_empty", "termination", "diffuse", "specular", "shininess", "select"})
+                      "traversal", "method", "sweep_span", "table", "skip_empty", "termination", "diffuse", "specular", "shininess", "select"})
 KNOWN_WORDS = [*SHADING_MODES, "auto", *EXCHANGE_MODES, *TRAVERSALS, "0:0", "", "/data", "x.h5"]
 
 _text = st.text(st.characters(exclude_categories=("Cs",)), max_size=12)

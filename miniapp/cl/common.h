@@ -215,6 +215,45 @@ inline float optical_depth(float a, float r)
     return (a >= 1.0f) ? INFINITY : -r * log1p(-a);
 }
 
+/* What every kernel samples the transfer function through.  By default the
+ * exact function: tf_sample is tf_lookup, (r, g, b, a), and sample_depth(a,
+ * r) the optical depth of one step.  Built with TF_TABLE (transfer_function
+ * .table = N, device_block.py tf_table), `pts` is instead N float4 entries
+ * (r, g, b, tau1) at u = i / (N - 1), tau1 = -log1p(-a) the optical depth per
+ * unit distance, interpolated linearly: no search over the points and no
+ * log1p per sample, tau = r * tau1 (docs/performance.md gives its error).
+ * An infinite tau1 (a = 1) stays infinite wherever it has weight. */
+#ifdef TF_TABLE
+inline float4 tf_sample(__constant const float *pts, const tf_t *tf, float s)
+{
+    if (isnan(s)) return (float4)(0.0f);
+    float u = clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f);
+    float x = u * (float)(tf->n - 1);
+    int i = min((int)x, tf->n - 2);
+    float f = x - (float)i;
+    float4 a = vload4(i, pts), b = vload4(i + 1, pts);
+    float4 c;
+    c.xyz = mix(a.xyz, b.xyz, f);
+    c.w = f == 0.0f ? a.w : (f == 1.0f ? b.w : (1.0f - f) * a.w + f * b.w);
+    return c;
+}
+
+inline float sample_depth(float tau1, float r)
+{
+    return tau1 * r;
+}
+#else
+inline float4 tf_sample(__constant const float *pts, const tf_t *tf, float s)
+{
+    return tf_lookup(pts, tf, s);
+}
+
+inline float sample_depth(float a, float r)
+{
+    return optical_depth(a, r);
+}
+#endif
+
 /* Compensated running sum (Kahan): sum[0] value, sum[1] compensation.  An
  * infinite depth (a = 1) is absorbing: once the sum is infinite it stays so
  * and the compensation is cleared, else the next finite x would make
@@ -360,9 +399,9 @@ inline float light_depth_skip(__global const float *vol, const volume_t *v, cons
         float3 p = ray_point(light, dir, k, step);
         float3 g = world_to_index(v, p);
         if (!owns(v, g, dir)) { ++k; continue; }
-        float a = tf_lookup(pts, tf, sample_volume(vol, v, g)).w;
+        float a = tf_sample(pts, tf, sample_volume(vol, v, g)).w;
         if (a > 0.0f) {
-            kahan_add(&tau, &comp, optical_depth(a, r));
+            kahan_add(&tau, &comp, sample_depth(a, r));
             if (tau > ERT_TAU) break;
             ++k;
         } else {

@@ -65,7 +65,7 @@ __kernel void render(
 #ifdef COUNT_SAMPLES
             ++nsamp;
 #endif
-            float4 c = tf_lookup(tf_pts, &tf, sample_volume(vol, &v, g));
+            float4 c = tf_sample(tf_pts, &tf, sample_volume(vol, &v, g));
             if (!(c.w > 0.0f)) {                 /* transparent: no shading work, */
                 next = skip_empty(&sk, &v, g, o, dir, cam.step, k);   /* and skip empty space */
                 continue;
@@ -98,7 +98,7 @@ __kernel void render(
                 rgb *= cam.ambient;
             }
 #endif
-            if (ray_acc_add(&acc, optical_depth(c.w, cam.r_view), rgb)) break;
+            if (ray_acc_add(&acc, sample_depth(c.w, cam.r_view), rgb)) break;
         }
         result = ray_acc_result(&acc);
 #ifdef COUNT_SAMPLES

@@ -58,8 +58,8 @@ inline float segment_depth(__global const float *vol, const volume_t *v,
     float tau = 0.0f, comp = 0.0f;
     for (int m = 0; m < n; ++m) {
         float3 p = x - (((float)m + 0.5f) * h) * dir;
-        float a = tf_lookup(pts, tf, sample_volume(vol, v, world_to_index(v, p))).w;
-        if (a > 0.0f) kahan_add(&tau, &comp, optical_depth(a, r));
+        float a = tf_sample(pts, tf, sample_volume(vol, v, world_to_index(v, p))).w;
+        if (a > 0.0f) kahan_add(&tau, &comp, sample_depth(a, r));
     }
     return tau;
 }
@@ -123,8 +123,8 @@ __kernel void sweep_level(
             if (!(texit < dist * (1.0f - 1e-5f))) {
                 float3 g0 = world_to_index(&v, lp);
                 if (owns(&v, g0, dir)) {
-                    float a0 = tf_lookup(tf_pts, &tf, sample_volume(vol, &v, g0)).w;
-                    if (a0 > 0.0f) tau += optical_depth(a0, light.r);
+                    float a0 = tf_sample(tf_pts, &tf, sample_volume(vol, &v, g0)).w;
+                    if (a0 > 0.0f) tau += sample_depth(a0, light.r);
                 }
             }
             T = exp(-tau);

@@ -15,7 +15,7 @@ import pyopencl as cl
 from ..device import Device
 from ..device_block import DeviceBlock
 from ..errors import DeviceError
-from ..kernels import camera_struct, i4, f4, light_struct, phong_struct, termination_defines
+from ..kernels import camera_struct, i4, f4, light_struct, phong_struct, scene_defines
 from ..scene import Camera, Scene
 from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
 
@@ -32,9 +32,8 @@ class Renderer:
     def __init__(self, dev: Device, db: DeviceBlock, scene: Scene, **_needs):
         self.dev, self.db, self.scene = dev, db, scene
         self.lo, self.hi = db.block.bounds()
-        # render.termination: ERT_TAU for the view rays (and exact's light rays).
-        self.defines = {"SHADING": SHADING_CODES[self.shading],
-                        **termination_defines(scene.render.termination)}
+        # render.termination (ERT_TAU), transfer_function.table (TF_TABLE).
+        self.defines = {"SHADING": SHADING_CODES[self.shading], **scene_defines(scene)}
         self.kernel = dev.kernel("render.cl", "render", self.defines)
         self.local = dev.local_size(self.kernel, "render", 2)
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames

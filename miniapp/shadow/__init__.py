@@ -16,7 +16,7 @@ import pyopencl as cl
 from ..decomposition import Decomposition
 from ..device import Device
 from ..device_block import DeviceBlock
-from ..kernels import grid_struct, termination_defines
+from ..kernels import grid_struct, scene_defines
 from ..registry import SHADOW_METHODS
 from .exchange import ExchangeResult, exit_faces, face_exchange, face_sizes, face_slices
 from .local import LOCAL_METHODS
@@ -38,7 +38,7 @@ class ShadowVolume:
         self.grid_t = grid_struct(res, lo, hi)
         method = getattr(scene.shadow, "method", SHADOW_METHODS[0])
         self.local = LOCAL_METHODS[method](dev, db, self.light,
-                                           termination_defines(scene.render.termination),
+                                           scene_defines(scene),
                                            scene.shadow)
         self.traversal = (GlobalTraversal(dev, scene.shadow.traversal, decomp)
                           if comm.size > 1 else None)
