@@ -129,8 +129,12 @@ def main(argv=None) -> int:
             per = table[(d, mode)]
             row = []
             for c in cols:
-                v = per.get(c, [0.0])
-                med[(d, mode, c)] = statistics.median(v)
+                v = per.get(c)
+                if not v and c in ("build", "first frame"):     # --runs 1: none
+                    med[(d, mode, c)] = 0.0
+                    row.append(f"{'-':>19}")
+                    continue
+                med[(d, mode, c)] = statistics.median(v or [0.0])
                 row.append(f"{med[(d, mode, c)]:>19.4f}")
             print(f"{mode:<8}" + "".join(row))
         if rates:
