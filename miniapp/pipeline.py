@@ -189,7 +189,9 @@ class RenderState:
 
         new values           everything but the device
         transfer function    occupancy, shadow volume, renderer
+          (render.skip_empty too)
         light, [shadow]      shadow volume, renderer
+          (render.termination too)
         [render], [phong]    renderer
         camera               nothing
 
@@ -220,8 +222,12 @@ class RenderState:
     def update(self, scene: Scene) -> None:
         """A new scene for the same data; drops what its changes invalidate."""
         old, self.scene = self.scene, scene
-        tf = old.transfer_function != scene.transfer_function
-        shadow = tf or (old.lights, old.shadow) != (scene.lights, scene.shadow)
+        # render.skip_empty is the occupancy's; render.termination also stops
+        # the light rays of the shadow volume (cl/common.h ERT_TAU).
+        tf = (old.transfer_function != scene.transfer_function
+              or old.render.skip_empty != scene.render.skip_empty)
+        shadow = tf or (old.lights, old.shadow, old.render.termination) != (
+            scene.lights, scene.shadow, scene.render.termination)
         if tf:
             self.db = self.wdb = None            # occupancy and tf; `vol` keeps the values
         if shadow:
@@ -278,11 +284,11 @@ class RenderState:
         if self.db is None:
             built.append("block" if self.vol is None else "occupancy")
             self.db = DeviceBlock.upload(self.dev, self.block, s.transfer_function, tf_range,
-                                         vol=self.vol)
+                                         s.render.skip_empty, vol=self.vol)
             self.vol = self.db.vol
         if self.whole is not None and self.wdb is None and self.shading == "exact":
             self.wdb = DeviceBlock.upload(self.dev, self.whole, s.transfer_function, tf_range,
-                                          tf_points=self.db.tf_points)
+                                          s.render.skip_empty, tf_points=self.db.tf_points)
         # The lights change with the scene's [[light]] tables: a new set for
         # whatever is rebuilt (the shadow volume and the renderer read them).
         lights = DeviceLights.upload(self.dev, s.lights, self.db)

@@ -71,7 +71,11 @@ def job(tmp_path_factory):
     configs = {8: [{"name": "exact", "set": ['render.shading="exact"']}]
                + [{"name": f"shadow/{ex}/{tr}",
                    "set": ['render.shading="shadow"', f'shadow.exchange="{ex}"',
-                           f'shadow.traversal="{tr}"']} for ex, tr in MODES],
+                           f'shadow.traversal="{tr}"']} for ex, tr in MODES]
+               + [{"name": f"sweep/{ex}/{tr}",
+                   "set": ['render.shading="shadow"', 'shadow.method="sweep"',
+                           f'shadow.exchange="{ex}"', f'shadow.traversal="{tr}"']}
+                  for ex, tr in (MODES[0], MODES[2])],
                1: [{"name": "exact", "set": ['render.shading="exact"']}]}
     out = {}
     for n, cfg in configs.items():
@@ -186,3 +190,26 @@ def test_shadow_image_near_the_reference_p_rank_model(job):
     exact = out[1]["exact/image"]
     assert R.metrics(img, exact)["rmse"] < 0.5 * R.metrics(
         R.render(sc, vol, ORIGIN, SPACING, shading="none"), exact)["rmse"]
+
+
+# Measured: the sweep's 8-rank image against the reference's 8-rank model
+# (RMSE, largest pixel difference); bounds 1.5x.
+SWEEP_MEASURED = (0.00186, 0.0159)     # march: 0.000905, 0.0134
+
+
+def test_sweep_on_eight_ranks_with_every_light(job):
+    """shadow.method = "sweep" with the four lights: both exchanges agree
+    (they carry the same local grids), and the image stays near the model."""
+    sc, vol, out = job
+    z = out[8]
+    for r in range(8):
+        for a, b in zip(_grids(z, "sweep/allreduce/all-domains", r, 4),
+                        _grids(z, "sweep/exit-faces/block-walk", r, 4)):
+            assert float(np.abs(a - b).max()) <= 1e-5
+    d = decompose(CUBE, 8, ORIGIN, SPACING)
+    want = R.render(sc, vol, ORIGIN, SPACING, shading="shadow",
+                    shadow_boxes=[d.bounds(r) for r in range(8)])
+    img = z["sweep/allreduce/all-domains/image"]
+    m = R.metrics(img, want)
+    worst = float(np.abs(img[..., :3] - want[..., :3]).max())
+    assert m["rmse"] <= 1.5 * SWEEP_MEASURED[0] and worst <= 1.5 * SWEEP_MEASURED[1]

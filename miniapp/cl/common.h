@@ -194,18 +194,35 @@ inline size_t corner_index(const cell_t *c, int k)
     return c->base + (size_t)(k & 1) + (size_t)((k >> 1) & 1) * c->sy + (size_t)(k >> 2) * c->sz;
 }
 
-inline float sample_volume(__global const float *vol, const volume_t *v, float3 g)
+/* The exact rule, corner by corner: a zero weight is skipped, a NaN vertex
+ * with non-zero weight gives NaN. */
+inline float sample_cell_exact(__global const float *vol, const cell_t *c)
 {
-    cell_t c = cell_at(v, g);
     float acc = 0.0f;
     for (int k = 0; k < 8; ++k) {
-        float w = corner_weight(&c, k);
+        float w = corner_weight(c, k);
         if (w != 0.0f) {
-            float s = vol[corner_index(&c, k)];
+            float s = vol[corner_index(c, k)];
             if (isnan(s)) return NAN;
             acc += w * s;
         }
     }
+    return acc;
+}
+
+/* The same sum without branches: all eight corners, in the same order, with
+ * the same weights.  For finite data a zero weight adds w * s = +-0, which
+ * leaves the sum unchanged (it is never -0), so the result is bit-identical;
+ * only a NaN or an Inf among the eight (0 * Inf is NaN) can make it NaN, and
+ * then the exact rule decides (taken only then: the slow path). */
+inline float sample_volume(__global const float *vol, const volume_t *v, float3 g)
+{
+    cell_t c = cell_at(v, g);
+    float acc = 0.0f;
+#pragma unroll
+    for (int k = 0; k < 8; ++k)
+        acc += corner_weight(&c, k) * vol[corner_index(&c, k)];
+    if (isnan(acc)) return sample_cell_exact(vol, &c);
     return acc;
 }
 
@@ -230,6 +247,45 @@ inline float optical_depth(float a, float r)
 {
     return (a >= 1.0f) ? INFINITY : -r * log1p(-a);
 }
+
+/* What every kernel samples the transfer function through.  By default the
+ * exact function: tf_sample is tf_lookup, (r, g, b, a), and sample_depth(a,
+ * r) the optical depth of one step.  Built with TF_TABLE (transfer_function
+ * .table = N, device_block.py tf_table), `pts` is instead N float4 entries
+ * (r, g, b, tau1) at u = i / (N - 1), tau1 = -log1p(-a) the optical depth per
+ * unit distance, interpolated linearly: no search over the points and no
+ * log1p per sample, tau = r * tau1 (docs/performance.md gives its error).
+ * An infinite tau1 (a = 1) stays infinite wherever it has weight. */
+#ifdef TF_TABLE
+inline float4 tf_sample(__constant const float *pts, const tf_t *tf, float s)
+{
+    if (isnan(s)) return (float4)(0.0f);
+    float u = clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f);
+    float x = u * (float)(tf->n - 1);
+    int i = min((int)x, tf->n - 2);
+    float f = x - (float)i;
+    float4 a = vload4(i, pts), b = vload4(i + 1, pts);
+    float4 c;
+    c.xyz = mix(a.xyz, b.xyz, f);
+    c.w = f == 0.0f ? a.w : (f == 1.0f ? b.w : (1.0f - f) * a.w + f * b.w);
+    return c;
+}
+
+inline float sample_depth(float tau1, float r)
+{
+    return tau1 * r;
+}
+#else
+inline float4 tf_sample(__constant const float *pts, const tf_t *tf, float s)
+{
+    return tf_lookup(pts, tf, s);
+}
+
+inline float sample_depth(float a, float r)
+{
+    return optical_depth(a, r);
+}
+#endif
 
 /* Compensated running sum (Kahan): sum[0] value, sum[1] compensation.  An
  * infinite depth (a = 1) is absorbing: once the sum is infinite it stays so
@@ -372,9 +428,9 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
         float3 p = ray_point(o, dir, k, step);
         float3 g = world_to_index(v, p);
         if (!owns(v, g, dir)) { ++k; continue; }
-        float a = tf_lookup(pts, tf, sample_volume(vol, v, g)).w;
+        float a = tf_sample(pts, tf, sample_volume(vol, v, g)).w;
         if (a > 0.0f) {
-            kahan_add(&tau, &comp, optical_depth(a, r));
+            kahan_add(&tau, &comp, sample_depth(a, r));
             if (tau > ERT_TAU) break;
             ++k;
         } else {

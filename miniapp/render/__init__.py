@@ -15,7 +15,7 @@ import pyopencl as cl
 from ..device import Device
 from ..device_block import DeviceBlock
 from ..errors import DeviceError
-from ..kernels import camera_struct, i4, f4, phong_struct
+from ..kernels import camera_struct, i4, f4, phong_struct, scene_defines
 from ..scene import Camera, Scene
 from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
 
@@ -32,8 +32,22 @@ class Renderer:
     def __init__(self, dev: Device, db: DeviceBlock, scene: Scene, *, lights=None, **_needs):
         self.dev, self.db, self.scene, self.lights = dev, db, scene, lights
         self.lo, self.hi = db.block.bounds()
-        self.kernel = dev.kernel("render.cl", "render", {"SHADING": SHADING_CODES[self.shading]})
+        # render.termination (ERT_TAU), transfer_function.table (TF_TABLE).
+        self.defines = {"SHADING": SHADING_CODES[self.shading], **scene_defines(scene)}
+        self.kernel = dev.kernel("render.cl", "render", self.defines)
+        self.local = dev.local_size(self.kernel, "render", 2)
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
+
+    def warm(self) -> None:
+        """Compile the kernel for its launch shape now (build), not in the
+        first frame's render: one group over an empty rectangle."""
+        s = self.scene
+        camera = camera_struct(camera_frame(s.camera), (0, 0, 0, 0), s.render.step,
+                               self.db.ratio(s.render.step), s.render.ambient)
+        if self._out is None:
+            self._out = (self.dev.empty(16), 16)
+        self.dev.warm(self.kernel, self.local, *self.db.args, camera, *self.mode_args(),
+                      self._out[0])
 
     def mode_args(self) -> list:
         """The arguments after the camera that this mode's kernel takes."""
@@ -53,12 +67,31 @@ class Renderer:
             self._out = (self.dev.empty(img.nbytes), img.nbytes)
         camera = camera_struct(frame, rect, s.render.step, self.db.ratio(s.render.step),
                                s.render.ambient)
-        self.kernel(self.dev.queue, (w, h), None, *self.db.args, camera, *self.mode_args(),
-                    self._out[0])
+        self.dev.launch(self.kernel, (w, h), self.local, *self.db.args, camera,
+                        *self.mode_args(), self._out[0])
         cl.enqueue_copy(self.dev.queue, img, self._out[0])
         self.dev.queue.finish()
         return rect, img
 
+    def count_samples(self, cam: Camera | None = None) -> int:
+        """The samples this mode's kernel takes for the frame (after empty
+        space skipping and early termination): the same kernel built with
+        COUNT_SAMPLES, for miniapp-bench's rates."""
+        k = self.dev.kernel("render.cl", "render", {**self.defines, "COUNT_SAMPLES": 1})
+        s = self.scene
+        frame = camera_frame(cam or s.camera)
+        rect = screen_rect(frame, self.lo, self.hi)
+        x, y, w, h = rect
+        if w == 0 or h == 0:
+            return 0
+        img = np.zeros((h, w, 4), dtype=np.float32)
+        out = self.dev.empty(img.nbytes)
+        camera = camera_struct(frame, rect, s.render.step, self.db.ratio(s.render.step),
+                               s.render.ambient)
+        self.dev.launch(k, (w, h), self.local, *self.db.args, camera, *self.mode_args(), out)
+        cl.enqueue_copy(self.dev.queue, img, out)
+        self.dev.queue.finish()
+        return int(img[..., 3].astype(np.int64).sum())
 
 
 class ShadowRenderer(Renderer):
@@ -96,9 +129,10 @@ class PhongRenderer(Renderer):
     def __init__(self, dev, db, scene, *, lights, **needs):
         super().__init__(dev, db, scene, lights=lights)
         b = db.block
-        k = dev.kernel("render.cl", "vertex_gradient", {"SHADING": SHADING_CODES[self.shading]})
+        k = dev.kernel("render.cl", "vertex_gradient", self.defines)
         self.grad = dev.empty(16 * int(np.prod(b.held)))
-        k(dev.queue, b.held, None, db.vol, i4(b.held), f4(b.spacing), self.grad)
+        dev.launch(k, b.held, dev.local_size(k, "vertex_gradient", 3),
+                   db.vol, i4(b.held), f4(b.spacing), self.grad)
         dev.queue.finish()
         ph = scene.phong
         self.phong_t = phong_struct(ph.diffuse, ph.specular, ph.shininess)
@@ -113,5 +147,8 @@ RENDERERS = {cls.shading: cls for cls in (Renderer, ShadowRenderer, ExactRendere
 def make_renderer(dev: Device, db: DeviceBlock, scene: Scene, **needs) -> Renderer:
     """The renderer of the scene's shading mode; `needs` holds what a mode
     reads beyond the block (shadow: the ShadowVolume; exact and phong: the
-    DeviceLights; exact on P ranks: the whole volume)."""
-    return RENDERERS[scene.render.shading](dev, db, scene, **needs)
+    DeviceLights; exact on P ranks: the whole volume).  Its kernel is
+    compiled for its launch shape here (warm), in build."""
+    r = RENDERERS[scene.render.shading](dev, db, scene, **needs)
+    r.warm()
+    return r

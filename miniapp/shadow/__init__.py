@@ -16,7 +16,7 @@ import pyopencl as cl
 from ..decomposition import Decomposition
 from ..device import Device
 from ..device_block import DeviceBlock, DeviceLights
-from ..kernels import grid_struct
+from ..kernels import grid_struct, scene_defines
 from ..registry import SHADOW_METHODS
 from .exchange import ExchangeResult, exit_faces, face_exchange, face_sizes, face_slices
 from .local import LOCAL_METHODS
@@ -39,9 +39,15 @@ class ShadowVolume:
         self.grid = dev.empty(4 * int(np.prod(res)) * self.lights.count)
         self.grid_t = grid_struct(res, lo, hi)
         method = getattr(scene.shadow, "method", SHADOW_METHODS[0])
-        self.local = LOCAL_METHODS[method](dev, db, self.lights)
+        self.local = LOCAL_METHODS[method](dev, db, self.lights, scene_defines(scene),
+                                           scene.shadow)
         self.traversal = (GlobalTraversal(dev, scene.shadow.traversal, decomp)
                           if comm.size > 1 else None)
+        # Every kernel compiled for its launch shape here, in build (PoCL
+        # compiles per group shape at the first launch).
+        self.local.warm(self.grid, self.grid_t)
+        if self.traversal is not None:
+            self.traversal.warm(self.grid, self.grid_t, self.lights, comm.rank)
 
     def compute(self, timer) -> None:
         """Local, face exchange, global: the grid then holds T (MODEL.md 6)."""

@@ -8,8 +8,18 @@ the owned cells.
 
 from __future__ import annotations
 
+import numpy as np
+import pyopencl as cl
+
 from ..device import Device
 from ..device_block import DeviceBlock, DeviceLights
+
+
+def empty_grid(grid_t):
+    """grid_t with no vertices: every work item returns at its bounds check."""
+    g = grid_t.copy()
+    g["res"] = (0, 0, 0, 0)
+    return g
 
 
 class MarchLocal:
@@ -17,14 +27,108 @@ class MarchLocal:
     in one launch (cl/shadow_local.cl)."""
     method = "march"
 
-    def __init__(self, dev: Device, db: DeviceBlock, lights: DeviceLights):
+    def __init__(self, dev: Device, db: DeviceBlock, lights: DeviceLights,
+                 defines: dict | None = None, spec=None):
+        """`defines`: build defines shared by the local methods (ERT_TAU,
+        render.termination: the light rays stop there too); `spec` the
+        scene's ShadowSpec (a method's own parameters)."""
         self.dev, self.db, self.lights = dev, db, lights
-        self.kernel = dev.kernel("shadow_local.cl", "shadow_local")
+        self.kernel = dev.kernel("shadow_local.cl", "shadow_local", defines)
+        self.local = dev.local_size(self.kernel, "shadow_local", 3)
+
+    def warm(self, grid, grid_t) -> None:
+        """Compile for the launch shape now (build): a grid of no vertices."""
+        self.dev.warm(self.kernel, self.local, *self.db.args, *self.lights.args,
+                      empty_grid(grid_t), grid)
 
     def run(self, grid, grid_t) -> None:
         res = tuple(int(r) for r in grid_t["res"].item()[:3])
-        self.kernel(self.dev.queue, res, None, *self.db.args, *self.lights.args, grid_t, grid)
+        self.dev.launch(self.kernel, res, self.local, *self.db.args, *self.lights.args, grid_t,
+                        grid)
         self.dev.queue.finish()
 
 
-LOCAL_METHODS = {cls.method: cls for cls in (MarchLocal,)}
+def sweep_levels(res, lo, hi, light) -> np.ndarray:
+    """Each vertex's level (int32, x fastest) for cl/shadow_sweep.cl; the
+    vertices a vertex reads are at lower levels.  `light` a scene Light: for
+    a point light the sum over axes of ceil(|v_a - l_a|), l its fractional
+    grid index; for a directional light d the sum of the index distances from
+    the grid's faces that it meets first (i where d_a > 0, n - 1 - i where
+    d_a < 0, nothing where d_a = 0)."""
+    res = np.asarray(res, dtype=np.int64)
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    if light.directional:
+        d = light.direction
+        per = [np.arange(n) if d[a] > 0 else (n - 1 - np.arange(n) if d[a] < 0
+                                              else np.zeros(n, np.int64))
+               for a, n in enumerate(res)]
+        per = [p.astype(np.int32) for p in per]
+    else:
+        l = (np.asarray(light.position, np.float64) - lo) / (hi - lo) * (res - 1)
+        per = [np.ceil(np.abs(np.arange(n) - l[a])).astype(np.int32) for a, n in enumerate(res)]
+    lev = per[2][:, None, None] + per[1][None, :, None] + per[0][None, None, :]
+    return np.ascontiguousarray(lev, dtype=np.int32).ravel()
+
+
+class SweepLocal:
+    """"sweep": transmittance propagated level by level away from the light,
+    each vertex from four vertices of an earlier level and a short segment
+    (cl/shadow_sweep.cl), sweep_span levels per launch, light after light
+    (grid l at l L W H).  The levels and the order are each light's and the
+    grid's, made once."""
+    method = "sweep"
+
+    def __init__(self, dev: Device, db: DeviceBlock, lights: DeviceLights,
+                 defines: dict | None = None, spec=None):
+        self.dev, self.db, self.lights = dev, db, lights
+        span = self.span = int(getattr(spec, "sweep_span", 2))
+        self.kernel = dev.kernel("shadow_sweep.cl", "sweep_level",
+                                 {**(defines or {}), "SWEEP_SPAN": int(span)})
+        self.local = dev.local_size(self.kernel, "sweep_level", 1)
+        self._tables = None
+
+    def _order(self, grid_t):
+        """Per light: (order, level, runs), for this grid (made once)."""
+        res = tuple(int(r) for r in grid_t["res"].item()[:3])
+        lo = [float(x) for x in grid_t["lo"].item()[:3]]
+        hi = [float(x) for x in grid_t["hi"].item()[:3]]
+        key = (res, tuple(lo), tuple(hi))
+        if self._tables is None or self._tables[0] != key:
+            per_light = []
+            for light in self.lights.lights:
+                lev = sweep_levels(res, lo, hi, light)
+                order = np.argsort(lev, kind="stable").astype(np.int32)
+                # SWEEP_SPAN consecutive levels per launch (cl/shadow_sweep.cl).
+                counts = np.bincount(lev // self.span)
+                starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+                runs = [(int(s), int(c), b * self.span)
+                        for b, (s, c) in enumerate(zip(starts, counts)) if c > 0]
+                per_light.append((self.dev.buffer(order), self.dev.buffer(lev), runs))
+            self._tables = (key, per_light)
+        return self._tables[1]
+
+    def _launch(self, grid, grid_t, light: int, order, level, runs) -> None:
+        k, q, loc = self.kernel, self.dev.queue, self.local[0]
+        n = int(np.prod(grid_t["res"].item()[:3]))
+        k.set_args(*self.db.args, np.array(self.lights.array[light]), grid_t, order, level,
+                   np.int32(0), np.int32(0), np.int32(0), np.int32(light * n), grid)
+        n_args = len(self.db.args) + 2
+        for start, count, first in runs:
+            k.set_arg(n_args + 2, np.int32(start))
+            k.set_arg(n_args + 3, np.int32(count))
+            k.set_arg(n_args + 4, np.int32(first))
+            cl.enqueue_nd_range_kernel(q, k, (max(1, -(-count // loc)) * loc,), (loc,))
+
+    def warm(self, grid, grid_t) -> None:
+        """Compile for the launch shape now (build), and make the tables."""
+        order, level, _ = self._order(grid_t)[0]
+        self._launch(grid, grid_t, 0, order, level, [(0, 0, 0)])
+        self.dev.queue.finish()
+
+    def run(self, grid, grid_t) -> None:
+        for light, (order, level, runs) in enumerate(self._order(grid_t)):
+            self._launch(grid, grid_t, light, order, level, runs)
+        self.dev.queue.finish()
+
+
+LOCAL_METHODS = {cls.method: cls for cls in (MarchLocal, SweepLocal)}
