@@ -157,7 +157,8 @@ def main(argv=None) -> int:
                                  camera=scene["camera"])
             else:             # the same values: the shadow volume is reused
                 img = viz.render(camera=orbit(scene["camera"], k, args.views))
-            umax = comm.allreduce(float(sim.owned().max()), op=MPI.MAX) if k == 0 else umax
+            if k == 0:        # the field's peak, for the frame's line (the same for its views)
+                umax = comm.allreduce(float(sim.owned().max()), op=MPI.MAX)
             times = {}
             for r in viz.timings:
                 if r["rank"] == 0:

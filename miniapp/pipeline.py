@@ -85,10 +85,6 @@ class Plan:
     def shading(self) -> str:
         return self.scene.render.shading
 
-    @property
-    def distributed_shadow(self) -> bool:
-        return self.shading == "shadow" and self.comm.size > 1
-
     def describe(self) -> dict:
         """The run's parameters (the banner, and the CSV's run columns)."""
         return run_columns(self.scene, self.comm.size, self.decomp, self.cl_device,

@@ -14,7 +14,6 @@ One mpiexec launch per rank count runs every configuration (tests/mpi_job.py).
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 

@@ -24,7 +24,6 @@ import pyopencl as cl
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from miniapp.decomposition import decompose
 from miniapp.device import CL_DIR
 from miniapp.kernels import f4 as _f4
 from miniapp.kernels import grid_struct, light_struct, tf_struct, volume_struct
