@@ -117,6 +117,14 @@ inline float3 ray_point(float3 o, float3 d, int k, float step)
     return o + ((float)k * step) * d;
 }
 
+/* MODEL.md 3: the unit direction of the ray of pixel (i, j), from cam->eye. */
+inline float3 pixel_ray(const camera_t *cam, int i, int j)
+{
+    float xn = (2.0f * ((float)i + 0.5f) / (float)cam->width - 1.0f) * cam->tan_x;
+    float yn = (1.0f - 2.0f * ((float)j + 0.5f) / (float)cam->height) * cam->tan_y;
+    return normalize(cam->forward.xyz + xn * cam->right.xyz + yn * cam->up.xyz);
+}
+
 /* World position of shadow-grid vertex (i, j, k): exact at both ends of each
  * axis, so that neighbouring domains' face vertices coincide. */
 inline float3 shadow_vertex(const grid_t *g, int i, int j, int k)

@@ -38,10 +38,7 @@ __kernel void render(
     if (px >= cam.rect.z || py >= cam.rect.w) return;
     int i = cam.rect.x + px, j = cam.rect.y + py;
 
-    /* MODEL.md 3: the ray of pixel (i, j). */
-    float xn = (2.0f * ((float)i + 0.5f) / (float)cam.width - 1.0f) * cam.tan_x;
-    float yn = (1.0f - 2.0f * ((float)j + 0.5f) / (float)cam.height) * cam.tan_y;
-    float3 dir = normalize(cam.forward.xyz + xn * cam.right.xyz + yn * cam.up.xyz);
+    float3 dir = pixel_ray(&cam, i, j);          /* MODEL.md 3 */
     float3 o = cam.eye.xyz;
 
     float3 lo, hi, sp = 1.0f / v.inv_spacing.xyz;
