@@ -94,7 +94,8 @@ def _shading_args(code: int) -> str:
     return m.group(1) if m else ""
 
 
-@pytest.mark.parametrize("source", ["render.cl", "shadow_local.cl", "shadow_global.cl"])
+@pytest.mark.parametrize("source", ["render.cl", "shadow_local.cl", "shadow_global.cl",
+                                    "shadow_sweep.cl", "bench.cl"])
 def test_no_kernel_takes_more_than_24_parameters(source):
     text = (CL_DIR / source).read_text()
     codes = range(4) if source == "render.cl" else [0]
