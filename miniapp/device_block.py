@@ -104,6 +104,11 @@ class DeviceBlock:
     mdim: np.ndarray              # macrocells per axis, int4
     empty_fraction: float         # macrocells skipped, for the run record
     unit_distance: float          # MODEL.md 2: transfer_function.unit_distance or min(spacing)
+    # render.skip_empty and the transfer function gives opacity 0 to every
+    # value of the owned vertices: the block renders nothing, sends no tile
+    # and its local transmittance is 1 everywhere (no work for transparent
+    # space; the images are the same to the bit).
+    transparent: bool = False
 
     @classmethod
     def upload(cls, dev: Device, block: Block, tf, tf_range, skip_empty: bool = True,
@@ -120,13 +125,17 @@ class DeviceBlock:
         pts = tf_points or dev.buffer(host)
         unit = tf.unit_distance if tf.unit_distance is not None else min(block.spacing)
         vol = vol if vol is not None else dev.buffer(block.values)
+        transparent = skip_empty and not occupancy(block.owned_values(), tf.points,
+                                                   tf_range).any()
         return cls(block, vol, _volume_t(block), pts,
                    tf_struct(n_table or len(tf.points), tf_range), dev.buffer(occ),
-                   i4(occ.shape[::-1]), 1.0 - float(occ.mean()), unit)
+                   i4(occ.shape[::-1]), 1.0 - float(occ.mean()), unit, transparent)
 
     @property
     def args(self) -> list:
         return [self.vol, self.volume, self.tf_points, self.tf, self.occ, self.mdim]
+
+
 
     def ratio(self, step: float) -> np.float32:
         """step / unit_distance, the exponent of the opacity correction (MODEL.md 2)."""

@@ -256,6 +256,13 @@ def pipeline(tmp_path_factory):
     for m, k in METHODS:
         configs.append({"name": f"P8/holed/{m}-{k}", "set": _method_set(m, k) + cams["outside"]
                         + [f'volume.file="{root / "holed.h5"}"']})
+    # The transparent block skipped (render.skip_empty, the default) or not,
+    # with shadows: the same image and shadow grids to the bit.
+    for skip in ("true", "false"):
+        configs.append({"name": f"P8/holed-shadow/skip-{skip}",
+                        "set": cams["outside"] + [f'volume.file="{root / "holed.h5"}"',
+                                                  'render.shading="shadow"',
+                                                  f"render.skip_empty={skip}"]})
     cfgp = root / "configs.json"
     cfgp.write_text(json.dumps(configs))
     out = root / "job.npz"
@@ -264,11 +271,28 @@ def pipeline(tmp_path_factory):
     return np.load(out), configs
 
 
+def test_transparent_block_skipped_changes_nothing(pipeline):
+    """Block 0, transparent under the transfer function, renders nothing and
+    marches no light ray when render.skip_empty is on (its local T is 1),
+    and sends no tile; the image and every rank's shadow grid are the same
+    to the bit as with skip_empty off, which does all that work."""
+    z, _ = pipeline
+    a, b = "P8/holed-shadow/skip-true", "P8/holed-shadow/skip-false"
+    assert z[f"{b}/image"][..., 3].max() > 0.3
+    assert np.array_equal(z[f"{a}/image"].view(np.uint32), z[f"{b}/image"].view(np.uint32))
+    for r in range(8):
+        assert np.array_equal(z[f"{a}/grid{r}"], z[f"{b}/grid{r}"]), r
+    sent = _composite_rows(z, a)
+    assert sent[0][0] == 0 and sent[0][2] == 0            # rank 0: no bytes, no message
+
+
 def test_pipeline_every_method_gives_direct_send(pipeline):
     z, configs = pipeline
     same = 0
     for cfg in configs:
         name = cfg["name"]
+        if "holed-shadow" in name:
+            continue
         base = name.rsplit("/", 1)[0]
         img, ds = z[f"{name}/image"], z[f"{base}/direct-send-8/image"]
         P = cfg.get("ranks", 8)

@@ -3,6 +3,7 @@ MODEL.md) and against closed forms, on one rank."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -288,3 +289,35 @@ def test_directional_light_is_the_far_point_light_limit(device):
     want = ref.render(sun, vol, (0, 0, 0), (1, 1, 1))
     assert want[..., 3].max() > 0.3
     assert np.abs(img - want).max() <= MAX_ABS
+
+
+def test_transparent_block_does_no_work(device):
+    """A block the transfer function makes transparent everywhere (every owned
+    value below the first opaque point): with render.skip_empty it renders no
+    pixel (an empty rectangle: nothing to send) and its local shadow grid is
+    1 without a light march; with skip_empty off the kernels run and give the
+    same: a transparent image and T = 1 exactly (MODEL.md 2, 4)."""
+    vol = np.full((10, 9, 8), 0.1)
+    sc = scene_for("shadow", look_at=(3.5, 4.0, 4.5), position=(30.0, 20.0, 35.0),
+                   resolution=(6, 6, 6), points=SPARSE_POINTS)      # opacity 0 up to u = 0.45
+    skip = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
+    plain = OneBlock(device, dataclasses.replace(sc, render=dataclasses.replace(
+        sc.render, skip_empty=False)), whole_block(vol), (0.0, 1.0), skip_empty=False)
+    assert skip.db.transparent and not plain.db.transparent
+    rect, img = skip.render()
+    assert rect == (0, 0, 0, 0) and img.size == 0
+    prect, pimg = plain.render()
+    assert prect[2] > 0 and prect[3] > 0 and not pimg.any()
+    for r in (skip, plain):
+        r.shadow.compute(_NullTimer())
+        assert np.array_equal(r.read_shadow(), np.ones((6, 6, 6), np.float32))
+
+
+class _NullTimer:
+    from contextlib import nullcontext
+
+    def phase(self, *a, **k):
+        return self.nullcontext()
+
+    def add(self, *a, **k):
+        pass

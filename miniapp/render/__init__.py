@@ -59,6 +59,8 @@ class Renderer:
         s = self.scene
         frame = camera_frame(cam or s.camera)
         rect = screen_rect(frame, self.lo, self.hi)
+        if self.db.transparent:             # nothing to see: no pixel, no tile to send
+            rect = (0, 0, 0, 0)
         x, y, w, h = rect
         img = np.zeros((h, w, 4), dtype=np.float32)
         if w == 0 or h == 0:

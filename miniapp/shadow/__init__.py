@@ -32,7 +32,7 @@ class ShadowVolume:
 
     def __init__(self, dev: Device, db: DeviceBlock, scene, decomp: Decomposition, comm,
                  lights: DeviceLights | None = None):
-        self.dev, self.scene, self.decomp, self.comm = dev, scene, decomp, comm
+        self.dev, self.scene, self.decomp, self.comm, self.db = dev, scene, decomp, comm, db
         self.lights = lights or DeviceLights.upload(dev, scene.lights, db)
         res = scene.shadow.resolution
         lo, hi = db.block.bounds()
@@ -52,7 +52,12 @@ class ShadowVolume:
     def compute(self, timer) -> None:
         """Local, face exchange, global: the grid then holds T (MODEL.md 6)."""
         with timer.phase("shadow.local"):
-            self.local.run(self.grid, self.grid_t)
+            if self.db.transparent:        # no light sample has opacity: T = 1, exactly
+                n = 4 * int(np.prod(self.scene.shadow.resolution)) * self.lights.count
+                cl.enqueue_fill_buffer(self.dev.queue, self.grid, np.float32(1.0), 0, n)
+                self.dev.queue.finish()
+            else:
+                self.local.run(self.grid, self.grid_t)
         if self.traversal is None:
             timer.add("shadow.exchange", 0.0)
             timer.add("shadow.global", 0.0)
