@@ -389,6 +389,28 @@ def light_transmittance(field: Field, tf, light, points):
     return transmittance(field, tf, light.position, light.step, points)
 
 
+def light_origins(field: Field, light, points):
+    """Where the light ray to each point starts (MODEL.md 4): the point light,
+    or q = x - D d on a directional light's start plane."""
+    P = np.asarray(points, dtype=np.float64)
+    if getattr(light, "direction", None) is not None:
+        d = np.asarray(light.direction, dtype=np.float64)
+        D = (P - first_corner(field, d)) @ d
+        return P - D[..., None] * d
+    return np.broadcast_to(np.asarray(light.position, dtype=np.float64), P.shape)
+
+
+def crosses_other_domains(field: Field, origins, points, box_lo, box_hi):
+    """bool per point: does the light ray origins -> points enter the volume
+    before it enters the box [box_lo, box_hi] (so it crosses another domain:
+    the global phase's work)?  Else the box's local phase alone gives its T."""
+    d = np.asarray(points, dtype=np.float64) - origins     # the segment o + t d, t in [0, 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_vol, _ = _slab(origins, d, field.lo, field.hi)
+        t_box, _ = _slab(origins, d, np.asarray(box_lo, float), np.asarray(box_hi, float))
+    return np.maximum(t_vol, 0.0) < t_box - 1e-9
+
+
 def _march_light(field: Field, tf, origins, dirs, dist, ls):
     """prod(1 - a'_n) over the samples origins + k ls dirs, k >= 0, k ls < dist,
     inside the bounds (one ray per row)."""

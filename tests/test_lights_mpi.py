@@ -111,31 +111,6 @@ def test_exchanges_and_traversals_agree_for_every_light(job):
                 assert diff <= 1e-5, f"{ex}/{tr} rank {r} light {li}: {diff:.3g}"
 
 
-def _ray_origins(light, field, V):
-    """Where each vertex's light ray starts (MODEL.md 4)."""
-    if light.directional:
-        d = np.asarray(light.direction)
-        D = (V - R.first_corner(field, d)) @ d
-        return V - D[..., None] * d
-    return np.broadcast_to(np.asarray(light.position, float), V.shape)
-
-
-def _stays_in_box(o, x, lo, hi, field):
-    """Whether the part of the segment o -> x inside the volume lies in the
-    box [lo, hi], strictly away from the faces it shares with other blocks
-    (then the local phase
-    alone takes every light sample, and only float rounding is left)."""
-    d = x - o
-    t_in, _ = R._slab(o, d, field.lo, field.hi)
-    t_in = np.clip(t_in, 0.0, 1.0)
-    entry = o + t_in[..., None] * d
-    eps = 1e-6 * (hi - lo)
-    # on the volume's own bounds a face is no neighbour's: closed there
-    lo_ok = np.where(np.isclose(lo, field.lo), lo - eps, lo + eps)
-    hi_ok = np.where(np.isclose(hi, field.hi), hi + eps, hi - eps)
-    return np.all((entry > lo_ok) & (entry < hi_ok), axis=-1) | (t_in >= 1.0)
-
-
 # Measured on 8 ranks (PoCL CPU), vertices whose light ray crosses another
 # block: largest |T - exact T| and the mean, per light (point outside,
 # directional, point inside block 4, directional in the block planes); the
@@ -158,7 +133,7 @@ def test_every_lights_grid_near_exact_transmittance(job):
         grids = _grids(z, "shadow/allreduce/all-domains", r, 4)
         for l, (light, g) in enumerate(zip(sc.lights, grids)):
             e = np.abs(g - R.light_transmittance(field, sc.transfer_function, light, V))
-            stays = _stays_in_box(_ray_origins(light, field, V), V, lo, hi, field)
+            stays = ~R.crosses_other_domains(field, R.light_origins(field, light, V), V, lo, hi)
             own[l].append(e[stays])
             cross[l].append(e[~stays])
     for l in range(4):

@@ -304,12 +304,8 @@ def _crosses_others(light, box_lo, box_hi):
     work)?  Else the local phase alone gives its T."""
     L = np.asarray(light, float)
     V = R.grid_vertices((10, 10, 10), box_lo, box_hi)
-    d = V - L                                   # the segment L + t d, t in [0, 1]
-    vlo, vhi = np.array(ORIGIN), np.array(world(CUBE, np.array(CUBE) - 1))
-    with np.errstate(invalid="ignore"):
-        t_vol, _ = R._slab(L, d, vlo, vhi)
-        t_box, _ = R._slab(L, d, box_lo, box_hi)
-    return np.maximum(t_vol, 0.0) < t_box - 1e-9
+    field = R.Field(np.zeros(CUBE[::-1]), ORIGIN, SPACING)
+    return R.crosses_other_domains(field, np.broadcast_to(L, V.shape), V, box_lo, box_hi)
 
 
 # Every vertex of every rank's grid against the reference's exact T (float64,
