@@ -43,6 +43,14 @@ def occupancy(values: np.ndarray, points, tf_range) -> np.ndarray:
     v = values.astype(np.float32, copy=False)
     with np.errstate(invalid="ignore"):
         vmin, vmax = _macro_reduce(v, np.fmin), _macro_reduce(v, np.fmax)
+    return opaque_between(vmin, vmax, points, tf_range).astype(np.uint8)
+
+
+def opaque_between(vmin, vmax, points, tf_range) -> np.ndarray:
+    """bool: may the transfer function give opacity > 0 to some value in
+    [vmin, vmax] (elementwise; conservative, as `occupancy`)?  A NaN vmin
+    (no finite value) is transparent."""
+    vmin, vmax = np.asarray(vmin), np.asarray(vmax)
     smin, smax = tf_range
     inv = 1.0 / (smax - smin) if smax > smin else 0.0
     with np.errstate(invalid="ignore"):
@@ -57,7 +65,7 @@ def occupancy(values: np.ndarray, points, tf_range) -> np.ndarray:
         if max(a[i], a[i + 1]) > 0:
             occ |= (umin <= u[i + 1]) & (umax >= u[i])
     occ &= ~np.isnan(vmin)                               # all-NaN: transparent
-    return occ.astype(np.uint8)
+    return occ
 
 
 def tf_lookup(points, u: np.ndarray) -> np.ndarray:
@@ -119,14 +127,17 @@ class DeviceBlock:
         already on the device (a new transfer function for the same values)."""
         occ = (occupancy(block.values, tf.points, tf_range) if skip_empty
                else np.ones((1, 1, 1), np.uint8))
-        n_table = getattr(tf, "table", 0)
+        n_table = tf.table
         host = (tf_table(tf.points, n_table) if n_table
                 else np.asarray(tf.points, dtype=np.float32).ravel())
         pts = tf_points or dev.buffer(host)
         unit = tf.unit_distance if tf.unit_distance is not None else min(block.spacing)
         vol = vol if vol is not None else dev.buffer(block.values)
-        transparent = skip_empty and not occupancy(block.owned_values(), tf.points,
-                                                   tf_range).any()
+        own = block.owned_values()
+        with np.errstate(invalid="ignore"):          # one range over the owned vertices
+            transparent = skip_empty and not opaque_between(
+                np.fmin.reduce(own, axis=None), np.fmax.reduce(own, axis=None),
+                tf.points, tf_range)
         return cls(block, vol, _volume_t(block), pts,
                    tf_struct(n_table or len(tf.points), tf_range), dev.buffer(occ),
                    i4(occ.shape[::-1]), 1.0 - float(occ.mean()), unit, transparent)

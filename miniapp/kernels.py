@@ -132,6 +132,6 @@ def scene_defines(scene) -> dict:
     the volume: render.termination (ERT_TAU) and transfer_function.table
     (TF_TABLE); none for the defaults."""
     d = termination_defines(scene.render.termination)
-    if getattr(scene.transfer_function, "table", 0):
+    if scene.transfer_function.table:
         d["TF_TABLE"] = 1
     return d

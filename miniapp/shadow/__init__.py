@@ -17,7 +17,6 @@ from ..decomposition import Decomposition
 from ..device import Device
 from ..device_block import DeviceBlock, DeviceLights
 from ..kernels import grid_struct, scene_defines
-from ..registry import SHADOW_METHODS
 from .exchange import ExchangeResult, exit_faces, face_exchange, face_sizes, face_slices
 from .local import LOCAL_METHODS
 from .traversal import GlobalTraversal, block_grid_tables
@@ -38,8 +37,7 @@ class ShadowVolume:
         lo, hi = db.block.bounds()
         self.grid = dev.empty(4 * int(np.prod(res)) * self.lights.count)
         self.grid_t = grid_struct(res, lo, hi)
-        method = getattr(scene.shadow, "method", SHADOW_METHODS[0])
-        self.local = LOCAL_METHODS[method](dev, db, self.lights, scene_defines(scene),
+        self.local = LOCAL_METHODS[scene.shadow.method](dev, db, self.lights, scene_defines(scene),
                                            scene.shadow)
         self.traversal = (GlobalTraversal(dev, scene.shadow.traversal, decomp)
                           if comm.size > 1 else None)

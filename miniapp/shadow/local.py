@@ -81,7 +81,7 @@ class SweepLocal:
     def __init__(self, dev: Device, db: DeviceBlock, lights: DeviceLights,
                  defines: dict | None = None, spec=None):
         self.dev, self.db, self.lights = dev, db, lights
-        span = self.span = int(getattr(spec, "sweep_span", 2))
+        span = self.span = int(spec.sweep_span)
         self.kernel = dev.kernel("shadow_sweep.cl", "sweep_level",
                                  {**(defines or {}), "SWEEP_SPAN": int(span)})
         self.local = dev.local_size(self.kernel, "sweep_level", 1)
