@@ -89,15 +89,18 @@ def tf_lookup(points, u: np.ndarray) -> np.ndarray:
     return out
 
 
-def tf_table(points, n: int) -> np.ndarray:
-    """transfer_function.table: n float4 entries (r, g, b, tau1) at u = i / (n
-    - 1), tau1 = -log1p(-a) the optical depth per unit distance (inf at a =
-    1), flattened float32 (cl/common.h TF_TABLE)."""
+def tf_table(points, n: int, r_view: float | None = None) -> np.ndarray:
+    """transfer_function.table: n float4 entries (r, g, b, w) at u = i / (n
+    - 1), flattened float32 (cl/common.h TF_TABLE).  w is tau1 = -log1p(-a),
+    the optical depth per unit distance (inf at a = 1), for the light rays;
+    with `r_view` (render.step / unit_distance) it is the opacity of one view
+    step, a' = 1 - (1 - a)^r_view (MODEL.md 2), for the view table."""
     c = tf_lookup(points, np.linspace(0.0, 1.0, n))
     a = np.clip(c[:, 3], 0.0, 1.0)
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
         tau1 = np.where(a >= 1.0, np.inf, -np.log1p(-a))
-    return np.column_stack([c[:, :3], tau1]).astype(np.float32).ravel()
+        w = tau1 if r_view is None else np.where(a >= 1.0, 1.0, -np.expm1(-r_view * tau1))
+    return np.column_stack([c[:, :3], w]).astype(np.float32).ravel()
 
 
 @dataclass

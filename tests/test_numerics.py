@@ -327,6 +327,63 @@ def test_early_termination_is_an_absolute_error(probe):
     assert np.all(T >= T64)
 
 
+# transfer_function.table: the view transmittance is a running float32
+# product, T *= 1 - a' (cl/common.h ray_acc_add with TF_TABLE).  Each factor
+# is rounded to float32 (absolute 2^-25 near 1) and each product once more,
+# so after n samples |T - (1 - a')^n| <= n 2^-23 T at worst (docs/numerics.md
+# 2); thin samples carry the first as a bias: a' = 1e-6 is held as 1.0133e-6.
+
+
+@pytest.fixture(scope="module")
+def probe_table(device):
+    src = PROBE.read_text().replace('#include "common.h"', HEADER)
+    prg = cl.Program(device.context, src).build(options=["-DTF_TABLE=1"])
+    return device, cl.Kernel(prg, "p_accumulate_table")
+
+
+def accumulate_table(probe_table, ap, n, ert):
+    dev, k = probe_table
+    ap, n = (np.ascontiguousarray(x).ravel() for x in
+             np.broadcast_arrays(np.asarray(ap, F32), np.asarray(n, np.int32)))
+    m = ap.size
+    outs = [dev.empty(4 * m) for _ in range(3)]
+    k(dev.queue, (m,), None, dev.buffer(ap), dev.buffer(n), np.int32(ert), *outs)
+    res = [np.empty(m, dt) for dt in (F32, F32, np.int32)]
+    for h, b in zip(res, outs):
+        cl.enqueue_copy(dev.queue, h, b)
+    dev.queue.finish()
+    return res
+
+
+@pytest.mark.parametrize("ap", [1e-6, 1e-4, 1e-2, 0.3, 0.999999])
+def test_table_path_transmittance_is_a_bounded_product(probe_table, ap):
+    n = 10_000 if ap < 0.1 else 20
+    T, A, used = accumulate_table(probe_table, ap, n, 0)
+    T64 = (1.0 - np.float64(F32(ap))) ** n
+    err = abs(float(T[0]) - T64)
+    measured(f"table.T.abs.a'={ap:g}", err)
+    assert used[0] == n
+    # (+ n 2^-149: below FLT_MIN the product is subnormal, absolute spacing 2^-149)
+    assert err <= n * 2.0 ** -23 * T64 + n * 2.0 ** -149, err
+    assert A[0] == F32(1) - T[0]
+    # With early termination it stops once T < 1e-6: what it leaves out is
+    # below that.
+    T, A, used = accumulate_table(probe_table, ap, n, 1)
+    if T64 < ERT_T:
+        assert used[0] < n and T[0] < ERT_T and abs(A[0] - (1 - T64)) < ERT_T + 4 * U
+    else:
+        assert used[0] == n
+
+
+def test_table_path_opaque_and_clear_samples_are_exact(probe_table):
+    T, A, used = accumulate_table(probe_table, [1.0, 0.0, 0.5], [3, 10_000, 1], 0)
+    assert T[0] == 0.0 and A[0] == 1.0         # a' = 1 absorbs: T = 0 exactly
+    assert T[1] == 1.0 and A[1] == 0.0         # a' = 0 leaves T = 1
+    assert T[2] == 0.5 and A[2] == 0.5
+    T, A, used = accumulate_table(probe_table, [1.0], [5], 1)
+    assert used[0] == 1                         # stops at the opaque sample
+
+
 _a = st.one_of(st.floats(0.0, 1.0), st.sampled_from([0.0, 1.0, 1e-8, 1e-6, 0.999999]))
 _r = st.one_of(st.floats(1e-6, 1e3), st.floats(-6.0, 3.0).map(lambda e: 10.0 ** e))
 _n = st.one_of(st.integers(1, 10_000), st.sampled_from([1, 2, 3, 10_000]))

@@ -79,14 +79,16 @@ def _with_tf(sc, **kw):
 
 
 # transfer_function.table = N against the float64 model (which evaluates the
-# exact function per sample): the largest |RGBA difference| over none, shadow
-# and phong, measured on this scene (the exact function: about 1e-6, float
-# rounding): 256 entries 2.7e-4, 1024 1.8e-5, 4096 1.1e-5 (none is the
-# largest; shadow and phong 1.4e-4, 1e-5, 4e-6).
+# exact function per sample): the largest |RGBA difference| over none, shadow,
+# phong and exact, measured on this scene (the exact function: about 1e-6,
+# float rounding): 256 entries 2.7e-4, 1024 1.8e-5, 4096 1.1e-5 (none is the
+# largest; shadow, phong and exact 1.4e-4, 1e-5, 4e-6).  The view rays read
+# the view table (a' folded in, T a running product), the light rays the
+# depth table (tau1).
 TABLE_MEASURED = {256: 2.7e-4, 1024: 1.8e-5, 4096: 1.1e-5}
 
 
-@pytest.mark.parametrize("shading", ["none", "shadow", "phong"])
+@pytest.mark.parametrize("shading", ["none", "shadow", "phong", "exact"])
 def test_tf_table_error_shrinks_with_its_resolution(device, shading):
     """A table of N entries with the opacity correction folded in: its
     error against the model falls with N (linear interpolation of the

@@ -263,25 +263,48 @@ inline float optical_depth(float a, float r)
  * (r, g, b, tau1) at u = i / (N - 1), tau1 = -log1p(-a) the optical depth per
  * unit distance, interpolated linearly: no search over the points and no
  * log1p per sample, tau = r * tau1 (docs/performance.md gives its error).
- * An infinite tau1 (a = 1) stays infinite wherever it has weight. */
+ * An infinite tau1 (a = 1) stays infinite wherever it has weight.  View
+ * rays read a second table of the same N points (view_sample), whose w is
+ * the opacity of one view step, a' = 1 - (1 - a)^r_view, folded in on the
+ * host: no transcendental per view sample at all. */
 #ifdef TF_TABLE
-inline float4 tf_sample(__constant const float *pts, const tf_t *tf, float s)
+inline float4 tf_table_at(__constant const float *tab, const tf_t *tf, float s)
 {
     if (isnan(s)) return (float4)(0.0f);
     float u = clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f);
     float x = u * (float)(tf->n - 1);
     int i = min((int)x, tf->n - 2);
     float f = x - (float)i;
-    float4 a = vload4(i, pts), b = vload4(i + 1, pts);
+    float4 a = vload4(i, tab), b = vload4(i + 1, tab);
     float4 c;
     c.xyz = mix(a.xyz, b.xyz, f);
     c.w = f == 0.0f ? a.w : (f == 1.0f ? b.w : (1.0f - f) * a.w + f * b.w);
     return c;
 }
 
+inline float4 tf_sample(__constant const float *pts, const tf_t *tf, float s)
+{
+    return tf_table_at(pts, tf, s);
+}
+
 inline float sample_depth(float tau1, float r)
 {
     return tau1 * r;
+}
+
+/* The render kernel's extra argument, the view table, and its name there. */
+#define VIEW_TABLE_ARG __constant const float *vtab,
+#define VIEW_TABLE vtab
+inline float4 view_sample(__constant const float *pts, __constant const float *vtab,
+                          const tf_t *tf, float s)
+{
+    return tf_table_at(vtab, tf, s);
+}
+
+/* What ray_acc_add takes of a view sample of opacity w: a' itself. */
+inline float view_step(float w, float r)
+{
+    return w;
 }
 #else
 inline float4 tf_sample(__constant const float *pts, const tf_t *tf, float s)
@@ -290,6 +313,20 @@ inline float4 tf_sample(__constant const float *pts, const tf_t *tf, float s)
 }
 
 inline float sample_depth(float a, float r)
+{
+    return optical_depth(a, r);
+}
+
+#define VIEW_TABLE_ARG
+#define VIEW_TABLE 0
+inline float4 view_sample(__constant const float *pts, __constant const float *unused,
+                          const tf_t *tf, float s)
+{
+    return tf_lookup(pts, tf, s);
+}
+
+/* What ray_acc_add takes of a view sample of opacity a: its optical depth. */
+inline float view_step(float a, float r)
 {
     return optical_depth(a, r);
 }
@@ -311,10 +348,13 @@ inline void kahan_add(float *sum, float *comp, float x)
 /* Front-to-back compositing along a view ray (MODEL.md 3), premultiplied:
  * C += (1 - A) a'_k c_k with 1 - A = exp(-tau), tau the compensated optical
  * depth in front of the sample.  Every kernel and probe accumulates through
- * these. */
+ * these.  With TF_TABLE the transmittance is a running product instead, T *=
+ * 1 - a'_k, a'_k read from the view table (no exp, expm1 or compensated
+ * sum per sample; docs/performance.md 2 gives its error). */
 typedef struct {
     float3 C;
-    float tau, comp;
+    float tau, comp;   /* the exact path's compensated optical depth */
+    float T;           /* TF_TABLE: the transmittance in front */
 } ray_acc_t;
 
 inline ray_acc_t ray_acc_init(void)
@@ -323,11 +363,27 @@ inline ray_acc_t ray_acc_init(void)
     a.C = (float3)(0.0f);
     a.tau = 0.0f;
     a.comp = 0.0f;
+    a.T = 1.0f;
     return a;
 }
 
-/* Add a sample of optical depth tk and colour rgb; returns 1 once the ray
- * may stop (early termination, ERT_TAU). */
+#ifdef TF_TABLE
+/* Add a sample of step opacity ak (view_step) and colour rgb; returns 1
+ * once the ray may stop (T below exp(-ERT_TAU)). */
+inline int ray_acc_add(ray_acc_t *a, float ak, float3 rgb)
+{
+    a->C += a->T * ak * rgb;                 /* (1 - A) a'_k c_k, MODEL.md 3 */
+    a->T *= 1.0f - ak;
+    return a->T < exp(-ERT_TAU);
+}
+
+inline float4 ray_acc_result(const ray_acc_t *a)
+{
+    return (float4)(a->C, 1.0f - a->T);
+}
+#else
+/* Add a sample of optical depth tk (view_step) and colour rgb; returns 1
+ * once the ray may stop (early termination, ERT_TAU). */
 inline int ray_acc_add(ray_acc_t *a, float tk, float3 rgb)
 {
     float ak = -expm1(-tk);                  /* a'_k, MODEL.md 2 */
@@ -340,6 +396,7 @@ inline float4 ray_acc_result(const ray_acc_t *a)
 {
     return (float4)(a->C, -expm1(-a->tau));
 }
+#endif
 
 /* Ray-box clipping with the slab method: returns 1 and [t0, t1] (t1 >= t0)
  * if the ray o + t d meets the closed box [lo, hi].  A zero direction

@@ -31,6 +31,7 @@ __kernel void render(
     __constant const float *tf_pts, tf_t tf,
     __global const uchar *occ, int4 mdim,
     camera_t cam,
+    VIEW_TABLE_ARG
     SHADING_ARGS
     __global float4 *out)
 {
@@ -64,7 +65,7 @@ __kernel void render(
 #ifdef COUNT_SAMPLES
             ++nsamp;
 #endif
-            float4 c = tf_sample(tf_pts, &tf, sample_volume(vol, &v, g));
+            float4 c = view_sample(tf_pts, VIEW_TABLE, &tf, sample_volume(vol, &v, g));
             if (!(c.w > 0.0f)) {                 /* transparent: no shading work, */
                 next = skip_empty(&sk, &v, g, o, dir, cam.step, k);   /* and skip empty space */
                 continue;
@@ -113,7 +114,7 @@ __kernel void render(
                 rgb *= cam.ambient;
             }
 #endif
-            if (ray_acc_add(&acc, sample_depth(c.w, cam.r_view), rgb)) break;
+            if (ray_acc_add(&acc, view_step(c.w, cam.r_view), rgb)) break;
         }
         result = ray_acc_result(&acc);
 #ifdef COUNT_SAMPLES

@@ -13,7 +13,7 @@ import numpy as np
 import pyopencl as cl
 
 from ..device import Device
-from ..device_block import DeviceBlock
+from ..device_block import DeviceBlock, tf_table
 from ..errors import DeviceError
 from ..kernels import camera_struct, i4, f4, phong_struct, scene_defines
 from ..scene import Camera, Scene
@@ -37,6 +37,18 @@ class Renderer:
         self.kernel = dev.kernel("render.cl", "render", self.defines)
         self.local = dev.local_size(self.kernel, "render", 2)
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
+        # transfer_function.table: the view table, opacity folded in for the
+        # scene's step (cl/common.h view_sample).
+        n_table = scene.transfer_function.table
+        self.view_table = (dev.buffer(tf_table(scene.transfer_function.points, n_table,
+                                               float(db.ratio(scene.render.step))))
+                           if n_table else None)
+
+    def _args(self, camera, out) -> list:
+        """The kernel's arguments: the block's, the camera, the view table
+        (with transfer_function.table), this mode's, the output."""
+        view = [self.view_table] if self.view_table is not None else []
+        return [*self.db.args, camera, *view, *self.mode_args(), out]
 
     def warm(self) -> None:
         """Compile the kernel for its launch shape now (build), not in the
@@ -46,8 +58,7 @@ class Renderer:
                                self.db.ratio(s.render.step), s.render.ambient)
         if self._out is None:
             self._out = (self.dev.empty(16), 16)
-        self.dev.warm(self.kernel, self.local, *self.db.args, camera, *self.mode_args(),
-                      self._out[0])
+        self.dev.warm(self.kernel, self.local, *self._args(camera, self._out[0]))
 
     def mode_args(self) -> list:
         """The arguments after the camera that this mode's kernel takes."""
@@ -69,8 +80,7 @@ class Renderer:
             self._out = (self.dev.empty(img.nbytes), img.nbytes)
         camera = camera_struct(frame, rect, s.render.step, self.db.ratio(s.render.step),
                                s.render.ambient)
-        self.dev.launch(self.kernel, (w, h), self.local, *self.db.args, camera,
-                        *self.mode_args(), self._out[0])
+        self.dev.launch(self.kernel, (w, h), self.local, *self._args(camera, self._out[0]))
         cl.enqueue_copy(self.dev.queue, img, self._out[0])
         self.dev.queue.finish()
         return rect, img
@@ -90,7 +100,7 @@ class Renderer:
         out = self.dev.empty(img.nbytes)
         camera = camera_struct(frame, rect, s.render.step, self.db.ratio(s.render.step),
                                s.render.ambient)
-        self.dev.launch(k, (w, h), self.local, *self.db.args, camera, *self.mode_args(), out)
+        self.dev.launch(k, (w, h), self.local, *self._args(camera, out))
         cl.enqueue_copy(self.dev.queue, img, out)
         self.dev.queue.finish()
         return int(img[..., 3].astype(np.int64).sum())

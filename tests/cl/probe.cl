@@ -107,3 +107,23 @@ __kernel void p_light(__global const float *vol, volume_t v, __constant const fl
     int i = get_global_id(0);
     T[i] = exp(-light_depth(vol, &v, pts, &tf, &light, vload3(i, x)));
 }
+
+#ifdef TF_TABLE
+/* The table path's view accumulation (transfer_function.table): n equal
+ * samples of step opacity a' (view_step of a view-table sample), white: the
+ * transmittance as a running product, the opacity render.cl writes, and the
+ * samples taken; ert != 0 stops where the render kernel stops. */
+__kernel void p_accumulate_table(__global const float *ap, __global const int *n, int ert,
+                                 __global float *T, __global float *A, __global int *used)
+{
+    int i = get_global_id(0);
+    ray_acc_t acc = ray_acc_init();
+    int k = 0;
+    for (; k < n[i]; ++k) {
+        if (ray_acc_add(&acc, view_step(ap[i], 0.0f), (float3)(1.0f)) && ert) { ++k; break; }
+    }
+    T[i] = acc.T;
+    A[i] = ray_acc_result(&acc).w;
+    used[i] = k;
+}
+#endif
