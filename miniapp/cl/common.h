@@ -437,10 +437,16 @@ inline void owned_box(const volume_t *v, float3 *lo, float3 *hi)
 
 /* Empty-space skipping: the held vertices are cut into macrocells of MACRO
  * cells a side; occ[m] is 0 where the transfer function gives opacity 0 to
- * every value in macrocell m (render.py `occupancy`, conservative), so a ray
- * may jump over the samples it has inside m: they would all have a' = 0 and
- * change nothing.  The jump stops one step short of the macrocell's exit,
- * so rounding never skips a sample beyond it. */
+ * every value in macrocell m (device_block.py `occupancy`, conservative).
+ * A sample whose own index g falls in such a macrocell is transparent
+ * whatever its value: the cell it interpolates (cell_at: floor(l), l = g -
+ * off) lies inside macrocell floor(l / MACRO), the division by a power of
+ * two being exact, so it needs no fetch.  After a transparent sample a ray
+ * checks the macrocell of each next sample first (empty_macrocell, one byte
+ * read) and jumps over an empty one (macrocell_jump, once per macrocell);
+ * the jump stops one step short of the exit, so rounding never carries it
+ * past a sample beyond.  The samples it passes over are transparent: the
+ * image is the one without skipping, to the bit. */
 #ifndef MACRO
 #define MACRO 8
 #endif
@@ -450,15 +456,24 @@ typedef struct {
     int4 mdim;                   /* macrocells per axis */
 } skip_t;
 
-/* The first k' > k worth sampling after sample k at g on the ray o + t d,
- * or k + 1 if g's macrocell is not empty. */
-inline int skip_empty(const skip_t *sk, const volume_t *v, float3 g, float3 o, float3 d,
-                      float step, int k)
+/* The macrocell (flat index) of the cell that index g samples if it is
+ * empty, else -1 (and always -1 without skipping). */
+inline int empty_macrocell(const skip_t *sk, const volume_t *v, float3 g)
 {
-    if (sk->occ == 0) return k + 1;
+    if (sk->occ == 0) return -1;
     int3 m = clamp(convert_int3(floor((g - convert_float3(v->off.xyz)) / (float)MACRO)),
                    (int3)(0), sk->mdim.xyz - 1);
-    if (sk->occ[m.x + sk->mdim.x * (m.y + sk->mdim.y * m.z)]) return k + 1;
+    int f = m.x + sk->mdim.x * (m.y + sk->mdim.y * m.z);
+    return sk->occ[f] ? -1 : f;
+}
+
+/* From sample k of the ray o + t d inside empty macrocell f: the sample to
+ * go on from, one step short of the macrocell's exit (at least k + 1). */
+inline int macrocell_jump(const skip_t *sk, const volume_t *v, int f, float3 o, float3 d,
+                          float step, int k)
+{
+    int3 m = (int3)(f % sk->mdim.x, (f / sk->mdim.x) % sk->mdim.y,
+                    f / (sk->mdim.x * sk->mdim.y));
     float3 sp = 1.0f / v->inv_spacing.xyz;
     float3 ilo = convert_float3(v->off.xyz + m * MACRO);
     float3 ihi = fmin(ilo + (float)MACRO, convert_float3(v->off.xyz + v->dim.xyz - 1));
@@ -466,6 +481,31 @@ inline int skip_empty(const skip_t *sk, const volume_t *v, float3 g, float3 o, f
     if (!clip_ray(o, d, v->origin.xyz + ilo * sp, v->origin.xyz + ihi * sp, &t0, &t1))
         return k + 1;
     return max(k + 1, (int)floor(t1 / step) - 1);
+}
+
+/* A ray's skipping state: `on` after a transparent sample (check the
+ * macrocell before fetching), `last` the macrocell last jumped from. */
+typedef struct {
+    int on, last;
+} skip_state_t;
+
+inline skip_state_t skip_start(void)
+{
+    skip_state_t s = {0, -1};
+    return s;
+}
+
+/* Before fetching sample k at index g: 1 if it lies in an empty macrocell
+ * (then *next is where to go on: a jump, once per macrocell), else 0. */
+inline int skip_sample(skip_state_t *s, const skip_t *sk, const volume_t *v, float3 g,
+                       float3 o, float3 d, float step, int k, int *next)
+{
+    if (!s->on) return 0;
+    int f = empty_macrocell(sk, v, g);
+    if (f < 0) { s->on = 0; return 0; }
+    *next = f == s->last ? k + 1 : macrocell_jump(sk, v, f, o, d, step, k);
+    s->last = f;
+    return 1;
 }
 
 /* Optical depth along the light ray o + s dir, 0 <= s < dist, through the
@@ -488,18 +528,20 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
     int k0 = max(0, (int)floor(t0 / step) - 1);
     int k1 = (int)ceil(t1 / step) + 1;
     float tau = 0.0f, comp = 0.0f;
-    for (int k = k0; k <= k1;) {
+    skip_state_t skip = skip_start();
+    for (int k = k0, next = k0; k <= k1; k = next) {
+        next = k + 1;
         if (!((float)k * step < dist)) break;
         float3 p = ray_point(o, dir, k, step);
         float3 g = world_to_index(v, p);
-        if (!owns(v, g, dir)) { ++k; continue; }
+        if (!owns(v, g, dir)) continue;
+        if (skip_sample(&skip, sk, v, g, o, dir, step, k, &next)) continue;
         float a = tf_sample(pts, tf, sample_volume(vol, v, g)).w;
         if (a > 0.0f) {
             kahan_add(&tau, &comp, sample_depth(a, r));
             if (tau > ERT_TAU) break;
-            ++k;
         } else {
-            k = skip_empty(sk, v, g, o, dir, step, k);
+            skip.on = 1;                     /* transparent: look for empty space */
         }
     }
     return tau;

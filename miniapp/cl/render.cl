@@ -53,6 +53,7 @@ __kernel void render(
         skip_t wsk = {wocc, wmdim};
 #endif
         skip_t sk = {occ, mdim};
+        skip_state_t skip = skip_start();
         ray_acc_t acc = ray_acc_init();
 #ifdef COUNT_SAMPLES
         int nsamp = 0;                           /* miniapp-bench: samples taken */
@@ -62,12 +63,13 @@ __kernel void render(
             float3 p = ray_point(o, dir, k, cam.step);
             float3 g = world_to_index(&v, p);
             if (!owns(&v, g, dir)) continue;
+            if (skip_sample(&skip, &sk, &v, g, o, dir, cam.step, k, &next)) continue;
 #ifdef COUNT_SAMPLES
             ++nsamp;
 #endif
             float4 c = view_sample(tf_pts, VIEW_TABLE, &tf, sample_volume(vol, &v, g));
             if (!(c.w > 0.0f)) {                 /* transparent: no shading work, */
-                next = skip_empty(&sk, &v, g, o, dir, cam.step, k);   /* and skip empty space */
+                skip.on = 1;                     /* and look for empty space */
                 continue;
             }
             float3 rgb = c.xyz;
