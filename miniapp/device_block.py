@@ -122,6 +122,8 @@ class DeviceBlock:
     # and its local transmittance is 1 everywhere (no work for transparent
     # space; the images are the same to the bit).
     transparent: bool = False
+    points: tuple = ()            # the transfer function's points and resolved range,
+    tf_range: tuple = (0.0, 1.0)  # for host-side opacity tests (opaque_between)
 
     @classmethod
     def upload(cls, dev: Device, block: Block, tf, tf_range, skip_empty: bool = True,
@@ -145,7 +147,8 @@ class DeviceBlock:
                 tf.points, tf_range)
         return cls(block, vol, _volume_t(block), pts,
                    tf_struct(n_table or len(tf.points), tf_range), dev.buffer(occ),
-                   i4(occ.shape[::-1]), 1.0 - float(occ.mean()), unit, transparent)
+                   i4(occ.shape[::-1]), 1.0 - float(occ.mean()), unit, transparent,
+                   tuple(map(tuple, tf.points)), tuple(tf_range))
 
     @property
     def args(self) -> list:

@@ -39,3 +39,58 @@ def test_macrocell_ranges_match_a_loop_over_every_macrocell(shape, fn):
     np.testing.assert_array_equal(got, want)
     if v.size > 300:
         assert np.isnan(got[0, 0, 0])
+
+
+# ---------------------------------------------------------------------------
+# shadow.skip_hidden: the vertices a visible sample may read (shadow/local.py
+# visible_vertices), held against the float64 model's opacity at points
+# sampled densely in every shadow cell of every block.
+
+def _sparse_field(shape=(21, 18, 25)):
+    nz, ny, nx = shape
+    z, y, x = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
+    v = np.exp(-((x - 6.0) ** 2 + (y - 5.0) ** 2 + (z - 14.0) ** 2) / 8.0)
+    v += 0.8 * np.exp(-((x - 19.0) ** 2 + (y - 12.0) ** 2 + (z - 4.0) ** 2) / 5.0)
+    return v.astype(np.float32)
+
+
+@pytest.mark.parametrize("blocks", [(1, 1, 1), (2, 2, 1), (1, 2, 3)])
+@pytest.mark.parametrize("res", [(9, 7, 8), (17, 17, 17)])
+def test_visible_vertices_hold_every_cell_a_visible_sample_reads(device, blocks, res):
+    import reference as ref
+    from blocks import blocks_of
+    from miniapp.device_block import DeviceBlock
+    from miniapp.scene import TransferFunction
+    from miniapp.shadow.local import visible_vertices
+    vol = _sparse_field()
+    origin, spacing = (-2.0, 1.0, 0.5), (1.0, 0.75, 1.25)
+    points = ((0.0, 0, 0, 0, 0), (0.3, 1, 1, 1, 0.0), (1.0, 1, 1, 1, 0.8))
+    tf = TransferFunction((0.0, 1.0), None, points)
+    field = ref.Field(vol, origin, spacing)
+    _, parts = blocks_of(vol, blocks, origin, spacing)
+    rng = np.random.default_rng(7)
+    L, W, H = res
+    hidden = 0
+    for b in parts:
+        db = DeviceBlock.upload(device, b, tf, (0.0, 1.0))
+        need = visible_vertices(db, res, exchanged=False).reshape(H, W, L).astype(bool)
+        lo, hi = b.bounds()
+        h = (hi - lo) / (np.array(res) - 1)
+        # 40 points in every shadow cell, plus its corners and face centres.
+        cells = np.stack(np.meshgrid(np.arange(L - 1), np.arange(W - 1), np.arange(H - 1),
+                                     indexing="ij"), -1).reshape(-1, 3)
+        frac = np.concatenate([rng.uniform(0, 1, (40, 3)),
+                               np.array(list(itertools.product((0, 1), repeat=3)), float),
+                               np.array([[.5, .5, 0], [.5, .5, 1], [0, .5, .5], [1, .5, .5]])])
+        pts = lo + (cells[:, None, :] + frac[None]) * h
+        vals, inside = field.value(pts.reshape(-1, 3))
+        _, a = ref.tf_lookup(ref.scalar_to_u(vals, (0.0, 1.0)), points)
+        seen = (np.nan_to_num(a) > 0).reshape(len(cells), -1).any(axis=1)
+        for (i, j, k) in cells[seen]:
+            assert need[k:k + 2, j:j + 2, i:i + 2].all(), (b.lo, (i, j, k))
+        hidden += int((~need).sum())
+        # P ranks: the faces are always computed (the other ranks read them).
+        faces = visible_vertices(db, res, exchanged=True).reshape(H, W, L).astype(bool)
+        assert faces[0].all() and faces[-1].all() and faces[:, 0].all() and faces[:, :, -1].all()
+        assert (faces >= need).all()
+    assert hidden > 0                     # a sparse field: something is skipped

@@ -266,6 +266,13 @@ def shadow_job(work):
                                 "set": [f"light.position={toml_vec(lp)}", f'shadow.exchange="{ex}"',
                                         f'shadow.traversal="{tr}"', 'render.shading="shadow"',
                                         'shadow.method="sweep"', "camera.width=8", "camera.height=8"]})
+    # shadow.skip_hidden (issue 8), with and without, a 24^2 image.
+    for ln in ("outside", "inside"):
+        for skip in ("false", "true"):
+            configs.append({"name": f"{ln}/hidden-{skip}",
+                            "set": [f"light.position={toml_vec(lights[ln])}",
+                                    'render.shading="shadow"', f"shadow.skip_hidden={skip}",
+                                    "camera.width=24", "camera.height=24"]})
     cfg = work.root / "shadow-configs.json"
     cfg.write_text(json.dumps(configs))
     out = work.root / "shadow-job.npz"
@@ -276,6 +283,26 @@ def shadow_job(work):
     bounds = [z[f"{configs[0]['name']}/bounds{r}"] for r in range(8)]
     assert tuple(z[f"{configs[0]['name']}/blocks"]) == (2, 2, 2)
     return lights, grids, bounds
+
+
+@pytest.mark.parametrize("light", ["outside", "inside"])
+def test_skip_hidden_marches_only_what_visible_samples_read(work, shadow_job, light):
+    """shadow.skip_hidden on 8 ranks: the image is the same to the bit; the
+    vertices computed hold the same T to the bit, the others NaN, and every
+    grid's faces (which the other ranks read) are computed."""
+    z = np.load(work.root / "shadow-job.npz")
+    on, off = f"{light}/hidden-true", f"{light}/hidden-false"
+    assert z[f"{off}/image"][..., 3].max() > 0.1
+    np.testing.assert_array_equal(z[f"{on}/image"], z[f"{off}/image"])
+    skipped = 0
+    for r in range(8):
+        g, want = z[f"{on}/grid{r}"], z[f"{off}/grid{r}"]
+        done = ~np.isnan(g)
+        np.testing.assert_array_equal(g[done], want[done])
+        for face in (g[0], g[-1], g[:, 0], g[:, -1], g[:, :, 0], g[:, :, -1]):
+            assert not np.isnan(face).any()
+        skipped += int((~done).sum())
+    assert skipped > 0
 
 
 @pytest.mark.parametrize("light", ["outside", "face", "corner", "inside"])

@@ -106,3 +106,22 @@ def test_tf_table_error_shrinks_with_its_resolution(device, shading):
     for n, e in errs.items():
         assert e <= 1.5 * TABLE_MEASURED[n] + MAX_ABS, (n, errs)
     assert errs[4096] < errs[256], errs
+
+
+def test_skip_hidden_one_rank_same_image_fewer_rays(device):
+    """shadow.skip_hidden on one rank: the image is the same to the bit, and
+    the vertices it leaves out (NaN) are those visible_vertices drops."""
+    vol = blob_volume()
+    pts = ((0.0, 0.0, 0.0, 0.0, 0.0), (0.45, 0.9, 0.5, 0.1, 0.0), (1.0, 1.0, 1.0, 1.0, 0.9))
+    base = scene_for("shadow", points=pts)
+    out = {}
+    for skip in (False, True):
+        sc = dataclasses.replace(base, shadow=dataclasses.replace(base.shadow, skip_hidden=skip))
+        img, r = kernel_render(device, sc, vol)
+        out[skip] = (img, r.read_shadow(), r.shadow.local)
+    np.testing.assert_array_equal(out[True][0], out[False][0])
+    assert out[False][0][..., 3].max() > 0.2
+    grid, full, local = out[True][1], out[False][1], out[True][2]
+    done = ~np.isnan(grid)
+    np.testing.assert_array_equal(grid[done], full[done])
+    assert 0.0 < local.needed_fraction < 0.9 and np.isclose(done.mean(), local.needed_fraction)

@@ -995,8 +995,9 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     assert ("camera", "fov") in covered and ("device", None) in covered
     expected = sum(len(dataclasses.fields(spec.cls)) if spec.cls else 1
                    for spec in S._SECTIONS.values())
-    assert len(covered) == expected == 34      # 25 + light direction, intensity + composite method, radix
-    #   + render skip_empty, termination + shadow method, sweep_span + transfer_function table
+    assert len(covered) == expected == 35      # 25 + light direction, intensity + composite method, radix
+    #   + render skip_empty, termination + shadow method, sweep_span, skip_hidden
+    #   + transfer_function table
 
 
 @pytest.mark.parametrize("override", [
@@ -1005,7 +1006,8 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     "light.position=[-100, 250, 61]", "light.step=0.25", "shadow.resolution=[64, 64, 65]",
     "shadow.exchange=allgather", "shadow.traversal=all-domains",
     "render.skip_empty=false", "render.termination=0.001", "render.termination=0",
-    "shadow.method=sweep", "shadow.sweep_span=4", "transfer_function.table=1024",
+    "shadow.method=sweep", "shadow.sweep_span=4", "shadow.skip_hidden=true",
+    "transfer_function.table=1024",
     "transfer_function.range=auto", "transfer_function.unit_distance=2",
     "transfer_function.points=[[0, 0, 0, 0, 0], [1, 1, 1, 1, 0.7]]",
     "volume.file=inputs/other.h5", "volume.dataset=/other", "volume.spacing=[1, 1, 2]",
@@ -1023,7 +1025,7 @@ KNOWN_NAMES = sorted({"volume", "transfer_function", "camera", "render", "light"
                       "phong", "device", "file", "dataset", "origin", "spacing", "range",
                       "unit_distance", "points", "position", "look_at", "up", "fov", "width",
                       "height", "shading", "step", "ambient", "resolution", "exchange",
-                      "traversal", "method", "sweep_span", "table", "skip_empty", "termination", "diffuse", "specular", "shininess", "select"})
+                      "traversal", "method", "sweep_span", "skip_hidden", "table", "skip_empty", "termination", "diffuse", "specular", "shininess", "select"})
 KNOWN_WORDS = [*SHADING_MODES, "auto", *EXCHANGE_MODES, *TRAVERSALS, "0:0", "", "/data", "x.h5"]
 
 _text = st.text(st.characters(exclude_categories=("Cs",)), max_size=12)

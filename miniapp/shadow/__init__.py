@@ -38,7 +38,7 @@ class ShadowVolume:
         self.grid = dev.empty(4 * int(np.prod(res)) * self.lights.count)
         self.grid_t = grid_struct(res, lo, hi)
         self.local = LOCAL_METHODS[scene.shadow.method](dev, db, self.lights, scene_defines(scene),
-                                           scene.shadow)
+                                                        scene.shadow, exchanged=comm.size > 1)
         self.traversal = (GlobalTraversal(dev, scene.shadow.traversal, decomp)
                           if comm.size > 1 else None)
         # Every kernel compiled for its launch shape here, in build (PoCL

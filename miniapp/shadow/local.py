@@ -12,7 +12,7 @@ import numpy as np
 import pyopencl as cl
 
 from ..device import Device
-from ..device_block import DeviceBlock, DeviceLights
+from ..device_block import DeviceBlock, DeviceLights, opaque_between
 
 
 def empty_grid(grid_t):
@@ -22,29 +22,103 @@ def empty_grid(grid_t):
     return g
 
 
+def _fold_ranges(values: np.ndarray, axis: int, first: np.ndarray, last: np.ndarray, fn):
+    """fn (np.fmin or np.fmax) along `axis` over index ranges first[c] ..
+    last[c] (inclusive, possibly overlapping): one slice per c."""
+    acc = np.take(values, first, axis=axis)
+    for j in range(1, int((last - first).max()) + 1):
+        acc = fn(acc, np.take(values, np.minimum(first + j, last), axis=axis))
+    return acc
+
+
+def visible_vertices(db: DeviceBlock, res, exchanged: bool) -> np.ndarray:
+    """shadow.skip_hidden: uint8 per shadow-grid vertex (x fastest), 1 where
+    a visible sample may read it.  A sample reads the 8 vertices of the
+    shadow cell it falls in (shadow_lookup), and is visible only if its
+    opacity is > 0; its value interpolates the volume vertices around it.
+    So a cell is needed if the transfer function may give opacity to some
+    value of the volume vertices under it, one vertex wider on every side
+    (float rounding at cell faces); a vertex is needed if a cell around it
+    is.  With `exchanged` (P ranks) the grid's faces are needed too: the
+    other ranks read them (paper 3.2.2)."""
+    b = db.block
+    L, W, H = (int(r) for r in res)
+    lo, hi = b.bounds()
+    vals = b.values
+    with np.errstate(invalid="ignore"):
+        lo_v, hi_v = vals, vals
+        for axis_np, (n, a) in zip((2, 1, 0), ((L, 0), (W, 1), (H, 2))):
+            # Cell c's world span along axis a, in the held vertices' indices.
+            edges = lo[a] + (hi[a] - lo[a]) * np.arange(n) / max(n - 1, 1)
+            idx = (edges - b.origin[a]) / b.spacing[a] - b.ghost_lo[a]
+            nv = vals.shape[axis_np]
+            first = np.clip(np.floor(idx[:-1]).astype(np.int64) - 1, 0, nv - 1)
+            last = np.clip(np.ceil(idx[1:]).astype(np.int64) + 1, 0, nv - 1)
+            if n == 1:
+                first = last = np.array([0])
+            lo_v = _fold_ranges(lo_v, axis_np, first, last, np.fmin)
+            hi_v = _fold_ranges(hi_v, axis_np, first, last, np.fmax)
+    cell = opaque_between(lo_v, hi_v, db.points, db.tf_range)       # (H-1, W-1, L-1)
+    need = np.zeros((H, W, L), dtype=bool)
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                need[dz:dz + cell.shape[0], dy:dy + cell.shape[1], dx:dx + cell.shape[2]] |= cell
+    if exchanged:
+        need[0] = need[-1] = True
+        need[:, 0] = need[:, -1] = True
+        need[:, :, 0] = need[:, :, -1] = True
+    return np.ascontiguousarray(need, dtype=np.uint8).ravel()
+
+
 class MarchLocal:
     """"march", the paper's: a light ray marched to every vertex, every light
-    in one launch (cl/shadow_local.cl)."""
+    in one launch (cl/shadow_local.cl); with shadow.skip_hidden only to the
+    vertices a visible sample may read (visible_vertices)."""
     method = "march"
 
     def __init__(self, dev: Device, db: DeviceBlock, lights: DeviceLights,
-                 defines: dict | None = None, spec=None):
+                 defines: dict | None = None, spec=None, exchanged: bool = False):
         """`defines`: build defines shared by the local methods (ERT_TAU,
         render.termination: the light rays stop there too); `spec` the
-        scene's ShadowSpec (a method's own parameters)."""
+        scene's ShadowSpec (a method's own parameters); `exchanged`: other
+        ranks read this grid's faces."""
         self.dev, self.db, self.lights = dev, db, lights
+        self.skip_hidden = bool(spec is not None and spec.skip_hidden)
+        self.exchanged = exchanged
+        defines = {**(defines or {}), **({"SKIP_HIDDEN": 1} if self.skip_hidden else {})}
         self.kernel = dev.kernel("shadow_local.cl", "shadow_local", defines)
         self.local = dev.local_size(self.kernel, "shadow_local", 3)
+        self._needed = None                  # (res, buffer, fraction needed)
+
+    def needed(self, grid_t) -> list:
+        """The kernel's `needed` argument (with skip_hidden), made once per grid."""
+        if not self.skip_hidden:
+            return []
+        res = tuple(int(r) for r in grid_t["res"].item()[:3])
+        if self._needed is None or self._needed[0] != res:
+            mask = (visible_vertices(self.db, res, self.exchanged) if all(res)
+                    else np.zeros(1, np.uint8))
+            self._needed = (res, self.dev.buffer(mask), float(mask.mean()))
+        return [self._needed[1]]
+
+    @property
+    def needed_fraction(self) -> float:
+        """The share of vertices marched (1 without skip_hidden)."""
+        return self._needed[2] if self.skip_hidden and self._needed else 1.0
 
     def warm(self, grid, grid_t) -> None:
-        """Compile for the launch shape now (build): a grid of no vertices."""
-        self.dev.warm(self.kernel, self.local, *self.db.args, *self.lights.args,
-                      empty_grid(grid_t), grid)
+        """Compile for the launch shape now (build): a grid of no vertices;
+        and the visible vertices of the real grid."""
+        self.needed(grid_t)
+        empty = empty_grid(grid_t)
+        self.dev.warm(self.kernel, self.local, *self.db.args, *self.lights.args, empty,
+                      *self.needed(grid_t), grid)
 
     def run(self, grid, grid_t) -> None:
         res = tuple(int(r) for r in grid_t["res"].item()[:3])
         self.dev.launch(self.kernel, res, self.local, *self.db.args, *self.lights.args, grid_t,
-                        grid)
+                        *self.needed(grid_t), grid)
         self.dev.queue.finish()
 
 
@@ -79,7 +153,9 @@ class SweepLocal:
     method = "sweep"
 
     def __init__(self, dev: Device, db: DeviceBlock, lights: DeviceLights,
-                 defines: dict | None = None, spec=None):
+                 defines: dict | None = None, spec=None, exchanged: bool = False):
+        """As MarchLocal; shadow.skip_hidden does not apply (each vertex
+        feeds the next levels' vertices, so all are computed)."""
         self.dev, self.db, self.lights = dev, db, lights
         span = self.span = int(spec.sweep_span)
         self.kernel = dev.kernel("shadow_sweep.cl", "sweep_level",
