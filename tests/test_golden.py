@@ -2,6 +2,11 @@
 the ones the commit before the redesign made (tests/golden/make_golden.py),
 all four shading modes, on one rank and on four, the three exchanges.
 
+One exception, measured and bounded: `phong`'s specular power is exp2(s
+log2 x) since issue 8 (cl/render.cl specular_power, half the cost of pow on
+PoCL), which moves a phong image by an ulp or two (measured 1.2e-7); the
+phong images are held within PHONG_POW_BOUND, everything else to the bit.
+
 Bit identity is a property of one device's arithmetic: on the device that made
 the files (recorded in them) the test asks for equality to the bit; on another
 OpenCL device it asks for the float rounding of the kernels (1e-5 absolute),
@@ -22,6 +27,8 @@ import make_golden as G  # noqa: E402
 
 pytestmark = pytest.mark.mpi
 
+PHONG_POW_BOUND = 1e-6       # 8x the measured 1.2e-7 (exp2(s log2 x) against pow)
+
 
 @pytest.mark.parametrize("ranks", G.RANKS)
 def test_images_bit_identical_to_golden(ranks, tmp_path):
@@ -36,7 +43,9 @@ def test_images_bit_identical_to_golden(ranks, tmp_path):
     for k in names:
         a, b = now[k], golden[k]
         assert a.shape == b.shape, k
-        if same_device:
+        if same_device and "phong" in k:
+            assert np.abs(a - b).max() <= PHONG_POW_BOUND, f"{k}: {np.abs(a - b).max():.3g}"
+        elif same_device:
             assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), \
                 f"{k}: {np.count_nonzero(a != b)} values differ, largest {np.abs(a - b).max():.3g}"
         else:

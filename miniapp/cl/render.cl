@@ -26,6 +26,36 @@
 #define SHADING_ARGS
 #endif
 
+#if SHADING == 3
+/* The trilinear gradient (MODEL.md 5): zero weights skipped, so a
+ * non-finite gradient with weight 0 never enters.  Summed first without
+ * branches, all eight corners in the same order (a zero weight adds +-0 to a
+ * sum that is never -0: the same bits); only a NaN result, which a
+ * non-finite corner may cause, takes the corner-by-corner rule. */
+inline float3 gradient_at(__global const float4 *grad, const cell_t *cell)
+{
+    float3 n = (float3)(0.0f);
+#pragma unroll
+    for (int cc = 0; cc < 8; ++cc)
+        n += corner_weight(cell, cc) * grad[corner_index(cell, cc)].xyz;
+    if (!(isnan(n.x) || isnan(n.y) || isnan(n.z))) return n;
+    n = (float3)(0.0f);
+    for (int cc = 0; cc < 8; ++cc) {
+        float wgt = corner_weight(cell, cc);
+        if (wgt != 0.0f) n += wgt * grad[corner_index(cell, cc)].xyz;
+    }
+    return n;
+}
+
+/* x^s for x >= 0 (MODEL.md 5's specular term) as exp2(s log2 x): within an
+ * ulp or two of pow (measured 1.2e-7 on the images), half its cost on PoCL,
+ * where pow was half of phong's render time; 0^s = 0 for s > 0, 0^0 = 1. */
+inline float specular_power(float x, float s)
+{
+    return x > 0.0f ? exp2(s * log2(x)) : (s == 0.0f ? 1.0f : 0.0f);
+}
+#endif
+
 __kernel void render(
     __global const float *vol, volume_t v,
     __constant const float *tf_pts, tf_t tf,
@@ -94,11 +124,7 @@ __kernel void render(
             /* Trilinear gradient (MODEL.md 5), VTK's two-sided Blinn-Phong
              * summed over the lights. */
             cell_t cell = cell_at(&v, g);
-            float3 n = (float3)(0.0f);
-            for (int cc = 0; cc < 8; ++cc) {
-                float wgt = corner_weight(&cell, cc);
-                if (wgt != 0.0f) n += wgt * grad[corner_index(&cell, cc)].xyz;
-            }
+            float3 n = gradient_at(grad, &cell);
             float nl = length(n);
             if (nl > 0.0f && isfinite(nl)) {
                 n /= nl;
@@ -109,7 +135,7 @@ __kernel void render(
                     float3 lv = towards_light(&light, p);
                     float3 h = normalize(lv + vv);
                     diffuse += light.intensity * fabs(dot(n, lv));
-                    spec += light.intensity * pow(fabs(dot(n, h)), ph.shininess);
+                    spec += light.intensity * specular_power(fabs(dot(n, h)), ph.shininess);
                 }
                 rgb = rgb * (cam.ambient + ph.diffuse * diffuse) + ph.specular * spec;
             } else {
