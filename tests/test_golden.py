@@ -1,11 +1,14 @@
 """Behaviour kept: every image (and every rank's shadow grid) bit-identical to
-the ones the commit before the redesign made (tests/golden/make_golden.py),
-all four shading modes, on one rank and on four, the three exchanges.
+the golden files (tests/golden/make_golden.py), all four shading modes, on
+one rank and on four, the three exchanges.
 
-One exception, measured and bounded: `phong`'s specular power is exp2(s
-log2 x) since issue 8 (cl/render.cl specular_power, half the cost of pow on
-PoCL), which moves a phong image by an ulp or two (measured 1.2e-7); the
-phong images are held within PHONG_POW_BOUND, everything else to the bit.
+They were made at the commit before the redesign (issue 7) and held to the
+bit through it; made again in issue 8, when two changes meant to move
+images by float rounding only went in: the trilinear value as seven lerps
+(cl/common.h sample_volume, 1.4-1.8x faster) and phong's specular power as
+exp2(s log2 x) (half the cost of pow).  Against the pre-redesign files the
+new images differ by at most 6.6e-7 (1 and 4 ranks, every mode, image and
+shadow grid; measured), as the float64-model tests allow.
 
 Bit identity is a property of one device's arithmetic: on the device that made
 the files (recorded in them) the test asks for equality to the bit; on another
@@ -27,8 +30,6 @@ import make_golden as G  # noqa: E402
 
 pytestmark = pytest.mark.mpi
 
-PHONG_POW_BOUND = 1e-6       # 8x the measured 1.2e-7 (exp2(s log2 x) against pow)
-
 
 @pytest.mark.parametrize("ranks", G.RANKS)
 def test_images_bit_identical_to_golden(ranks, tmp_path):
@@ -43,9 +44,7 @@ def test_images_bit_identical_to_golden(ranks, tmp_path):
     for k in names:
         a, b = now[k], golden[k]
         assert a.shape == b.shape, k
-        if same_device and "phong" in k:
-            assert np.abs(a - b).max() <= PHONG_POW_BOUND, f"{k}: {np.abs(a - b).max():.3g}"
-        elif same_device:
+        if same_device:
             assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), \
                 f"{k}: {np.count_nonzero(a != b)} values differ, largest {np.abs(a - b).max():.3g}"
         else:

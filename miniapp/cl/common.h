@@ -218,20 +218,31 @@ inline float sample_cell_exact(__global const float *vol, const cell_t *c)
     return acc;
 }
 
-/* The same sum without branches: all eight corners, in the same order, with
- * the same weights.  For finite data a zero weight adds w * s = +-0, which
- * leaves the sum unchanged (it is never -0), so the result is bit-identical;
- * only a NaN or an Inf among the eight (0 * Inf is NaN) can make it NaN, and
- * then the exact rule decides (taken only then: the slow path). */
+/* The trilinear value as seven lerps, x then y then z (a mad each), from
+ * the cell's first vertex: the fast path, 1.4-1.8x the rate of a sum of
+ * eight weighted corners on PoCL (docs/performance.md 2).  For finite data
+ * it is the trilinear value to float rounding (it differs from the
+ * weighted sum by an ulp or so); a NaN or Inf among the eight can make it NaN
+ * (inf - inf, 0 * inf), and only then the exact rule decides (the slow
+ * path), so the NaN and Inf rules of MODEL.md 5 hold as before. */
 inline float sample_volume(__global const float *vol, const volume_t *v, float3 g)
 {
-    cell_t c = cell_at(v, g);
-    float acc = 0.0f;
-#pragma unroll
-    for (int k = 0; k < 8; ++k)
-        acc += corner_weight(&c, k) * vol[corner_index(&c, k)];
-    if (isnan(acc)) return sample_cell_exact(vol, &c);
-    return acc;
+    float3 l = g - convert_float3(v->off.xyz);
+    int3 i0 = clamp(convert_int3(floor(l)), (int3)(0), max(v->dim.xyz - 2, (int3)(0)));
+    float3 f = clamp(l - convert_float3(i0), 0.0f, 1.0f);
+    int sy = v->dim.x, sz = v->dim.x * v->dim.y;
+    __global const float *b = vol + ((size_t)i0.z * (size_t)sz + (size_t)(i0.x + sy * i0.y));
+    float c00 = mad(f.x, b[1] - b[0], b[0]);
+    float c10 = mad(f.x, b[sy + 1] - b[sy], b[sy]);
+    float c01 = mad(f.x, b[sz + 1] - b[sz], b[sz]);
+    float c11 = mad(f.x, b[sz + sy + 1] - b[sz + sy], b[sz + sy]);
+    float c0 = mad(f.y, c10 - c00, c00), c1 = mad(f.y, c11 - c01, c01);
+    float val = mad(f.z, c1 - c0, c0);
+    if (isnan(val)) {
+        cell_t c = cell_at(v, g);
+        return sample_cell_exact(vol, &c);
+    }
+    return val;
 }
 
 /* Piecewise-linear lookup (MODEL.md 2): end values held; at a repeated u the

@@ -2,9 +2,11 @@
 
     python tests/golden/make_golden.py            # one rank and four, all modes
 
-They were made once, at the commit before the redesign (issue 7), so that a
-change meant to keep behaviour shows as a bit difference.  Rerun this only
-for a change that is meant to change images, and say so in the commit.
+They were made at the commit before the redesign (issue 7), so that a
+change meant to keep behaviour shows as a bit difference, and again in
+issue 8 for the lerp trilinear and the exp2/log2 specular power (images
+moved by <= 6.6e-7; tests/test_golden.py).  Rerun this only for a change
+that is meant to change images, and say so in the commit.
 """
 
 from __future__ import annotations
