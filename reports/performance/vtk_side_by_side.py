@@ -2,7 +2,7 @@
 
     pip install vtk                      # VTK from PyPI (offscreen: EGL or OSMesa)
     apt-get install -y libosmesa6        # where there is no EGL/GPU driver
-    python reports/performance/vtk_side_by_side.py reports/performance/perlin-128.toml --runs 3
+    python reports/performance/vtk_side_by_side.py reports/performance/perlin-256.toml --runs 3
 
 Same volume, transfer function (colour and opacity, the opacity's unit
 distance), camera (position, focal point, up, view angle, image size), light
@@ -13,6 +13,11 @@ position, sample distance.  VTK's renderers:
                      GlobalIlluminationReach 1)           vs miniapp `shadow`
     vtk-fp           vtkFixedPointVolumeRayCastMapper      vs miniapp `none`
     vtk-fp-shaded    the same, shaded (the scene's phong)  vs miniapp `phong`
+
+Each miniapp mode runs with the scene's options as they are (the defaults:
+the exact transfer function, `march`) and with the fast options (FAST:
+transfer_function.table = 1024, and shadow.method = "sweep" for `shadow`),
+each image's error stated against `exact`.
 
 Timed: the first frame (a new mapper on the data already in memory; the
 miniapp's build, shadow volume, render and composite: its file read and any
@@ -31,7 +36,6 @@ import argparse
 import statistics
 import sys
 import time
-from dataclasses import replace
 
 import numpy as np
 
@@ -140,6 +144,17 @@ def metrics(img, ref):
     return (mse ** 0.5, float("inf") if mse == 0 else 10 * np.log10(1.0 / mse))
 
 
+FAST = ["transfer_function.table=1024"]
+# (miniapp name, shading, extra overrides, the VTK renderer it is set against)
+PAIRS = [("miniapp shadow (march)", "shadow", [], "vtk-gpu-shadow"),
+         ("miniapp shadow (sweep, table)", "shadow", FAST + ['shadow.method="sweep"'],
+          "vtk-gpu-shadow"),
+         ("miniapp none", "none", [], "vtk-fp"),
+         ("miniapp none (table)", "none", FAST, "vtk-fp"),
+         ("miniapp phong", "phong", [], "vtk-fp-shaded"),
+         ("miniapp phong (table)", "phong", FAST, "vtk-fp-shaded")]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene")
@@ -149,31 +164,29 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from mpi4py import MPI
     import vtk
+    from miniapp.accuracy import exact_image
     from miniapp.scene import load_scene
     comm = MPI.COMM_SELF
     scene = load_scene(args.scene, args.overrides)
     values, origin, spacing = load_volume(scene)
-    pairs = [("shadow", "march", "vtk-gpu-shadow"), ("shadow", "sweep", "vtk-gpu-shadow"),
-             ("none", "march", "vtk-fp"), ("phong", "march", "vtk-fp-shaded")]
-    opened = None
     exact = None
-    if not args.no_exact:
-        sc = replace(scene, render=replace(scene.render, shading="exact"))
-        exact, t_exact, _, opened = miniapp_frame(sc, comm, opened)
+    if not args.no_exact:       # the accuracy tool's cache (~/.cache/miniapp/exact)
+        exact = exact_image(scene, comm).image
+    opened = None
     times: dict[str, list[float]] = {}
     images = {}
     for _ in range(args.runs):
-        for mode, method, vk in pairs:
-            sc = replace(scene, render=replace(scene.render, shading=mode),
-                         shadow=replace(scene.shadow, method=method))
-            name = f"miniapp {mode}" + (f" ({method})" if mode == "shadow" else "")
+        vtk_done = set()
+        for name, mode, extra, vk in PAIRS:
+            sc = load_scene(args.scene, args.overrides + extra + [f'render.shading="{mode}"'])
             img, first, _, opened = miniapp_frame(sc, comm, opened)
             times.setdefault(name, []).append(first)
             images[name] = img
-            if method == "march" or mode != "shadow":
+            if vk not in vtk_done:
                 vimg, secs = vtk_frame(vk, scene, values, origin, spacing)
                 times.setdefault(vk, []).append(secs)
                 images[vk] = vimg
+                vtk_done.add(vk)
     print(f"scene: {scene.path} ({scene.camera.width}x{scene.camera.height}, "
           f"{'x'.join(map(str, values.shape[::-1]))}, step {scene.render.step}, "
           f"shadow grid {scene.shadow.resolution}); VTK {vtk.vtkVersion.GetVTKVersion()}; "
@@ -181,14 +194,13 @@ def main(argv=None) -> int:
     print("(first run: the miniapp's programs built in it, PoCL's on-disk kernel cache as it "
           "is; median: of all runs, later ones reuse the built programs; VTK: a new window, "
           "mapper and shaders every run)")
-    print(f"{'renderer':<26}{'first run s':>12}{'median s':>10}{'RMSE vs exact':>15}{'PSNR dB':>9}")
+    print(f"{'renderer':<32}{'first run s':>12}{'median s':>10}{'RMSE vs exact':>15}{'PSNR dB':>9}")
     for name, ts in times.items():
         err = metrics(images[name], exact) if exact is not None else (float("nan"),) * 2
-        print(f"{name:<26}{ts[0]:>12.3f}{statistics.median(ts):>10.3f}{err[0]:>15.4f}{err[1]:>9.2f}")
+        print(f"{name:<32}{ts[0]:>12.3f}{statistics.median(ts):>10.3f}{err[0]:>15.4f}{err[1]:>9.2f}")
     print("ratios (VTK seconds / miniapp seconds, medians):")
-    for mode, method, vk in pairs:
-        name = f"miniapp {mode}" + (f" ({method})" if mode == "shadow" else "")
-        print(f"  {vk:<16} / {name:<26} {statistics.median(times[vk]) / statistics.median(times[name]):7.2f}")
+    for name, _, _, vk in PAIRS:
+        print(f"  {vk:<16} / {name:<32} {statistics.median(times[vk]) / statistics.median(times[name]):7.2f}")
     return 0
 
 
