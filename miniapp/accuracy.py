@@ -55,7 +55,9 @@ from .scene import parse_resolution as scene_parse_resolution
 
 COLUMNS = ("scene", "dims", "ranks", "device", "shading", "shadow_resolution", "light_step",
            "shadow_seconds", "render_seconds", "total_seconds",
-           "rmse", "psnr", "ssim", "max_alpha_diff")
+           "rmse", "psnr", "ssim", "max_alpha_diff", "tf_table")
+# tf_table: the row's transfer_function.table (0: the exact function); files
+# written before it was a column are read as 0.
 RENDER_PHASES = FRAME_PHASES[:2]          # render, composite
 LUMA = (0.2125, 0.7154, 0.0721)
 CACHE_FORMAT = 1
@@ -119,6 +121,14 @@ def variant(scene: Scene, shading: str, resolution=None, light_step: float | Non
     return replace(scene, render=render, lights=lights, shadow=shadow)
 
 
+def reference(scene: Scene) -> Scene:
+    """The `exact` reference of a scene: shading exact with the exact
+    transfer function (transfer_function.table = 0), so that a table's
+    error is measured against the function it stands for."""
+    ex = variant(scene, "exact")
+    return replace(ex, transfer_function=replace(ex.transfer_function, table=0))
+
+
 # --------------------------------------------------------------------------- the exact cache
 
 def default_cache_dir() -> Path:
@@ -140,7 +150,7 @@ def exact_cache_key(scene: Scene, ranks: int) -> str:
     shading exact; light.step is already the effective one; the shadow grid,
     exchange and traversal play no part), the rank count, the volume file's
     path, size and mtime, and the render kernel's source.  A 24-hex-digit key."""
-    ex = replace(variant(scene, "exact"), shadow=ShadowSpec((2, 2, 2)))
+    ex = replace(reference(scene), shadow=ShadowSpec((2, 2, 2)))
     vol = Path(scene.volume.file)
     try:
         st = vol.stat()
@@ -184,7 +194,7 @@ def exact_image(scene: Scene, comm=None, cache_dir=None, device: str | None = No
     False: no cache."""
     comm = _comm(comm)
     me = comm.rank
-    ex = variant(scene, "exact")
+    ex = reference(scene)
     use_cache = cache_dir is not False
     cdir = Path(cache_dir) if (use_cache and cache_dir is not None) else default_cache_dir()
     key = exact_cache_key(scene, comm.size)
@@ -305,7 +315,8 @@ def sweep(scene: Scene, resolutions, light_steps, comm=None, repeat: int = 3,
             progress(row)
 
     base = {"scene": name, "dims": ex.dims, "ranks": comm.size}
-    emit({**base, "device": ex.device, "shading": "exact", "shadow_resolution": "",
+    table = scene.transfer_function.table
+    emit({**base, "device": ex.device, "shading": "exact", "shadow_resolution": "", "tf_table": 0,
           "light_step": scene.lights[0].step, "shadow_seconds": 0.0,
           "render_seconds": ex.seconds, "total_seconds": ex.seconds,
           "rmse": 0.0, "psnr": math.inf, "ssim": 1.0, "max_alpha_diff": 0.0,
@@ -320,9 +331,11 @@ def sweep(scene: Scene, resolutions, light_steps, comm=None, repeat: int = 3,
               "shadow_resolution": res_label(res) if res else "",
               "light_step": step if step is not None else "",
               "shadow_seconds": s_sec, "render_seconds": r_sec,
-              "total_seconds": s_sec + r_sec, **err})
+              "total_seconds": s_sec + r_sec, "tf_table": table, **err})
 
     if context:
+        if table:           # the table's own error: exact through it against exact
+            measure(variant(scene, "exact"), None, None)
         for shading in ("none", "phong"):
             measure(variant(scene, shading), None, None)
     for step in steps:
@@ -374,7 +387,7 @@ def write_csv(rows: Sequence[dict], path) -> Path:
 
 
 _NUMERIC = ("ranks", "light_step", "shadow_seconds", "render_seconds", "total_seconds",
-            "rmse", "psnr", "ssim", "max_alpha_diff")
+            "rmse", "psnr", "ssim", "max_alpha_diff", "tf_table")
 
 
 def read_csv(path) -> list[dict]:
@@ -383,13 +396,15 @@ def read_csv(path) -> list[dict]:
     try:
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
-            if reader.fieldnames is None or list(reader.fieldnames) != list(COLUMNS):
+            names = list(reader.fieldnames or [])
+            if names not in (list(COLUMNS), list(COLUMNS[:-1])):
                 raise AccuracyError(f"{path}: not an accuracy CSV (columns {reader.fieldnames})")
             rows = []
             for r in reader:
+                r.setdefault("tf_table", "0")        # written before the column
                 for k in _NUMERIC:
                     if r[k] != "":
-                        r[k] = int(r[k]) if k == "ranks" else float(r[k])
+                        r[k] = int(r[k]) if k in ("ranks", "tf_table") else float(r[k])
                 rows.append(r)
     except OSError as e:
         raise AccuracyError(f"{path}: cannot read: {e.strerror or e}") from None
@@ -429,7 +444,10 @@ def _plot_shadow_sweep(ax, ax2, shadow) -> None:
 def _plot_references(ax, ax2, rows) -> None:
     """`exact`'s time as a line; `none` and `phong` as points and RMSE lines."""
     for r in rows:
-        if r["shading"] == "exact":
+        if r["shading"] == "exact" and int(r.get("tf_table") or 0):
+            ax.plot([max(float(r["rmse"]), _TINY_RMSE)], [float(r["total_seconds"])], "D",
+                    color="k", label=f"exact, table {int(r['tf_table'])}")
+        elif r["shading"] == "exact":
             ax.axhline(float(r["total_seconds"]), color="k", ls="--", lw=1,
                        label=f"exact ({float(r['total_seconds']):.2f} s)")
         elif r["shading"] in ("none", "phong"):

@@ -175,6 +175,7 @@ def test_variant_is_the_scene_with_those_fields(small_scene):
     "shadow.resolution=[4, 4, 4]", "shadow.exchange=allgather", "shadow.exchange=exit-faces",
     "shadow.traversal=all-domains", "render.shading=none", "render.shading=exact",
     "light.step=0.5",          # = render.step: the effective light step is the same
+    "transfer_function.table=256",   # the reference is always the exact function
 ])
 def test_exact_cache_key_ignores_what_exact_does_not_use(small_scene, override):
     base = acc.exact_cache_key(load_scene(small_scene), 1)
@@ -196,6 +197,30 @@ def test_exact_cache_key_follows_what_exact_uses(small_scene, override):
     changed = replace(scene, lights=(replace(scene.lights[0], step=0.125),))
     assert acc.exact_cache_key(changed, 1) == acc.exact_cache_key(
         load_scene(small_scene, ["light.step=0.125"]), 1) != base
+
+
+def test_table_error_is_reported_against_the_exact_function(study):
+    """transfer_function.table = N: the reference row is the exact function
+    (tf_table 0, the same cached image), every other row says N, and a
+    context row renders `exact` through the table: the table's own error,
+    small but not zero (the float64-model bound of test_options: 2.7e-4 at
+    256 entries, max |difference|)."""
+    d, out, cache, plain = study
+    scene = load_scene(d / "small.toml", ["transfer_function.table=256"])
+    rows = acc.sweep(scene, ["4"], [1.0], repeat=1, cache_dir=cache)
+    assert rows[0]["shading"] == "exact" and rows[0]["tf_table"] == 0 and rows[0]["cached"]
+    assert [r["shading"] for r in rows[1:4]] == ["exact", "none", "phong"]
+    assert all(r["tf_table"] == 256 for r in rows[1:])
+    own = rows[1]
+    assert 0.0 < own["rmse"] < 1e-3 and own["max_alpha_diff"] < 1e-3, own
+    path = acc.write_csv(rows, out / "table.csv")
+    back = acc.read_csv(path)
+    assert [r["tf_table"] for r in back] == [0] + [256] * (len(rows) - 1)
+    # A file written before the column: read as the exact function.
+    lines = path.read_text().splitlines()
+    old = out / "old.csv"
+    old.write_text("\n".join(line.rsplit(",", 1)[0] for line in lines) + "\n")
+    assert [r["tf_table"] for r in acc.read_csv(old)] == [0] * len(rows)
 
 
 def test_cheapest(study):

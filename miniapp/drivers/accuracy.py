@@ -5,7 +5,9 @@
 
 Renders `exact` once (cached by the scene's content, the rank count and the
 volume file), then `shadow` for every (resolution, light step) pair, and
-`none` / `phong` for context; writes accuracy.csv and accuracy.png to
+`none` / `phong` for context (and, with transfer_function.table = N, `exact`
+through the table: the table's own error; the reference is always the exact
+function); writes accuracy.csv and accuracy.png to
 --out-dir (default reports/accuracy/<scene name>) and prints a table.
 With --max-rmse X: prints the cheapest `shadow` configuration with
 RMSE <= X and exits 0, or says none meets it and exits 2 (any other error,
@@ -60,14 +62,15 @@ def _num(v, fmt):
 
 def table(rows) -> list[str]:
     head = (f"{'shading':<8}{'res':>10}{'lstep':>7}{'shadow_s':>10}{'render_s':>10}"
-            f"{'total_s':>10}{'rmse':>10}{'psnr':>8}{'ssim':>8}{'max_da':>8}")
+            f"{'total_s':>10}{'rmse':>10}{'psnr':>8}{'ssim':>8}{'max_da':>8}{'table':>7}")
     out = [head]
     for r in rows:
         out.append(f"{r['shading']:<8}{r['shadow_resolution'] or '-':>10}"
                    f"{_num(r['light_step'], 'g'):>7}{_num(r['shadow_seconds'], '.4f'):>10}"
                    f"{_num(r['render_seconds'], '.4f'):>10}{_num(r['total_seconds'], '.4f'):>10}"
                    f"{_num(r['rmse'], '.5f'):>10}{_num(r['psnr'], '.2f'):>8}"
-                   f"{_num(r['ssim'], '.4f'):>8}{_num(r['max_alpha_diff'], '.4f'):>8}")
+                   f"{_num(r['ssim'], '.4f'):>8}{_num(r['max_alpha_diff'], '.4f'):>8}"
+                   f"{_num(r.get('tf_table', 0), 'd'):>7}")
     return out
 
 
