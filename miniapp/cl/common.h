@@ -366,6 +366,7 @@ typedef struct {
     float3 C;
     float tau, comp;   /* the exact path's compensated optical depth */
     float T;           /* TF_TABLE: the transmittance in front */
+    float T_stop;      /* TF_TABLE: exp(-ERT_TAU), once per ray (a library call) */
 } ray_acc_t;
 
 inline ray_acc_t ray_acc_init(void)
@@ -375,6 +376,11 @@ inline ray_acc_t ray_acc_init(void)
     a.tau = 0.0f;
     a.comp = 0.0f;
     a.T = 1.0f;
+#ifdef TF_TABLE
+    a.T_stop = exp(-ERT_TAU);
+#else
+    a.T_stop = 0.0f;
+#endif
     return a;
 }
 
@@ -385,7 +391,7 @@ inline int ray_acc_add(ray_acc_t *a, float ak, float3 rgb)
 {
     a->C += a->T * ak * rgb;                 /* (1 - A) a'_k c_k, MODEL.md 3 */
     a->T *= 1.0f - ak;
-    return a->T < exp(-ERT_TAU);
+    return a->T < a->T_stop;
 }
 
 inline float4 ray_acc_result(const ray_acc_t *a)
