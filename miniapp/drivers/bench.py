@@ -194,6 +194,7 @@ def _rates(comm, scene, modes, dev) -> dict:
     from miniapp.device_block import DeviceLights
     from miniapp.render import make_renderer
     from miniapp.shadow import ShadowVolume
+    from miniapp.timing import PhaseTimer
     import numpy as np
     import time
     d, db = _blocks(comm, scene, dev)
@@ -205,6 +206,8 @@ def _rates(comm, scene, modes, dev) -> dict:
             continue                         # exact's whole volume per rank: not counted here
         lights = DeviceLights.upload(dev, sc.lights, db)
         sh = ShadowVolume(dev, db, sc, d, comm, lights) if mode == "shadow" else None
+        if sh is not None:       # the grid the kernel reads: computed, not left as allocated
+            sh.compute(PhaseTimer(comm.rank))
         r = make_renderer(dev, db, sc, shadow=sh, whole=whole, lights=lights)
         # The render kernel and the fetch ceiling alternating, 3 each, medians.
         rt, ft = [], []
