@@ -81,6 +81,10 @@ def _kernel_params(source: str, defines: dict) -> dict[str, int]:
         body = m.group(2)
         if "SHADING_ARGS" in body:
             body = body.replace("SHADING_ARGS", defines.get("SHADING_ARGS", ""))
+        # An option's one extra argument (transfer_function.table's view
+        # table, shadow.skip_hidden's mask): counted, the larger build.
+        for option in ("VIEW_TABLE_ARG", "HIDDEN_ARG"):
+            body = body.replace(option, "__global const float *option_arg,")
         out[m.group(1)] = len([a for a in body.split(",") if a.strip()])
     return out
 
