@@ -227,6 +227,26 @@ def test_image_matches_one_rank(work, volume, n, blocks, shading):
     assert max(float(img[..., 3].max()) for img in one) > 0.3
 
 
+@pytest.mark.parametrize("shading", ["none", "shadow"])
+def test_table_path_on_eight_ranks(work, shading):
+    """transfer_function.table on 8 ranks: within the table's error of the
+    exact function's 8-rank image (measured 1.75e-4 over the 4 frames, both
+    modes: this transfer function is steeper than test_options' 1.8e-5
+    scene; bound 3e-4; the shadow volume's light rays read the depth table
+    too); and for `none`, which has no shadow
+    grid per rank, the one-rank table image to rounding (every rank builds
+    the same tables)."""
+    table = ("--set", "transfer_function.table=1024")
+    many = work.frames("cube", 8, shading, extra=table)
+    exact_fn = work.frames("cube", 8, shading)
+    one = work.frames("cube", 1, shading, extra=table) if shading == "none" else many
+    for f, (a, b, c) in enumerate(zip(many, one, exact_fn)):
+        assert R.metrics(a, b)["psnr"] >= 60.0, f"frame {f}"
+        assert float(np.abs(a - c).max()) <= 3e-4, f"frame {f}: {np.abs(a - c).max():.3g}"
+        assert not np.array_equal(a, c)          # the option reached the kernels
+    assert max(float(img[..., 3].max()) for img in many) > 0.3
+
+
 # ---------------------------------------------------------------------------
 # 2. exchange modes x traversals: one shadow volume (P = 8)
 
