@@ -590,12 +590,13 @@ inline float shadow_lookup(__global const float *grid, int4 res, float3 lo, floa
     float3 q = (p - lo) / (hi - lo) * convert_float3(res.xyz - 1);
     int3 i0 = clamp(convert_int3(floor(q)), (int3)(0), res.xyz - 2);
     float3 f = clamp(q - convert_float3(i0), 0.0f, 1.0f);
-    size_t L = (size_t)res.x, LW = (size_t)res.x * (size_t)res.y;
-    size_t b = (size_t)i0.x + L * (size_t)i0.y + LW * (size_t)i0.z;
-    float c00 = mix(grid[b], grid[b + 1], f.x);
-    float c10 = mix(grid[b + L], grid[b + L + 1], f.x);
-    float c01 = mix(grid[b + LW], grid[b + LW + 1], f.x);
-    float c11 = mix(grid[b + LW + L], grid[b + LW + L + 1], f.x);
+    /* One 64-bit base, 32-bit offsets within the cell (as sample_volume). */
+    int L = res.x, LW = res.x * res.y;
+    __global const float *b = grid + ((size_t)i0.z * (size_t)LW + (size_t)(i0.x + L * i0.y));
+    float c00 = mix(b[0], b[1], f.x);
+    float c10 = mix(b[L], b[L + 1], f.x);
+    float c01 = mix(b[LW], b[LW + 1], f.x);
+    float c11 = mix(b[LW + L], b[LW + L + 1], f.x);
     return mix(mix(c00, c10, f.y), mix(c01, c11, f.y), f.z);
 }
 
