@@ -473,43 +473,58 @@ typedef struct {
     int4 mdim;                   /* macrocells per axis */
 } skip_t;
 
-/* The macrocell (flat index) of the cell that index g samples if it is
- * empty, else -1 (and always -1 without skipping). */
-inline int empty_macrocell(const skip_t *sk, const volume_t *v, float3 g)
+/* The macrocell of the cell that index g samples: *m, and its flat index
+ * if it is empty, else -1 (always -1 without skipping). */
+inline int empty_macrocell(const skip_t *sk, const volume_t *v, float3 g, int3 *m)
 {
     if (sk->occ == 0) return -1;
-    int3 m = clamp(convert_int3(floor((g - convert_float3(v->off.xyz)) / (float)MACRO)),
-                   (int3)(0), sk->mdim.xyz - 1);
-    int f = m.x + sk->mdim.x * (m.y + sk->mdim.y * m.z);
+    *m = clamp(convert_int3(floor((g - convert_float3(v->off.xyz)) / (float)MACRO)),
+               (int3)(0), sk->mdim.xyz - 1);
+    int f = m->x + sk->mdim.x * (m->y + sk->mdim.y * m->z);
     return sk->occ[f] ? -1 : f;
 }
 
-/* From sample k of the ray o + t d inside empty macrocell f: the sample to
+/* A ray's skipping state: `on` after a transparent sample (check the
+ * macrocell before fetching), `last` the macrocell last jumped from, and
+ * the ray's 1 / d per axis, 0 where |d| < FLT_MIN (clip_ray's parallel
+ * axes: the ray never leaves through them), made once per ray. */
+typedef struct {
+    int on, last;
+    float3 inv_d;
+} skip_state_t;
+
+inline skip_state_t skip_start(float3 d)
+{
+    skip_state_t s;
+    s.on = 0;
+    s.last = -1;
+    s.inv_d = (float3)(fabs(d.x) < FLT_MIN ? 0.0f : 1.0f / d.x,
+                       fabs(d.y) < FLT_MIN ? 0.0f : 1.0f / d.y,
+                       fabs(d.z) < FLT_MIN ? 0.0f : 1.0f / d.z);
+    return s;
+}
+
+/* The exit of the ray o + t d from the box [lo, hi]: clip_ray's t1, the
+ * same arithmetic (each axis' far plane times the same 1 / d), without the
+ * entry; a point of the box has t <= it. */
+inline float box_exit(float3 o, float3 d, float3 inv_d, float3 lo, float3 hi)
+{
+    float3 far = select(lo, hi, d > 0.0f);
+    float3 t = (far - o) * inv_d;
+    t = select(t, (float3)(INFINITY), inv_d == 0.0f);
+    return fmin(t.x, fmin(t.y, t.z));
+}
+
+/* From sample k of the ray o + t d inside empty macrocell m: the sample to
  * go on from, one step short of the macrocell's exit (at least k + 1). */
-inline int macrocell_jump(const skip_t *sk, const volume_t *v, int f, float3 o, float3 d,
+inline int macrocell_jump(const volume_t *v, int3 m, const skip_state_t *s, float3 o, float3 d,
                           float step, int k)
 {
-    int3 m = (int3)(f % sk->mdim.x, (f / sk->mdim.x) % sk->mdim.y,
-                    f / (sk->mdim.x * sk->mdim.y));
     float3 sp = 1.0f / v->inv_spacing.xyz;
     float3 ilo = convert_float3(v->off.xyz + m * MACRO);
     float3 ihi = fmin(ilo + (float)MACRO, convert_float3(v->off.xyz + v->dim.xyz - 1));
-    float t0, t1;
-    if (!clip_ray(o, d, v->origin.xyz + ilo * sp, v->origin.xyz + ihi * sp, &t0, &t1))
-        return k + 1;
+    float t1 = box_exit(o, d, s->inv_d, v->origin.xyz + ilo * sp, v->origin.xyz + ihi * sp);
     return max(k + 1, (int)floor(t1 / step) - 1);
-}
-
-/* A ray's skipping state: `on` after a transparent sample (check the
- * macrocell before fetching), `last` the macrocell last jumped from. */
-typedef struct {
-    int on, last;
-} skip_state_t;
-
-inline skip_state_t skip_start(void)
-{
-    skip_state_t s = {0, -1};
-    return s;
 }
 
 /* Before fetching sample k at index g: 1 if it lies in an empty macrocell
@@ -518,9 +533,10 @@ inline int skip_sample(skip_state_t *s, const skip_t *sk, const volume_t *v, flo
                        float3 o, float3 d, float step, int k, int *next)
 {
     if (!s->on) return 0;
-    int f = empty_macrocell(sk, v, g);
+    int3 m;
+    int f = empty_macrocell(sk, v, g, &m);
     if (f < 0) { s->on = 0; return 0; }
-    *next = f == s->last ? k + 1 : macrocell_jump(sk, v, f, o, d, step, k);
+    *next = f == s->last ? k + 1 : macrocell_jump(v, m, s, o, d, step, k);
     s->last = f;
     return 1;
 }
@@ -545,7 +561,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
     int k0 = max(0, (int)floor(t0 / step) - 1);
     int k1 = (int)ceil(t1 / step) + 1;
     float tau = 0.0f, comp = 0.0f;
-    skip_state_t skip = skip_start();
+    skip_state_t skip = skip_start(dir);
     for (int k = k0, next = k0; k <= k1; k = next) {
         next = k + 1;
         if (!((float)k * step < dist)) break;

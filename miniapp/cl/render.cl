@@ -83,7 +83,7 @@ __kernel void render(
         skip_t wsk = {wocc, wmdim};
 #endif
         skip_t sk = {occ, mdim};
-        skip_state_t skip = skip_start();
+        skip_state_t skip = skip_start(dir);
         ray_acc_t acc = ray_acc_init();
 #ifdef COUNT_SAMPLES
         int nsamp = 0;                           /* miniapp-bench: samples taken */
