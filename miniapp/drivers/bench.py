@@ -253,11 +253,13 @@ def _tune(comm, scene, select) -> int:
     from miniapp.device import open_device
     from miniapp.render import make_renderer
     from miniapp.shadow import ShadowVolume
+    from miniapp.timing import PhaseTimer
     dev = open_device(select)
     d, db = _blocks(comm, scene, dev)
     sc = replace(scene, render=replace(scene.render, shading="shadow"),
                  shadow=replace(scene.shadow, method="march"))
     sh = ShadowVolume(dev, db, sc, d, comm)
+    sh.compute(PhaseTimer(comm.rank))        # render reads the real grid, not the allocation
     r = make_renderer(dev, db, sc, shadow=sh, lights=sh.lights)
     best = {}
     for name, obj in (("render", r), ("shadow_local", sh.local)):
