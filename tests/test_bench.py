@@ -76,3 +76,29 @@ def test_remembered_group_shape_is_used_and_changes_nothing(device, tmp_path, mo
     r1.shadow_local()
     got = r1.render()[1]
     assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
+
+
+def test_tune_remembers_one_candidate_per_kernel(tmp_path, monkeypatch, capsys):
+    """miniapp-bench --tune times every candidate shape of render and
+    shadow_local on the scene and writes the fastest of each for this
+    device; the next local_size reads it back.  (Which is fastest is not
+    asserted: that is a measurement.)"""
+    from pathlib import Path
+    import json
+    from miniapp import tuning
+    from miniapp.device import open_device
+    from miniapp.drivers import bench
+    path = tmp_path / "workgroups.json"
+    monkeypatch.setenv("MINIAPP_TUNING", str(path))
+    scene = Path(__file__).resolve().parents[1] / "inputs" / "default.toml"
+    assert bench.main([str(scene), "--tune", "--set", "camera.width=48",
+                       "--set", "camera.height=48", "--set", "shadow.resolution=[8,8,8]"]) == 0
+    out = capsys.readouterr().out
+    assert "render:" in out and "shadow_local:" in out
+    saved = json.loads(path.read_text())
+    (entry,) = saved.values()
+    assert tuple(entry["render"])[:2] in {c[:2] for c in tuning.CANDIDATES["render"]}
+    assert tuple(entry["shadow_local"]) in {tuple(c) for c in tuning.CANDIDATES["shadow_local"]}
+    dev = open_device()
+    k = dev.kernel("render.cl", "render", {"SHADING": 1})
+    assert dev.local_size(k, "render", 2) == tuple(entry["render"])[:2]
