@@ -20,20 +20,26 @@ from .kernels import i4, lights_array, tf_struct, volume_struct
 MACRO = 8   # macrocell size in cells (cl/common.h MACRO)
 
 
+def fold_ranges(values: np.ndarray, axis: int, first: np.ndarray, last: np.ndarray, fn):
+    """fn (np.fmin or np.fmax, NaN-ignoring) along `axis` over the index
+    ranges first[c] .. last[c] (inclusive, possibly overlapping), one output
+    slice per c: strided takes folded together (5x faster than
+    ufunc.reduceat across the slow axes)."""
+    acc = np.take(values, first, axis=axis)
+    for j in range(1, int((last - first).max()) + 1):
+        acc = fn(acc, np.take(values, np.minimum(first + j, last), axis=axis))
+    return acc
+
+
 def _macro_reduce(values: np.ndarray, fn) -> np.ndarray:
-    """fn (np.fmin or np.fmax, NaN-ignoring) over each macrocell's vertices:
-    macrocell m spans vertices m*MACRO .. min((m+1)*MACRO, n-1) on each axis,
-    so neighbours share a vertex plane, as cells do.  Axis by axis, the
-    MACRO + 1 vertex planes of every macrocell folded with strided takes
-    (5x faster than ufunc.reduceat across the slow axes, the same values)."""
+    """fn over each macrocell's vertices: macrocell m spans vertices m*MACRO
+    .. min((m+1)*MACRO, n-1) on each axis, so neighbours share a vertex
+    plane, as cells do."""
     out = values
     for axis in range(3):
         n = out.shape[axis]
         first = np.arange(max(1, -(-(n - 1) // MACRO))) * MACRO
-        acc = np.take(out, first, axis=axis)
-        for j in range(1, MACRO + 1):
-            acc = fn(acc, np.take(out, np.minimum(first + j, n - 1), axis=axis))
-        out = acc
+        out = fold_ranges(out, axis, first, np.minimum(first + MACRO, n - 1), fn)
     return out
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pyopencl as cl
 
 from ..device import Device
-from ..device_block import DeviceBlock, DeviceLights, opaque_between
+from ..device_block import DeviceBlock, DeviceLights, fold_ranges, opaque_between
 
 
 def empty_grid(grid_t):
@@ -20,15 +20,6 @@ def empty_grid(grid_t):
     g = grid_t.copy()
     g["res"] = (0, 0, 0, 0)
     return g
-
-
-def _fold_ranges(values: np.ndarray, axis: int, first: np.ndarray, last: np.ndarray, fn):
-    """fn (np.fmin or np.fmax) along `axis` over index ranges first[c] ..
-    last[c] (inclusive, possibly overlapping): one slice per c."""
-    acc = np.take(values, first, axis=axis)
-    for j in range(1, int((last - first).max()) + 1):
-        acc = fn(acc, np.take(values, np.minimum(first + j, last), axis=axis))
-    return acc
 
 
 def visible_vertices(db: DeviceBlock, res, exchanged: bool) -> np.ndarray:
@@ -49,15 +40,13 @@ def visible_vertices(db: DeviceBlock, res, exchanged: bool) -> np.ndarray:
         lo_v, hi_v = vals, vals
         for axis_np, (n, a) in zip((2, 1, 0), ((L, 0), (W, 1), (H, 2))):
             # Cell c's world span along axis a, in the held vertices' indices.
-            edges = lo[a] + (hi[a] - lo[a]) * np.arange(n) / max(n - 1, 1)
+            edges = lo[a] + (hi[a] - lo[a]) * np.arange(n) / (n - 1)   # n >= 2 (scene.py)
             idx = (edges - b.origin[a]) / b.spacing[a] - b.ghost_lo[a]
             nv = vals.shape[axis_np]
             first = np.clip(np.floor(idx[:-1]).astype(np.int64) - 1, 0, nv - 1)
             last = np.clip(np.ceil(idx[1:]).astype(np.int64) + 1, 0, nv - 1)
-            if n == 1:
-                first = last = np.array([0])
-            lo_v = _fold_ranges(lo_v, axis_np, first, last, np.fmin)
-            hi_v = _fold_ranges(hi_v, axis_np, first, last, np.fmax)
+            lo_v = fold_ranges(lo_v, axis_np, first, last, np.fmin)
+            hi_v = fold_ranges(hi_v, axis_np, first, last, np.fmax)
     cell = opaque_between(lo_v, hi_v, db.points, db.tf_range)       # (H-1, W-1, L-1)
     need = np.zeros((H, W, L), dtype=bool)
     for dz in (0, 1):
