@@ -103,11 +103,7 @@ class Device:
             # path with spaces or an installed zip never breaks the build.
             text = text.replace('#include "common.h"', header)
             options = [f"-D{k}={v}" for k, v in opts]
-            try:
-                prg = cl.Program(self.context, text).build(options=options)
-            except cl.RuntimeError as e:
-                raise DeviceError(f"building cl/{source} failed on {self.name}: {e}") from None
-            self._programs[key] = prg
+            prg = self._programs[key] = _build(self.context, text, options, source, self.name)
         kkey = (key, name)
         k = self._kernels.get(kkey)
         if k is None:
@@ -161,6 +157,27 @@ class Device:
                 f"({self.device.max_mem_alloc_size / 2**20:.0f} MiB)")
         self.allocated_bytes += max(int(nbytes), 4)
         return cl.Buffer(self.context, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
+
+
+BUILD_TRIES = 3      # a build that fails is tried again, twice (see _build)
+
+
+def _build(context, text: str, options: list, source: str, name: str) -> cl.Program:
+    """Build a program; a failure is retried.  Several processes on one node
+    (MPI ranks) that build the same program at once race on PoCL's shared
+    kernel cache, and one of them can get BUILD_PROGRAM_FAILURE with an empty
+    log (pocl/pocl#1480; seen here once in a CI-like run of 8 ranks): a
+    second try reads the entry the other wrote.  A real compile error fails
+    every try and is raised with the compiler's message."""
+    import time
+    for attempt in range(BUILD_TRIES):
+        try:
+            return cl.Program(context, text).build(options=options)
+        except cl.RuntimeError as e:
+            if attempt == BUILD_TRIES - 1:
+                raise DeviceError(f"building cl/{source} failed on {name}: {e}") from None
+            time.sleep(0.2 * (attempt + 1))
+    raise AssertionError("unreachable")
 
 
 def open_device(select: str | None = None, node_rank: int = 0,
