@@ -102,7 +102,14 @@ def run_columns(s: Scene, ranks: int, d: Decomposition, cl_device, dataset: str)
             "traversal": s.shadow.traversal if distributed else "",
             "width": s.camera.width, "height": s.camera.height,
             "composite": s.composite.method,
-            "radix": s.composite.radix if s.composite.method == "radix-k" else 0}
+            "radix": s.composite.radix if s.composite.method == "radix-k" else 0,
+            # the options that change speed (docs/performance.md 1)
+            "lights": len(s.lights),
+            "shadow_method": s.shadow.method if s.render.shading == "shadow" else "",
+            "tf_table": s.transfer_function.table,
+            "skip_empty": int(s.render.skip_empty),
+            "skip_hidden": int(s.shadow.skip_hidden),
+            "termination": s.render.termination}
 
 
 def agree(comm, fn, *args, **kwargs):

@@ -62,6 +62,16 @@ COLUMNS: dict[str, Column] = {
                         default="direct-send"),
     "radix": Column("run", int, "`composite.radix` (k) for radix-k; 0 for the other methods",
                     default=0),
+    "lights": Column("run", int, "the scene's lights (`[light]` or `[[light]]` tables)",
+                     default=1),
+    "shadow_method": Column("run", str, "`shadow.method`, march or sweep; empty unless "
+                            "shading is shadow (absent: not recorded)", default=""),
+    "tf_table": Column("run", int, "`transfer_function.table`: 0 the exact function, N a "
+                       "table of N entries", default=0),
+    "skip_empty": Column("run", int, "`render.skip_empty`, 1 or 0", default=1),
+    "skip_hidden": Column("run", int, "`shadow.skip_hidden`, 1 or 0 (march only)", default=0),
+    "termination": Column("run", float, "`render.termination`, the transmittance a ray "
+                          "stops below", default=1e-6),
     "rank": Column("row", int, "the rank that recorded the row, 0 .. P-1"),
     "frame": Column("row", int, "the frame, 0 .. N-1 (`--frames` x `--repeat`); the set-up "
                                 "phases are recorded once, at frame 0"),

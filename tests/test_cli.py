@@ -53,6 +53,20 @@ def test_default_scene_renders_all_formats(tmp_path):
     text = csvp.read_text().splitlines()
     assert sum(1 for line in text if line.startswith("dataset,")) == 1
     assert {r["shading"] for r in csv.DictReader(csvp.open())} == {"shadow", "none"}
+    # The options that change speed are in every row (docs/performance.md 1).
+    first = rows[0]
+    assert (first["shadow_method"], first["tf_table"], first["skip_empty"], first["skip_hidden"],
+            first["lights"], float(first["termination"])) == ("march", "0", "1", "0", "1", 1e-6)
+    p = run_cli(DEFAULT, *SMALL, "--set", "shadow.method=sweep", "--set",
+                "transfer_function.table=256", "--set", "render.skip_empty=false",
+                "--set", "render.termination=0.001", "--timings", csvp)
+    assert p.returncode == 0, p.stderr
+    assert "sweep" in p.stdout and "transfer_function.table 256" in p.stdout     # the banner
+    last = list(csv.DictReader(csvp.open()))[-1]
+    assert (last["shadow_method"], last["tf_table"], last["skip_empty"],
+            float(last["termination"])) == ("sweep", "256", "0", 0.001)
+    none_rows = [r for r in csv.DictReader(csvp.open()) if r["shading"] == "none"]
+    assert none_rows and all(r["shadow_method"] == "" for r in none_rows)
 
 
 def test_banner_and_verify_valid_for_the_default_scene():

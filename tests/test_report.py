@@ -226,11 +226,11 @@ def test_bad_input(tmp_path, capsys, synth):
 
 
 # ---------------------------------------------------------------------------
-# A record that grows: a column added later (here a light count, `lights`,
+# A record that grows: a column added later (here samples per pixel, `spp`,
 # default 1) must not make appending to an older file fail, and the report
 # reads old, new and merged files.
 
-LIGHTS = timing.Column("run", int, "lights in the scene", default="1")
+SPP = timing.Column("run", int, "samples per pixel (a column of the future)", default="1")
 
 
 def _header_and_rows(path):
@@ -250,39 +250,39 @@ def test_append_new_column_to_old_csv_merges(tmp_path, monkeypatch):
     append_csv(path, run_params(8, 2, "allreduce"), run_rows(2, 0, 8))       # an old file
     old_header, old_rows = _header_and_rows(path)
     assert old_header == list(timing.COLUMNS)
-    monkeypatch.setitem(timing.COLUMNS, "lights", LIGHTS)                   # the code grows
-    append_csv(path, {**run_params(8, 2, "allreduce"), "lights": 3}, run_rows(2, 1, 8))
+    monkeypatch.setitem(timing.COLUMNS, "spp", SPP)                   # the code grows
+    append_csv(path, {**run_params(8, 2, "allreduce"), "spp": 3}, run_rows(2, 1, 8))
     header, rows = _header_and_rows(path)
-    assert header == old_header + ["lights"]                                 # old order, then new
+    assert header == old_header + ["spp"]                                 # old order, then new
     assert len(rows) == 2 * len(old_rows)
-    assert [r["lights"] for r in rows] == [""] * len(old_rows) + ["3"] * len(old_rows)
-    assert rows[:len(old_rows)] == [{**r, "lights": ""} for r in old_rows]   # old rows kept
+    assert [r["spp"] for r in rows] == [""] * len(old_rows) + ["3"] * len(old_rows)
+    assert rows[:len(old_rows)] == [{**r, "spp": ""} for r in old_rows]   # old rows kept
     assert not list(tmp_path.glob(".*.tmp"))                                 # atomic
-    # The report reads both: the old rows as 1 light, the new as 3: two configurations.
+    # The report reads both: the old rows as spp 1, the new as 3: two configurations.
     runs = R.read_runs(path)
-    assert [r.params["lights"] for r in runs] == [1, 3]
+    assert [r.params["spp"] for r in runs] == [1, 3]
     assert len(R.group_runs(runs)) == 2
     assert runs[1].slowest("shadow.local") == pytest.approx(BASE["shadow.local"] * 5 * 3 * 8)
     assert len(R.summarize(runs)) == 2
-    # Appending an old-style run (no `lights`) again: no rewrite needed, the cell is empty.
+    # Appending an old-style run (no `spp`) again: no rewrite needed, the cell is empty.
     append_csv(path, run_params(8, 2, "allreduce"), run_rows(2, 2, 8))
     header2, rows2 = _header_and_rows(path)
-    assert header2 == header and [r["lights"] for r in rows2[len(rows):]] == [""] * len(old_rows)
-    assert [r.params["lights"] for r in R.read_runs(path)] == [1, 3, 1]
+    assert header2 == header and [r["spp"] for r in rows2[len(rows):]] == [""] * len(old_rows)
+    assert [r.params["spp"] for r in R.read_runs(path)] == [1, 3, 1]
 
 
 def test_old_csv_without_new_column_is_read(synth, monkeypatch):
     before = R.summarize(R.load_timings([synth]))
-    monkeypatch.setitem(timing.COLUMNS, "lights", LIGHTS)
+    monkeypatch.setitem(timing.COLUMNS, "spp", SPP)
     runs = R.load_timings([synth])
-    assert "lights" not in synth.read_text().splitlines()[0]
-    assert len(runs) == 3 * len(CONFIGS) and all(r.params["lights"] == 1 for r in runs)
+    assert "spp" not in synth.read_text().splitlines()[0]
+    assert len(runs) == 3 * len(CONFIGS) and all(r.params["spp"] == 1 for r in runs)
     after = R.summarize(runs)
     assert [(a["resolution"], a["ranks"], a["exchange"], a["shadow.local_s"]) for a in after] == \
         [(b["resolution"], b["ranks"], b["exchange"], b["shadow.local_s"]) for b in before]
     # A required column is still required.
-    monkeypatch.setitem(timing.COLUMNS, "lights", timing.Column("run", int, "lights"))
-    with pytest.raises(R.ReportError, match="no column lights"):
+    monkeypatch.setitem(timing.COLUMNS, "spp", timing.Column("run", int, "spp"))
+    with pytest.raises(R.ReportError, match="no column spp"):
         R.load_timings([synth])
 
 
@@ -310,9 +310,9 @@ def test_append_refuses_to_merge_into_a_broken_file(tmp_path, monkeypatch):
     append_csv(path, run_params(8, 1, ""), run_rows(1, 0, 8))
     text = path.read_bytes() + b"1,2,3\r\n"                  # a short row
     path.write_bytes(text)
-    monkeypatch.setitem(timing.COLUMNS, "lights", LIGHTS)
+    monkeypatch.setitem(timing.COLUMNS, "spp", SPP)
     with pytest.raises(ValueError, match="fields"):
-        append_csv(path, {**run_params(8, 1, ""), "lights": 2}, run_rows(1, 1, 8))
+        append_csv(path, {**run_params(8, 1, ""), "spp": 2}, run_rows(1, 1, 8))
     assert path.read_bytes() == text                           # untouched
     assert not list(tmp_path.glob(".*.tmp"))
 

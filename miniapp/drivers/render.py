@@ -50,7 +50,8 @@ def _install_abort_hook(comm) -> None:
 def banner(planned) -> list[str]:
     """The run's inputs, printed before it starts (XSBench's habit)."""
     d, s = planned.describe(), planned.scene
-    shadow = (f"{d['shadow_resolution']} vertices per rank" if d["shading"] == "shadow" else "-")
+    shadow = (f"{d['shadow_resolution']} vertices per rank, {d['shadow_method']}"
+              if d["shading"] == "shadow" else "-")
     if d["exchange"]:
         shadow += f", exchange {d['exchange']}, traversal {d['traversal']}"
     rule = "=" * 72
@@ -61,7 +62,10 @@ def banner(planned) -> list[str]:
             ("shading", f"{d['shading']}, step {s.render.step}, ambient {s.render.ambient}"),
             ("image", f"{d['width']}x{d['height']}"),
             ("composite", d["composite"] + (f", k = {d['radix']}" if d["radix"] else "")),
-            ("shadow grid", shadow)]
+            ("shadow grid", shadow),
+            ("options", f"lights {d['lights']}, transfer_function.table {d['tf_table']}, "
+                        f"skip_empty {bool(d['skip_empty'])}, skip_hidden "
+                        f"{bool(d['skip_hidden'])}, termination {d['termination']:g}")]
     return [rule, "miniapp-render: distributed-memory volume rendering with shadows", rule,
             *(f"{k:<12} {v}" for k, v in rows), rule]
 
