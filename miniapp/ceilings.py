@@ -36,11 +36,14 @@ def stream_bandwidth(dev: Device, nbytes: int = 64 << 20, runs: int = 5) -> floa
     return 2.0 * 16 * n / statistics.median(times)
 
 
-def fetch_march(dev: Device, db: DeviceBlock, scene, runs: int = 3) -> tuple[int, float]:
+def fetch_march(dev: Device, db: DeviceBlock, scene, runs: int = 3,
+                lanes: int = 1) -> tuple[int, float]:
     """(samples, seconds): the render kernel's rays over this block, every
-    sample a trilinear fetch and nothing else; seconds the median of `runs`."""
-    k = dev.kernel("bench.cl", "fetch_march")
-    loc = dev.local_size(k, "fetch_march", 2)
+    sample a trilinear fetch and nothing else; seconds the median of `runs`.
+    lanes=4: four rays per work item in float4 (cl/bench.cl fetch_march4)."""
+    name = "fetch_march4" if lanes == 4 else "fetch_march"
+    k = dev.kernel("bench.cl", name)
+    loc = dev.local_size(k, name, 2)
     frame = camera_frame(scene.camera)
     lo, hi = db.block.bounds()
     rect = screen_rect(frame, lo, hi)
@@ -56,7 +59,7 @@ def fetch_march(dev: Device, db: DeviceBlock, scene, runs: int = 3) -> tuple[int
     times = []
     for _ in range(runs):
         t = time.perf_counter()
-        dev.launch(k, (w, h), loc, db.vol, db.volume, cam, out)
+        dev.launch(k, (-(-w // lanes), h), loc, db.vol, db.volume, cam, out)
         dev.queue.finish()
         times.append(time.perf_counter() - t)
     res = np.empty((h, w, 2), np.float32)

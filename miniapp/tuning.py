@@ -29,6 +29,7 @@ DEFAULTS: dict[str, tuple[int, int, int]] = {
     "sweep_level": (64, 1, 1),
     "sweep_finish": (64, 1, 1),
     "fetch_march": (8, 8, 1),
+    "fetch_march4": (8, 8, 1),
     "stream_copy": (64, 1, 1),
 }
 

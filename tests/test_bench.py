@@ -56,6 +56,38 @@ def test_fetch_ceiling_fetches_the_models_values(device):
     field, pts = _model_samples(sc, vol)
     assert abs(n - len(pts)) <= max(2, len(pts) // 10_000), (n, len(pts))
     assert secs > 0 and stream_bandwidth(device, 1 << 20, runs=1) > 0
+    # Four rays per work item in float4 lanes: the very same samples.
+    n4, secs4 = fetch_march(device, r.db, sc, runs=1, lanes=4)
+    assert n4 == n and secs4 > 0
+
+
+def test_fetch4_lanes_fetch_what_the_one_ray_march_fetches(device):
+    """fetch_march4's per-pixel sums and counts against fetch_march's, on an
+    image whose width is not a multiple of 4 (the last lanes repeat a pixel
+    and write nothing)."""
+    import pyopencl as cl
+    from miniapp.kernels import camera_struct
+    from miniapp.render.camera import camera_frame, screen_rect
+    vol = blob_volume()
+    sc = scene_for("none", width=37, height=23)
+    r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0), skip_empty=False)
+    frame = camera_frame(sc.camera)
+    rect = screen_rect(frame, *r.db.block.bounds())
+    x, y, w, h = rect
+    cam = camera_struct(frame, rect, sc.render.step, r.db.ratio(sc.render.step), 0.2)
+    got = {}
+    for name, cols in (("fetch_march", w), ("fetch_march4", -(-w // 4))):
+        k = device.kernel("bench.cl", name)
+        out = device.empty(8 * w * h)
+        device.launch(k, (cols, h), device.local_size(k, name, 2), r.db.vol, r.db.volume, cam, out)
+        a = np.empty((h, w, 2), np.float32)
+        cl.enqueue_copy(device.queue, a, out)
+        device.queue.finish()
+        got[name] = a
+    one, four = got["fetch_march"], got["fetch_march4"]
+    np.testing.assert_array_equal(four[..., 1], one[..., 1])
+    np.testing.assert_allclose(four[..., 0], one[..., 0], rtol=1e-5, atol=1e-5)
+    assert one[..., 1].sum() > 1000
 
 
 def test_remembered_group_shape_is_used_and_changes_nothing(device, tmp_path, monkeypatch):

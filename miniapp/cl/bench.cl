@@ -38,3 +38,64 @@ __kernel void fetch_march(__global const float *vol, volume_t v, camera_t cam,
     }
     out[py * cam.rect.z + px] = (float2)(sum, (float)n);
 }
+
+/* fetch_march4: the same march, four rays per work item (pixels 4i .. 4i+3
+ * of a row) in float4 lanes, one lane per ray: SIMD across rays, which PoCL
+ * does not find in the one-ray loop.  The same samples (the same k range per
+ * ray) and the same trilinear form as sample_volume (finite data); out as
+ * fetch_march.  It says how far the one-ray loop is from this device's
+ * limit (docs/performance.md 2).  32-bit offsets: a block of < 2^31 vertices. */
+__kernel void fetch_march4(__global const float *vol, volume_t v, camera_t cam,
+                           __global float2 *out)
+{
+    int qx = get_global_id(0), py = get_global_id(1);
+    if (qx >= (cam.rect.z + 3) / 4 || py >= cam.rect.w) return;
+    float3 lo, hi;
+    owned_box(&v, &lo, &hi);
+    float d[3][4];
+    int k0[4], k1[4];
+    for (int r = 0; r < 4; ++r) {                /* each lane's ray, as fetch_march */
+        float3 dir = pixel_ray(&cam, cam.rect.x + min(qx * 4 + r, cam.rect.z - 1), cam.rect.y + py);
+        float t0, t1;
+        k0[r] = 1; k1[r] = 0;
+        if (clip_ray(cam.eye.xyz, dir, lo, hi, &t0, &t1) && t1 >= 0.0f) {
+            k0[r] = max(0, (int)ceil(fmax(t0, 0.0f) / cam.step));
+            k1[r] = (int)floor(t1 / cam.step);
+        }
+        d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
+    }
+    int4 a = vload4(0, k0), b = vload4(0, k1);
+    float4 dx = vload4(0, d[0]), dy = vload4(0, d[1]), dz = vload4(0, d[2]);
+    int sy = v.dim.x, sz = v.dim.x * v.dim.y;
+    float4 sum = 0.0f;
+    int4 n = 0;
+    int kmin = min(min(a.x, a.y), min(a.z, a.w)), kmax = max(max(b.x, b.y), max(b.z, b.w));
+    for (int k = kmin; k <= kmax; ++k) {
+        int4 on = (int4)(k) >= a & (int4)(k) <= b;
+        float4 t = (float)k * cam.step;
+        float4 gx = (mad(t, dx, cam.eye.x) - v.origin.x) * v.inv_spacing.x - (float)v.off.x;
+        float4 gy = (mad(t, dy, cam.eye.y) - v.origin.y) * v.inv_spacing.y - (float)v.off.y;
+        float4 gz = (mad(t, dz, cam.eye.z) - v.origin.z) * v.inv_spacing.z - (float)v.off.z;
+        int4 ix = clamp(convert_int4(floor(gx)), 0, v.dim.x - 2);
+        int4 iy = clamp(convert_int4(floor(gy)), 0, v.dim.y - 2);
+        int4 iz = clamp(convert_int4(floor(gz)), 0, v.dim.z - 2);
+        float4 fx = clamp(gx - convert_float4(ix), 0.0f, 1.0f);
+        float4 fy = clamp(gy - convert_float4(iy), 0.0f, 1.0f);
+        float4 fz = clamp(gz - convert_float4(iz), 0.0f, 1.0f);
+        int4 c = ix + sy * iy + sz * iz;
+#define CORNER(o) (float4)(vol[c.x + (o)], vol[c.y + (o)], vol[c.z + (o)], vol[c.w + (o)])
+        float4 c00 = mad(fx, CORNER(1) - CORNER(0), CORNER(0));
+        float4 c10 = mad(fx, CORNER(sy + 1) - CORNER(sy), CORNER(sy));
+        float4 c01 = mad(fx, CORNER(sz + 1) - CORNER(sz), CORNER(sz));
+        float4 c11 = mad(fx, CORNER(sz + sy + 1) - CORNER(sz + sy), CORNER(sz + sy));
+#undef CORNER
+        float4 c0 = mad(fy, c10 - c00, c00), c1 = mad(fy, c11 - c01, c01);
+        sum += select((float4)(0.0f), mad(fz, c1 - c0, c0), on);
+        n -= on;                                 /* a true lane is -1 */
+    }
+    float s4[4], n4[4];
+    vstore4(sum, 0, s4);
+    vstore4(convert_float4(n), 0, n4);
+    for (int r = 0; r < 4; ++r)
+        if (qx * 4 + r < cam.rect.z) out[py * cam.rect.z + qx * 4 + r] = (float2)(s4[r], n4[r]);
+}

@@ -210,33 +210,38 @@ def _rates(comm, scene, modes, dev) -> dict:
             sh.compute(PhaseTimer(comm.rank))
         r = make_renderer(dev, db, sc, shadow=sh, whole=whole, lights=lights)
         # The render kernel and the fetch ceiling alternating, 3 each, medians.
-        rt, ft = [], []
+        rt, ft, f4t = [], [], []
         for _ in range(3):
             t = time.perf_counter()
             r.render()
             rt.append(time.perf_counter() - t)
             n, secs = fetch_march(dev, db, scene, runs=1)
             ft.append(secs)
+            n4, secs4 = fetch_march(dev, db, scene, runs=1, lanes=4)
+            f4t.append(secs4)
         out[mode] = (comm.allreduce(r.count_samples()), comm.allreduce(statistics.median(rt)),
-                     comm.allreduce(n), comm.allreduce(statistics.median(ft)))
+                     comm.allreduce(n), comm.allreduce(statistics.median(ft)),
+                     comm.allreduce(n4), comm.allreduce(statistics.median(f4t)))
     out["vertices"] = comm.allreduce(int(np.prod(scene.shadow.resolution)))
     return out
 
 
 def _print_rates(rates, modes, med, d, scene) -> None:
     print(f"ceilings: streaming copy {rates['bandwidth'] / 1e9:.2f} GB/s; fetch-only trilinear "
-          f"march along the same rays (every sample, no skipping), timed alternating with "
-          f"each mode's render kernel (medians of 3)")
+          f"march along the same rays (every sample, no skipping), one ray per work item "
+          f"(fetch) and four in float4 lanes (fetch4), timed alternating with each mode's "
+          f"render kernel (medians of 3)")
     print(f"{'mode':<8}{'samples':>12}{'render s':>10}{'M samples/s':>13}{'fetch M/s':>11}"
-          f"{'fetch/render':>14}{'local Mvert/s':>15}{'global Mvert/s':>16}")
+          f"{'fetch/render':>14}{'fetch4 M/s':>12}{'local Mvert/s':>15}{'global Mvert/s':>16}")
     for mode in modes:
         if mode not in rates:
             continue
-        s, t, n, ft = rates[mode]
+        s, t, n, ft, n4, f4t = rates[mode]
         rate = s / t if t > 0 else float("nan")
         fetch = n / ft if ft > 0 else float("nan")
+        fetch4 = n4 / f4t if f4t > 0 else float("nan")
         line = (f"{mode:<8}{s:>12}{t:>10.3f}{rate / 1e6:>13.2f}{fetch / 1e6:>11.2f}"
-                f"{fetch / rate if rate else float('nan'):>14.2f}")
+                f"{fetch / rate if rate else float('nan'):>14.2f}{fetch4 / 1e6:>12.2f}")
         if mode == "shadow":
             v = rates["vertices"]
             tl, tg = med[(d, mode, "shadow.local")], med[(d, mode, "shadow.global")]
