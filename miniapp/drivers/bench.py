@@ -13,7 +13,8 @@ the later runs).  With two --devices, or --vs (a second variant of the scene
 on the same device), the runs alternate between the two and the last table
 gives the ratio (first / second).  Then the ceilings (cl/bench.cl):
 the streaming copy bandwidth and a fetch-only trilinear march along the same
-rays, and per mode the samples the render kernel takes (after skipping) per
+rays, one ray per work item (fetch) and four in float4 lanes (fetch4, what
+SIMD across rays would reach), and per mode the samples the render kernel takes (after skipping) per
 second, timed alternating with the ceiling, and the ratio of the ceiling's
 rate to it (fetch/render: 1.25 means the kernel's samples cost 1.25x a bare
 fetch); shadow local and global in vertices per second.  Timings are wall seconds of the slowest rank; on a
