@@ -98,11 +98,9 @@ class MarchLocal:
 
     def warm(self, grid, grid_t) -> None:
         """Compile for the launch shape now (build): a grid of no vertices;
-        and the visible vertices of the real grid."""
-        self.needed(grid_t)
-        empty = empty_grid(grid_t)
-        self.dev.warm(self.kernel, self.local, *self.db.args, *self.lights.args, empty,
-                      *self.needed(grid_t), grid)
+        and the visible vertices of the real grid (needed() makes them once)."""
+        self.dev.warm(self.kernel, self.local, *self.db.args, *self.lights.args,
+                      empty_grid(grid_t), *self.needed(grid_t), grid)
 
     def run(self, grid, grid_t) -> None:
         res = tuple(int(r) for r in grid_t["res"].item()[:3])
