@@ -45,7 +45,8 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from .errors import SceneError
-from .registry import COMPOSITORS, EXCHANGE_MODES, SHADING_MODES, SHADOW_METHODS, TRAVERSALS
+from .registry import (COMPOSITORS, EXCHANGE_MODES, LANES_SHADING, RENDER_KERNELS, SHADING_MODES,
+                       SHADOW_METHODS, TRAVERSALS)
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,8 @@ class RenderSpec:
     skip_empty: bool = True        # macrocell skipping (device_block.py), same image
     termination: float = 1e-6      # a ray stops once its transmittance is below this
                                    # (0: never; docs/numerics.md 2 gives the error bound)
+    kernel: str = "auto"           # ray | lanes (four rays per work item, float4) | auto:
+                                   # lanes on a CPU device where it is built (render/__init__.py)
 
 
 @dataclass(frozen=True)
@@ -334,6 +337,17 @@ def _camera(c: _Checker, v: dict) -> Camera:
     return Camera(**v)
 
 
+def _render(c: _Checker, v: dict) -> RenderSpec:
+    """render.kernel = "lanes" only where cl/render.cl builds render_lanes."""
+    r = RenderSpec(**v)
+    table = c.parts["transfer_function"].table
+    if r.kernel == "lanes" and not (table and r.shading in LANES_SHADING):
+        raise c.fail("render.kernel", "lanes is built for transfer_function.table > 0 and "
+                     f"render.shading {' or '.join(LANES_SHADING)} (have table = {table}, "
+                     f"shading = {r.shading}); use ray or auto")
+    return r
+
+
 def _light(c: _Checker, v: dict, name: str = "light") -> Light:
     """MODEL.md 4: exactly one of position and direction; a direction is a
     non-zero vector, stored normalised; step defaults to render.step."""
@@ -391,7 +405,8 @@ _SECTIONS: dict[str, Section] = {
     "render": Section(RenderSpec, {
         "shading": Field("choice", choices=SHADING_MODES),
         "step": Field("float", check=_positive), "ambient": _opt("float", _unit),
-        "skip_empty": _opt("bool"), "termination": _opt("float", _below_one)}),
+        "skip_empty": _opt("bool"), "termination": _opt("float", _below_one),
+        "kernel": _opt("choice", choices=RENDER_KERNELS)}, _render),
     "light": Section(Light, {
         "position": _opt("vec3"), "step": _opt("float", _positive),   # step: default render.step
         "direction": _opt("vec3"), "intensity": _opt("float", _non_negative)},

@@ -23,6 +23,7 @@ from .atomic import atomic_write
 # kernel name -> group shape (x, y, z); launches use the first ndim axes.
 DEFAULTS: dict[str, tuple[int, int, int]] = {
     "render": (8, 8, 1),
+    "render_lanes": (8, 8, 1),
     "vertex_gradient": (16, 4, 1),
     "shadow_local": (8, 8, 1),
     "shadow_global": (8, 8, 1),
@@ -36,6 +37,7 @@ DEFAULTS: dict[str, tuple[int, int, int]] = {
 # What --tune tries per kernel (2D kernels ignore z).
 CANDIDATES: dict[str, list[tuple[int, int, int]]] = {
     "render": [(4, 4, 1), (8, 4, 1), (8, 8, 1), (16, 8, 1), (16, 16, 1), (32, 4, 1), (64, 1, 1)],
+    "render_lanes": [(2, 16, 1), (4, 8, 1), (8, 4, 1), (8, 8, 1), (16, 4, 1), (16, 8, 1)],
     "shadow_local": [(4, 4, 4), (8, 8, 1), (16, 4, 1), (32, 2, 1), (64, 1, 1)],
 }
 

@@ -8,7 +8,10 @@ images by float rounding only went in: the trilinear value as seven lerps
 (cl/common.h sample_volume, 1.4-1.8x faster) and phong's specular power as
 exp2(s log2 x) (half the cost of pow).  Against the pre-redesign files the
 new images differ by at most 6.6e-7 (1 and 4 ranks, every mode, image and
-shadow grid; measured), as the float64-model tests allow.
+shadow grid; measured), as the float64-model tests allow.  Made again when
+the kernels' built-in functions were inlined (cl/common.h: mad as a * b + c,
+contracted to one fma; LERP for sampled values): at most 2.7e-7 from the
+files before (measured, 1 and 4 ranks).
 
 Bit identity is a property of one device's arithmetic: on the device that made
 the files (recorded in them) the test asks for equality to the bit; on another

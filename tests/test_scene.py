@@ -431,6 +431,10 @@ BAD = [
     ("shadow-method-unknown", [("shadow.method", "raytrace")], "shadow.method"),
     ("sweep-span-zero", [("shadow.sweep_span", 0)], "shadow.sweep_span"),
     ("tf-table-one", [("transfer_function.table", 1)], "transfer_function.table"),
+    ("render-kernel-unknown", [("render.kernel", "simd")], "render.kernel"),
+    ("render-kernel-lanes-no-table", [("render.kernel", "lanes")], "render.kernel"),
+    ("render-kernel-lanes-phong", [("render.kernel", "lanes"), ("render.shading", "phong"),
+                                   ("transfer_function.table", 256)], "render.kernel"),
 ]
 
 
@@ -439,7 +443,7 @@ BAD = [
 BAD_MESSAGES = {
     'unknown-field':
         'camera.zoom: unknown field (known: position, look_at, up, fov, width, height)',
-    'unknown-field-nested-table': 'render.extra: unknown field (known: shading, step, ambient, skip_empty, termination)',
+    'unknown-field-nested-table': 'render.extra: unknown field (known: shading, step, ambient, skip_empty, termination, kernel)',
     'unknown-section':
         'lights: unknown section (known: volume, transfer_function, camera, render, light, shadow, phong, device, composite)',
     'unknown-top-level-key':
@@ -543,6 +547,13 @@ BAD_MESSAGES = {
     'shadow-method-unknown': "shadow.method: must be one of march, sweep, got 'raytrace'",
     'sweep-span-zero': 'shadow.sweep_span: must be >= 1, got 0',
     'tf-table-one': 'transfer_function.table: must be 0 or >= 2, got 1',
+    'render-kernel-unknown': "render.kernel: must be one of auto, ray, lanes, got 'simd'",
+    'render-kernel-lanes-no-table': 'render.kernel: lanes is built for transfer_function.table > 0 '
+                                    'and render.shading none or shadow (have table = 0, '
+                                    'shading = shadow); use ray or auto',
+    'render-kernel-lanes-phong': 'render.kernel: lanes is built for transfer_function.table > 0 '
+                                 'and render.shading none or shadow (have table = 256, '
+                                 'shading = phong); use ray or auto',
 }
 
 
@@ -995,8 +1006,8 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     assert ("camera", "fov") in covered and ("device", None) in covered
     expected = sum(len(dataclasses.fields(spec.cls)) if spec.cls else 1
                    for spec in S._SECTIONS.values())
-    assert len(covered) == expected == 35      # 25 + light direction, intensity + composite method, radix
-    #   + render skip_empty, termination + shadow method, sweep_span, skip_hidden
+    assert len(covered) == expected == 36      # 25 + light direction, intensity + composite method, radix
+    #   + render skip_empty, termination, kernel + shadow method, sweep_span, skip_hidden
     #   + transfer_function table
 
 

@@ -15,6 +15,66 @@
 #ifndef MINIAPP_COMMON_H
 #define MINIAPP_COMMON_H
 
+/* Built-in functions inlined.  The PoCL of the pip wheel (3.0) calls its
+ * built-in library functions, fmin, floor, mad, select and the rest, as
+ * out-of-line functions, and does not inline the header's own `inline`
+ * functions either: a call per operation in every sample loop (seen in the
+ * kernels' object code).  Where clang's element-wise builtins exist they
+ * are used instead, each a single instruction, and `inline` is always
+ * inlined: the same results (fmin and fmax keep IEEE minNum's rule, NaN
+ * gives the other operand; only the sign of a zero result of fmin(-0, +0)
+ * may differ), 1.5-1.8x the render rate on PoCL (docs/performance.md 2).
+ * A compiler without them (a GPU vendor's) keeps its own, which it inlines.
+ * Built with LIBRARY_BUILTINS=1, the library's are kept (for comparison).
+ * The macros' operands are named so that no argument can be a member name
+ * (.x) that a replacement list uses. */
+#if defined(__has_builtin) && !defined(LIBRARY_BUILTINS)
+#if __has_builtin(__builtin_elementwise_min) && __has_builtin(__builtin_elementwise_floor) \
+    && __has_builtin(__builtin_elementwise_ceil) && __has_builtin(__builtin_elementwise_abs)
+#undef fmin
+#undef fmax
+#undef min
+#undef max
+#undef clamp
+#undef floor
+#undef ceil
+#undef fabs
+#undef mad
+#undef select
+#undef isnan
+#undef isinf
+#undef any
+#undef inline                    /* PoCL defines it (to nothing) */
+/* A second operand of another type (a scalar bound for a vector) is
+ * converted to the first's type, as the OpenCL overloads do. */
+#define fmin(A_, B_) __builtin_elementwise_min((A_), (__typeof__(A_))(B_))
+#define fmax(A_, B_) __builtin_elementwise_max((A_), (__typeof__(A_))(B_))
+#define min(A_, B_) __builtin_elementwise_min((A_), (__typeof__(A_))(B_))
+#define max(A_, B_) __builtin_elementwise_max((A_), (__typeof__(A_))(B_))
+#define clamp(X_, L_, H_) min(max((X_), (L_)), (H_))
+#define floor(X_) __builtin_elementwise_floor(X_)
+#define ceil(X_) __builtin_elementwise_ceil(X_)
+#define fabs(X_) __builtin_elementwise_abs(X_)
+/* mad as the expression it stands for; a * b + c contracts to one fma
+ * where the device has it (OpenCL C's default FP_CONTRACT on).  mix stays
+ * the library's: the grid vertices' positions (shadow_vertex) are made
+ * with it, and the vertices neighbouring domains share on their faces and
+ * the light rays lying in block planes depend on its rounding to the bit
+ * (tests/test_lights_mpi.py); sampled values interpolate with LERP. */
+#define mad(A_, B_, C_) ((A_) * (B_) + (C_))
+/* The vector ?: is select (by each component's most significant bit). */
+#define select(A_, B_, C_) ((C_) ? (B_) : (A_))
+#define isnan(X_) ((X_) != (X_))
+#define isinf(X_) (fabs(X_) == INFINITY)
+#define any(M_) ((((M_).x | (M_).y | (M_).z | (M_).w)) < 0)   /* int4 masks only */
+#define inline inline __attribute__((always_inline))
+#endif
+#endif
+
+/* a + (b - a) t for sampled values (trilinear weights, table entries), an
+ * expression the compiler inlines, where mix may be a call. */
+#define LERP(A_, B_, T_) ((A_) + ((B_) - (A_)) * (T_))
+
 /* Early ray termination: stop once the optical depth passes ERT_TAU
  * (transmittance below exp(-ERT_TAU)); what is left changes a colour by less
  * than that.  The default, 13.8155, is a transmittance of 1e-6. */
@@ -258,7 +318,7 @@ inline float4 tf_lookup(__constant const float *pts, const tf_t *tf, float s)
     if (k == n - 1) return vload4(0, pts + 5 * k + 1);
     float u0 = pts[5 * k], u1 = pts[5 * (k + 1)];
     float t = (u - u0) / (u1 - u0);                      /* u1 > u >= u0 here */
-    return mix(vload4(0, pts + 5 * k + 1), vload4(0, pts + 5 * (k + 1) + 1), t);
+    return LERP(vload4(0, pts + 5 * k + 1), vload4(0, pts + 5 * (k + 1) + 1), t);
 }
 
 /* Optical depth of one step: a' = 1 - (1 - a)^r = -expm1(-tau), r = ds/unit. */
@@ -286,9 +346,10 @@ inline float4 tf_table_at(__constant const float *tab, const tf_t *tf, float s)
     float x = u * (float)(tf->n - 1);
     int i = min((int)x, tf->n - 2);
     float f = x - (float)i;
-    float4 a = vload4(i, tab), b = vload4(i + 1, tab);
+    __constant const float4 *e = (__constant const float4 *)tab;   /* 16-byte entries */
+    float4 a = e[i], b = e[i + 1];
     float4 c;
-    c.xyz = mix(a.xyz, b.xyz, f);
+    c.xyz = LERP(a.xyz, b.xyz, f);
     c.w = f == 0.0f ? a.w : (f == 1.0f ? b.w : (1.0f - f) * a.w + f * b.w);
     return c;
 }
@@ -541,6 +602,167 @@ inline int skip_sample(skip_state_t *s, const skip_t *sk, const volume_t *v, flo
     return 1;
 }
 
+/* Four rays in float4 lanes (render.cl render_lanes): the same sample, the
+ * same ownership, the same table lookup as the one-ray functions above,
+ * lane by lane, each component of a lane's float3 in its own float4 (x, y,
+ * z of four rays).  On a CPU, PoCL does not vectorise the one-ray loop
+ * across work items; written this way it runs four rays per SIMD
+ * instruction (docs/performance.md 2).  A lane's numbers are those of the
+ * one-ray function on that ray (tests/test_lanes.py). */
+typedef struct { float4 x, y, z; } lanes3_t;
+
+inline lanes3_t lanes_index(const volume_t *v, lanes3_t p)
+{
+    lanes3_t g = {(p.x - v->origin.x) * v->inv_spacing.x, (p.y - v->origin.y) * v->inv_spacing.y,
+                  (p.z - v->origin.z) * v->inv_spacing.z};
+    return g;
+}
+
+/* owns_axis, four lanes: -1 where the lane's sample is owned on this axis. */
+inline int4 owns_axis4(float4 g, int lo, int hi, int lo_bound, int hi_bound, float4 d)
+{
+    float4 l = (float4)((float)lo), h = (float4)((float)hi);
+    int4 inside = (g > l) & (g < h);
+    int4 on_lo = (g == l) & (lo_bound ? (int4)(-1) : d >= 0.0f);
+    int4 on_hi = (g == h) & (g != l) & (hi_bound ? (int4)(-1) : d < 0.0f);
+    return inside | on_lo | on_hi;
+}
+
+inline int4 owns4(const volume_t *v, lanes3_t g, lanes3_t d)
+{
+    return owns_axis4(g.x, v->own_lo.x, v->own_hi.x, v->own_lo.x == 0, v->closed.x, d.x)
+         & owns_axis4(g.y, v->own_lo.y, v->own_hi.y, v->own_lo.y == 0, v->closed.y, d.y)
+         & owns_axis4(g.z, v->own_lo.z, v->own_hi.z, v->own_lo.z == 0, v->closed.z, d.z);
+}
+
+/* sample_volume, four lanes: the seven lerps per lane from four 64-bit cell
+ * bases; a lane whose value is NaN takes the exact rule, as sample_volume. */
+inline float4 sample_volume4(__global const float *vol, const volume_t *v, lanes3_t g)
+{
+    float4 lx = g.x - (float)v->off.x, ly = g.y - (float)v->off.y, lz = g.z - (float)v->off.z;
+    int4 ix = clamp(convert_int4(floor(lx)), 0, max(v->dim.x - 2, 0));
+    int4 iy = clamp(convert_int4(floor(ly)), 0, max(v->dim.y - 2, 0));
+    int4 iz = clamp(convert_int4(floor(lz)), 0, max(v->dim.z - 2, 0));
+    float4 fx = clamp(lx - convert_float4(ix), 0.0f, 1.0f);
+    float4 fy = clamp(ly - convert_float4(iy), 0.0f, 1.0f);
+    float4 fz = clamp(lz - convert_float4(iz), 0.0f, 1.0f);
+    int sy = v->dim.x, sz = v->dim.x * v->dim.y;
+    int4 row = ix + sy * iy;
+    __global const float *b0 = vol + ((size_t)iz.x * (size_t)sz + (size_t)row.x);
+    __global const float *b1 = vol + ((size_t)iz.y * (size_t)sz + (size_t)row.y);
+    __global const float *b2 = vol + ((size_t)iz.z * (size_t)sz + (size_t)row.z);
+    __global const float *b3 = vol + ((size_t)iz.w * (size_t)sz + (size_t)row.w);
+#define CORNER4(o) (float4)(b0[o], b1[o], b2[o], b3[o])
+    float4 c00 = mad(fx, CORNER4(1) - CORNER4(0), CORNER4(0));
+    float4 c10 = mad(fx, CORNER4(sy + 1) - CORNER4(sy), CORNER4(sy));
+    float4 c01 = mad(fx, CORNER4(sz + 1) - CORNER4(sz), CORNER4(sz));
+    float4 c11 = mad(fx, CORNER4(sz + sy + 1) - CORNER4(sz + sy), CORNER4(sz + sy));
+#undef CORNER4
+    float4 c0 = mad(fy, c10 - c00, c00), c1 = mad(fy, c11 - c01, c01);
+    float4 val = mad(fz, c1 - c0, c0);
+    if (any(isnan(val))) {                   /* rare: the lanes' exact rule */
+        float gv[3][4], out[4];
+        vstore4(g.x, 0, gv[0]); vstore4(g.y, 0, gv[1]); vstore4(g.z, 0, gv[2]);
+        vstore4(val, 0, out);
+        for (int r = 0; r < 4; ++r)
+            if (isnan(out[r])) {
+                cell_t c = cell_at(v, (float3)(gv[0][r], gv[1][r], gv[2][r]));
+                out[r] = sample_cell_exact(vol, &c);
+            }
+        val = vload4(0, out);
+    }
+    return val;
+}
+
+/* Trilinear shadow-grid lookup (shadow_lookup), four lanes. */
+inline float4 shadow_lookup4(__global const float *grid, int4 res, float3 lo, float3 hi, lanes3_t p)
+{
+    float4 qx = (p.x - lo.x) / (hi.x - lo.x) * (float)(res.x - 1);
+    float4 qy = (p.y - lo.y) / (hi.y - lo.y) * (float)(res.y - 1);
+    float4 qz = (p.z - lo.z) / (hi.z - lo.z) * (float)(res.z - 1);
+    int4 ix = clamp(convert_int4(floor(qx)), 0, res.x - 2);
+    int4 iy = clamp(convert_int4(floor(qy)), 0, res.y - 2);
+    int4 iz = clamp(convert_int4(floor(qz)), 0, res.z - 2);
+    float4 fx = clamp(qx - convert_float4(ix), 0.0f, 1.0f);
+    float4 fy = clamp(qy - convert_float4(iy), 0.0f, 1.0f);
+    float4 fz = clamp(qz - convert_float4(iz), 0.0f, 1.0f);
+    int L = res.x, LW = res.x * res.y;
+    int4 row = ix + L * iy;
+    __global const float *b0 = grid + ((size_t)iz.x * (size_t)LW + (size_t)row.x);
+    __global const float *b1 = grid + ((size_t)iz.y * (size_t)LW + (size_t)row.y);
+    __global const float *b2 = grid + ((size_t)iz.z * (size_t)LW + (size_t)row.z);
+    __global const float *b3 = grid + ((size_t)iz.w * (size_t)LW + (size_t)row.w);
+#define CORNER4(o) (float4)(b0[o], b1[o], b2[o], b3[o])
+    float4 c00 = LERP(CORNER4(0), CORNER4(1), fx);
+    float4 c10 = LERP(CORNER4(L), CORNER4(L + 1), fx);
+    float4 c01 = LERP(CORNER4(LW), CORNER4(LW + 1), fx);
+    float4 c11 = LERP(CORNER4(LW + L), CORNER4(LW + L + 1), fx);
+#undef CORNER4
+    return LERP(LERP(c00, c10, fy), LERP(c01, c11, fy), fz);
+}
+
+/* The macrocell test of skip_sample, four lanes: the flat index of each
+ * lane's macrocell (clamped as empty_macrocell) in *f, and -1 where it is
+ * empty. */
+inline int4 empty_macrocell4(const skip_t *sk, const volume_t *v, lanes3_t g,
+                             int4 *mx, int4 *my, int4 *mz, int4 *f)
+{
+    *mx = clamp(convert_int4(floor((g.x - (float)v->off.x) / (float)MACRO)), 0, sk->mdim.x - 1);
+    *my = clamp(convert_int4(floor((g.y - (float)v->off.y) / (float)MACRO)), 0, sk->mdim.y - 1);
+    *mz = clamp(convert_int4(floor((g.z - (float)v->off.z) / (float)MACRO)), 0, sk->mdim.z - 1);
+    *f = *mx + sk->mdim.x * (*my + sk->mdim.y * *mz);
+    int4 occ = (int4)(sk->occ[f->x], sk->occ[f->y], sk->occ[f->z], sk->occ[f->w]);
+    return occ == 0;
+}
+
+/* One axis of box_exit, four lanes: the far plane's t, inf where parallel. */
+inline float4 box_exit_axis4(float o, float4 d, float4 inv_d, float4 lo, float4 hi)
+{
+    float4 t = (select(lo, hi, d > 0.0f) - o) * inv_d;
+    return select(t, (float4)(INFINITY), inv_d == 0.0f);
+}
+
+/* macrocell_jump, four lanes (macrocell m per lane). */
+inline int4 macrocell_jump4(const volume_t *v, int4 mx, int4 my, int4 mz, lanes3_t inv_d,
+                            float3 o, lanes3_t d, float step, int4 k)
+{
+    float3 sp = 1.0f / v->inv_spacing.xyz;
+    float4 lx = convert_float4(v->off.x + mx * MACRO);
+    float4 ly = convert_float4(v->off.y + my * MACRO);
+    float4 lz = convert_float4(v->off.z + mz * MACRO);
+    float4 hx = fmin(lx + (float)MACRO, (float)(v->off.x + v->dim.x - 1));
+    float4 hy = fmin(ly + (float)MACRO, (float)(v->off.y + v->dim.y - 1));
+    float4 hz = fmin(lz + (float)MACRO, (float)(v->off.z + v->dim.z - 1));
+    float4 tx = box_exit_axis4(o.x, d.x, inv_d.x, v->origin.x + lx * sp.x, v->origin.x + hx * sp.x);
+    float4 ty = box_exit_axis4(o.y, d.y, inv_d.y, v->origin.y + ly * sp.y, v->origin.y + hy * sp.y);
+    float4 tz = box_exit_axis4(o.z, d.z, inv_d.z, v->origin.z + lz * sp.z, v->origin.z + hz * sp.z);
+    float4 t1 = fmin(tx, fmin(ty, tz));
+    return max(k + 1, convert_int4(floor(t1 / step)) - 1);
+}
+
+#ifdef TF_TABLE
+/* tf_table_at, four lanes, as (r, g, b) and w; NaN values give 0. */
+inline void tf_table_at4(__constant const float *tab, const tf_t *tf, float4 s, lanes3_t *rgb,
+                         float4 *w)
+{
+    int4 bad = isnan(s);
+    float4 u = select(clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f), (float4)(0.0f), bad);
+    float4 x = u * (float)(tf->n - 1);
+    int4 i = clamp(convert_int4(x), 0, tf->n - 2);
+    float4 f = x - convert_float4(i);
+    __constant const float4 *e = (__constant const float4 *)tab;   /* 16-byte entries */
+    float4 a0 = e[i.x], a1 = e[i.y], a2 = e[i.z], a3 = e[i.w];
+    float4 c0 = e[i.x + 1], c1 = e[i.y + 1], c2 = e[i.z + 1], c3 = e[i.w + 1];
+    float4 zero = (float4)(0.0f);
+    rgb->x = select(LERP((float4)(a0.x, a1.x, a2.x, a3.x), (float4)(c0.x, c1.x, c2.x, c3.x), f), zero, bad);
+    rgb->y = select(LERP((float4)(a0.y, a1.y, a2.y, a3.y), (float4)(c0.y, c1.y, c2.y, c3.y), f), zero, bad);
+    rgb->z = select(LERP((float4)(a0.z, a1.z, a2.z, a3.z), (float4)(c0.z, c1.z, c2.z, c3.z), f), zero, bad);
+    float4 aw = (float4)(a0.w, a1.w, a2.w, a3.w), cw = (float4)(c0.w, c1.w, c2.w, c3.w);
+    float4 mid = (1.0f - f) * aw + f * cw;
+    *w = select(select(select(mid, cw, f == 1.0f), aw, f == 0.0f), zero, bad);
+}
+#endif
+
 /* Optical depth along the light ray o + s dir, 0 <= s < dist, through the
  * owned domain only (MODEL.md 4): samples s_k = k * step from o, owned by
  * this block.  The clip only bounds the loop (one step of slack each side);
@@ -609,11 +831,11 @@ inline float shadow_lookup(__global const float *grid, int4 res, float3 lo, floa
     /* One 64-bit base, 32-bit offsets within the cell (as sample_volume). */
     int L = res.x, LW = res.x * res.y;
     __global const float *b = grid + ((size_t)i0.z * (size_t)LW + (size_t)(i0.x + L * i0.y));
-    float c00 = mix(b[0], b[1], f.x);
-    float c10 = mix(b[L], b[L + 1], f.x);
-    float c01 = mix(b[LW], b[LW + 1], f.x);
-    float c11 = mix(b[LW + L], b[LW + L + 1], f.x);
-    return mix(mix(c00, c10, f.y), mix(c01, c11, f.y), f.z);
+    float c00 = LERP(b[0], b[1], f.x);
+    float c10 = LERP(b[L], b[L + 1], f.x);
+    float c01 = LERP(b[LW], b[LW + 1], f.x);
+    float c11 = LERP(b[LW + L], b[LW + L + 1], f.x);
+    return LERP(LERP(c00, c10, f.y), LERP(c01, c11, f.y), f.z);
 }
 
 #endif

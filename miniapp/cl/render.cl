@@ -152,6 +152,121 @@ __kernel void render(
     out[py * cam.rect.z + px] = result;
 }
 
+#if defined(TF_TABLE) && (SHADING == 0 || SHADING == 1)
+/* render_lanes: the render kernel with four rays per work item, pixels
+ * 4 qx .. 4 qx + 3 of a row, in float4 lanes (common.h "four rays"): on a
+ * CPU device, where PoCL runs one ray per work item in scalar code, this is
+ * SIMD across rays (docs/performance.md 2).  The same arguments as render
+ * and, lane by lane, the same samples, skips and arithmetic: each lane keeps
+ * its own sample index k and its own masks (ownership, empty space,
+ * termination), so a lane takes the steps its ray takes in render.  Built
+ * for the view table (TF_TABLE) and the modes none and shadow. */
+__kernel void render_lanes(
+    __global const float *vol, volume_t v,
+    __constant const float *tf_pts, tf_t tf,
+    __global const uchar *occ, int4 mdim,
+    camera_t cam,
+    VIEW_TABLE_ARG
+    SHADING_ARGS
+    __global float4 *out)
+{
+    int qx = get_global_id(0), py = get_global_id(1);
+    if (qx >= (cam.rect.z + 3) / 4 || py >= cam.rect.w) return;
+    float3 o = cam.eye.xyz;
+    float3 lo, hi, sp = 1.0f / v.inv_spacing.xyz;
+    owned_box(&v, &lo, &hi);
+    float d[3][4], id[3][4];
+    int k0[4], k1[4];
+    for (int r = 0; r < 4; ++r) {                /* each lane's ray, as render */
+        int px = qx * 4 + r;
+        float3 dir = pixel_ray(&cam, cam.rect.x + min(px, cam.rect.z - 1), cam.rect.y + py);
+        float t0, t1;
+        k0[r] = 1; k1[r] = 0;                    /* no samples */
+        if (px < cam.rect.z && clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)
+            && t1 >= 0.0f) {
+            k0[r] = max(0, (int)floor(t0 / cam.step) - 1);
+            k1[r] = (int)ceil(t1 / cam.step) + 1;
+        }
+        skip_state_t s = skip_start(dir);
+        d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
+        id[0][r] = s.inv_d.x; id[1][r] = s.inv_d.y; id[2][r] = s.inv_d.z;
+    }
+    lanes3_t dir = {vload4(0, d[0]), vload4(0, d[1]), vload4(0, d[2])};
+    lanes3_t inv_d = {vload4(0, id[0]), vload4(0, id[1]), vload4(0, id[2])};
+    int4 k = vload4(0, k0), kend = vload4(0, k1);
+    int4 live = k <= kend;                       /* -1: the lane's ray goes on */
+    skip_t sk = {occ, mdim};
+    int4 skip_on = 0, skip_last = -1;            /* skip_state_t, per lane */
+    lanes3_t C = {(float4)(0.0f), (float4)(0.0f), (float4)(0.0f)};
+    float4 T = 1.0f;
+    float T_stop = exp(-ERT_TAU);
+#if SHADING == 1
+    size_t n = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;
+#endif
+#ifdef COUNT_SAMPLES
+    int4 nsamp = 0;
+#endif
+    while (any(live)) {
+        int4 next = k + 1;
+        float4 t = convert_float4(k) * cam.step;  /* ray_point, per lane */
+        lanes3_t p = {o.x + t * dir.x, o.y + t * dir.y, o.z + t * dir.z};
+        lanes3_t g = lanes_index(&v, p);
+        int4 act = live & owns4(&v, g, dir);
+        int4 check = act & skip_on;
+        if (any(check)) {                        /* skip_sample, per lane */
+            int4 mx, my, mz, f;
+            int4 empty = check & empty_macrocell4(&sk, &v, g, &mx, &my, &mz, &f);
+            skip_on &= ~(check & ~empty);        /* a full macrocell: fetch */
+            int4 jump = empty & (f != skip_last);
+            if (any(jump))
+                next = select(next, macrocell_jump4(&v, mx, my, mz, inv_d, o, dir, cam.step, k),
+                              jump);
+            skip_last = select(skip_last, f, empty);
+            act &= ~empty;
+        }
+        if (any(act)) {
+#ifdef COUNT_SAMPLES
+            nsamp -= act;
+#endif
+            lanes3_t rgb;
+            float4 a;
+            tf_table_at4(VIEW_TABLE, &tf, sample_volume4(vol, &v, g), &rgb, &a);
+            int4 clear = act & !(a > 0.0f);      /* transparent: look for empty space */
+            if (sk.occ != 0) skip_on |= clear;
+            act &= a > 0.0f;
+#if SHADING == 1
+            if (any(act)) {                      /* MODEL.md 4-6, as render */
+                float4 S = 0.0f;
+                for (int l = 0; l < nlights; ++l)
+                    S += lights[l].intensity
+                       * shadow_lookup4(shadow + l * n, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p);
+                float4 lit = cam.ambient + (1.0f - cam.ambient) * S;
+                rgb.x *= lit; rgb.y *= lit; rgb.z *= lit;
+            }
+#endif
+            float4 Ta = T * a;                   /* ray_acc_add, the active lanes */
+            C.x = select(C.x, C.x + Ta * rgb.x, act);
+            C.y = select(C.y, C.y + Ta * rgb.y, act);
+            C.z = select(C.z, C.z + Ta * rgb.z, act);
+            T = select(T, T * (1.0f - a), act);
+            live &= ~(act & (T < T_stop));
+        }
+        k = next;
+        live &= k <= kend;
+    }
+    float res[4][4];
+    vstore4(C.x, 0, res[0]); vstore4(C.y, 0, res[1]); vstore4(C.z, 0, res[2]);
+#ifdef COUNT_SAMPLES
+    vstore4(convert_float4(nsamp), 0, res[3]);   /* a counting build only */
+#else
+    vstore4(1.0f - T, 0, res[3]);
+#endif
+    for (int r = 0; r < 4; ++r)
+        if (qx * 4 + r < cam.rect.z)
+            out[py * cam.rect.z + qx * 4 + r] = (float4)(res[0][r], res[1][r], res[2][r], res[3][r]);
+}
+#endif
+
 /* Gradient at every held vertex (MODEL.md 5, numpy.gradient with the
  * spacing): central differences inside, one-sided first order at the global
  * bounds.  Ghost vertices on a block's outer edge get a one-sided difference

@@ -35,9 +35,9 @@ inline float face_value(__global const float *faces, int off, int4 sres, int axi
     int iu = clamp((int)floor(pu), 0, nu - 2), iv = clamp((int)floor(pv), 0, nv - 2);
     float fu = clamp(pu - (float)iu, 0.0f, 1.0f), fv = clamp(pv - (float)iv, 0.0f, 1.0f);
     __global const float *F = faces + off;
-    float c0 = mix(F[iu + nu * iv], F[iu + 1 + nu * iv], fu);
-    float c1 = mix(F[iu + nu * (iv + 1)], F[iu + 1 + nu * (iv + 1)], fu);
-    return mix(c0, c1, fv);
+    float c0 = LERP(F[iu + nu * iv], F[iu + 1 + nu * iv], fu);
+    float c1 = LERP(F[iu + nu * (iv + 1)], F[iu + 1 + nu * (iv + 1)], fu);
+    return LERP(c0, c1, fv);
 }
 
 /* Domain d's factor for the segment light -> x (= light + dist dir): d's

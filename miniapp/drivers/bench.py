@@ -268,15 +268,15 @@ def _tune(comm, scene, select) -> int:
     sh.compute(PhaseTimer(comm.rank))        # render reads the real grid, not the allocation
     r = make_renderer(dev, db, sc, shadow=sh, lights=sh.lights)
     best = {}
-    for name, obj in (("render", r), ("shadow_local", sh.local)):
-        ndim = 2 if name == "render" else 3
+    for name, obj in ((r.kernel_name, r), ("shadow_local", sh.local)):
+        ndim = 2 if obj is r else 3          # render or render_lanes (render.kernel)
         times: dict[tuple, list[float]] = {c: [] for c in tuning.CANDIDATES[name]}
         for _ in range(3):
             for c in times:
                 obj.local = c[:ndim]
-                (obj.warm() if name == "render" else obj.warm(sh.grid, sh.grid_t))
+                (obj.warm() if obj is r else obj.warm(sh.grid, sh.grid_t))
                 t = time.perf_counter()
-                (r.render() if name == "render" else obj.run(sh.grid, sh.grid_t))
+                (r.render() if obj is r else obj.run(sh.grid, sh.grid_t))
                 times[c].append(time.perf_counter() - t)
         med = {c: statistics.median(v) for c, v in times.items()}
         best[name] = min(med, key=med.get)

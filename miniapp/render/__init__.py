@@ -16,6 +16,7 @@ from ..device import Device
 from ..device_block import DeviceBlock, tf_table
 from ..errors import DeviceError
 from ..kernels import camera_struct, i4, f4, phong_struct, scene_defines
+from ..registry import LANES_SHADING
 from ..scene import Camera, Scene
 from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
 
@@ -23,6 +24,24 @@ __all__ = ["RENDERERS", "make_renderer", "Renderer", "CameraFrame", "camera_fram
            "orbit_cameras", "screen_rect"]
 
 SHADING_CODES = {"none": 0, "shadow": 1, "exact": 2, "phong": 3}   # cl/render.cl SHADING
+LANES = 4                   # rays per work item of render_lanes (float4)
+
+
+def use_lanes(scene: Scene, dev: Device) -> bool:
+    """render.kernel: `lanes` (render_lanes, four rays per work item in
+    float4 lanes), `ray` (render, one), or `auto`: lanes where it is built
+    (transfer_function.table, shading none or shadow) on a CPU device, where
+    it is SIMD across rays that PoCL's one-ray code lacks (1.3x the render
+    rate here, docs/performance.md 2); a GPU runs one ray per work item.
+    The two give the same image, to the bit on one device."""
+    built = bool(scene.transfer_function.table) and scene.render.shading in LANES_SHADING
+    kind = scene.render.kernel
+    if kind == "lanes" and not built:
+        raise DeviceError("render.kernel = lanes is built for transfer_function.table > 0 "
+                          f"and shading {' or '.join(LANES_SHADING)}")
+    if kind == "auto":
+        return built and bool(dev.device.type & cl.device_type.CPU)
+    return kind == "lanes"
 
 
 class Renderer:
@@ -34,8 +53,10 @@ class Renderer:
         self.lo, self.hi = db.block.bounds()
         # render.termination (ERT_TAU), transfer_function.table (TF_TABLE).
         self.defines = {"SHADING": SHADING_CODES[self.shading], **scene_defines(scene)}
-        self.kernel = dev.kernel("render.cl", "render", self.defines)
-        self.local = dev.local_size(self.kernel, "render", 2)
+        self.lanes = use_lanes(scene, dev)
+        self.kernel_name = "render_lanes" if self.lanes else "render"
+        self.kernel = dev.kernel("render.cl", self.kernel_name, self.defines)
+        self.local = dev.local_size(self.kernel, self.kernel_name, 2)
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
         # transfer_function.table: the view table, opacity folded in for the
         # scene's step (cl/common.h view_sample).
@@ -64,6 +85,12 @@ class Renderer:
         """The arguments after the camera that this mode's kernel takes."""
         return []
 
+    def _launch(self, kernel, w: int, h: int, camera, out) -> None:
+        """One work item per pixel of the w x h rectangle (render), or per
+        LANES pixels of a row (render_lanes)."""
+        items = (-(-w // LANES), h) if self.lanes else (w, h)
+        self.dev.launch(kernel, items, self.local, *self._args(camera, out))
+
     def render(self, cam: Camera | None = None) -> tuple[tuple[int, int, int, int], np.ndarray]:
         """The owned block's screen rectangle and the partial image there,
         float32 (h, w, 4) premultiplied RGBA."""
@@ -80,7 +107,7 @@ class Renderer:
             self._out = (self.dev.empty(img.nbytes), img.nbytes)
         camera = camera_struct(frame, rect, s.render.step, self.db.ratio(s.render.step),
                                s.render.ambient)
-        self.dev.launch(self.kernel, (w, h), self.local, *self._args(camera, self._out[0]))
+        self._launch(self.kernel, w, h, camera, self._out[0])
         cl.enqueue_copy(self.dev.queue, img, self._out[0])
         self.dev.queue.finish()
         return rect, img
@@ -89,7 +116,7 @@ class Renderer:
         """The samples this mode's kernel takes for the frame (after empty
         space skipping and early termination): the same kernel built with
         COUNT_SAMPLES, for miniapp-bench's rates."""
-        k = self.dev.kernel("render.cl", "render", {**self.defines, "COUNT_SAMPLES": 1})
+        k = self.dev.kernel("render.cl", self.kernel_name, {**self.defines, "COUNT_SAMPLES": 1})
         s = self.scene
         frame = camera_frame(cam or s.camera)
         rect = screen_rect(frame, self.lo, self.hi)
@@ -100,7 +127,7 @@ class Renderer:
         out = self.dev.empty(img.nbytes)
         camera = camera_struct(frame, rect, s.render.step, self.db.ratio(s.render.step),
                                s.render.ambient)
-        self.dev.launch(k, (w, h), self.local, *self._args(camera, out))
+        self._launch(k, w, h, camera, out)
         cl.enqueue_copy(self.dev.queue, img, out)
         self.dev.queue.finish()
         return int(img[..., 3].astype(np.int64).sum())

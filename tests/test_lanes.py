@@ -1,0 +1,140 @@
+"""render_lanes (cl/render.cl: four rays per work item in float4 lanes)
+against render (one ray per work item): the same image to the bit on this
+device, and the same number of samples, in every case where the lanes could
+part from the one-ray loop: a row width that is not a multiple of four,
+lanes that end or terminate before the others, empty-space jumps taken by
+some lanes and not others, rays lying in block planes on the faces between
+blocks, NaN and Inf data, NaN (not computed) shadow-grid vertices, several
+lights.  The lanes image is also held against the float64 model
+(tests/reference.py, MODEL.md), within the table's own error."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import reference as ref
+from blocks import OneBlock, blocks_of, whole_block
+from test_render import POINTS, SPARSE_POINTS, blob_volume, scene_for
+
+
+def _variant(sc, kernel, table=256, **render):
+    return dataclasses.replace(
+        sc, transfer_function=dataclasses.replace(sc.transfer_function, table=table),
+        render=dataclasses.replace(sc.render, kernel=kernel, **render))
+
+
+def _both(device, sc, block, rng=(0.0, 1.0), skip_empty=True, shadow=None):
+    """(image, samples) of the ray and the lanes kernel on one block."""
+    out = {}
+    for kernel in ("ray", "lanes"):
+        s = _variant(sc, kernel)
+        if shadow is not None:
+            s = dataclasses.replace(s, shadow=dataclasses.replace(s.shadow, **shadow))
+        r = OneBlock(device, s, block, rng, skip_empty=skip_empty)
+        assert r.renderer.kernel_name == ("render_lanes" if kernel == "lanes" else "render")
+        if s.render.shading == "shadow":
+            r.shadow_local()
+        out[kernel] = (r.render()[1], r.renderer.count_samples())
+    return out
+
+
+def _assert_same(out):
+    (a, na), (b, nb) = out["ray"], out["lanes"]
+    assert a.shape == b.shape and a.size > 0
+    assert na == nb > 0, (na, nb)
+    assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), \
+        f"{np.count_nonzero(a != b)} values differ, largest {np.abs(a - b).max():.3g}"
+
+
+@pytest.mark.parametrize("shading", ["none", "shadow"])
+@pytest.mark.parametrize("skip_empty", [True, False])
+def test_lanes_equal_one_ray_to_the_bit(device, shading, skip_empty):
+    """A width of 39 (the last work item has three lanes) on a sparse
+    transfer function, where neighbouring lanes jump over different
+    macrocells and end at different samples."""
+    vol = blob_volume((34, 30, 36), seed=7)
+    c = [0.5 * (n - 1) for n in vol.shape[::-1]]
+    sc = scene_for(shading, points=SPARSE_POINTS, look_at=c, width=39, height=33,
+                   position=(c[0] + 60, c[1] + 40, c[2] + 70), light=(c[0] - 40, c[1] + 50, c[2]),
+                   resolution=(10, 10, 10))
+    out = _both(device, sc, whole_block(vol), skip_empty=skip_empty)
+    _assert_same(out)
+    img = out["lanes"][0]
+    assert img[..., 3].max() > 0.3
+
+
+def test_lanes_terminate_early_and_eye_inside(device):
+    """Opaque data and termination at 0.05: lanes stop at different
+    samples; then the eye inside the volume (every ray starts at k = 0)."""
+    vol = blob_volume((20, 18, 22), seed=3)
+    dense = ((0.0, 0.2, 0.3, 0.4, 0.6), (1.0, 1.0, 0.9, 0.8, 1.0))
+    for position in ((52.0, 35.0, 60.0), (10.0, 9.0, 11.0)):
+        sc = scene_for("none", points=dense, position=position, width=37, height=30)
+        sc = dataclasses.replace(sc, render=dataclasses.replace(sc.render, termination=0.05))
+        _assert_same(_both(device, sc, whole_block(vol)))
+
+
+def test_lanes_nan_inf_data_and_hidden_grid_vertices(device):
+    """NaN voxels (transparent), +-Inf voxels (the range's ends), and a
+    shadow grid with NaN at the vertices skip_hidden leaves: an inactive
+    lane's NaN must never reach an active lane's colour."""
+    vol = blob_volume((24, 22, 26), seed=5).astype(np.float32)
+    rng = np.random.default_rng(11)
+    idx = rng.integers(0, vol.size, 60)
+    vol.flat[idx[:30]] = np.nan
+    vol.flat[idx[30:45]] = np.inf
+    vol.flat[idx[45:]] = -np.inf
+    c = [0.5 * (n - 1) for n in vol.shape[::-1]]
+    sc = scene_for("shadow", points=SPARSE_POINTS, look_at=c, width=41, height=34,
+                   position=(c[0] + 50, c[1] + 35, c[2] + 60),
+                   lights=[dict(position=(c[0] - 40, c[1] + 50, c[2]), intensity=0.7),
+                           dict(direction=(0.3, -1.0, 0.2), intensity=0.4)],
+                   resolution=(9, 9, 9))
+    out = _both(device, sc, whole_block(vol), shadow={"skip_hidden": True})
+    _assert_same(out)
+    assert np.isfinite(out["lanes"][0]).all()
+
+
+@pytest.mark.parametrize("shading", ["none", "shadow"])
+def test_lanes_on_blocks_with_rays_in_block_planes(device, shading):
+    """2 x 2 x 2 blocks, the camera on the line through the middle planes:
+    the central rays lie in block planes (d == 0 on two axes), where
+    ownership decides which block takes a sample on a face."""
+    vol = blob_volume((21, 19, 23), seed=2)
+    n = vol.shape[::-1]
+    mid = [0.5 * (k - 1) for k in n]
+    # An odd width and height: pixel column 18 and row 18 have xn = yn = 0
+    # exactly, so their rays have d.x == 0 or d.y == 0 and run in the
+    # planes x = mid[0], y = mid[1], which are the blocks' faces.
+    sc = scene_for(shading, position=(mid[0], mid[1], mid[2] + 60.0), look_at=mid,
+                   width=37, height=37, resolution=(6, 6, 6))
+    dec, blocks = blocks_of(vol, (2, 2, 2))
+    assert mid[0] in {float(b.lo[0]) for b in blocks} - {0.0}     # an inner face
+    assert mid[1] in {float(b.lo[1]) for b in blocks} - {0.0}
+    seen = 0
+    for b in blocks:
+        out = _both(device, sc, b)
+        if out["ray"][0].size and out["ray"][1]:
+            _assert_same(out)
+            seen += 1
+    assert seen == 8
+
+
+def test_lanes_image_matches_the_model(device):
+    """The lanes kernel through the auto choice (a CPU device picks it) on
+    one block: within the 1024-entry table's error of the float64 model."""
+    vol = blob_volume((20, 18, 22), seed=3)
+    sc = _variant(scene_for("none", points=POINTS, width=39), "auto", table=1024)
+    r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
+    if device.device.type & 2:           # CL_DEVICE_TYPE_CPU: auto takes the lanes
+        assert r.renderer.kernel_name == "render_lanes"
+    (x, y, w, h), part = r.render()
+    img = np.zeros((sc.camera.height, sc.camera.width, 4), np.float32)
+    img[y:y + h, x:x + w] = part
+    want = ref.render(dataclasses.replace(sc, transfer_function=dataclasses.replace(
+        sc.transfer_function, table=0)), vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    assert want[..., 3].max() > 0.3
+    assert np.abs(img - want).max() <= 1e-4
