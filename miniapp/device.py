@@ -142,12 +142,20 @@ class Device:
         kernel(self.queue, tuple(int(l) for l in local), tuple(int(l) for l in local), *args)
         self.queue.finish()
 
-    def buffer(self, array: np.ndarray) -> cl.Buffer:
+    def buffer(self, array: np.ndarray, alias: bool = False) -> cl.Buffer:
+        """A read-only buffer holding `array`.  alias=True on a CPU device:
+        the buffer is the array's own memory (USE_HOST_PTR; the buffer keeps
+        the array alive), no copy: 64 MiB in 3 ms instead of 32-37 ms here.
+        The caller promises never to change the array afterwards (the
+        blocks' values: load_block and exchange_ghosts make arrays of their
+        own).  A GPU gets a copy."""
         mf = cl.mem_flags
         a = np.ascontiguousarray(array)
         if a.nbytes == 0:
             a = np.zeros(1, dtype=a.dtype)
         self.allocated_bytes += a.nbytes
+        if alias and self.device.type & cl.device_type.CPU:
+            return cl.Buffer(self.context, mf.READ_ONLY | mf.USE_HOST_PTR, hostbuf=a)
         return cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)
 
     def empty(self, nbytes: int) -> cl.Buffer:

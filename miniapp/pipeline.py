@@ -209,6 +209,7 @@ class RenderState:
         self.block = self.whole = None
         self.data_range: tuple[float, float] | None = None   # finite min, max over all ranks
         self.vol = None                      # the values on the device (DeviceBlock.vol)
+        self.ranges = None                   # and their macrocell ranges (DeviceBlock.ranges)
         self.db = self.wdb = self.shadow = self.renderer = None
         self.shadow_stale = True
         self.built: tuple[str, ...] = ()
@@ -218,7 +219,7 @@ class RenderState:
         gathered when first needed); returns the NaN/Inf count over all ranks."""
         nonfinite, self.data_range = field_stats(self.comm, block)
         self.decomp, self.block, self.whole = decomp, block, whole
-        self.vol = self.db = self.wdb = self.shadow = self.renderer = None
+        self.vol = self.ranges = self.db = self.wdb = self.shadow = self.renderer = None
         self.shadow_stale = True
         return nonfinite
 
@@ -287,8 +288,9 @@ class RenderState:
         if self.db is None:
             built.append("block" if self.vol is None else "occupancy")
             self.db = DeviceBlock.upload(self.dev, self.block, s.transfer_function, tf_range,
-                                         s.render.skip_empty, vol=self.vol)
+                                         s.render.skip_empty, vol=self.vol, ranges=self.ranges)
             self.vol = self.db.vol
+            self.ranges = self.db.ranges if self.db.ranges is not None else self.ranges
         if self.whole is not None and self.wdb is None and self.shading == "exact":
             self.wdb = DeviceBlock.upload(self.dev, self.whole, s.transfer_function, tf_range,
                                           s.render.skip_empty, tf_points=self.db.tf_points)

@@ -1,6 +1,7 @@
-"""The block's macrocell ranges (device_block._macro_reduce) against a
-brute-force loop over every macrocell's vertex box (MACRO + 1 vertices a
-side, neighbours sharing a plane, the last one cut at the volume's edge)."""
+"""The block's macrocell ranges (device_block._macro_reduce, and the
+device's, cl/macrocells.cl) against a brute-force loop over every
+macrocell's vertex box (MACRO + 1 vertices a side, neighbours sharing a
+plane, the last one cut at the volume's edge)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import itertools
 import numpy as np
 import pytest
 
-from miniapp.device_block import MACRO, _macro_reduce
+from miniapp.device_block import MACRO, _macro_reduce, macrocell_ranges
 
 
 def brute(values, fn):
@@ -39,6 +40,27 @@ def test_macrocell_ranges_match_a_loop_over_every_macrocell(shape, fn):
     np.testing.assert_array_equal(got, want)
     if v.size > 300:
         assert np.isnan(got[0, 0, 0])
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1), (2, 9, 1), (9, 17, 16), (20, 8, 33), (17, 18, 25)])
+def test_device_macrocell_ranges_match_the_loop(device, shape):
+    """The ranges DeviceBlock.upload uses, made on the device: the loop's
+    numbers exactly, NaN ignored (NaN where a macrocell has only NaN), Inf
+    kept, -0.0 and 0.0 alike."""
+    rng = np.random.default_rng(3 + sum(shape))
+    v = rng.normal(size=shape).astype(np.float32)
+    v.flat[rng.choice(v.size, size=max(1, v.size // 7), replace=False)] = np.nan
+    v.flat[rng.choice(v.size, size=max(1, v.size // 50), replace=False)] = np.inf
+    v.flat[rng.choice(v.size, size=max(1, v.size // 50), replace=False)] = -np.inf
+    if v.size > 300:
+        v[:MACRO + 1, :MACRO + 1, :MACRO + 1] = np.nan
+        v[-1, -1, -1] = -0.0
+    got = macrocell_ranges(device, device.buffer(v), v.shape[::-1])
+    assert got.shape == brute(v, np.fmin).shape + (2,)
+    np.testing.assert_array_equal(got[..., 0], brute(v, np.fmin))
+    np.testing.assert_array_equal(got[..., 1], brute(v, np.fmax))
+    if v.size > 300:
+        assert np.isnan(got[0, 0, 0]).all()
 
 
 # ---------------------------------------------------------------------------
@@ -94,3 +116,34 @@ def test_visible_vertices_hold_every_cell_a_visible_sample_reads(device, blocks,
         assert faces[0].all() and faces[-1].all() and faces[:, 0].all() and faces[:, :, -1].all()
         assert (faces >= need).all()
     assert hidden > 0                     # a sparse field: something is skipped
+
+
+def test_new_transfer_function_reuses_the_ranges(device):
+    """A new transfer function for the same values (RenderState.update):
+    the macrocell ranges are not made again, and the occupancy made from
+    them is the host's (device_block.occupancy) for the new function."""
+    import pyopencl as cl
+    from mpi4py import MPI
+    from miniapp import pipeline
+    from miniapp.device_block import macrocell_shape, occupancy
+    from miniapp.scene import load_scene
+    from miniapp.timing import PhaseTimer
+    default = pipeline.__file__.replace("miniapp/pipeline.py", "inputs/default.toml")
+    base = ["camera.width=32", "camera.height=32", "render.shading=none"]
+    sc = load_scene(default, base)
+    p = pipeline.plan(sc, MPI.COMM_SELF, pipeline.RunOptions(opened=device))
+    block, whole = pipeline._load(p)
+    st = pipeline.RenderState(MPI.COMM_SELF, sc, p.cl_device, opened=device)
+    st.load(p.decomp, block, whole)
+    st.prepare(PhaseTimer(0))
+    first = st.db.ranges
+    points = "[[0,0,0,0,0],[0.55,0,0,0,0],[0.6,1,0.5,0.2,0.8],[1,1,1,1,0.9]]"
+    st.update(load_scene(default, [*base, f"transfer_function.points={points}"]))
+    st.prepare(PhaseTimer(0))
+    assert st.built == ("occupancy", "renderer") and st.db.ranges is first
+    got = np.empty(macrocell_shape(block.held)[::-1], np.uint8)
+    cl.enqueue_copy(device.queue, got, st.db.occ)
+    device.queue.finish()
+    want = occupancy(block.values, st.scene.transfer_function.points, st.tf_range())
+    np.testing.assert_array_equal(got, want)
+    assert 0 < want.mean() < 1
