@@ -227,6 +227,24 @@ inline int owns(const volume_t *v, float3 g, float3 d)
          & owns_axis(g.z, v->own_lo.z, v->own_hi.z, v->own_lo.z == 0, v->closed.z, d.z);
 }
 
+/* The owned samples among k0 .. k1 of the ray o + (k step) d: one run
+ * *ka .. *kb, found by testing `owns` inward from each end (the few samples
+ * of a clip's slack); 0 if there are none.  They form one run because each
+ * axis' owned set is an interval of the index g, and g moves monotonically
+ * with k along a ray, float rounding included (k step, the fma or the sum
+ * and the scale all round monotonically).  So a loop over ka .. kb takes
+ * exactly the samples a test per sample would, without the test. */
+inline int owned_run(const volume_t *v, float3 o, float3 d, float step, int k0, int k1,
+                     int *ka, int *kb)
+{
+    int a = k0, b = k1;
+    while (a <= b && !owns(v, world_to_index(v, ray_point(o, d, a, step)), d)) ++a;
+    while (b > a && !owns(v, world_to_index(v, ray_point(o, d, b, step)), d)) --b;
+    *ka = a;
+    *kb = b;
+    return a <= b;
+}
+
 /* Trilinear value at global index g (MODEL.md 1), NaN if a NaN vertex has
  * non-zero weight (MODEL.md 5).  Zero weights are skipped, so 0 * NaN and
  * 0 * Inf never enter the sum. */
@@ -618,23 +636,6 @@ inline lanes3_t lanes_index(const volume_t *v, lanes3_t p)
     return g;
 }
 
-/* owns_axis, four lanes: -1 where the lane's sample is owned on this axis. */
-inline int4 owns_axis4(float4 g, int lo, int hi, int lo_bound, int hi_bound, float4 d)
-{
-    float4 l = (float4)((float)lo), h = (float4)((float)hi);
-    int4 inside = (g > l) & (g < h);
-    int4 on_lo = (g == l) & (lo_bound ? (int4)(-1) : d >= 0.0f);
-    int4 on_hi = (g == h) & (g != l) & (hi_bound ? (int4)(-1) : d < 0.0f);
-    return inside | on_lo | on_hi;
-}
-
-inline int4 owns4(const volume_t *v, lanes3_t g, lanes3_t d)
-{
-    return owns_axis4(g.x, v->own_lo.x, v->own_hi.x, v->own_lo.x == 0, v->closed.x, d.x)
-         & owns_axis4(g.y, v->own_lo.y, v->own_hi.y, v->own_lo.y == 0, v->closed.y, d.y)
-         & owns_axis4(g.z, v->own_lo.z, v->own_hi.z, v->own_lo.z == 0, v->closed.z, d.z);
-}
-
 /* sample_volume, four lanes: the seven lerps per lane from four 64-bit cell
  * bases; a lane whose value is NaN takes the exact rule, as sample_volume. */
 inline float4 sample_volume4(__global const float *vol, const volume_t *v, lanes3_t g)
@@ -766,7 +767,7 @@ inline void tf_table_at4(__constant const float *tab, const tf_t *tf, float4 s, 
 /* Optical depth along the light ray o + s dir, 0 <= s < dist, through the
  * owned domain only (MODEL.md 4): samples s_k = k * step from o, owned by
  * this block.  The clip only bounds the loop (one step of slack each side);
- * ownership is decided per sample.  Stops past ERT_TAU; jumps over empty
+ * ownership is decided per sample, at the ends of the run (owned_run).  Stops past ERT_TAU; jumps over empty
  * macrocells when sk->occ is given. */
 inline float ray_depth(__global const float *vol, const volume_t *v, const skip_t *sk,
                        __constant const float *pts, const tf_t *tf,
@@ -782,6 +783,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
     if (t1 < 0.0f) return 0.0f;
     int k0 = max(0, (int)floor(t0 / step) - 1);
     int k1 = (int)ceil(t1 / step) + 1;
+    if (!owned_run(v, o, dir, step, k0, k1, &k0, &k1)) return 0.0f;
     float tau = 0.0f, comp = 0.0f;
     skip_state_t skip = skip_start(dir);
     for (int k = k0, next = k0; k <= k1; k = next) {
@@ -789,7 +791,6 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
         if (!((float)k * step < dist)) break;
         float3 p = ray_point(o, dir, k, step);
         float3 g = world_to_index(v, p);
-        if (!owns(v, g, dir)) continue;
         if (skip_sample(&skip, sk, v, g, o, dir, step, k, &next)) continue;
         float a = tf_sample(pts, tf, sample_volume(vol, v, g)).w;
         if (a > 0.0f) {

@@ -79,6 +79,7 @@ __kernel void render(
     if (clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1) && t1 >= 0.0f) {
         int k0 = max(0, (int)floor(t0 / cam.step) - 1);
         int k1 = (int)ceil(t1 / cam.step) + 1;
+        owned_run(&v, o, dir, cam.step, k0, k1, &k0, &k1);   /* none: k0 > k1 */
 #if SHADING == 2
         skip_t wsk = {wocc, wmdim};
 #endif
@@ -92,7 +93,6 @@ __kernel void render(
             next = k + 1;
             float3 p = ray_point(o, dir, k, cam.step);
             float3 g = world_to_index(&v, p);
-            if (!owns(&v, g, dir)) continue;
             if (skip_sample(&skip, &sk, &v, g, o, dir, cam.step, k, &next)) continue;
 #ifdef COUNT_SAMPLES
             ++nsamp;
@@ -158,9 +158,10 @@ __kernel void render(
  * CPU device, where PoCL runs one ray per work item in scalar code, this is
  * SIMD across rays (docs/performance.md 2).  The same arguments as render
  * and, lane by lane, the same samples, skips and arithmetic: each lane keeps
- * its own sample index k and its own masks (ownership, empty space,
- * termination), so a lane takes the steps its ray takes in render.  Built
- * for the view table (TF_TABLE) and the modes none and shadow. */
+ * its own sample index k, its own owned run (owned_run) and its own masks
+ * (empty space, termination), so a lane takes the steps its ray takes in
+ * render.  Built for the view table (TF_TABLE) and the modes none and
+ * shadow. */
 __kernel void render_lanes(
     __global const float *vol, volume_t v,
     __constant const float *tf_pts, tf_t tf,
@@ -186,6 +187,7 @@ __kernel void render_lanes(
             && t1 >= 0.0f) {
             k0[r] = max(0, (int)floor(t0 / cam.step) - 1);
             k1[r] = (int)ceil(t1 / cam.step) + 1;
+            owned_run(&v, o, dir, cam.step, k0[r], k1[r], &k0[r], &k1[r]);
         }
         skip_state_t s = skip_start(dir);
         d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
@@ -211,7 +213,7 @@ __kernel void render_lanes(
         float4 t = convert_float4(k) * cam.step;  /* ray_point, per lane */
         lanes3_t p = {o.x + t * dir.x, o.y + t * dir.y, o.z + t * dir.z};
         lanes3_t g = lanes_index(&v, p);
-        int4 act = live & owns4(&v, g, dir);
+        int4 act = live;                         /* owned: k0 .. k1 is the owned run */
         int4 check = act & skip_on;
         if (any(check)) {                        /* skip_sample, per lane */
             int4 mx, my, mz, f;
