@@ -71,6 +71,15 @@
 #endif
 #endif
 
+/* Eight consecutive floats from a float-aligned address: an unaligned
+ * vector load with clang (vload8 may be a call), else vload8. */
+#if defined(__clang__)
+typedef float float8_unaligned __attribute__((ext_vector_type(8), aligned(4)));
+#define LOAD8(P_) (*(__global const float8_unaligned *)(P_))
+#else
+#define LOAD8(P_) vload8(0, (P_))
+#endif
+
 /* a + (b - a) t for sampled values (trilinear weights, table entries), an
  * expression the compiler inlines, where mix may be a call. */
 #define LERP(A_, B_, T_) ((A_) + ((B_) - (A_)) * (T_))
