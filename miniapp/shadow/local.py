@@ -75,8 +75,8 @@ class MarchLocal:
         self.dev, self.db, self.lights = dev, db, lights
         self.skip_hidden = bool(spec is not None and spec.skip_hidden)
         self.exchanged = exchanged
-        defines = {**(defines or {}), **({"SKIP_HIDDEN": 1} if self.skip_hidden else {})}
-        self.kernel = dev.kernel("shadow_local.cl", "shadow_local", defines)
+        self.defines = {**(defines or {}), **({"SKIP_HIDDEN": 1} if self.skip_hidden else {})}
+        self.kernel = dev.kernel("shadow_local.cl", "shadow_local", self.defines)
         self.local = dev.local_size(self.kernel, "shadow_local", 3)
         self._needed = None                  # (res, buffer, fraction needed)
 
