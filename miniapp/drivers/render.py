@@ -65,7 +65,8 @@ def banner(planned) -> list[str]:
             ("shadow grid", shadow),
             ("options", f"lights {d['lights']}, transfer_function.table {d['tf_table']}, "
                         f"skip_empty {bool(d['skip_empty'])}, skip_hidden "
-                        f"{bool(d['skip_hidden'])}, termination {d['termination']:g}")]
+                        f"{bool(d['skip_hidden'])}, termination {d['termination']:g}, "
+                        f"render kernel {d['render_kernel']}")]
     return [rule, "miniapp-render: distributed-memory volume rendering with shadows", rule,
             *(f"{k:<12} {v}" for k, v in rows), rule]
 

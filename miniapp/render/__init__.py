@@ -21,13 +21,13 @@ from ..scene import Camera, Scene
 from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
 
 __all__ = ["RENDERERS", "make_renderer", "Renderer", "CameraFrame", "camera_frame",
-           "orbit_cameras", "screen_rect"]
+           "orbit_cameras", "screen_rect", "use_lanes"]
 
 SHADING_CODES = {"none": 0, "shadow": 1, "exact": 2, "phong": 3}   # cl/render.cl SHADING
 LANES = 4                   # rays per work item of render_lanes (float4)
 
 
-def use_lanes(scene: Scene, dev: Device) -> bool:
+def use_lanes(scene: Scene, device: cl.Device) -> bool:
     """render.kernel: `lanes` (render_lanes, four rays per work item in
     float4 lanes), `ray` (render, one), or `auto`: lanes where it is built
     (transfer_function.table, shading none or shadow) on a CPU device, where
@@ -40,7 +40,7 @@ def use_lanes(scene: Scene, dev: Device) -> bool:
         raise DeviceError("render.kernel = lanes is built for transfer_function.table > 0 "
                           f"and shading {' or '.join(LANES_SHADING)}")
     if kind == "auto":
-        return built and bool(dev.device.type & cl.device_type.CPU)
+        return built and bool(device.type & cl.device_type.CPU)
     return kind == "lanes"
 
 
@@ -53,7 +53,7 @@ class Renderer:
         self.lo, self.hi = db.block.bounds()
         # render.termination (ERT_TAU), transfer_function.table (TF_TABLE).
         self.defines = {"SHADING": SHADING_CODES[self.shading], **scene_defines(scene)}
-        self.lanes = use_lanes(scene, dev)
+        self.lanes = use_lanes(scene, dev.device)
         self.kernel_name = "render_lanes" if self.lanes else "render"
         self.kernel = dev.kernel("render.cl", self.kernel_name, self.defines)
         self.local = dev.local_size(self.kernel, self.kernel_name, 2)
