@@ -548,10 +548,12 @@ inline void owned_box(const volume_t *v, float3 *lo, float3 *hi)
  * off) lies inside macrocell floor(l / MACRO), the division by a power of
  * two being exact, so it needs no fetch.  After a transparent sample a ray
  * checks the macrocell of each next sample first (empty_macrocell, one byte
- * read) and jumps over an empty one (macrocell_jump, once per macrocell);
- * the jump stops one step short of the exit, so rounding never carries it
- * past a sample beyond.  The samples it passes over are transparent: the
- * image is the one without skipping, to the bit. */
+ * read) and jumps over an empty one (macrocell_jump, once per macrocell):
+ * it lands on the last sample at or before the macrocell's exit t1, which is
+ * checked like any other (float rounding may put it on either side of the
+ * face), and passes over only samples at least a step inside.  The samples
+ * it passes over are transparent: the image is the one without skipping, to
+ * the bit. */
 #ifndef MACRO
 #define MACRO 8
 #endif
@@ -573,11 +575,15 @@ inline int empty_macrocell(const skip_t *sk, const volume_t *v, float3 g, int3 *
 }
 
 /* A ray's skipping state: `on` after a transparent sample (check the
- * macrocell before fetching), `last` the macrocell last jumped from, and
- * the ray's 1 / d per axis, 0 where |d| < FLT_MIN (clip_ray's parallel
- * axes: the ray never leaves through them), made once per ray. */
+ * macrocell before fetching), `last` the macrocell last jumped from,
+ * `full_end` the last sample at or before the exit of the occupied
+ * macrocell last checked (until there a check would find it occupied, so
+ * none is made: at worst a sample a rounding beyond is fetched, not
+ * checked, and fetching is never wrong), and the ray's 1 / d per axis, 0
+ * where |d| < FLT_MIN (clip_ray's parallel axes: the ray never leaves
+ * through them), made once per ray. */
 typedef struct {
-    int on, last;
+    int on, last, full_end;
     float3 inv_d;
 } skip_state_t;
 
@@ -586,6 +592,7 @@ inline skip_state_t skip_start(float3 d)
     skip_state_t s;
     s.on = 0;
     s.last = -1;
+    s.full_end = -1;                             /* samples k >= 0 */
     s.inv_d = (float3)(fabs(d.x) < FLT_MIN ? 0.0f : 1.0f / d.x,
                        fabs(d.y) < FLT_MIN ? 0.0f : 1.0f / d.y,
                        fabs(d.z) < FLT_MIN ? 0.0f : 1.0f / d.z);
@@ -603,16 +610,21 @@ inline float box_exit(float3 o, float3 d, float3 inv_d, float3 lo, float3 hi)
     return fmin(t.x, fmin(t.y, t.z));
 }
 
-/* From sample k of the ray o + t d inside empty macrocell m: the sample to
- * go on from, one step short of the macrocell's exit (at least k + 1). */
-inline int macrocell_jump(const volume_t *v, int3 m, const skip_state_t *s, float3 o, float3 d,
-                          float step, int k)
+/* The exit t of the ray o + t d from macrocell m (box_exit of its box). */
+inline float macrocell_exit(const volume_t *v, int3 m, const skip_state_t *s, float3 o, float3 d)
 {
     float3 sp = 1.0f / v->inv_spacing.xyz;
     float3 ilo = convert_float3(v->off.xyz + m * MACRO);
     float3 ihi = fmin(ilo + (float)MACRO, convert_float3(v->off.xyz + v->dim.xyz - 1));
-    float t1 = box_exit(o, d, s->inv_d, v->origin.xyz + ilo * sp, v->origin.xyz + ihi * sp);
-    return max(k + 1, (int)floor(t1 / step) - 1);
+    return box_exit(o, d, s->inv_d, v->origin.xyz + ilo * sp, v->origin.xyz + ihi * sp);
+}
+
+/* From sample k of the ray o + t d inside empty macrocell m: the sample to
+ * go on from, the last one at t <= the macrocell's exit (at least k + 1). */
+inline int macrocell_jump(const volume_t *v, int3 m, const skip_state_t *s, float3 o, float3 d,
+                          float step, int k)
+{
+    return max(k + 1, (int)floor(macrocell_exit(v, m, s, o, d) / step));
 }
 
 /* Before fetching sample k at index g: 1 if it lies in an empty macrocell
@@ -621,9 +633,14 @@ inline int skip_sample(skip_state_t *s, const skip_t *sk, const volume_t *v, flo
                        float3 o, float3 d, float step, int k, int *next)
 {
     if (!s->on) return 0;
+    if (k <= s->full_end) { s->on = 0; return 0; }   /* the occupied macrocell last seen */
     int3 m;
     int f = empty_macrocell(sk, v, g, &m);
-    if (f < 0) { s->on = 0; return 0; }
+    if (f < 0) {
+        s->on = 0;
+        if (sk->occ != 0) s->full_end = (int)floor(macrocell_exit(v, m, s, o, d) / step);
+        return 0;
+    }
     *next = f == s->last ? k + 1 : macrocell_jump(v, m, s, o, d, step, k);
     s->last = f;
     return 1;
@@ -732,9 +749,9 @@ inline float4 box_exit_axis4(float o, float4 d, float4 inv_d, float4 lo, float4 
     return select(t, (float4)(INFINITY), inv_d == 0.0f);
 }
 
-/* macrocell_jump, four lanes (macrocell m per lane). */
-inline int4 macrocell_jump4(const volume_t *v, int4 mx, int4 my, int4 mz, lanes3_t inv_d,
-                            float3 o, lanes3_t d, float step, int4 k)
+/* macrocell_exit, four lanes (macrocell m per lane). */
+inline float4 macrocell_exit4(const volume_t *v, int4 mx, int4 my, int4 mz, lanes3_t inv_d,
+                              float3 o, lanes3_t d)
 {
     float3 sp = 1.0f / v->inv_spacing.xyz;
     float4 lx = convert_float4(v->off.x + mx * MACRO);
@@ -746,8 +763,7 @@ inline int4 macrocell_jump4(const volume_t *v, int4 mx, int4 my, int4 mz, lanes3
     float4 tx = box_exit_axis4(o.x, d.x, inv_d.x, v->origin.x + lx * sp.x, v->origin.x + hx * sp.x);
     float4 ty = box_exit_axis4(o.y, d.y, inv_d.y, v->origin.y + ly * sp.y, v->origin.y + hy * sp.y);
     float4 tz = box_exit_axis4(o.z, d.z, inv_d.z, v->origin.z + lz * sp.z, v->origin.z + hz * sp.z);
-    float4 t1 = fmin(tx, fmin(ty, tz));
-    return max(k + 1, convert_int4(floor(t1 / step)) - 1);
+    return fmin(tx, fmin(ty, tz));
 }
 
 #ifdef TF_TABLE

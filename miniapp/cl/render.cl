@@ -198,7 +198,7 @@ __kernel void render_lanes(
     int4 k = vload4(0, k0), kend = vload4(0, k1);
     int4 live = k <= kend;                       /* -1: the lane's ray goes on */
     skip_t sk = {occ, mdim};
-    int4 skip_on = 0, skip_last = -1;            /* skip_state_t, per lane */
+    int4 skip_on = 0, skip_last = -1, skip_full = -1;   /* skip_state_t, per lane */
     lanes3_t C = {(float4)(0.0f), (float4)(0.0f), (float4)(0.0f)};
     float4 T = 1.0f;
     float T_stop = exp(-ERT_TAU);
@@ -215,14 +215,21 @@ __kernel void render_lanes(
         lanes3_t g = lanes_index(&v, p);
         int4 act = live;                         /* owned: k0 .. k1 is the owned run */
         int4 check = act & skip_on;
-        if (any(check)) {                        /* skip_sample, per lane */
+        int4 known = check & (k <= skip_full);   /* skip_sample, per lane */
+        skip_on &= ~known;
+        check &= ~known;
+        if (any(check)) {
             int4 mx, my, mz, f;
             int4 empty = check & empty_macrocell4(&sk, &v, g, &mx, &my, &mz, &f);
-            skip_on &= ~(check & ~empty);        /* a full macrocell: fetch */
+            int4 full = check & ~empty;          /* an occupied macrocell: fetch */
+            skip_on &= ~full;
             int4 jump = empty & (f != skip_last);
-            if (any(jump))
-                next = select(next, macrocell_jump4(&v, mx, my, mz, inv_d, o, dir, cam.step, k),
-                              jump);
+            if (any(full | jump)) {
+                int4 last = convert_int4(floor(macrocell_exit4(&v, mx, my, mz, inv_d, o, dir)
+                                               / cam.step));
+                skip_full = select(skip_full, last, full);
+                next = select(next, max(k + 1, last), jump);
+            }
             skip_last = select(skip_last, f, empty);
             act &= ~empty;
         }
