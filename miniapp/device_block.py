@@ -18,6 +18,16 @@ from .device import Device
 from .kernels import i4, lights_array, tf_struct, volume_struct
 
 MACRO = 8   # macrocell size in cells (cl/common.h MACRO)
+SUPER = 4   # macrocells a side of a super-macrocell (cl/common.h SUPER)
+
+
+def super_occupancy(occ: np.ndarray) -> np.ndarray:
+    """uint8 (sz, sy, sx): 1 where any macrocell of the SUPER^3 block is
+    occupied (the coarse level of the skipping, cl/common.h skip_sample)."""
+    pad = [(0, -n % SUPER) for n in occ.shape]
+    o = np.pad(occ, pad)
+    sz, sy, sx = (n // SUPER for n in o.shape)
+    return o.reshape(sz, SUPER, sy, SUPER, sx, SUPER).max(axis=(1, 3, 5)).astype(np.uint8)
 
 
 def fold_ranges(values: np.ndarray, axis: int, first: np.ndarray, last: np.ndarray, fn):
@@ -197,9 +207,14 @@ class DeviceBlock:
         pts = tf_points or dev.buffer(host)
         unit = tf.unit_distance if tf.unit_distance is not None else min(block.spacing)
         transparent = skip_empty and _transparent(block, ranges, tf.points, tf_range)
+        # The macrocells, then (skipping) their super-macrocells, in one
+        # buffer; mdim.w = 1 says the second level is there.
+        levels = np.concatenate([occ.ravel(), super_occupancy(occ).ravel()]) if skip_empty else occ
+        mdim = i4(occ.shape[::-1])
+        mdim["w"] = int(skip_empty)
         return cls(block, vol, _volume_t(block), pts,
-                   tf_struct(n_table or len(tf.points), tf_range), dev.buffer(occ),
-                   i4(occ.shape[::-1]), 1.0 - float(occ.mean()), unit, transparent,
+                   tf_struct(n_table or len(tf.points), tf_range), dev.buffer(levels),
+                   mdim, 1.0 - float(occ.mean()), unit, transparent,
                    tuple(map(tuple, tf.points)), tuple(tf_range), ranges)
 
     @property

@@ -147,3 +147,20 @@ def test_new_transfer_function_reuses_the_ranges(device):
     want = occupancy(block.values, st.scene.transfer_function.points, st.tf_range())
     np.testing.assert_array_equal(got, want)
     assert 0 < want.mean() < 1
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1), (3, 5, 4), (4, 8, 9), (7, 2, 13)])
+def test_super_occupancy_is_any_over_each_block_of_macrocells(shape):
+    """The coarse level of the skipping: a super-macrocell is occupied
+    exactly where one of its SUPER^3 macrocells is (the last ones cut at the
+    grid's edge)."""
+    from miniapp.device_block import SUPER, super_occupancy
+    rng = np.random.default_rng(sum(shape))
+    occ = (rng.random(shape) < 0.08).astype(np.uint8)
+    got = super_occupancy(occ)
+    want = np.zeros([-(-n // SUPER) for n in shape], np.uint8)
+    for k, j, i in itertools.product(*(range(n) for n in want.shape)):
+        want[k, j, i] = occ[k * SUPER:(k + 1) * SUPER, j * SUPER:(j + 1) * SUPER,
+                            i * SUPER:(i + 1) * SUPER].max()
+    np.testing.assert_array_equal(got, want)
+    assert got.dtype == np.uint8

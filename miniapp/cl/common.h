@@ -557,11 +557,30 @@ inline void owned_box(const volume_t *v, float3 *lo, float3 *hi)
 #ifndef MACRO
 #define MACRO 8
 #endif
+/* The coarse level: super-macrocells of SUPER^3 macrocells, empty where
+ * all of theirs are (device_block.py super_occupancy), after the
+ * macrocells in the same buffer (mdim.w = 1).  A ray that meets an empty
+ * macrocell in an empty super-macrocell jumps over the super-macrocell:
+ * one jump, not SUPER or more, across wide empty space. */
+#ifndef SUPER
+#define SUPER 4
+#endif
 
 typedef struct {
     __global const uchar *occ;   /* 0: no skipping */
-    int4 mdim;                   /* macrocells per axis */
+    int4 mdim;                   /* macrocells per axis; w: 1 if the coarse level follows */
 } skip_t;
+
+/* The super-macrocell of macrocell m: *S, and its flat index if it is
+ * empty, else -1 (always -1 without the coarse level). */
+inline int empty_super(const skip_t *sk, int3 m, int3 *S)
+{
+    if (!sk->mdim.w) return -1;
+    *S = m / SUPER;                              /* m >= 0 */
+    int3 sd = (sk->mdim.xyz + SUPER - 1) / SUPER;
+    int f = S->x + sd.x * (S->y + sd.y * S->z);
+    return sk->occ[sk->mdim.x * sk->mdim.y * sk->mdim.z + f] ? -1 : f;
+}
 
 /* The macrocell of the cell that index g samples: *m, and its flat index
  * if it is empty, else -1 (always -1 without skipping). */
@@ -574,8 +593,8 @@ inline int empty_macrocell(const skip_t *sk, const volume_t *v, float3 g, int3 *
     return sk->occ[f] ? -1 : f;
 }
 
-/* A ray's skipping state: `on` after a transparent sample (check the
- * macrocell before fetching), `last` the macrocell last jumped from,
+/* A ray's skipping state: `on` at the start and after a transparent sample
+ * (check the macrocell before fetching), `last` the macrocell last jumped from,
  * `full_end` the last sample at or before the exit of the occupied
  * macrocell last checked (until there a check would find it occupied, so
  * none is made: at worst a sample a rounding beyond is fetched, not
@@ -583,15 +602,15 @@ inline int empty_macrocell(const skip_t *sk, const volume_t *v, float3 g, int3 *
  * where |d| < FLT_MIN (clip_ray's parallel axes: the ray never leaves
  * through them), made once per ray. */
 typedef struct {
-    int on, last, full_end;
+    int on, last, last_super, full_end;
     float3 inv_d;
 } skip_state_t;
 
-inline skip_state_t skip_start(float3 d)
+inline skip_state_t skip_start(float3 d, const skip_t *sk)
 {
     skip_state_t s;
-    s.on = 0;
-    s.last = -1;
+    s.on = sk->occ != 0;                         /* the first sample: checked first */
+    s.last = s.last_super = -1;
     s.full_end = -1;                             /* samples k >= 0 */
     s.inv_d = (float3)(fabs(d.x) < FLT_MIN ? 0.0f : 1.0f / d.x,
                        fabs(d.y) < FLT_MIN ? 0.0f : 1.0f / d.y,
@@ -610,13 +629,21 @@ inline float box_exit(float3 o, float3 d, float3 inv_d, float3 lo, float3 hi)
     return fmin(t.x, fmin(t.y, t.z));
 }
 
-/* The exit t of the ray o + t d from macrocell m (box_exit of its box). */
-inline float macrocell_exit(const volume_t *v, int3 m, const skip_state_t *s, float3 o, float3 d)
+/* The exit t of the ray o + t d from the box of n cells a side from held
+ * cell c0 (cut at the held vertices), box_exit of its world box. */
+inline float cells_exit(const volume_t *v, int3 c0, int n, const skip_state_t *s, float3 o,
+                        float3 d)
 {
     float3 sp = 1.0f / v->inv_spacing.xyz;
-    float3 ilo = convert_float3(v->off.xyz + m * MACRO);
-    float3 ihi = fmin(ilo + (float)MACRO, convert_float3(v->off.xyz + v->dim.xyz - 1));
+    float3 ilo = convert_float3(v->off.xyz + c0);
+    float3 ihi = fmin(ilo + (float)n, convert_float3(v->off.xyz + v->dim.xyz - 1));
     return box_exit(o, d, s->inv_d, v->origin.xyz + ilo * sp, v->origin.xyz + ihi * sp);
+}
+
+/* The exit t of the ray o + t d from macrocell m. */
+inline float macrocell_exit(const volume_t *v, int3 m, const skip_state_t *s, float3 o, float3 d)
+{
+    return cells_exit(v, m * MACRO, MACRO, s, o, d);
 }
 
 /* From sample k of the ray o + t d inside empty macrocell m: the sample to
@@ -641,7 +668,19 @@ inline int skip_sample(skip_state_t *s, const skip_t *sk, const volume_t *v, flo
         if (sk->occ != 0) s->full_end = (int)floor(macrocell_exit(v, m, s, o, d) / step);
         return 0;
     }
-    *next = f == s->last ? k + 1 : macrocell_jump(v, m, s, o, d, step, k);
+    if (f == s->last) {
+        *next = k + 1;
+    } else {
+        int3 S;
+        int sf = empty_super(sk, m, &S);
+        if (sf >= 0 && sf != s->last_super) {    /* over the whole super-macrocell */
+            float t1 = cells_exit(v, S * (SUPER * MACRO), SUPER * MACRO, s, o, d);
+            *next = max(k + 1, (int)floor(t1 / step));
+            s->last_super = sf;
+        } else {
+            *next = macrocell_jump(v, m, s, o, d, step, k);
+        }
+    }
     s->last = f;
     return 1;
 }
@@ -810,7 +849,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
     int k1 = (int)ceil(t1 / step) + 1;
     if (!owned_run(v, o, dir, step, k0, k1, &k0, &k1)) return 0.0f;
     float tau = 0.0f, comp = 0.0f;
-    skip_state_t skip = skip_start(dir);
+    skip_state_t skip = skip_start(dir, sk);
     for (int k = k0, next = k0; k <= k1; k = next) {
         next = k + 1;
         if (!((float)k * step < dist)) break;

@@ -84,7 +84,7 @@ __kernel void render(
         skip_t wsk = {wocc, wmdim};
 #endif
         skip_t sk = {occ, mdim};
-        skip_state_t skip = skip_start(dir);
+        skip_state_t skip = skip_start(dir, &sk);
         ray_acc_t acc = ray_acc_init();
 #ifdef COUNT_SAMPLES
         int nsamp = 0;                           /* miniapp-bench: samples taken */
@@ -176,6 +176,7 @@ __kernel void render_lanes(
     float3 o = cam.eye.xyz;
     float3 lo, hi, sp = 1.0f / v.inv_spacing.xyz;
     owned_box(&v, &lo, &hi);
+    skip_t sk = {occ, mdim};
     float d[3][4], id[3][4];
     int k0[4], k1[4];
     for (int r = 0; r < 4; ++r) {                /* each lane's ray, as render */
@@ -189,7 +190,7 @@ __kernel void render_lanes(
             k1[r] = (int)ceil(t1 / cam.step) + 1;
             owned_run(&v, o, dir, cam.step, k0[r], k1[r], &k0[r], &k1[r]);
         }
-        skip_state_t s = skip_start(dir);
+        skip_state_t s = skip_start(dir, &sk);
         d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
         id[0][r] = s.inv_d.x; id[1][r] = s.inv_d.y; id[2][r] = s.inv_d.z;
     }
@@ -197,8 +198,7 @@ __kernel void render_lanes(
     lanes3_t inv_d = {vload4(0, id[0]), vload4(0, id[1]), vload4(0, id[2])};
     int4 k = vload4(0, k0), kend = vload4(0, k1);
     int4 live = k <= kend;                       /* -1: the lane's ray goes on */
-    skip_t sk = {occ, mdim};
-    int4 skip_on = 0, skip_last = -1, skip_full = -1;   /* skip_state_t, per lane */
+    int4 skip_on = occ != 0 ? -1 : 0, skip_last = -1, skip_full = -1;   /* skip_state_t, per lane */
     lanes3_t C = {(float4)(0.0f), (float4)(0.0f), (float4)(0.0f)};
     float4 T = 1.0f;
     float T_stop = exp(-ERT_TAU);
