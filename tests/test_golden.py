@@ -11,7 +11,8 @@ new images differ by at most 6.6e-7 (1 and 4 ranks, every mode, image and
 shadow grid; measured), as the float64-model tests allow.  Made again when
 the kernels' built-in functions were inlined (cl/common.h: mad as a * b + c,
 contracted to one fma; LERP for sampled values): at most 2.7e-7 from the
-files before (measured, 1 and 4 ranks).
+files before (measured, 1 and 4 ranks); and for common.h's own exp, expm1
+and log1p on a CPU target (within 2 ulp of float64): at most 1.2e-7.
 
 Bit identity is a property of one device's arithmetic: on the device that made
 the files (recorded in them) the test asks for equality to the bit; on another

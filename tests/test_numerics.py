@@ -65,7 +65,7 @@ def _report():
 
 class Probe:
     NAMES = ("p_opacity", "p_accumulate", "p_accumulate_seq", "p_clip", "p_owns",
-             "p_view_samples", "p_shadow_vertex", "p_sample", "p_tf", "p_light")
+             "p_view_samples", "p_shadow_vertex", "p_sample", "p_tf", "p_light", "p_math")
 
     def __init__(self, dev):
         src = PROBE.read_text()
@@ -89,6 +89,11 @@ class Probe:
         return res
 
     # -- one wrapper per probe --------------------------------------------
+    def math(self, x):
+        x = np.ascontiguousarray(x, F32).ravel()
+        n = x.size
+        return self.call("p_math", (n,), [self.inp(x)], [(n, F32)] * 3)
+
     def opacity(self, a, r):
         a, r = np.broadcast_arrays(np.asarray(a, F32), np.asarray(r, F32))
         n = a.size
@@ -871,3 +876,69 @@ def test_nan_and_inf_images_against_reference(device, mode, cam):
     if cam == "axis":
         c = W // 2
         assert abs(full[c, c, 3] - ref[c, c, 3]) <= 2e-6
+
+
+# ---------------------------------------------------------------------------
+# exp, expm1, log1p as the kernels call them (cl/common.h's own on a CPU)
+
+def _ulps(got, want):
+    """|got - want| in units of the float32 spacing at want (float64 want)."""
+    w = np.asarray(want, np.float64)
+    spacing = np.spacing(np.abs(w).astype(F32)).astype(np.float64)
+    spacing = np.maximum(spacing, np.float64(np.finfo(F32).smallest_subnormal))
+    return np.abs(got.astype(np.float64) - w) / spacing
+
+
+def _sweep(lo, hi, n, rng):
+    """n float32 points over [lo, hi]: log-spaced magnitudes of both signs
+    where the range spans zero, uniform otherwise, plus random ones."""
+    mags = np.geomspace(1e-30, max(abs(lo), abs(hi)), n // 2)
+    pts = np.concatenate([mags, -mags, rng.uniform(lo, hi, n // 2)])
+    return pts[(pts >= lo) & (pts <= hi)].astype(F32)
+
+
+def test_exp_expm1_log1p_within_two_ulps_of_float64(probe):
+    rng = np.random.default_rng(5)
+    x = np.unique(np.concatenate([_sweep(-103.0, 88.7, 40000, rng),
+                                  np.arange(-120, 120, 0.25, dtype=F32)]))
+    e, em1, l1p = probe.math(x)
+    xd = x.astype(np.float64)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        want_e, want_em1 = np.exp(xd), np.expm1(xd)
+    big = np.finfo(F32).max
+    fin = (want_e <= big) & (want_e >= np.finfo(F32).tiny)      # normal float32 results
+    err_e = _ulps(e[fin], want_e[fin])
+    measured("exp_ulps", err_e.max())
+    assert err_e.max() <= 2.0, float(err_e.max())
+    fin = np.abs(want_em1) <= big
+    err_m = _ulps(em1[fin], want_em1[fin])
+    measured("expm1_ulps", err_m.max())
+    assert err_m.max() <= 2.0, float(err_m.max())
+    y = np.unique(np.concatenate([_sweep(-1.0, 3e38, 40000, rng),
+                                  -1.0 + np.geomspace(6e-8, 1.0, 2000),
+                                  np.arange(-0.999, 50, 0.01)]).astype(F32))
+    y = y[y > -1.0]
+    _, _, l1p = probe.math(y)
+    want = np.log1p(y.astype(np.float64))
+    err_l = _ulps(l1p, want)
+    measured("log1p_ulps", err_l.max())
+    assert err_l.max() <= 2.0, float(err_l.max())
+
+
+def test_exp_expm1_log1p_edge_cases(probe):
+    inf, nan = np.inf, np.nan
+    x = np.array([0.0, -0.0, inf, -inf, nan, 89.0, 88.72, -104.0, -87.0, -100.0,
+                  1e-40, -1e-40, -1.0, -2.0, 17.0, -18.0, 3e38], F32)
+    with np.errstate(all="ignore"):
+        want = [np.exp(x.astype(np.float64)).astype(F32), np.expm1(x.astype(np.float64)).astype(F32),
+                np.log1p(x.astype(np.float64)).astype(F32)]
+    got = probe.math(x)
+    for name, g, w in zip(("exp", "expm1", "log1p"), got, want):
+        for xi, gi, wi in zip(x, g, w):
+            if np.isnan(wi):
+                assert np.isnan(gi), (name, xi, gi)
+            elif np.isinf(wi) or wi == 0.0:
+                assert gi == wi and np.signbit(gi) == np.signbit(wi), (name, xi, gi, wi)
+            else:
+                assert abs(float(gi) - float(wi)) <= 2.0 * float(np.spacing(np.abs(wi))), \
+                    (name, xi, gi, wi)

@@ -71,6 +71,114 @@
 #endif
 #endif
 
+/* exp, expm1 and log1p on a CPU target.  PoCL's are out-of-line library
+ * calls, about 15 ns each here: with three per visible sample they were
+ * half of the exact path's render time (docs/performance.md 2).  These are
+ * the classic single-precision forms (Cody-Waite reduction by ln 2 in two
+ * parts and Cephes' minimax polynomials for exp; log from the exponent and
+ * a polynomial in the mantissa, log1p by the same polynomial in x where 1 +
+ * x is near 1, else log(1 + x) corrected for its rounding), inlined; within 2 ulp of the float64 values over the whole float
+ * range, with IEEE results at 0, -0, +-inf and NaN (tests/test_numerics.py
+ * holds them to float64 numpy on a sweep and the edge cases).  A GPU keeps
+ * its own (fast, in hardware); LIBRARY_MATH=1 keeps the library's. */
+#if (defined(__x86_64__) || defined(__aarch64__) || defined(__i386__)) && !defined(LIBRARY_MATH)
+/* 2^n for an integer n in [-252, 254] as two normal factors' product. */
+inline float exp2i_mul(float e, int n)
+{
+    int n1 = n >> 1, n2 = n - n1;                /* each in [-126, 127] */
+    return e * as_float((n1 + 127) << 23) * as_float((n2 + 127) << 23);
+}
+
+/* e^r - 1 for |r| <= ln2 / 2 (Cephes expf's polynomial). */
+inline float expm1_reduced(float r)
+{
+    float p = 1.9875691500e-4f;
+    p = p * r + 1.3981999507e-3f;
+    p = p * r + 8.3334519073e-3f;
+    p = p * r + 4.1665795894e-2f;
+    p = p * r + 1.6666665459e-1f;
+    p = p * r + 5.0000001201e-1f;
+    return (p * r) * r + r;
+}
+
+/* x = n ln2 + r, |r| <= ln2 / 2 (ln2 in two parts: n r stays exact). */
+inline float exp_reduce(float x, float *r)
+{
+    float n = __builtin_rintf(x * 1.44269504088896341f);
+    *r = (x - n * 0.693359375f) - n * -2.12194440e-4f;
+    return n;
+}
+
+inline float m_exp(float x)
+{
+    if (!(x == x)) return x;                     /* NaN */
+    if (x > 88.7228390f) return INFINITY;
+    if (x < -103.972084f) return 0.0f;
+    float r, n = exp_reduce(x, &r);
+    return exp2i_mul(expm1_reduced(r) + 1.0f, (int)n);
+}
+
+inline float m_expm1(float x)
+{
+    if (!(x == x) || x == 0.0f) return x;        /* NaN, +-0 */
+    if (x > 16.6355324f) return m_exp(x);        /* e^x >= 2^24: the 1 is below an ulp */
+    if (x < -17.3286800f) return -1.0f;          /* e^x < 2^-25: -1 to the float */
+    float r, n = exp_reduce(x, &r);
+    float q = expm1_reduced(r);
+    if (n == 0.0f) return q;
+    float t = exp2i_mul(1.0f, (int)n);           /* 2^n, exact */
+    return t * q + (t - 1.0f);                   /* 2^n (e^r - 1) + (2^n - 1) */
+}
+
+/* log(1 + f) + e ln2 for f = m - 1, m in [sqrt(1/2), sqrt(2)) (Cephes logf's
+ * polynomial). */
+inline float log_core(float f, float fe)
+{
+    float z = f * f;
+    float y = 7.0376836292e-2f;
+    y = y * f - 1.1514610310e-1f;
+    y = y * f + 1.1676998740e-1f;
+    y = y * f - 1.2420140846e-1f;
+    y = y * f + 1.4249322787e-1f;
+    y = y * f - 1.6668057665e-1f;
+    y = y * f + 2.0000714765e-1f;
+    y = y * f - 2.4999993993e-1f;
+    y = y * f + 3.3333331174e-1f;
+    y = y * f * z;
+    y += fe * -2.12194440e-4f;
+    y += -0.5f * z;
+    return (f + y) + fe * 0.693359375f;
+}
+
+/* log u for u > 0 finite (Cephes logf): u = m 2^e. */
+inline float m_log_pos(float u)
+{
+    uint b = as_uint(u);
+    int e = (int)((b >> 23) & 0xff) - 126;       /* m in [0.5, 1) */
+    float m = as_float((b & 0x007fffffu) | 0x3f000000u);
+    if (m < 0.707106781186547524f) { e -= 1; m = m + m - 1.0f; } else { m = m - 1.0f; }
+    return log_core(m, (float)e);
+}
+
+inline float m_log1p(float x)
+{
+    if (!(x == x) || x == 0.0f || x == INFINITY) return x;   /* NaN, +-0, inf */
+    if (x < -1.0f) return NAN;
+    if (x == -1.0f) return -INFINITY;
+    float u = 1.0f + x;
+    if (u > 0.707106781186547524f && u < 1.41421356237309505f)
+        return log_core(x, 0.0f);                /* 1 + x unrounded: f = x itself */
+    /* log u, and the rounding of 1 + x to first order: (x - (u - 1)) / u. */
+    return m_log_pos(u) + (x - (u - 1.0f)) / u;
+}
+#undef exp
+#undef expm1
+#undef log1p
+#define exp(X_) m_exp(X_)
+#define expm1(X_) m_expm1(X_)
+#define log1p(X_) m_log1p(X_)
+#endif
+
 /* Eight consecutive floats from a float-aligned address: an unaligned
  * vector load with clang (vload8 may be a call), else vload8. */
 #if defined(__clang__)

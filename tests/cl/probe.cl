@@ -127,3 +127,14 @@ __kernel void p_accumulate_table(__global const float *ap, __global const int *n
     used[i] = k;
 }
 #endif
+
+/* exp, expm1 and log1p as the kernels call them (common.h: its own forms on
+ * a CPU target, the library's elsewhere). */
+__kernel void p_math(__global const float *x, __global float *e, __global float *em1,
+                     __global float *l1p)
+{
+    int i = get_global_id(0);
+    e[i] = exp(x[i]);
+    em1[i] = expm1(x[i]);
+    l1p[i] = log1p(x[i]);
+}
