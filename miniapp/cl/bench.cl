@@ -42,9 +42,9 @@ __kernel void fetch_march(__global const float *vol, volume_t v, camera_t cam,
 /* fetch_march4: the same march, four rays per work item (pixels 4i .. 4i+3
  * of a row) in float4 lanes, one lane per ray: SIMD across rays, which PoCL
  * does not find in the one-ray loop.  The same samples (the same k range per
- * ray) and the same trilinear form as sample_volume (finite data); out as
- * fetch_march.  It says how far the one-ray loop is from this device's
- * limit (docs/performance.md 2).  32-bit offsets: a block of < 2^31 vertices. */
+ * ray), fetched by render_lanes' own sample_volume4; out as fetch_march.
+ * It says how far the render loops are from this device's limit
+ * (docs/performance.md 2). */
 __kernel void fetch_march4(__global const float *vol, volume_t v, camera_t cam,
                            __global float2 *out)
 {
@@ -66,31 +66,15 @@ __kernel void fetch_march4(__global const float *vol, volume_t v, camera_t cam,
     }
     int4 a = vload4(0, k0), b = vload4(0, k1);
     float4 dx = vload4(0, d[0]), dy = vload4(0, d[1]), dz = vload4(0, d[2]);
-    int sy = v.dim.x, sz = v.dim.x * v.dim.y;
     float4 sum = 0.0f;
     int4 n = 0;
     int kmin = min(min(a.x, a.y), min(a.z, a.w)), kmax = max(max(b.x, b.y), max(b.z, b.w));
     for (int k = kmin; k <= kmax; ++k) {
         int4 on = (int4)(k) >= a & (int4)(k) <= b;
         float4 t = (float)k * cam.step;
-        float4 gx = (mad(t, dx, cam.eye.x) - v.origin.x) * v.inv_spacing.x - (float)v.off.x;
-        float4 gy = (mad(t, dy, cam.eye.y) - v.origin.y) * v.inv_spacing.y - (float)v.off.y;
-        float4 gz = (mad(t, dz, cam.eye.z) - v.origin.z) * v.inv_spacing.z - (float)v.off.z;
-        int4 ix = clamp(convert_int4(floor(gx)), 0, v.dim.x - 2);
-        int4 iy = clamp(convert_int4(floor(gy)), 0, v.dim.y - 2);
-        int4 iz = clamp(convert_int4(floor(gz)), 0, v.dim.z - 2);
-        float4 fx = clamp(gx - convert_float4(ix), 0.0f, 1.0f);
-        float4 fy = clamp(gy - convert_float4(iy), 0.0f, 1.0f);
-        float4 fz = clamp(gz - convert_float4(iz), 0.0f, 1.0f);
-        int4 c = ix + sy * iy + sz * iz;
-#define CORNER(o) (float4)(vol[c.x + (o)], vol[c.y + (o)], vol[c.z + (o)], vol[c.w + (o)])
-        float4 c00 = mad(fx, CORNER(1) - CORNER(0), CORNER(0));
-        float4 c10 = mad(fx, CORNER(sy + 1) - CORNER(sy), CORNER(sy));
-        float4 c01 = mad(fx, CORNER(sz + 1) - CORNER(sz), CORNER(sz));
-        float4 c11 = mad(fx, CORNER(sz + sy + 1) - CORNER(sz + sy), CORNER(sz + sy));
-#undef CORNER
-        float4 c0 = mad(fy, c10 - c00, c00), c1 = mad(fy, c11 - c01, c01);
-        sum += select((float4)(0.0f), mad(fz, c1 - c0, c0), on);
+        lanes3_t p = {cam.eye.x + t * dx, cam.eye.y + t * dy, cam.eye.z + t * dz};
+        float4 val = sample_volume4(vol, &v, lanes_index(&v, p));   /* render_lanes' fetch */
+        sum += select((float4)(0.0f), val, on);
         n -= on;                                 /* a true lane is -1 */
     }
     float s4[4], n4[4];

@@ -809,6 +809,22 @@ inline lanes3_t lanes_index(const volume_t *v, lanes3_t p)
     return g;
 }
 
+/* Four lanes' cells in a grid of rows and slices of sz values: each lane's
+ * first vertex, from a 64-bit slice offset and a 32-bit one within (a
+ * block of < 2^31 vertices per slice); CORNER4 reads corner o of each. */
+typedef struct { __global const float *b[4]; } cells4_t;
+
+inline cells4_t cells4(__global const float *grid, int4 row, int4 iz, int sz)
+{
+    cells4_t c;
+    c.b[0] = grid + ((size_t)iz.x * (size_t)sz + (size_t)row.x);
+    c.b[1] = grid + ((size_t)iz.y * (size_t)sz + (size_t)row.y);
+    c.b[2] = grid + ((size_t)iz.z * (size_t)sz + (size_t)row.z);
+    c.b[3] = grid + ((size_t)iz.w * (size_t)sz + (size_t)row.w);
+    return c;
+}
+#define CORNER4(C_, O_) (float4)((C_).b[0][O_], (C_).b[1][O_], (C_).b[2][O_], (C_).b[3][O_])
+
 /* sample_volume, four lanes: the seven lerps per lane from four 64-bit cell
  * bases; a lane whose value is NaN takes the exact rule, as sample_volume. */
 inline float4 sample_volume4(__global const float *vol, const volume_t *v, lanes3_t g)
@@ -821,17 +837,11 @@ inline float4 sample_volume4(__global const float *vol, const volume_t *v, lanes
     float4 fy = clamp(ly - convert_float4(iy), 0.0f, 1.0f);
     float4 fz = clamp(lz - convert_float4(iz), 0.0f, 1.0f);
     int sy = v->dim.x, sz = v->dim.x * v->dim.y;
-    int4 row = ix + sy * iy;
-    __global const float *b0 = vol + ((size_t)iz.x * (size_t)sz + (size_t)row.x);
-    __global const float *b1 = vol + ((size_t)iz.y * (size_t)sz + (size_t)row.y);
-    __global const float *b2 = vol + ((size_t)iz.z * (size_t)sz + (size_t)row.z);
-    __global const float *b3 = vol + ((size_t)iz.w * (size_t)sz + (size_t)row.w);
-#define CORNER4(o) (float4)(b0[o], b1[o], b2[o], b3[o])
-    float4 c00 = mad(fx, CORNER4(1) - CORNER4(0), CORNER4(0));
-    float4 c10 = mad(fx, CORNER4(sy + 1) - CORNER4(sy), CORNER4(sy));
-    float4 c01 = mad(fx, CORNER4(sz + 1) - CORNER4(sz), CORNER4(sz));
-    float4 c11 = mad(fx, CORNER4(sz + sy + 1) - CORNER4(sz + sy), CORNER4(sz + sy));
-#undef CORNER4
+    cells4_t c = cells4(vol, ix + sy * iy, iz, sz);
+    float4 c00 = mad(fx, CORNER4(c, 1) - CORNER4(c, 0), CORNER4(c, 0));
+    float4 c10 = mad(fx, CORNER4(c, sy + 1) - CORNER4(c, sy), CORNER4(c, sy));
+    float4 c01 = mad(fx, CORNER4(c, sz + 1) - CORNER4(c, sz), CORNER4(c, sz));
+    float4 c11 = mad(fx, CORNER4(c, sz + sy + 1) - CORNER4(c, sz + sy), CORNER4(c, sz + sy));
     float4 c0 = mad(fy, c10 - c00, c00), c1 = mad(fy, c11 - c01, c01);
     float4 val = mad(fz, c1 - c0, c0);
     if (any(isnan(val))) {                   /* rare: the lanes' exact rule */
@@ -861,17 +871,11 @@ inline float4 shadow_lookup4(__global const float *grid, int4 res, float3 lo, fl
     float4 fy = clamp(qy - convert_float4(iy), 0.0f, 1.0f);
     float4 fz = clamp(qz - convert_float4(iz), 0.0f, 1.0f);
     int L = res.x, LW = res.x * res.y;
-    int4 row = ix + L * iy;
-    __global const float *b0 = grid + ((size_t)iz.x * (size_t)LW + (size_t)row.x);
-    __global const float *b1 = grid + ((size_t)iz.y * (size_t)LW + (size_t)row.y);
-    __global const float *b2 = grid + ((size_t)iz.z * (size_t)LW + (size_t)row.z);
-    __global const float *b3 = grid + ((size_t)iz.w * (size_t)LW + (size_t)row.w);
-#define CORNER4(o) (float4)(b0[o], b1[o], b2[o], b3[o])
-    float4 c00 = LERP(CORNER4(0), CORNER4(1), fx);
-    float4 c10 = LERP(CORNER4(L), CORNER4(L + 1), fx);
-    float4 c01 = LERP(CORNER4(LW), CORNER4(LW + 1), fx);
-    float4 c11 = LERP(CORNER4(LW + L), CORNER4(LW + L + 1), fx);
-#undef CORNER4
+    cells4_t c = cells4(grid, ix + L * iy, iz, LW);
+    float4 c00 = LERP(CORNER4(c, 0), CORNER4(c, 1), fx);
+    float4 c10 = LERP(CORNER4(c, L), CORNER4(c, L + 1), fx);
+    float4 c01 = LERP(CORNER4(c, LW), CORNER4(c, LW + 1), fx);
+    float4 c11 = LERP(CORNER4(c, LW + L), CORNER4(c, LW + L + 1), fx);
     return LERP(LERP(c00, c10, fy), LERP(c01, c11, fy), fz);
 }
 

@@ -56,14 +56,13 @@ inline float specular_power(float x, float s)
 }
 #endif
 
-__kernel void render(
-    __global const float *vol, volume_t v,
-    __constant const float *tf_pts, tf_t tf,
-    __global const uchar *occ, int4 mdim,
-    camera_t cam,
-    VIEW_TABLE_ARG
-    SHADING_ARGS
-    __global float4 *out)
+/* The arguments of render and render_lanes: the block's (DeviceBlock.args),
+ * the camera, the view table, the mode's, the partial image. */
+#define RENDER_PARAMS __global const float *vol, volume_t v, \
+    __constant const float *tf_pts, tf_t tf, __global const uchar *occ, int4 mdim, \
+    camera_t cam, VIEW_TABLE_ARG SHADING_ARGS __global float4 *out
+
+__kernel void render(RENDER_PARAMS)
 {
     int px = get_global_id(0), py = get_global_id(1);
     if (px >= cam.rect.z || py >= cam.rect.w) return;
@@ -162,14 +161,7 @@ __kernel void render(
  * (empty space, termination), so a lane takes the steps its ray takes in
  * render.  Built for the view table (TF_TABLE) and the modes none and
  * shadow. */
-__kernel void render_lanes(
-    __global const float *vol, volume_t v,
-    __constant const float *tf_pts, tf_t tf,
-    __global const uchar *occ, int4 mdim,
-    camera_t cam,
-    VIEW_TABLE_ARG
-    SHADING_ARGS
-    __global float4 *out)
+__kernel void render_lanes(RENDER_PARAMS)
 {
     int qx = get_global_id(0), py = get_global_id(1);
     if (qx >= (cam.rect.z + 3) / 4 || py >= cam.rect.w) return;
