@@ -19,9 +19,11 @@ LIGHTS = {"outside": (-15.0, 40.0, 5.0), "inside": (6.3, 11.2, 8.7),
           "axis": (9.5, -30.0, 10.5)}      # straight below: rays in the grid's planes
 
 
-def _grids(device, light, span=4, res=(16, 16, 16)):
+def _grids(device, light, span=4, res=(16, 16, 16), table=0):
     vol = blob_volume()
     sc = scene_for("shadow", light=light, resolution=res)
+    sc = dataclasses.replace(sc, transfer_function=dataclasses.replace(sc.transfer_function,
+                                                                       table=table))
     out = {}
     for method in ("march", "sweep"):
         s = dataclasses.replace(sc, shadow=dataclasses.replace(sc.shadow, method=method,
@@ -57,6 +59,23 @@ def test_sweep_grid_near_exact_transmittance(device, light):
         assert v <= 1.5 * bound, f"{light}: {name} |T - exact T| {v:.3g} > 1.5 x {bound:.3g}"
     assert np.isfinite(got["sweep"]).all() and got["sweep"].min() >= 0.0
     assert got["sweep"].max() <= 1.0
+
+
+@pytest.mark.parametrize("light", list(LIGHTS))
+def test_sweep_with_the_table_near_exact_transmittance(device, light):
+    """With transfer_function.table the sweep's segments take four samples
+    at a time in float4 lanes (cl/shadow_sweep.cl segment_depth): the grid
+    keeps the sweep's bounds against the exact T, and stays within the
+    table's own error of the sweep through the exact function."""
+    got, exact = _grids(device, LIGHTS[light], table=1024)
+    plain, _ = _grids(device, LIGHTS[light])
+    err = np.abs(got["sweep"] - exact)
+    m = (float(err.max()), float(np.percentile(err, 99)), float(err.mean()))
+    for name, v, bound in zip(("max", "p99", "mean"), m, SWEEP_MEASURED[light]):
+        assert v <= 1.5 * bound, f"{light}: {name} |T - exact T| {v:.3g} > 1.5 x {bound:.3g}"
+    d = float(np.abs(got["sweep"] - plain["sweep"]).max())
+    assert 0.0 < d <= 1e-4, d                  # the table's error, and not the same code
+    assert np.abs(got["march"] - exact).max() <= 1e-4
 
 
 # sweep_span 4 on this small scene, where the march is nearly exact (58 and

@@ -59,7 +59,25 @@ inline float segment_depth(__global const float *vol, const volume_t *v,
     float h = len / (float)n;
     float r = h / unit;
     float tau = 0.0f, comp = 0.0f;
-    for (int m = 0; m < n; ++m) {
+    int m = 0;
+#ifdef TF_TABLE
+    /* Four samples at a time in float4 lanes (common.h "four rays"): the
+     * same positions, values and depths; summed in order, one by one, so
+     * the sum is the one-sample loop's to the bit. */
+    for (; m + 4 <= n; m += 4) {
+        float4 t = ((float4)((float)m, (float)(m + 1), (float)(m + 2), (float)(m + 3)) + 0.5f) * h;
+        lanes3_t p = {x.x - t * dir.x, x.y - t * dir.y, x.z - t * dir.z};
+        lanes3_t rgb;
+        float4 a;
+        tf_table_at4(pts, tf, sample_volume4(vol, v, lanes_index(v, p)), &rgb, &a);
+        float4 d = a * r;                        /* sample_depth */
+        if (a.x > 0.0f) kahan_add(&tau, &comp, d.x);
+        if (a.y > 0.0f) kahan_add(&tau, &comp, d.y);
+        if (a.z > 0.0f) kahan_add(&tau, &comp, d.z);
+        if (a.w > 0.0f) kahan_add(&tau, &comp, d.w);
+    }
+#endif
+    for (; m < n; ++m) {
         float3 p = x - (((float)m + 0.5f) * h) * dir;
         float a = tf_sample(pts, tf, sample_volume(vol, v, world_to_index(v, p))).w;
         if (a > 0.0f) kahan_add(&tau, &comp, sample_depth(a, r));
