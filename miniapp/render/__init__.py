@@ -31,7 +31,7 @@ def use_lanes(scene: Scene, device: cl.Device) -> bool:
     """render.kernel: `lanes` (render_lanes, four rays per work item in
     float4 lanes), `ray` (render, one), or `auto`: lanes where it is built
     (transfer_function.table, shading none or shadow) on a CPU device, where
-    it is SIMD across rays that PoCL's one-ray code lacks (1.3x the render
+    it is SIMD across rays that PoCL's one-ray code lacks (1.3-1.5x the render
     rate here, docs/performance.md 2); a GPU runs one ray per work item.
     The two give the same image, to the bit on one device."""
     built = bool(scene.transfer_function.table) and scene.render.shading in LANES_SHADING
