@@ -169,7 +169,7 @@ class DeviceBlock:
     volume: np.ndarray            # volume_t
     tf_points: cl.Buffer
     tf: np.ndarray                # tf_t
-    occ: cl.Buffer
+    occ: cl.Buffer | None         # None: no skipping (render.skip_empty = false)
     mdim: np.ndarray              # macrocells per axis, int4
     empty_fraction: float         # macrocells skipped, for the run record
     unit_distance: float          # MODEL.md 2: transfer_function.unit_distance or min(spacing)
@@ -187,34 +187,37 @@ class DeviceBlock:
                tf_points: cl.Buffer | None = None, vol: cl.Buffer | None = None,
                ranges: np.ndarray | None = None) -> "DeviceBlock":
         """`tf` is the scene's TransferFunction; `tf_range` its resolved range
-        (auto ranges come from the data).  skip_empty=False gives one
-        occupied macrocell: the plain march.  `vol`: the block's values
+        (auto ranges come from the data).  skip_empty=False passes no
+        macrocell table (a null `occ`: the kernels' plain march, no skip
+        checks at all).  `vol`: the block's values
         already on the device, and `ranges` their macrocell ranges (a new
         transfer function for the same values: neither is made again).
         The values are aliased, not copied, on a CPU (Device.buffer)."""
         vol = vol if vol is not None else dev.buffer(block.values, alias=True)
         if skip_empty and ranges is None:
             ranges = macrocell_ranges(dev, vol, block.held)
+        occ = None
         if skip_empty:
             with np.errstate(invalid="ignore"):
                 occ = opaque_between(ranges[..., 0], ranges[..., 1], tf.points,
                                      tf_range).astype(np.uint8)
-        else:
-            occ = np.ones((1, 1, 1), np.uint8)
         n_table = tf.table
         host = (tf_table(tf.points, n_table) if n_table
                 else np.asarray(tf.points, dtype=np.float32).ravel())
         pts = tf_points or dev.buffer(host)
         unit = tf.unit_distance if tf.unit_distance is not None else min(block.spacing)
         transparent = skip_empty and _transparent(block, ranges, tf.points, tf_range)
-        # The macrocells, then (skipping) their super-macrocells, in one
-        # buffer; mdim.w = 1 says the second level is there.
-        levels = np.concatenate([occ.ravel(), super_occupancy(occ).ravel()]) if skip_empty else occ
-        mdim = i4(occ.shape[::-1])
-        mdim["w"] = int(skip_empty)
+        # The macrocells, then their super-macrocells, in one buffer; mdim.w
+        # = 1 says the second level is there.
+        levels, mdim, empty = None, i4((1, 1, 1)), 0.0
+        if occ is not None:
+            levels = dev.buffer(np.concatenate([occ.ravel(), super_occupancy(occ).ravel()]))
+            mdim = i4(occ.shape[::-1])
+            mdim["w"] = 1
+            empty = 1.0 - float(occ.mean())
         return cls(block, vol, _volume_t(block), pts,
-                   tf_struct(n_table or len(tf.points), tf_range), dev.buffer(levels),
-                   mdim, 1.0 - float(occ.mean()), unit, transparent,
+                   tf_struct(n_table or len(tf.points), tf_range), levels,
+                   mdim, empty, unit, transparent,
                    tuple(map(tuple, tf.points)), tuple(tf_range), ranges)
 
     @property

@@ -291,7 +291,7 @@ class RenderState:
             self.db = DeviceBlock.upload(self.dev, self.block, s.transfer_function, tf_range,
                                          s.render.skip_empty, vol=self.vol, ranges=self.ranges)
             self.vol = self.db.vol
-            self.ranges = self.db.ranges if self.db.ranges is not None else self.ranges
+            self.ranges = self.db.ranges
         if self.whole is not None and self.wdb is None and self.shading == "exact":
             self.wdb = DeviceBlock.upload(self.dev, self.whole, s.transfer_function, tf_range,
                                           s.render.skip_empty, tf_points=self.db.tf_points)
