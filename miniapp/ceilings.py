@@ -36,12 +36,19 @@ def stream_bandwidth(dev: Device, nbytes: int = 64 << 20, runs: int = 5) -> floa
     return 2.0 * 16 * n / statistics.median(times)
 
 
+# fetch_march's kinds: the kernel and the rays per work item (cl/bench.cl)
+FETCH_KERNELS = {"ray": ("fetch_march", 1), "lanes": ("fetch_march4", 4),
+                 "spans": ("fetch_spans", 1)}
+
+
 def fetch_march(dev: Device, db: DeviceBlock, scene, runs: int = 3,
-                lanes: int = 1) -> tuple[int, float]:
+                kind: str = "ray") -> tuple[int, float]:
     """(samples, seconds): the render kernel's rays over this block, every
     sample a trilinear fetch and nothing else; seconds the median of `runs`.
-    lanes=4: four rays per work item in float4 (cl/bench.cl fetch_march4)."""
-    name = "fetch_march4" if lanes == 4 else "fetch_march"
+    kind: one ray per work item (`ray`), four in float4 lanes (`lanes`,
+    fetch_march4), or one with its samples in spans vectorised along the ray
+    (`spans`, fetch_spans), as the render kernels of those names."""
+    name, lanes = FETCH_KERNELS[kind]
     k = dev.kernel("bench.cl", name)
     loc = dev.local_size(k, name, 2)
     frame = camera_frame(scene.camera)

@@ -30,7 +30,7 @@ from .device import Device, describe, open_device, pick_device
 from .device_block import DeviceBlock, DeviceLights
 from .errors import MiniappError
 from .output import check_output_path, write_image
-from .render import make_renderer, orbit_cameras, use_lanes
+from .render import make_renderer, orbit_cameras, render_kernel
 from .scene import Camera, Scene
 from .shadow import ShadowVolume
 from .timing import PhaseTimer
@@ -110,7 +110,8 @@ def run_columns(s: Scene, ranks: int, d: Decomposition, cl_device, dataset: str)
             "skip_empty": int(s.render.skip_empty),
             "skip_hidden": int(s.shadow.skip_hidden),
             "termination": s.render.termination,
-            "render_kernel": "lanes" if use_lanes(s, cl_device) else "ray"}
+            "render_kernel": render_kernel(s, cl_device,
+                                           max(int(np.prod(b.held)) for b in d.blocks))}
 
 
 def agree(comm, fn, *args, **kwargs):

@@ -9,10 +9,13 @@ from __future__ import annotations
 
 # render.shading (MODEL.md 5)
 SHADING_MODES = ("none", "shadow", "exact", "phong")
-# render.kernel: one ray per work item, or four in float4 lanes (cl/render.cl)
-RENDER_KERNELS = ("auto", "ray", "lanes")
-# the modes render_lanes is built for (with transfer_function.table)
+# render.kernel: one ray per work item, four in float4 lanes, or one in spans
+# of samples vectorised along the ray (cl/render.cl)
+RENDER_KERNELS = ("auto", "ray", "lanes", "spans")
+# the modes render_lanes (with transfer_function.table) and render_spans
+# (with or without it) are built for
 LANES_SHADING = ("none", "shadow")
+SPANS_SHADING = ("none", "shadow")
 # shadow.exchange (paper 3.2.2): the paper's, its reviewer's, and ours
 EXCHANGE_MODES = ("allreduce", "allgather", "exit-faces")
 # shadow.traversal (paper 3.2.3)

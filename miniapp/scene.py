@@ -46,7 +46,7 @@ from typing import Any, Callable, Sequence
 
 from .errors import SceneError
 from .registry import (COMPOSITORS, EXCHANGE_MODES, LANES_SHADING, RENDER_KERNELS, SHADING_MODES,
-                       SHADOW_METHODS, TRAVERSALS)
+                       SHADOW_METHODS, SPANS_SHADING, TRAVERSALS)
 
 
 @dataclass(frozen=True)
@@ -84,8 +84,9 @@ class RenderSpec:
     skip_empty: bool = True        # macrocell skipping (device_block.py), same image
     termination: float = 1e-6      # a ray stops once its transmittance is below this
                                    # (0: never; docs/numerics.md 2 gives the error bound)
-    kernel: str = "auto"           # ray | lanes (four rays per work item, float4) | auto:
-                                   # lanes on a CPU device where it is built (render/__init__.py)
+    kernel: str = "auto"           # ray | lanes (four rays per work item, float4) | spans
+                                   # (samples vectorised along the ray) | auto: spans on a CPU
+                                   # device where it is built, else ray (render/__init__.py)
 
 
 @dataclass(frozen=True)
@@ -338,13 +339,17 @@ def _camera(c: _Checker, v: dict) -> Camera:
 
 
 def _render(c: _Checker, v: dict) -> RenderSpec:
-    """render.kernel = "lanes" only where cl/render.cl builds render_lanes."""
+    """render.kernel = "lanes" or "spans" only where cl/render.cl builds
+    render_lanes or render_spans."""
     r = RenderSpec(**v)
     table = c.parts["transfer_function"].table
     if r.kernel == "lanes" and not (table and r.shading in LANES_SHADING):
         raise c.fail("render.kernel", "lanes is built for transfer_function.table > 0 and "
                      f"render.shading {' or '.join(LANES_SHADING)} (have table = {table}, "
-                     f"shading = {r.shading}); use ray or auto")
+                     f"shading = {r.shading}); use ray, spans or auto")
+    if r.kernel == "spans" and r.shading not in SPANS_SHADING:
+        raise c.fail("render.kernel", f"spans is built for render.shading "
+                     f"{' or '.join(SPANS_SHADING)} (have {r.shading}); use ray or auto")
     return r
 
 

@@ -73,7 +73,8 @@ COLUMNS: dict[str, Column] = {
     "termination": Column("run", float, "`render.termination`, the transmittance a ray "
                           "stops below", default=1e-6),
     "render_kernel": Column("run", str, "the render kernel that ran: `ray` (one ray per work "
-                            "item) or `lanes` (four in float4 lanes; `render.kernel`)",
+                            "item), `lanes` (four in float4 lanes) or `spans` (samples "
+                            "vectorised along the ray; `render.kernel`)",
                             default="ray"),
     "rank": Column("row", int, "the rank that recorded the row, 0 .. P-1"),
     "frame": Column("row", int, "the frame, 0 .. N-1 (`--frames` x `--repeat`); the set-up "

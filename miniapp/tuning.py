@@ -24,6 +24,7 @@ from .atomic import atomic_write
 DEFAULTS: dict[str, tuple[int, int, int]] = {
     "render": (8, 8, 1),
     "render_lanes": (8, 8, 1),
+    "render_spans": (8, 8, 1),
     "vertex_gradient": (16, 4, 1),
     "macrocell_range": (4, 4, 4),
     "shadow_local": (8, 8, 1),
@@ -32,6 +33,7 @@ DEFAULTS: dict[str, tuple[int, int, int]] = {
     "sweep_finish": (64, 1, 1),
     "fetch_march": (8, 8, 1),
     "fetch_march4": (8, 8, 1),
+    "fetch_spans": (8, 8, 1),
     "stream_copy": (64, 1, 1),
 }
 
@@ -39,6 +41,7 @@ DEFAULTS: dict[str, tuple[int, int, int]] = {
 CANDIDATES: dict[str, list[tuple[int, int, int]]] = {
     "render": [(4, 4, 1), (8, 4, 1), (8, 8, 1), (16, 8, 1), (16, 16, 1), (32, 4, 1), (64, 1, 1)],
     "render_lanes": [(2, 16, 1), (4, 8, 1), (8, 4, 1), (8, 8, 1), (16, 4, 1), (16, 8, 1)],
+    "render_spans": [(4, 4, 1), (8, 4, 1), (8, 8, 1), (16, 8, 1), (16, 16, 1), (32, 4, 1)],
     "shadow_local": [(4, 4, 4), (8, 8, 1), (16, 4, 1), (32, 2, 1), (64, 1, 1)],
 }
 

@@ -56,15 +56,16 @@ def test_fetch_ceiling_fetches_the_models_values(device):
     field, pts = _model_samples(sc, vol)
     assert abs(n - len(pts)) <= max(2, len(pts) // 10_000), (n, len(pts))
     assert secs > 0 and stream_bandwidth(device, 1 << 20, runs=1) > 0
-    # Four rays per work item in float4 lanes: the very same samples.
-    n4, secs4 = fetch_march(device, r.db, sc, runs=1, lanes=4)
-    assert n4 == n and secs4 > 0
+    # Four rays per work item in float4 lanes, and spans: the very same samples.
+    for kind in ("lanes", "spans"):
+        n4, secs4 = fetch_march(device, r.db, sc, runs=1, kind=kind)
+        assert n4 == n and secs4 > 0
 
 
 def test_fetch4_lanes_fetch_what_the_one_ray_march_fetches(device):
-    """fetch_march4's per-pixel sums and counts against fetch_march's, on an
-    image whose width is not a multiple of 4 (the last lanes repeat a pixel
-    and write nothing)."""
+    """fetch_march4's and fetch_spans' per-pixel sums and counts against
+    fetch_march's, on an image whose width is not a multiple of 4 (the last
+    lanes repeat a pixel and write nothing)."""
     import pyopencl as cl
     from miniapp.kernels import camera_struct
     from miniapp.render.camera import camera_frame, screen_rect
@@ -76,7 +77,7 @@ def test_fetch4_lanes_fetch_what_the_one_ray_march_fetches(device):
     x, y, w, h = rect
     cam = camera_struct(frame, rect, sc.render.step, r.db.ratio(sc.render.step), 0.2)
     got = {}
-    for name, cols in (("fetch_march", w), ("fetch_march4", -(-w // 4))):
+    for name, cols in (("fetch_march", w), ("fetch_march4", -(-w // 4)), ("fetch_spans", w)):
         k = device.kernel("bench.cl", name)
         out = device.empty(8 * w * h)
         device.launch(k, (cols, h), device.local_size(k, name, 2), r.db.vol, r.db.volume, cam, out)
@@ -84,9 +85,10 @@ def test_fetch4_lanes_fetch_what_the_one_ray_march_fetches(device):
         cl.enqueue_copy(device.queue, a, out)
         device.queue.finish()
         got[name] = a
-    one, four = got["fetch_march"], got["fetch_march4"]
-    np.testing.assert_array_equal(four[..., 1], one[..., 1])
-    np.testing.assert_allclose(four[..., 0], one[..., 0], rtol=1e-5, atol=1e-5)
+    one = got["fetch_march"]
+    for other in (got["fetch_march4"], got["fetch_spans"]):
+        np.testing.assert_array_equal(other[..., 1], one[..., 1])
+        np.testing.assert_allclose(other[..., 0], one[..., 0], rtol=1e-5, atol=1e-5)
     assert one[..., 1].sum() > 1000
 
 
@@ -100,9 +102,10 @@ def test_remembered_group_shape_is_used_and_changes_nothing(device, tmp_path, mo
     r0 = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
     r0.shadow_local()
     want = r0.render()[1]
-    assert r0.renderer.local == tuning.DEFAULTS["render"][:2]
+    name = r0.renderer.kernel_name          # render, or render_spans (render.kernel = auto)
+    assert r0.renderer.local == tuning.DEFAULTS[name][:2]
     monkeypatch.setenv("MINIAPP_TUNING", str(tmp_path / "wg.json"))
-    tuning.remember(device, {"render": (16, 2, 1), "shadow_local": (2, 2, 2)})
+    tuning.remember(device, {name: (16, 2, 1), "shadow_local": (2, 2, 2)})
     r1 = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
     assert r1.renderer.local == (16, 2) and r1.shadow.local.local == (2, 2, 2)
     r1.shadow_local()
@@ -126,11 +129,13 @@ def test_tune_remembers_one_candidate_per_kernel(tmp_path, monkeypatch, capsys):
     assert bench.main([str(scene), "--tune", "--set", "camera.width=48",
                        "--set", "camera.height=48", "--set", "shadow.resolution=[8,8,8]"]) == 0
     out = capsys.readouterr().out
-    assert "render:" in out and "shadow_local:" in out
     saved = json.loads(path.read_text())
     (entry,) = saved.values()
-    assert tuple(entry["render"])[:2] in {c[:2] for c in tuning.CANDIDATES["render"]}
+    # the render kernel render.kernel = auto picks: render, or render_spans on a CPU
+    (name,) = [k for k in entry if k.startswith("render")]
+    assert f"{name}:" in out and "shadow_local:" in out
+    assert tuple(entry[name])[:2] in {c[:2] for c in tuning.CANDIDATES[name]}
     assert tuple(entry["shadow_local"]) in {tuple(c) for c in tuning.CANDIDATES["shadow_local"]}
     dev = open_device()
-    k = dev.kernel("render.cl", "render", {"SHADING": 1})
-    assert dev.local_size(k, "render", 2) == tuple(entry["render"])[:2]
+    k = dev.kernel("render.cl", name, {"SHADING": 1})
+    assert dev.local_size(k, name, 2) == tuple(entry[name])[:2]

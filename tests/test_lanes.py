@@ -1,12 +1,16 @@
-"""render_lanes (cl/render.cl: four rays per work item in float4 lanes)
-against render (one ray per work item): the same image to the bit on this
-device, and the same number of samples, in every case where the lanes could
-part from the one-ray loop: a row width that is not a multiple of four,
+"""render_lanes (cl/render.cl: four rays per work item in float4 lanes) and
+render_spans (one ray per work item, its samples in spans vectorised along
+the ray; with the view table and with the exact transfer function) against
+render (one ray per work item): the same image to the bit on this device,
+and for the lanes the same number of samples (the spans take the same ones
+where no macrocell is skipped), in every case where they could part from the
+one-ray loop: a row width that is not a multiple of four,
 lanes that end or terminate before the others, empty-space jumps taken by
 some lanes and not others, rays lying in block planes on the faces between
 blocks, NaN and Inf data, NaN (not computed) shadow-grid vertices, several
-lights.  The lanes image is also held against the float64 model
-(tests/reference.py, MODEL.md), within the table's own error."""
+lights.  The lanes and spans images are also held against the float64
+model (tests/reference.py, MODEL.md), within the table's own error and the
+exact path's."""
 
 from __future__ import annotations
 
@@ -26,32 +30,46 @@ def _variant(sc, kernel, table=256, **render):
         render=dataclasses.replace(sc.render, kernel=kernel, **render))
 
 
-def _both(device, sc, block, rng=(0.0, 1.0), skip_empty=True, shadow=None):
-    """(image, samples) of the ray and the lanes kernel on one block."""
+# (kernel, transfer_function.table): the lanes with the table, the spans
+# with the table and with the exact function
+KINDS = [("lanes", 256), ("spans", 256), ("spans", 0)]
+KIND_IDS = ["lanes", "spans-table", "spans-exact"]
+NAMES = {"ray": "render", "lanes": "render_lanes", "spans": "render_spans"}
+
+
+def _both(device, sc, block, kind, rng=(0.0, 1.0), skip_empty=True, shadow=None):
+    """(image, samples) of the ray kernel and of kind's on one block."""
+    kernel, table = kind
     out = {}
-    for kernel in ("ray", "lanes"):
-        s = _variant(sc, kernel)
+    for k in ("ray", kernel):
+        s = _variant(sc, k, table=table)
         if shadow is not None:
             s = dataclasses.replace(s, shadow=dataclasses.replace(s.shadow, **shadow))
         r = OneBlock(device, s, block, rng, skip_empty=skip_empty)
-        assert r.renderer.kernel_name == ("render_lanes" if kernel == "lanes" else "render")
+        assert r.renderer.kernel_name == NAMES[k]
         if s.render.shading == "shadow":
             r.shadow_local()
-        out[kernel] = (r.render()[1], r.renderer.count_samples())
+        out[k] = (r.render()[1], r.renderer.count_samples())
     return out
 
 
-def _assert_same(out):
-    (a, na), (b, nb) = out["ray"], out["lanes"]
+def _assert_same(out, same_samples=None):
+    """The same bits; the same samples for the lanes (always) and the spans
+    where asked (no macrocell skipping: they check at other samples)."""
+    kernel = next(k for k in out if k != "ray")
+    (a, na), (b, nb) = out["ray"], out[kernel]
     assert a.shape == b.shape and a.size > 0
-    assert na == nb > 0, (na, nb)
+    assert na > 0 and nb > 0, (na, nb)
+    if same_samples if same_samples is not None else kernel == "lanes":
+        assert na == nb, (na, nb)
     assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), \
         f"{np.count_nonzero(a != b)} values differ, largest {np.abs(a - b).max():.3g}"
 
 
+@pytest.mark.parametrize("kind", KINDS, ids=KIND_IDS)
 @pytest.mark.parametrize("shading", ["none", "shadow"])
 @pytest.mark.parametrize("skip_empty", [True, False])
-def test_lanes_equal_one_ray_to_the_bit(device, shading, skip_empty):
+def test_lanes_equal_one_ray_to_the_bit(device, kind, shading, skip_empty):
     """A width of 39 (the last work item has three lanes) on a sparse
     transfer function, where neighbouring lanes jump over different
     macrocells and end at different samples."""
@@ -60,13 +78,14 @@ def test_lanes_equal_one_ray_to_the_bit(device, shading, skip_empty):
     sc = scene_for(shading, points=SPARSE_POINTS, look_at=c, width=39, height=33,
                    position=(c[0] + 60, c[1] + 40, c[2] + 70), light=(c[0] - 40, c[1] + 50, c[2]),
                    resolution=(10, 10, 10))
-    out = _both(device, sc, whole_block(vol), skip_empty=skip_empty)
-    _assert_same(out)
-    img = out["lanes"][0]
+    out = _both(device, sc, whole_block(vol), kind, skip_empty=skip_empty)
+    _assert_same(out, same_samples=True if not skip_empty else None)
+    img = out[kind[0]][0]
     assert img[..., 3].max() > 0.3
 
 
-def test_lanes_terminate_early_and_eye_inside(device):
+@pytest.mark.parametrize("kind", KINDS, ids=KIND_IDS)
+def test_lanes_terminate_early_and_eye_inside(device, kind):
     """Opaque data and termination at 0.05: lanes stop at different
     samples; then the eye inside the volume (every ray starts at k = 0)."""
     vol = blob_volume((20, 18, 22), seed=3)
@@ -74,10 +93,11 @@ def test_lanes_terminate_early_and_eye_inside(device):
     for position in ((52.0, 35.0, 60.0), (10.0, 9.0, 11.0)):
         sc = scene_for("none", points=dense, position=position, width=37, height=30)
         sc = dataclasses.replace(sc, render=dataclasses.replace(sc.render, termination=0.05))
-        _assert_same(_both(device, sc, whole_block(vol)))
+        _assert_same(_both(device, sc, whole_block(vol), kind))
 
 
-def test_lanes_nan_inf_data_and_hidden_grid_vertices(device):
+@pytest.mark.parametrize("kind", KINDS, ids=KIND_IDS)
+def test_lanes_nan_inf_data_and_hidden_grid_vertices(device, kind):
     """NaN voxels (transparent), +-Inf voxels (the range's ends), and a
     shadow grid with NaN at the vertices skip_hidden leaves: an inactive
     lane's NaN must never reach an active lane's colour."""
@@ -93,13 +113,14 @@ def test_lanes_nan_inf_data_and_hidden_grid_vertices(device):
                    lights=[dict(position=(c[0] - 40, c[1] + 50, c[2]), intensity=0.7),
                            dict(direction=(0.3, -1.0, 0.2), intensity=0.4)],
                    resolution=(9, 9, 9))
-    out = _both(device, sc, whole_block(vol), shadow={"skip_hidden": True})
+    out = _both(device, sc, whole_block(vol), kind, shadow={"skip_hidden": True})
     _assert_same(out)
-    assert np.isfinite(out["lanes"][0]).all()
+    assert np.isfinite(out[kind[0]][0]).all()
 
 
+@pytest.mark.parametrize("kind", KINDS, ids=KIND_IDS)
 @pytest.mark.parametrize("shading", ["none", "shadow"])
-def test_lanes_on_blocks_with_rays_in_block_planes(device, shading):
+def test_lanes_on_blocks_with_rays_in_block_planes(device, kind, shading):
     """2 x 2 x 2 blocks, the camera on the line through the middle planes:
     the central rays lie in block planes (d == 0 on two axes), where
     ownership decides which block takes a sample on a face."""
@@ -116,25 +137,30 @@ def test_lanes_on_blocks_with_rays_in_block_planes(device, shading):
     assert mid[1] in {float(b.lo[1]) for b in blocks} - {0.0}
     seen = 0
     for b in blocks:
-        out = _both(device, sc, b)
+        out = _both(device, sc, b, kind)
         if out["ray"][0].size and out["ray"][1]:
             _assert_same(out)
             seen += 1
     assert seen == 8
 
 
-def test_lanes_image_matches_the_model(device):
-    """The lanes kernel through the auto choice (a CPU device picks it) on
-    one block: within the 1024-entry table's error of the float64 model."""
+@pytest.mark.parametrize("kernel,table,bound", [("lanes", 1024, 1e-4), ("auto", 1024, 1e-4),
+                                                ("auto", 0, 2e-6)])
+def test_lanes_image_matches_the_model(device, kernel, table, bound):
+    """The lanes, and the spans through the auto choice (a CPU device picks
+    them), on one block: within the 1024-entry table's error of the float64
+    model, and without the table within the exact path's."""
     vol = blob_volume((20, 18, 22), seed=3)
-    sc = _variant(scene_for("none", points=POINTS, width=39), "auto", table=1024)
+    sc = _variant(scene_for("none", points=POINTS, width=39), kernel, table=table)
     r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
-    if device.device.type & 2:           # CL_DEVICE_TYPE_CPU: auto takes the lanes
+    if kernel == "lanes":
         assert r.renderer.kernel_name == "render_lanes"
+    elif device.device.type & 2:         # CL_DEVICE_TYPE_CPU: auto takes the spans
+        assert r.renderer.kernel_name == "render_spans"
     (x, y, w, h), part = r.render()
     img = np.zeros((sc.camera.height, sc.camera.width, 4), np.float32)
     img[y:y + h, x:x + w] = part
     want = ref.render(dataclasses.replace(sc, transfer_function=dataclasses.replace(
         sc.transfer_function, table=0)), vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
     assert want[..., 3].max() > 0.3
-    assert np.abs(img - want).max() <= 1e-4
+    assert np.abs(img - want).max() <= bound

@@ -435,6 +435,8 @@ BAD = [
     ("render-kernel-lanes-no-table", [("render.kernel", "lanes")], "render.kernel"),
     ("render-kernel-lanes-phong", [("render.kernel", "lanes"), ("render.shading", "phong"),
                                    ("transfer_function.table", 256)], "render.kernel"),
+    ("render-kernel-spans-exact", [("render.kernel", "spans"), ("render.shading", "exact")],
+     "render.kernel"),
 ]
 
 
@@ -547,13 +549,15 @@ BAD_MESSAGES = {
     'shadow-method-unknown': "shadow.method: must be one of march, sweep, got 'raytrace'",
     'sweep-span-zero': 'shadow.sweep_span: must be >= 1, got 0',
     'tf-table-one': 'transfer_function.table: must be 0 or >= 2, got 1',
-    'render-kernel-unknown': "render.kernel: must be one of auto, ray, lanes, got 'simd'",
+    'render-kernel-unknown': "render.kernel: must be one of auto, ray, lanes, spans, got 'simd'",
     'render-kernel-lanes-no-table': 'render.kernel: lanes is built for transfer_function.table > 0 '
                                     'and render.shading none or shadow (have table = 0, '
-                                    'shading = shadow); use ray or auto',
+                                    'shading = shadow); use ray, spans or auto',
     'render-kernel-lanes-phong': 'render.kernel: lanes is built for transfer_function.table > 0 '
                                  'and render.shading none or shadow (have table = 256, '
-                                 'shading = phong); use ray or auto',
+                                 'shading = phong); use ray, spans or auto',
+    'render-kernel-spans-exact': 'render.kernel: spans is built for render.shading none or '
+                                 'shadow (have exact); use ray or auto',
 }
 
 

@@ -83,3 +83,44 @@ __kernel void fetch_march4(__global const float *vol, volume_t v, camera_t cam,
     for (int r = 0; r < 4; ++r)
         if (qx * 4 + r < cam.rect.z) out[py * cam.rect.z + qx * 4 + r] = (float2)(s4[r], n4[r]);
 }
+
+/* fetch_spans: fetch_march's rays and samples, taken in spans of SPAN
+ * consecutive samples through render_spans' scalar functions (common.h "one
+ * span"), which the compiler vectorises along the ray: the fetch ceiling of
+ * render_spans.  Each span's sum is added in order; out as fetch_march. */
+#ifndef SPAN
+#define SPAN 16
+#endif
+__kernel void fetch_spans(__global const float *vol, volume_t v, camera_t cam,
+                          __global float2 *out)
+{
+    int px = get_global_id(0), py = get_global_id(1);
+    if (px >= cam.rect.z || py >= cam.rect.w) return;
+    int i = cam.rect.x + px, j = cam.rect.y + py;
+    float3 dir = pixel_ray(&cam, i, j);          /* MODEL.md 3 */
+    float3 o = cam.eye.xyz;
+    float3 lo, hi;
+    owned_box(&v, &lo, &hi);
+    float sum = 0.0f;
+    int n = 0;
+    float t0, t1;
+    if (clip_ray(o, dir, lo, hi, &t0, &t1) && t1 >= 0.0f) {
+        int k0 = max(0, (int)ceil(fmax(t0, 0.0f) / cam.step));
+        int k1 = (int)floor(t1 / cam.step);
+        span_ray_t ray = span_ray(&v, o, dir, cam.step);
+        for (int k = k0; k <= k1; k += SPAN) {
+            int kend = min(k1, k + SPAN - 1);
+            float val[SPAN];
+            for (int q = 0; q < SPAN; ++q) {     /* vectorised */
+                float gx, gy, gz;
+                span_index(&ray, min(k + q, kend), &gx, &gy, &gz);
+                val[q] = k + q <= kend ? span_sample(vol, &v, gx, gy, gz) : 0.0f;
+            }
+            float s = 0.0f;
+            for (int q = 0; q < SPAN; ++q) s += val[q];
+            sum += s;
+            n += kend - k + 1;
+        }
+    }
+    out[py * cam.rect.z + px] = (float2)(sum, (float)n);
+}

@@ -940,6 +940,107 @@ inline void tf_table_at4(__constant const float *tab, const tf_t *tf, float4 s, 
 }
 #endif
 
+/* One span of a ray (render.cl render_spans): the one-ray functions above
+ * for sample k, written over scalars only, each the same arithmetic as its
+ * float3 original (ray_point, world_to_index, sample_volume's fast path,
+ * tf_table_at, shadow_lookup), so that a loop over a span's samples has no
+ * vector types and no branches and a compiler can vectorise it along the
+ * ray (LLVM's loop vectoriser widens scalar code only).  Cell indices are
+ * 32-bit: blocks of fewer than 2^31 held vertices. */
+typedef struct {
+    float ox, oy, oz, dx, dy, dz, step;
+    float gx, gy, gz, sx, sy, sz;     /* origin and inv_spacing */
+} span_ray_t;
+
+inline span_ray_t span_ray(const volume_t *v, float3 o, float3 d, float step)
+{
+    span_ray_t r = {o.x, o.y, o.z, d.x, d.y, d.z, step,
+                    v->origin.x, v->origin.y, v->origin.z,
+                    v->inv_spacing.x, v->inv_spacing.y, v->inv_spacing.z};
+    return r;
+}
+
+/* ray_point(o, d, k, step), per axis. */
+inline void span_point(const span_ray_t *r, int k, float *x, float *y, float *z)
+{
+    float t = (float)k * r->step;
+    *x = r->ox + t * r->dx;
+    *y = r->oy + t * r->dy;
+    *z = r->oz + t * r->dz;
+}
+
+/* world_to_index(v, ray_point(o, d, k, step)), per axis. */
+inline void span_index(const span_ray_t *r, int k, float *gx, float *gy, float *gz)
+{
+    float x, y, z;
+    span_point(r, k, &x, &y, &z);
+    *gx = (x - r->gx) * r->sx;
+    *gy = (y - r->gy) * r->sy;
+    *gz = (z - r->gz) * r->sz;
+}
+
+/* sample_volume's fast path (its seven lerps), NaN where that is NaN: the
+ * caller then takes sample_volume's exact rule. */
+inline float span_sample(__global const float *vol, const volume_t *v, float gx, float gy, float gz)
+{
+    float lx = gx - (float)v->off.x, ly = gy - (float)v->off.y, lz = gz - (float)v->off.z;
+    int ix = clamp((int)floor(lx), 0, max(v->dim.x - 2, 0));
+    int iy = clamp((int)floor(ly), 0, max(v->dim.y - 2, 0));
+    int iz = clamp((int)floor(lz), 0, max(v->dim.z - 2, 0));
+    float fx = clamp(lx - (float)ix, 0.0f, 1.0f);
+    float fy = clamp(ly - (float)iy, 0.0f, 1.0f);
+    float fz = clamp(lz - (float)iz, 0.0f, 1.0f);
+    int sy = v->dim.x, sz = v->dim.x * v->dim.y;
+    int b = iz * sz + (ix + sy * iy);
+    float c00 = mad(fx, vol[b + 1] - vol[b], vol[b]);
+    float c10 = mad(fx, vol[b + sy + 1] - vol[b + sy], vol[b + sy]);
+    float c01 = mad(fx, vol[b + sz + 1] - vol[b + sz], vol[b + sz]);
+    float c11 = mad(fx, vol[b + sz + sy + 1] - vol[b + sz + sy], vol[b + sz + sy]);
+    float c0 = mad(fy, c10 - c00, c00), c1 = mad(fy, c11 - c01, c01);
+    return mad(fz, c1 - c0, c0);
+}
+
+/* shadow_lookup at (x, y, z). */
+inline float span_shadow_lookup(__global const float *grid, int4 res, float3 lo, float3 hi,
+                                float x, float y, float z)
+{
+    float qx = (x - lo.x) / (hi.x - lo.x) * (float)(res.x - 1);
+    float qy = (y - lo.y) / (hi.y - lo.y) * (float)(res.y - 1);
+    float qz = (z - lo.z) / (hi.z - lo.z) * (float)(res.z - 1);
+    int ix = clamp((int)floor(qx), 0, res.x - 2);
+    int iy = clamp((int)floor(qy), 0, res.y - 2);
+    int iz = clamp((int)floor(qz), 0, res.z - 2);
+    float fx = clamp(qx - (float)ix, 0.0f, 1.0f);
+    float fy = clamp(qy - (float)iy, 0.0f, 1.0f);
+    float fz = clamp(qz - (float)iz, 0.0f, 1.0f);
+    int L = res.x, LW = res.x * res.y;
+    int b = iz * LW + (ix + L * iy);
+    float c00 = LERP(grid[b], grid[b + 1], fx);
+    float c10 = LERP(grid[b + L], grid[b + L + 1], fx);
+    float c01 = LERP(grid[b + LW], grid[b + LW + 1], fx);
+    float c11 = LERP(grid[b + LW + L], grid[b + LW + L + 1], fx);
+    return LERP(LERP(c00, c10, fy), LERP(c01, c11, fy), fz);
+}
+
+#ifdef TF_TABLE
+/* tf_table_at(tab, tf, s) as (r, g, b, w), without branches: NaN gives 0. */
+inline void span_view_sample(__constant const float *tab, const tf_t *tf, float s,
+                             float *r, float *g, float *b, float *w)
+{
+    int bad = isnan(s);
+    float u = bad ? 0.0f : clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f);
+    float x = u * (float)(tf->n - 1);
+    int i = min((int)x, tf->n - 2);
+    float f = x - (float)i;
+    __constant const float *a = tab + 4 * i, *c = a + 4;   /* 16-byte entries */
+    float mid = (1.0f - f) * a[3] + f * c[3];
+    *r = bad ? 0.0f : LERP(a[0], c[0], f);
+    *g = bad ? 0.0f : LERP(a[1], c[1], f);
+    *b = bad ? 0.0f : LERP(a[2], c[2], f);
+    *w = bad ? 0.0f : (f == 0.0f ? a[3] : (f == 1.0f ? c[3] : mid));
+}
+#endif
+
 /* Optical depth along the light ray o + s dir, 0 <= s < dist, through the
  * owned domain only (MODEL.md 4): samples s_k = k * step from o, owned by
  * this block.  The clip only bounds the loop (one step of slack each side);

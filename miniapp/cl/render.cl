@@ -268,6 +268,212 @@ __kernel void render_lanes(RENDER_PARAMS)
 }
 #endif
 
+#if SHADING == 0 || SHADING == 1
+/* render_spans: one ray per work item, as render, its samples taken in
+ * spans of SPAN consecutive samples.  First every sample of the span (its
+ * position, trilinear value, colour and opacity and, with shadows, its
+ * shadow lookups) in loops of fixed length over scalars (common.h "one
+ * span"), which the compiler vectorises along the ray (on PoCL's CPU device:
+ * AVX2/AVX-512 gathers, eight samples per instruction); then the span is
+ * composited front to back in order (MODEL.md 3).  The same samples, values
+ * and arithmetic as render, so the same image to the bit on one device
+ * (tests/test_lanes.py); what differs is which samples are computed and then
+ * not used (the span's tail past the owned run's end or past early
+ * termination) and where empty space is checked: the macrocell of a span's
+ * first sample, whenever that sample lies past the occupied macrocell last
+ * seen (skip_sample).  A span may run on into an empty macrocell, whose
+ * samples are transparent (fetching is never wrong).  Built for the modes
+ * none and shadow, with the view table (TF_TABLE) or the exact function;
+ * blocks of fewer than 2^31 held vertices (32-bit cell indices,
+ * render/__init__.py). */
+#ifndef SPAN
+#define SPAN 16
+#endif
+#if SHADING == 1
+#define span_rgb(Q_) ((float3)(cr[Q_], cg[Q_], cb[Q_]) * (cam.ambient + (1.0f - cam.ambient) * S[Q_]))
+#else
+#define span_rgb(Q_) ((float3)(cr[Q_], cg[Q_], cb[Q_]))
+#endif
+__kernel void render_spans(RENDER_PARAMS)
+{
+    int px = get_global_id(0), py = get_global_id(1);
+    if (px >= cam.rect.z || py >= cam.rect.w) return;
+    int i = cam.rect.x + px, j = cam.rect.y + py;
+
+    float3 dir = pixel_ray(&cam, i, j);          /* MODEL.md 3 */
+    float3 o = cam.eye.xyz;
+
+    float3 lo, hi, sp = 1.0f / v.inv_spacing.xyz;
+    owned_box(&v, &lo, &hi);
+    float4 result = (float4)(0.0f);
+    float t0, t1;
+    if (clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1) && t1 >= 0.0f) {
+        int k0 = max(0, (int)floor(t0 / cam.step) - 1);
+        int k1 = (int)ceil(t1 / cam.step) + 1;
+        owned_run(&v, o, dir, cam.step, k0, k1, &k0, &k1);   /* none: k0 > k1 */
+        skip_t sk = {occ, mdim};
+        skip_state_t skip = skip_start(dir, &sk);
+        ray_acc_t acc = ray_acc_init();
+        span_ray_t ray = span_ray(&v, o, dir, cam.step);
+#if SHADING == 1
+        size_t n = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;
+#endif
+#ifdef COUNT_SAMPLES
+        int nsamp = 0;                           /* miniapp-bench: samples taken */
+#endif
+        int done = 0;
+        for (int k = k0, next = k0; k <= k1 && !done; k = next) {
+            next = k + 1;
+            if (sk.occ != 0 && k > skip.full_end) {   /* past the occupied macrocell */
+                skip.on = 1;
+                float3 g = world_to_index(&v, ray_point(o, dir, k, cam.step));
+                if (skip_sample(&skip, &sk, &v, g, o, dir, cam.step, k, &next)) continue;
+            }
+            int kend = min(k1, k + SPAN - 1);
+            int m = kend - k + 1;                /* the span's samples */
+            next = kend + 1;
+            float val[SPAN], cr[SPAN], cg[SPAN], cb[SPAN], ca[SPAN];
+#if SHADING == 1
+            float sx[SPAN], sy[SPAN], sz[SPAN], S[SPAN];
+#endif
+            int nan_any = 0;
+            for (int q = 0; q < SPAN; ++q) {     /* the span's values: vectorised */
+                float gx, gy, gz;
+                span_index(&ray, min(k + q, kend), &gx, &gy, &gz);
+                float s = span_sample(vol, &v, gx, gy, gz);
+                val[q] = s;
+                nan_any |= isnan(s);
+#ifdef TF_TABLE
+                span_view_sample(VIEW_TABLE, &tf, s, &cr[q], &cg[q], &cb[q], &ca[q]);
+#endif
+#if SHADING == 1
+                span_point(&ray, min(k + q, kend), &sx[q], &sy[q], &sz[q]);
+                S[q] = 0.0f;
+#endif
+            }
+#ifndef TF_TABLE
+            /* tf_lookup for the span's values (MODEL.md 2), point by point:
+             * each sample keeps the segment of the last point at or below its
+             * u, then takes the end values or the segment's lerp. */
+            float u[SPAN], ulo[SPAN], uhi[SPAN];
+            float r0[SPAN], g0[SPAN], b0[SPAN], a0[SPAN], r1[SPAN], g1[SPAN], b1[SPAN], a1[SPAN];
+            int last = tf.n - 1;
+            for (int q = 0; q < SPAN; ++q)       /* vectorised */
+                u[q] = isnan(val[q]) ? 0.0f : clamp((val[q] - tf.smin) * tf.inv_srange, 0.0f, 1.0f);
+            for (int p = 0; p < max(last, 1); ++p) {   /* the points in order */
+                __constant const float *pa = tf_pts + 5 * p, *pb = tf_pts + 5 * min(p + 1, last);
+                float ua = pa[0], ub = pb[0];    /* in registers: no loads in the loop */
+                float ra = pa[1], ga = pa[2], ba = pa[3], aa = pa[4];
+                float rb = pb[1], gb = pb[2], bb = pb[3], ab = pb[4];
+                for (int q = 0; q < SPAN; ++q) { /* vectorised */
+                    int at = p == 0 || ua <= u[q];
+                    ulo[q] = at ? ua : ulo[q]; uhi[q] = at ? ub : uhi[q];
+                    r0[q] = at ? ra : r0[q]; g0[q] = at ? ga : g0[q];
+                    b0[q] = at ? ba : b0[q]; a0[q] = at ? aa : a0[q];
+                    r1[q] = at ? rb : r1[q]; g1[q] = at ? gb : g1[q];
+                    b1[q] = at ? bb : b1[q]; a1[q] = at ? ab : a1[q];
+                }
+            }
+            float tk[SPAN], ak[SPAN];
+            __constant const float *pf = tf_pts, *pe = tf_pts + 5 * last;
+            for (int q = 0; q < SPAN; ++q) {     /* vectorised */
+                float t = (u[q] - ulo[q]) / (uhi[q] - ulo[q]);
+                int below = u[q] < pf[0], end = pe[0] <= u[q], bad = isnan(val[q]);
+#define SPAN_TF(X_, L0_, L1_, C_) \
+                X_ = bad ? 0.0f : (below ? pf[C_] : (end ? pe[C_] : LERP(L0_[q], L1_[q], t)))
+                SPAN_TF(cr[q], r0, r1, 1); SPAN_TF(cg[q], g0, g1, 2);
+                SPAN_TF(cb[q], b0, b1, 3); SPAN_TF(ca[q], a0, a1, 4);
+#undef SPAN_TF
+                tk[q] = view_step(ca[q], cam.r_view);   /* optical depth, MODEL.md 2 */
+                ak[q] = -expm1(-tk[q]);                  /* a'_k */
+            }
+#endif
+            if (nan_any) {                       /* rare: the exact rule (sample_volume) */
+                for (int q = 0; q < m; ++q)
+                    if (isnan(val[q])) {
+                        float3 g = world_to_index(&v, ray_point(o, dir, k + q, cam.step));
+                        float4 c = view_sample(tf_pts, VIEW_TABLE, &tf, sample_volume(vol, &v, g));
+                        cr[q] = c.x; cg[q] = c.y; cb[q] = c.z; ca[q] = c.w;
+#ifndef TF_TABLE
+                        tk[q] = view_step(c.w, cam.r_view);
+                        ak[q] = -expm1(-tk[q]);
+#endif
+                    }
+            }
+#if SHADING == 1
+            for (int l = 0; l < nlights; ++l) {  /* MODEL.md 4-6, as render */
+                float in = lights[l].intensity;
+                __global const float *grid = shadow + l * n;
+                for (int q = 0; q < SPAN; ++q)   /* vectorised */
+                    S[q] += in * span_shadow_lookup(grid, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz,
+                                                    sx[q], sy[q], sz[q]);
+            }
+            /* render reads no shadow for a transparent sample, and a vertex
+             * no visible sample reads may be NaN (shadow.skip_hidden): 0 here,
+             * so the transparent samples' rgb stays finite (below). */
+            for (int q = 0; q < SPAN; ++q)       /* vectorised */
+                S[q] = ca[q] > 0.0f ? S[q] : 0.0f;
+#endif
+#ifdef TF_TABLE
+            /* ray_acc_add over the whole span without a branch: a' = 0 (a
+             * transparent sample, or one past the span's end) adds (T 0) rgb
+             * = +0 to C and leaves T (1 - 0) = T, the same bits (rgb is
+             * finite).  T only falls, so the span ends the ray iff T ends
+             * below T_stop; then the span is composited again from the saved
+             * state, stopping at the sample that ends it, as render does. */
+            ray_acc_t before = acc;
+#pragma unroll
+            for (int q = 0; q < SPAN; ++q)
+                ray_acc_add(&acc, q < m ? view_step(ca[q], cam.r_view) : 0.0f, span_rgb(q));
+#ifdef COUNT_SAMPLES
+            nsamp += m;
+#endif
+            if (acc.T < acc.T_stop) {            /* the ray ends in this span */
+                acc = before;
+#ifdef COUNT_SAMPLES
+                nsamp -= m;
+#endif
+                for (int q = 0; q < m; ++q) {
+#ifdef COUNT_SAMPLES
+                    ++nsamp;
+#endif
+                    if (ray_acc_add(&acc, view_step(ca[q], cam.r_view), span_rgb(q))) break;
+                }
+                done = 1;
+            }
+#else
+            /* ray_acc_add in three passes: the compensated optical depth in
+             * front of each opaque sample in order (transparent ones add
+             * nothing, as render skips them), then exp(-tau) a'_k for the span
+             * (vectorised), then C += that rgb in order: the same operations
+             * on the same values as ray_acc_add, sample by sample. */
+            float front[SPAN];
+            int stop = m;
+            for (int q = 0; q < SPAN; ++q) front[q] = INFINITY;   /* exp(-inf) = 0: adds +0 */
+            for (int q = 0; q < m; ++q) {
+                if (!(ca[q] > 0.0f)) continue;   /* transparent */
+                front[q] = acc.tau;
+                kahan_add(&acc.tau, &acc.comp, tk[q]);
+                if (acc.tau > ERT_TAU) { stop = q + 1; done = 1; break; }
+            }
+            float w[SPAN];
+            for (int q = 0; q < SPAN; ++q)       /* vectorised */
+                w[q] = exp(-front[q]) * ak[q];
+            for (int q = 0; q < stop; ++q) acc.C += w[q] * span_rgb(q);
+#ifdef COUNT_SAMPLES
+            nsamp += stop;
+#endif
+#endif
+        }
+        result = ray_acc_result(&acc);
+#ifdef COUNT_SAMPLES
+        result.w = (float)nsamp;                 /* a counting build only */
+#endif
+    }
+    out[py * cam.rect.z + px] = result;
+}
+#endif
+
 /* Gradient at every held vertex (MODEL.md 5, numpy.gradient with the
  * spacing): central differences inside, one-sided first order at the global
  * bounds.  Ghost vertices on a block's outer edge get a one-sided difference

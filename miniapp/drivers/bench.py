@@ -13,11 +13,13 @@ the later runs).  With two --devices, or --vs (a second variant of the scene
 on the same device), the runs alternate between the two and the last table
 gives the ratio (first / second).  Then the ceilings (cl/bench.cl):
 the streaming copy bandwidth and a fetch-only trilinear march along the same
-rays, one ray per work item (fetch) and four in float4 lanes (fetch4, what
-SIMD across rays would reach), and per mode the samples the render kernel takes (after skipping) per
-second, timed alternating with the ceiling, and the ratio of the ceiling's
-rate to it (fetch/render: 1.25 means the kernel's samples cost 1.25x a bare
-fetch); shadow local and global in vertices per second.  Timings are wall seconds of the slowest rank; on a
+rays in the three shapes of the render kernels: one ray per work item
+(fetch), four in float4 lanes (fetch4) and one whose samples are taken in
+spans vectorised along the ray (fetchS); per mode the samples the render
+kernel takes (after skipping) per second, timed alternating with the
+ceilings, and the ratio of a ceiling's rate to it (fetch/render: 1.25 means
+the kernel's samples cost 1.25x a bare one-ray fetch; best/render against
+the fastest of the three); shadow local and global in vertices per second.  Timings are wall seconds of the slowest rank; on a
 machine shared with other work, compare only numbers from one run.
 """
 
@@ -191,7 +193,7 @@ def _blocks(comm, scene, dev):
 
 def _rates(comm, scene, modes, dev) -> dict:
     """Ceilings on `dev` and, per mode, the samples its render kernel takes."""
-    from miniapp.ceilings import fetch_march, stream_bandwidth
+    from miniapp.ceilings import FETCH_KERNELS, fetch_march, stream_bandwidth
     from miniapp.device_block import DeviceLights
     from miniapp.render import make_renderer
     from miniapp.shadow import ShadowVolume
@@ -210,19 +212,19 @@ def _rates(comm, scene, modes, dev) -> dict:
         if sh is not None:       # the grid the kernel reads: computed, not left as allocated
             sh.compute(PhaseTimer(comm.rank))
         r = make_renderer(dev, db, sc, shadow=sh, whole=whole, lights=lights)
-        # The render kernel and the fetch ceiling alternating, 3 each, medians.
-        rt, ft, f4t = [], [], []
+        # The render kernel and the fetch ceilings alternating, 3 each, medians.
+        rt, ft = [], {kind: [] for kind in FETCH_KERNELS}
+        n = {}
         for _ in range(3):
             t = time.perf_counter()
             r.render()
             rt.append(time.perf_counter() - t)
-            n, secs = fetch_march(dev, db, scene, runs=1)
-            ft.append(secs)
-            n4, secs4 = fetch_march(dev, db, scene, runs=1, lanes=4)
-            f4t.append(secs4)
+            for kind in FETCH_KERNELS:
+                n[kind], secs = fetch_march(dev, db, scene, runs=1, kind=kind)
+                ft[kind].append(secs)
         out[mode] = (comm.allreduce(r.count_samples()), comm.allreduce(statistics.median(rt)),
-                     comm.allreduce(n), comm.allreduce(statistics.median(ft)),
-                     comm.allreduce(n4), comm.allreduce(statistics.median(f4t)))
+                     {kind: (comm.allreduce(n[kind]), comm.allreduce(statistics.median(ft[kind])))
+                      for kind in FETCH_KERNELS}, r.kind)
     out["vertices"] = comm.allreduce(int(np.prod(scene.shadow.resolution)))
     return out
 
@@ -230,19 +232,23 @@ def _rates(comm, scene, modes, dev) -> dict:
 def _print_rates(rates, modes, med, d, scene) -> None:
     print(f"ceilings: streaming copy {rates['bandwidth'] / 1e9:.2f} GB/s; fetch-only trilinear "
           f"march along the same rays (every sample, no skipping), one ray per work item "
-          f"(fetch) and four in float4 lanes (fetch4), timed alternating with each mode's "
-          f"render kernel (medians of 3)")
-    print(f"{'mode':<8}{'samples':>12}{'render s':>10}{'M samples/s':>13}{'fetch M/s':>11}"
-          f"{'fetch/render':>14}{'fetch4 M/s':>12}{'local Mvert/s':>15}{'global Mvert/s':>16}")
+          f"(fetch), four in float4 lanes (fetch4) and in spans along the ray (fetchS), "
+          f"timed alternating with each mode's render kernel (medians of 3)")
+    print(f"{'mode':<8}{'kernel':>7}{'samples':>12}{'render s':>10}{'M samples/s':>13}"
+          f"{'fetch M/s':>11}{'fetch4 M/s':>12}{'fetchS M/s':>12}{'fetch/render':>14}"
+          f"{'best/render':>13}{'local Mvert/s':>15}{'global Mvert/s':>16}")
+    nan = float("nan")
     for mode in modes:
         if mode not in rates:
             continue
-        s, t, n, ft, n4, f4t = rates[mode]
-        rate = s / t if t > 0 else float("nan")
-        fetch = n / ft if ft > 0 else float("nan")
-        fetch4 = n4 / f4t if f4t > 0 else float("nan")
-        line = (f"{mode:<8}{s:>12}{t:>10.3f}{rate / 1e6:>13.2f}{fetch / 1e6:>11.2f}"
-                f"{fetch / rate if rate else float('nan'):>14.2f}{fetch4 / 1e6:>12.2f}")
+        s, t, ceilings, kind = rates[mode]
+        rate = s / t if t > 0 else nan
+        fetch = {k: (m / secs if secs > 0 else nan) for k, (m, secs) in ceilings.items()}
+        best = max(fetch.values())
+        line = (f"{mode:<8}{kind:>7}{s:>12}{t:>10.3f}{rate / 1e6:>13.2f}"
+                f"{fetch['ray'] / 1e6:>11.2f}{fetch['lanes'] / 1e6:>12.2f}"
+                f"{fetch['spans'] / 1e6:>12.2f}{fetch['ray'] / rate if rate else nan:>14.2f}"
+                f"{best / rate if rate else nan:>13.2f}")
         if mode == "shadow":
             v = rates["vertices"]
             tl, tg = med[(d, mode, "shadow.local")], med[(d, mode, "shadow.global")]

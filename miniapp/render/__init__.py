@@ -16,32 +16,46 @@ from ..device import Device
 from ..device_block import DeviceBlock, tf_table
 from ..errors import DeviceError
 from ..kernels import camera_struct, i4, f4, phong_struct, scene_defines
-from ..registry import LANES_SHADING
+from ..registry import LANES_SHADING, SPANS_SHADING
 from ..scene import Camera, Scene
 from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
 
 __all__ = ["RENDERERS", "make_renderer", "Renderer", "CameraFrame", "camera_frame",
-           "orbit_cameras", "screen_rect", "use_lanes"]
+           "orbit_cameras", "screen_rect", "render_kernel"]
 
 SHADING_CODES = {"none": 0, "shadow": 1, "exact": 2, "phong": 3}   # cl/render.cl SHADING
 LANES = 4                   # rays per work item of render_lanes (float4)
 
 
-def use_lanes(scene: Scene, device: cl.Device) -> bool:
-    """render.kernel: `lanes` (render_lanes, four rays per work item in
-    float4 lanes), `ray` (render, one), or `auto`: lanes where it is built
-    (transfer_function.table, shading none or shadow) on a CPU device, where
-    it is SIMD across rays that PoCL's one-ray code lacks (1.3-1.5x the render
-    rate here, docs/performance.md 2); a GPU runs one ray per work item.
-    The two give the same image, to the bit on one device."""
-    built = bool(scene.transfer_function.table) and scene.render.shading in LANES_SHADING
-    kind = scene.render.kernel
-    if kind == "lanes" and not built:
+SPANS_MAX_VERTICES = 1 << 31   # render_spans' 32-bit cell indices (cl/common.h "one span")
+
+
+def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0) -> str:
+    """render.kernel, resolved: `ray` (render, one ray per work item),
+    `lanes` (render_lanes, four in float4 lanes: transfer_function.table and
+    shading none or shadow), `spans` (render_spans, one ray per work item
+    whose samples are computed in spans vectorised along the ray: shading
+    none or shadow, blocks of fewer than 2^31 held vertices), or `auto`:
+    spans on a CPU device where it is built, where PoCL vectorises those
+    loops with gathers (1.4-1.7x the one-ray rate here, docs/performance.md
+    2), else ray (a GPU runs one ray per work item).  All give the same
+    image, to the bit on one device."""
+    s = scene.render
+    lanes_built = bool(scene.transfer_function.table) and s.shading in LANES_SHADING
+    spans_built = s.shading in SPANS_SHADING and held_vertices < SPANS_MAX_VERTICES
+    if s.kernel == "lanes" and not lanes_built:
         raise DeviceError("render.kernel = lanes is built for transfer_function.table > 0 "
                           f"and shading {' or '.join(LANES_SHADING)}")
-    if kind == "auto":
-        return built and bool(device.type & cl.device_type.CPU)
-    return kind == "lanes"
+    if s.kernel == "spans" and not spans_built:
+        raise DeviceError(f"render.kernel = spans is built for shading "
+                          f"{' or '.join(SPANS_SHADING)} and blocks of fewer than 2^31 "
+                          f"held vertices (have {s.shading}, {held_vertices} vertices)")
+    if s.kernel == "auto":
+        return "spans" if spans_built and device.type & cl.device_type.CPU else "ray"
+    return s.kernel
+
+
+KERNEL_NAMES = {"ray": "render", "lanes": "render_lanes", "spans": "render_spans"}
 
 
 class Renderer:
@@ -53,8 +67,9 @@ class Renderer:
         self.lo, self.hi = db.block.bounds()
         # render.termination (ERT_TAU), transfer_function.table (TF_TABLE).
         self.defines = {"SHADING": SHADING_CODES[self.shading], **scene_defines(scene)}
-        self.lanes = use_lanes(scene, dev.device)
-        self.kernel_name = "render_lanes" if self.lanes else "render"
+        self.kind = render_kernel(scene, dev.device, int(np.prod(db.block.held)))
+        self.lanes = self.kind == "lanes"
+        self.kernel_name = KERNEL_NAMES[self.kind]
         self.kernel = dev.kernel("render.cl", self.kernel_name, self.defines)
         self.local = dev.local_size(self.kernel, self.kernel_name, 2)
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
