@@ -268,7 +268,7 @@ __kernel void render_lanes(RENDER_PARAMS)
 }
 #endif
 
-#if SHADING == 0 || SHADING == 1
+#if (SHADING == 0 || SHADING == 1) && (defined(TF_TABLE) || defined(TF_POINTS))
 /* render_spans: one ray per work item, as render, its samples taken in
  * spans of SPAN consecutive samples.  First every sample of the span (its
  * position, trilinear value, colour and opacity and, with shadows, its
@@ -283,11 +283,18 @@ __kernel void render_lanes(RENDER_PARAMS)
  * first sample, whenever that sample lies past the occupied macrocell last
  * seen (skip_sample).  A span may run on into an empty macrocell, whose
  * samples are transparent (fetching is never wrong).  Built for the modes
- * none and shadow, with the view table (TF_TABLE) or the exact function;
- * blocks of fewer than 2^31 held vertices (32-bit cell indices,
+ * none and shadow, with the view table (TF_TABLE) or the exact function
+ * (its number of points TF_POINTS fixed at build time: a scene with another
+ * number builds another program); blocks of fewer than 2^31 held vertices (32-bit cell indices,
  * render/__init__.py). */
 #ifndef SPAN
 #define SPAN 16
+#endif
+#ifndef TF_TABLE
+/* The exact function's number of points, fixed at build time (TF_POINTS,
+ * render/__init__.py): the last point and the first segment's upper one. */
+#define PLAST (TF_POINTS - 1)
+#define PT1 (TF_POINTS > 1 ? 1 : 0)
 #endif
 #if SHADING == 1
 #define span_rgb(Q_) ((float3)(cr[Q_], cg[Q_], cb[Q_]) * (cam.ambient + (1.0f - cam.ambient) * S[Q_]))
@@ -315,6 +322,10 @@ __kernel void render_spans(RENDER_PARAMS)
         skip_state_t skip = skip_start(dir, &sk);
         ray_acc_t acc = ray_acc_init();
         span_ray_t ray = span_ray(&v, o, dir, cam.step);
+#ifndef TF_TABLE
+        float P[5 * TF_POINTS];                  /* the points, private: registers */
+        for (int c = 0; c < 5 * TF_POINTS; ++c) P[c] = tf_pts[c];
+#endif
 #if SHADING == 1
         size_t n = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;
 #endif
@@ -352,37 +363,32 @@ __kernel void render_spans(RENDER_PARAMS)
 #endif
             }
 #ifndef TF_TABLE
-            /* tf_lookup for the span's values (MODEL.md 2), point by point:
-             * each sample keeps the segment of the last point at or below its
-             * u, then takes the end values or the segment's lerp. */
-            float u[SPAN], ulo[SPAN], uhi[SPAN];
-            float r0[SPAN], g0[SPAN], b0[SPAN], a0[SPAN], r1[SPAN], g1[SPAN], b1[SPAN], a1[SPAN];
-            int last = tf.n - 1;
-            for (int q = 0; q < SPAN; ++q)       /* vectorised */
-                u[q] = isnan(val[q]) ? 0.0f : clamp((val[q] - tf.smin) * tf.inv_srange, 0.0f, 1.0f);
-            for (int p = 0; p < max(last, 1); ++p) {   /* the points in order */
-                __constant const float *pa = tf_pts + 5 * p, *pb = tf_pts + 5 * min(p + 1, last);
-                float ua = pa[0], ub = pb[0];    /* in registers: no loads in the loop */
-                float ra = pa[1], ga = pa[2], ba = pa[3], aa = pa[4];
-                float rb = pb[1], gb = pb[2], bb = pb[3], ab = pb[4];
-                for (int q = 0; q < SPAN; ++q) { /* vectorised */
-                    int at = p == 0 || ua <= u[q];
-                    ulo[q] = at ? ua : ulo[q]; uhi[q] = at ? ub : uhi[q];
-                    r0[q] = at ? ra : r0[q]; g0[q] = at ? ga : g0[q];
-                    b0[q] = at ? ba : b0[q]; a0[q] = at ? aa : a0[q];
-                    r1[q] = at ? rb : r1[q]; g1[q] = at ? gb : g1[q];
-                    b1[q] = at ? bb : b1[q]; a1[q] = at ? ab : a1[q];
-                }
-            }
+            /* tf_lookup (MODEL.md 2) for the span's values: each sample
+             * keeps the segment of the last point at or below its u, over
+             * the points in order (TF_POINTS of them, unrolled: all in
+             * registers), then takes an end's values or the segment's lerp. */
             float tk[SPAN], ak[SPAN];
-            __constant const float *pf = tf_pts, *pe = tf_pts + 5 * last;
             for (int q = 0; q < SPAN; ++q) {     /* vectorised */
-                float t = (u[q] - ulo[q]) / (uhi[q] - ulo[q]);
-                int below = u[q] < pf[0], end = pe[0] <= u[q], bad = isnan(val[q]);
-#define SPAN_TF(X_, L0_, L1_, C_) \
-                X_ = bad ? 0.0f : (below ? pf[C_] : (end ? pe[C_] : LERP(L0_[q], L1_[q], t)))
-                SPAN_TF(cr[q], r0, r1, 1); SPAN_TF(cg[q], g0, g1, 2);
-                SPAN_TF(cb[q], b0, b1, 3); SPAN_TF(ca[q], a0, a1, 4);
+                int bad = isnan(val[q]);
+                float u = bad ? 0.0f : clamp((val[q] - tf.smin) * tf.inv_srange, 0.0f, 1.0f);
+                float ulo = P[0], uhi = P[5 * PT1];
+                float r0 = P[1], g0 = P[2], b0 = P[3], a0 = P[4];
+                float r1 = P[5 * PT1 + 1], g1 = P[5 * PT1 + 2], b1 = P[5 * PT1 + 3], a1 = P[5 * PT1 + 4];
+#pragma unroll
+                for (int p = 1; p < TF_POINTS - 1; ++p) {
+                    int at = P[5 * p] <= u;
+                    ulo = at ? P[5 * p] : ulo; uhi = at ? P[5 * p + 5] : uhi;
+                    r0 = at ? P[5 * p + 1] : r0; g0 = at ? P[5 * p + 2] : g0;
+                    b0 = at ? P[5 * p + 3] : b0; a0 = at ? P[5 * p + 4] : a0;
+                    r1 = at ? P[5 * p + 6] : r1; g1 = at ? P[5 * p + 7] : g1;
+                    b1 = at ? P[5 * p + 8] : b1; a1 = at ? P[5 * p + 9] : a1;
+                }
+                float t = (u - ulo) / (uhi - ulo);
+                int below = u < P[0], end = P[5 * PLAST] <= u;
+#define SPAN_TF(L0_, L1_, C_) \
+                (bad ? 0.0f : (below ? P[C_] : (end ? P[5 * PLAST + C_] : LERP(L0_, L1_, t))))
+                cr[q] = SPAN_TF(r0, r1, 1); cg[q] = SPAN_TF(g0, g1, 2);
+                cb[q] = SPAN_TF(b0, b1, 3); ca[q] = SPAN_TF(a0, a1, 4);
 #undef SPAN_TF
                 tk[q] = view_step(ca[q], cam.r_view);   /* optical depth, MODEL.md 2 */
                 ak[q] = -expm1(-tk[q]);                  /* a'_k */

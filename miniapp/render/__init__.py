@@ -70,6 +70,9 @@ class Renderer:
         self.kind = render_kernel(scene, dev.device, int(np.prod(db.block.held)))
         self.lanes = self.kind == "lanes"
         self.kernel_name = KERNEL_NAMES[self.kind]
+        if self.kind == "spans" and not scene.transfer_function.table:
+            # render_spans unrolls the exact function's points (cl/render.cl)
+            self.defines["TF_POINTS"] = len(scene.transfer_function.points)
         self.kernel = dev.kernel("render.cl", self.kernel_name, self.defines)
         self.local = dev.local_size(self.kernel, self.kernel_name, 2)
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
