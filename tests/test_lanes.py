@@ -164,3 +164,22 @@ def test_lanes_image_matches_the_model(device, kernel, table, bound):
         sc.transfer_function, table=0)), vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
     assert want[..., 3].max() > 0.3
     assert np.abs(img - want).max() <= bound
+
+
+@pytest.mark.parametrize("points", [
+    ((0.2, 0.3, 0.6, 0.9, 0.4),),                                    # one point: constant
+    ((0.25, 0.0, 0.2, 0.4, 0.0), (0.8, 1.0, 0.6, 0.2, 0.7)),          # ends held beyond
+    ((0.0, 0.0, 0.0, 0.0, 0.0), (0.4, 0.9, 0.5, 0.1, 0.0), (0.4, 0.2, 0.8, 0.4, 0.6),
+     (0.55, 0.3, 0.3, 0.9, 0.6), (0.55, 1.0, 0.1, 0.1, 0.2), (0.7, 0.5, 0.5, 0.5, 1.0),
+     (1.0, 1.0, 1.0, 1.0, 1.0)),                                      # steps, and a' = 1
+], ids=["one-point", "two-points", "seven-with-steps"])
+def test_spans_exact_function_of_any_point_count(device, points):
+    """render_spans unrolls the exact function's points at build time
+    (TF_POINTS): one point, two with the ends held below the first and
+    above the last, seven with repeated u (the later point applies) and an
+    opacity of 1 (infinite depth): the one-ray image to the bit."""
+    vol = blob_volume((20, 18, 22), seed=4)
+    sc = scene_for("none", points=points, width=37, height=31)
+    out = _both(device, sc, whole_block(vol), ("spans", 0), skip_empty=False)
+    _assert_same(out, same_samples=True)
+    assert out["spans"][0][..., 3].max() > 0.1
