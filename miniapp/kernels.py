@@ -127,11 +127,31 @@ def termination_defines(termination: float) -> dict:
     return {"ERT_TAU": f"{float(np.float32(-math.log(termination)))!r}f"}
 
 
-def scene_defines(scene) -> dict:
+def scene_defines(scene, device=None) -> dict:
     """The build defines a scene's options ask of every kernel that samples
     the volume: render.termination (ERT_TAU) and transfer_function.table
-    (TF_TABLE); none for the defaults."""
+    (TF_TABLE); none for the defaults.  With `device`, also span_defines."""
     d = termination_defines(scene.render.termination)
     if scene.transfer_function.table:
         d["TF_TABLE"] = 1
+    if device is not None:
+        d.update(span_defines(scene, device))
+    return d
+
+
+SPAN_DEPTH = 16     # light-ray samples per span (cl/common.h ray_depth)
+
+
+def span_defines(scene, device) -> dict:
+    """On a CPU device, the light marches (cl/common.h ray_depth) take their
+    samples in spans the compiler vectorises along the ray (SPAN_DEPTH), the
+    same depths to the bit; without the table they unroll the exact
+    function's points (TF_POINTS, as render_spans).  None on other devices,
+    where one sample at a time is the better loop."""
+    import pyopencl as cl
+    if not device.type & cl.device_type.CPU:
+        return {}
+    d = {"SPAN_DEPTH": SPAN_DEPTH}
+    if not scene.transfer_function.table:
+        d["TF_POINTS"] = len(scene.transfer_function.points)
     return d

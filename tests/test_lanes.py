@@ -183,3 +183,55 @@ def test_spans_exact_function_of_any_point_count(device, points):
     out = _both(device, sc, whole_block(vol), ("spans", 0), skip_empty=False)
     _assert_same(out, same_samples=True)
     assert out["spans"][0][..., 3].max() > 0.1
+
+
+@pytest.mark.parametrize("method", ["march", "sweep"])
+@pytest.mark.parametrize("table", [0, 256], ids=["exact", "table"])
+def test_light_marches_in_spans_equal_one_sample_at_a_time(device, method, table):
+    """cl/common.h ray_depth built with SPAN_DEPTH (kernels.span_defines, a
+    CPU device's build) against the one-sample loop: the local shadow grids
+    of a point and a directional light to the bit (march, and the sweep's
+    direct marches near the light), on data with NaN and Inf voxels and
+    empty space to skip, with termination at 0.05 (rays stopping inside a
+    span); and the exact mode's render, whose every visible sample marches."""
+    from miniapp.kernels import SPAN_DEPTH, scene_defines
+    from miniapp.shadow.local import LOCAL_METHODS
+    vol = blob_volume((22, 20, 24), seed=9).astype(np.float32)
+    idx = np.random.default_rng(3).integers(0, vol.size, 40)
+    vol.flat[idx[:20]] = np.nan
+    vol.flat[idx[20:30]] = np.inf
+    vol.flat[idx[30:]] = -np.inf
+    c = [0.5 * (n - 1) for n in vol.shape[::-1]]
+    sc = scene_for("shadow", points=SPARSE_POINTS, look_at=c, width=23, height=21,
+                   position=(c[0] + 50, c[1] + 35, c[2] + 60),
+                   lights=[dict(position=(c[0] - 30, c[1] + 40, c[2] + 3), intensity=0.7),
+                           dict(direction=(0.3, -1.0, 0.2), intensity=0.4)],
+                   resolution=(11, 10, 12))
+    sc = _variant(sc, "auto", table=table, termination=0.05)
+    sc = dataclasses.replace(sc, shadow=dataclasses.replace(sc.shadow, method=method))
+    spans = {"SPAN_DEPTH": SPAN_DEPTH, **({} if table else {"TF_POINTS": len(SPARSE_POINTS)})}
+    r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
+    grids = {}
+    for name, extra in (("one", {}), ("spans", spans)):
+        r.shadow.local = LOCAL_METHODS[method](device, r.db, r.shadow.lights,
+                                               {**scene_defines(sc), **extra}, sc.shadow)
+        r.shadow_local()
+        grids[name] = r.read_shadows()
+    a, b = grids["one"], grids["spans"]
+    assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), \
+        f"{np.count_nonzero(a != b)} vertices differ, largest {np.nanmax(np.abs(a - b)):.3g}"
+    assert np.isfinite(a).all() and abs(a.max() - 1.0) < 1e-6 and (a < 0.05).any()   # some stopped
+    if method == "sweep":
+        return
+    ex = _variant(dataclasses.replace(sc, render=dataclasses.replace(sc.render, shading="exact")),
+                  "ray", table=table, termination=0.05)
+    r = OneBlock(device, ex, whole_block(vol), (0.0, 1.0))
+    rr = r.renderer
+    images = {}
+    for name, extra in (("one", {}), ("spans", spans)):
+        rr.kernel = device.kernel("render.cl", "render",
+                                  {"SHADING": 2, **scene_defines(ex), **extra})
+        images[name] = rr.render()[1]
+    a, b = images["one"], images["spans"]
+    assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
+    assert a[..., 3].max() > 0.2

@@ -1041,6 +1041,138 @@ inline void span_view_sample(__constant const float *tab, const tf_t *tf, float 
 }
 #endif
 
+#if defined(TF_POINTS) && !defined(TF_TABLE)
+/* tf_lookup (MODEL.md 2) without branches, for a span's sample: over the
+ * points in order (P, the TF_POINTS points copied to private memory, the
+ * loop unrolled: all in registers) keep the segment of the last point at
+ * or below u, then take an end's values or the segment's lerp: the same
+ * operations on the same values as tf_lookup.  TF_POINTS is fixed at build
+ * time (render/__init__.py, kernels.py span_defines). */
+#define PLAST (TF_POINTS - 1)
+#define PT1 (TF_POINTS > 1 ? 1 : 0)
+inline void span_tf_points(__constant const float *pts, float *P)
+{
+    for (int c = 0; c < 5 * TF_POINTS; ++c) P[c] = pts[c];
+}
+
+inline float span_tf_u(const tf_t *tf, float s)
+{
+    return isnan(s) ? 0.0f : clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f);
+}
+
+inline void span_tf_lookup(const float *P, const tf_t *tf, float s, float *r, float *g,
+                           float *b, float *a)
+{
+    int bad = isnan(s);
+    float u = span_tf_u(tf, s);
+    float ulo = P[0], uhi = P[5 * PT1];
+    float r0 = P[1], g0 = P[2], b0 = P[3], a0 = P[4];
+    float r1 = P[5 * PT1 + 1], g1 = P[5 * PT1 + 2], b1 = P[5 * PT1 + 3], a1 = P[5 * PT1 + 4];
+#pragma unroll
+    for (int p = 1; p < TF_POINTS - 1; ++p) {
+        int at = P[5 * p] <= u;
+        ulo = at ? P[5 * p] : ulo; uhi = at ? P[5 * p + 5] : uhi;
+        r0 = at ? P[5 * p + 1] : r0; g0 = at ? P[5 * p + 2] : g0;
+        b0 = at ? P[5 * p + 3] : b0; a0 = at ? P[5 * p + 4] : a0;
+        r1 = at ? P[5 * p + 6] : r1; g1 = at ? P[5 * p + 7] : g1;
+        b1 = at ? P[5 * p + 8] : b1; a1 = at ? P[5 * p + 9] : a1;
+    }
+    float t = (u - ulo) / (uhi - ulo);
+    int below = u < P[0], end = P[5 * PLAST] <= u;
+#define SPAN_TF(L0_, L1_, C_) \
+    (bad ? 0.0f : (below ? P[C_] : (end ? P[5 * PLAST + C_] : LERP(L0_, L1_, t))))
+    *r = SPAN_TF(r0, r1, 1); *g = SPAN_TF(g0, g1, 2);
+    *b = SPAN_TF(b0, b1, 3); *a = SPAN_TF(a0, a1, 4);
+#undef SPAN_TF
+}
+
+/* The opacity alone (the light rays'). */
+inline float span_tf_alpha(const float *P, const tf_t *tf, float s)
+{
+    float u = span_tf_u(tf, s);
+    float ulo = P[0], uhi = P[5 * PT1], a0 = P[4], a1 = P[5 * PT1 + 4];
+#pragma unroll
+    for (int p = 1; p < TF_POINTS - 1; ++p) {
+        int at = P[5 * p] <= u;
+        ulo = at ? P[5 * p] : ulo; uhi = at ? P[5 * p + 5] : uhi;
+        a0 = at ? P[5 * p + 4] : a0; a1 = at ? P[5 * p + 9] : a1;
+    }
+    float t = (u - ulo) / (uhi - ulo);
+    return isnan(s) ? 0.0f : (u < P[0] ? P[4] : (P[5 * PLAST] <= u ? P[5 * PLAST + 4]
+                                                                   : LERP(a0, a1, t)));
+}
+#endif
+
+#if defined(SPAN_DEPTH) && (defined(TF_TABLE) || defined(TF_POINTS))
+/* ray_depth with its samples in spans of SPAN_DEPTH (a CPU device,
+ * kernels.py span_defines): each span's values and depths in loops over
+ * scalars that the compiler vectorises along the light ray (as
+ * render_spans), then the compensated sum over the span's opaque samples in
+ * order, stopping where ray_depth stops: the same depth to the bit.  Empty
+ * space is checked at a span's first sample past the occupied macrocell
+ * last seen; a span may run into an empty one (transparent samples add
+ * nothing, as in ray_depth). */
+inline float ray_depth(__global const float *vol, const volume_t *v, const skip_t *sk,
+                       __constant const float *pts, const tf_t *tf,
+                       float3 o, float3 dir, float dist, float step, float r)
+{
+    float3 lo, hi, sp = 1.0f / v->inv_spacing.xyz;
+    owned_box(v, &lo, &hi);
+    float t0, t1;
+    if (!clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)) return 0.0f;
+    t1 = fmin(t1, dist);
+    if (t1 < 0.0f) return 0.0f;
+    int k0 = max(0, (int)floor(t0 / step) - 1);
+    int k1 = (int)ceil(t1 / step) + 1;
+    if (!owned_run(v, o, dir, step, k0, k1, &k0, &k1)) return 0.0f;
+    float tau = 0.0f, comp = 0.0f;
+    skip_state_t skip = skip_start(dir, sk);
+    span_ray_t ray = span_ray(v, o, dir, step);
+#ifndef TF_TABLE
+    float P[5 * TF_POINTS];
+    span_tf_points(pts, P);
+#endif
+    for (int k = k0, next = k0; k <= k1; k = next) {
+        next = k + 1;
+        if (!((float)k * step < dist)) break;
+        if (sk->occ != 0 && k > skip.full_end) {   /* past the occupied macrocell */
+            skip.on = 1;
+            float3 g = world_to_index(v, ray_point(o, dir, k, step));
+            if (skip_sample(&skip, sk, v, g, o, dir, step, k, &next)) continue;
+        }
+        int kend = min(k1, k + SPAN_DEPTH - 1);
+        float val[SPAN_DEPTH], a[SPAN_DEPTH];
+        int nan_any = 0;
+        for (int q = 0; q < SPAN_DEPTH; ++q) {   /* vectorised */
+            float gx, gy, gz;
+            span_index(&ray, min(k + q, kend), &gx, &gy, &gz);
+            float s = span_sample(vol, v, gx, gy, gz);
+            val[q] = s;
+            nan_any |= isnan(s);
+#ifdef TF_TABLE
+            float cr, cg, cb;
+            span_view_sample(pts, tf, s, &cr, &cg, &cb, &a[q]);   /* w: tau1 */
+#else
+            a[q] = span_tf_alpha(P, tf, s);
+#endif
+        }
+        if (nan_any)                             /* rare: the exact rule (sample_volume) */
+            for (int q = 0; q <= kend - k; ++q)
+                if (isnan(val[q]))
+                    a[q] = tf_sample(pts, tf, sample_volume(vol, v,
+                                     world_to_index(v, ray_point(o, dir, k + q, step)))).w;
+        for (int q = 0; q <= kend - k; ++q) {    /* in order, as ray_depth */
+            if (!((float)(k + q) * step < dist)) return tau;
+            if (a[q] > 0.0f) {
+                kahan_add(&tau, &comp, sample_depth(a[q], r));
+                if (tau > ERT_TAU) return tau;
+            }
+        }
+        next = kend + 1;
+    }
+    return tau;
+}
+#else
 /* Optical depth along the light ray o + s dir, 0 <= s < dist, through the
  * owned domain only (MODEL.md 4): samples s_k = k * step from o, owned by
  * this block.  The clip only bounds the loop (one step of slack each side);
@@ -1079,6 +1211,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
     }
     return tau;
 }
+#endif
 
 /* Optical depth of light l's ray to x through the owned domain. */
 inline float light_depth_skip(__global const float *vol, const volume_t *v, const skip_t *sk,

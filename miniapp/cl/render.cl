@@ -290,12 +290,6 @@ __kernel void render_lanes(RENDER_PARAMS)
 #ifndef SPAN
 #define SPAN 16
 #endif
-#ifndef TF_TABLE
-/* The exact function's number of points, fixed at build time (TF_POINTS,
- * render/__init__.py): the last point and the first segment's upper one. */
-#define PLAST (TF_POINTS - 1)
-#define PT1 (TF_POINTS > 1 ? 1 : 0)
-#endif
 #if SHADING == 1
 #define span_rgb(Q_) ((float3)(cr[Q_], cg[Q_], cb[Q_]) * (cam.ambient + (1.0f - cam.ambient) * S[Q_]))
 #else
@@ -324,7 +318,7 @@ __kernel void render_spans(RENDER_PARAMS)
         span_ray_t ray = span_ray(&v, o, dir, cam.step);
 #ifndef TF_TABLE
         float P[5 * TF_POINTS];                  /* the points, private: registers */
-        for (int c = 0; c < 5 * TF_POINTS; ++c) P[c] = tf_pts[c];
+        span_tf_points(tf_pts, P);
 #endif
 #if SHADING == 1
         size_t n = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;
@@ -363,33 +357,10 @@ __kernel void render_spans(RENDER_PARAMS)
 #endif
             }
 #ifndef TF_TABLE
-            /* tf_lookup (MODEL.md 2) for the span's values: each sample
-             * keeps the segment of the last point at or below its u, over
-             * the points in order (TF_POINTS of them, unrolled: all in
-             * registers), then takes an end's values or the segment's lerp. */
+            /* tf_lookup (MODEL.md 2) for the span's values (span_tf_lookup) */
             float tk[SPAN], ak[SPAN];
             for (int q = 0; q < SPAN; ++q) {     /* vectorised */
-                int bad = isnan(val[q]);
-                float u = bad ? 0.0f : clamp((val[q] - tf.smin) * tf.inv_srange, 0.0f, 1.0f);
-                float ulo = P[0], uhi = P[5 * PT1];
-                float r0 = P[1], g0 = P[2], b0 = P[3], a0 = P[4];
-                float r1 = P[5 * PT1 + 1], g1 = P[5 * PT1 + 2], b1 = P[5 * PT1 + 3], a1 = P[5 * PT1 + 4];
-#pragma unroll
-                for (int p = 1; p < TF_POINTS - 1; ++p) {
-                    int at = P[5 * p] <= u;
-                    ulo = at ? P[5 * p] : ulo; uhi = at ? P[5 * p + 5] : uhi;
-                    r0 = at ? P[5 * p + 1] : r0; g0 = at ? P[5 * p + 2] : g0;
-                    b0 = at ? P[5 * p + 3] : b0; a0 = at ? P[5 * p + 4] : a0;
-                    r1 = at ? P[5 * p + 6] : r1; g1 = at ? P[5 * p + 7] : g1;
-                    b1 = at ? P[5 * p + 8] : b1; a1 = at ? P[5 * p + 9] : a1;
-                }
-                float t = (u - ulo) / (uhi - ulo);
-                int below = u < P[0], end = P[5 * PLAST] <= u;
-#define SPAN_TF(L0_, L1_, C_) \
-                (bad ? 0.0f : (below ? P[C_] : (end ? P[5 * PLAST + C_] : LERP(L0_, L1_, t))))
-                cr[q] = SPAN_TF(r0, r1, 1); cg[q] = SPAN_TF(g0, g1, 2);
-                cb[q] = SPAN_TF(b0, b1, 3); ca[q] = SPAN_TF(a0, a1, 4);
-#undef SPAN_TF
+                span_tf_lookup(P, &tf, val[q], &cr[q], &cg[q], &cb[q], &ca[q]);
                 tk[q] = view_step(ca[q], cam.r_view);   /* optical depth, MODEL.md 2 */
                 ak[q] = -expm1(-tk[q]);                  /* a'_k */
             }

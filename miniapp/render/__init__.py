@@ -66,7 +66,8 @@ class Renderer:
         self.dev, self.db, self.scene, self.lights = dev, db, scene, lights
         self.lo, self.hi = db.block.bounds()
         # render.termination (ERT_TAU), transfer_function.table (TF_TABLE).
-        self.defines = {"SHADING": SHADING_CODES[self.shading], **scene_defines(scene)}
+        self.defines = {"SHADING": SHADING_CODES[self.shading],
+                        **scene_defines(scene, dev.device)}
         self.kind = render_kernel(scene, dev.device, int(np.prod(db.block.held)))
         self.lanes = self.kind == "lanes"
         self.kernel_name = KERNEL_NAMES[self.kind]

@@ -37,7 +37,8 @@ class ShadowVolume:
         lo, hi = db.block.bounds()
         self.grid = dev.empty(4 * int(np.prod(res)) * self.lights.count)
         self.grid_t = grid_struct(res, lo, hi)
-        self.local = LOCAL_METHODS[scene.shadow.method](dev, db, self.lights, scene_defines(scene),
+        self.local = LOCAL_METHODS[scene.shadow.method](dev, db, self.lights,
+                                                        scene_defines(scene, dev.device),
                                                         scene.shadow, exchanged=comm.size > 1)
         self.traversal = (GlobalTraversal(dev, scene.shadow.traversal, decomp)
                           if comm.size > 1 else None)

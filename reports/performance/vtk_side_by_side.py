@@ -149,7 +149,9 @@ FAST = ["transfer_function.table=1024"]
 PAIRS = [("miniapp shadow (march)", "shadow", [], "vtk-gpu-shadow"),
          ("miniapp shadow (sweep, table)", "shadow", FAST + ['shadow.method="sweep"'],
           "vtk-gpu-shadow"),
+         ("miniapp shadow (sweep)", "shadow", ['shadow.method="sweep"'], "vtk-gpu-shadow"),
          ("miniapp none", "none", [], "vtk-fp"),
+         ("miniapp none (one ray, no spans)", "none", ['render.kernel="ray"'], "vtk-fp"),
          ("miniapp none (table)", "none", FAST, "vtk-fp"),
          ("miniapp phong", "phong", [], "vtk-fp-shaded"),
          ("miniapp phong (table)", "phong", FAST, "vtk-fp-shaded")]
