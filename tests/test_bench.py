@@ -137,5 +137,5 @@ def test_tune_remembers_one_candidate_per_kernel(tmp_path, monkeypatch, capsys):
     assert tuple(entry[name])[:2] in {c[:2] for c in tuning.CANDIDATES[name]}
     assert tuple(entry["shadow_local"]) in {tuple(c) for c in tuning.CANDIDATES["shadow_local"]}
     dev = open_device()
-    k = dev.kernel("render.cl", name, {"SHADING": 1})
+    k = dev.kernel("render.cl", name, {"SHADING": 1, "TF_TABLE": 1})   # builds every render kernel
     assert dev.local_size(k, name, 2) == tuple(entry[name])[:2]
