@@ -15,22 +15,31 @@ __kernel void stream_copy(__global const float4 *in, __global float4 *out, int n
     if (i < n) out[i] = in[i];
 }
 
+/* Pixel (px, py)'s view ray (MODEL.md 3) and its samples k0 .. k1 inside
+ * the owned box (no slack and no ownership test: a ceiling, not a render);
+ * 0 if the ray misses. */
+inline int fetch_run(const volume_t *v, const camera_t *cam, int px, int py, float3 *dir,
+                     int *k0, int *k1)
+{
+    *dir = pixel_ray(cam, cam->rect.x + px, cam->rect.y + py);
+    float3 lo, hi;
+    owned_box(v, &lo, &hi);
+    float t0, t1;
+    if (!(clip_ray(cam->eye.xyz, *dir, lo, hi, &t0, &t1) && t1 >= 0.0f)) return 0;
+    *k0 = max(0, (int)ceil(fmax(t0, 0.0f) / cam->step));
+    *k1 = (int)floor(t1 / cam->step);
+    return 1;
+}
+
 __kernel void fetch_march(__global const float *vol, volume_t v, camera_t cam,
                           __global float2 *out)
 {
     int px = get_global_id(0), py = get_global_id(1);
     if (px >= cam.rect.z || py >= cam.rect.w) return;
-    int i = cam.rect.x + px, j = cam.rect.y + py;
-    float3 dir = pixel_ray(&cam, i, j);          /* MODEL.md 3 */
-    float3 o = cam.eye.xyz;
-    float3 lo, hi, sp = 1.0f / v.inv_spacing.xyz;
-    owned_box(&v, &lo, &hi);
+    float3 dir, o = cam.eye.xyz;
     float sum = 0.0f;
-    int n = 0;
-    float t0, t1;
-    if (clip_ray(o, dir, lo, hi, &t0, &t1) && t1 >= 0.0f) {
-        int k0 = max(0, (int)ceil(fmax(t0, 0.0f) / cam.step));
-        int k1 = (int)floor(t1 / cam.step);
+    int n = 0, k0, k1;
+    if (fetch_run(&v, &cam, px, py, &dir, &k0, &k1)) {
         for (int k = k0; k <= k1; ++k) {
             sum += sample_volume(vol, &v, world_to_index(&v, ray_point(o, dir, k, cam.step)));
             ++n;
@@ -50,17 +59,12 @@ __kernel void fetch_march4(__global const float *vol, volume_t v, camera_t cam,
 {
     int qx = get_global_id(0), py = get_global_id(1);
     if (qx >= (cam.rect.z + 3) / 4 || py >= cam.rect.w) return;
-    float3 lo, hi;
-    owned_box(&v, &lo, &hi);
     float d[3][4];
     int k0[4], k1[4];
     for (int r = 0; r < 4; ++r) {                /* each lane's ray, as fetch_march */
-        float3 dir = pixel_ray(&cam, cam.rect.x + min(qx * 4 + r, cam.rect.z - 1), cam.rect.y + py);
-        float t0, t1;
-        k0[r] = 1; k1[r] = 0;
-        if (clip_ray(cam.eye.xyz, dir, lo, hi, &t0, &t1) && t1 >= 0.0f) {
-            k0[r] = max(0, (int)ceil(fmax(t0, 0.0f) / cam.step));
-            k1[r] = (int)floor(t1 / cam.step);
+        float3 dir;
+        if (!fetch_run(&v, &cam, min(qx * 4 + r, cam.rect.z - 1), py, &dir, &k0[r], &k1[r])) {
+            k0[r] = 1; k1[r] = 0;                /* no samples */
         }
         d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
     }
@@ -96,17 +100,10 @@ __kernel void fetch_spans(__global const float *vol, volume_t v, camera_t cam,
 {
     int px = get_global_id(0), py = get_global_id(1);
     if (px >= cam.rect.z || py >= cam.rect.w) return;
-    int i = cam.rect.x + px, j = cam.rect.y + py;
-    float3 dir = pixel_ray(&cam, i, j);          /* MODEL.md 3 */
-    float3 o = cam.eye.xyz;
-    float3 lo, hi;
-    owned_box(&v, &lo, &hi);
+    float3 dir, o = cam.eye.xyz;
     float sum = 0.0f;
-    int n = 0;
-    float t0, t1;
-    if (clip_ray(o, dir, lo, hi, &t0, &t1) && t1 >= 0.0f) {
-        int k0 = max(0, (int)ceil(fmax(t0, 0.0f) / cam.step));
-        int k1 = (int)floor(t1 / cam.step);
+    int n = 0, k0, k1;
+    if (fetch_run(&v, &cam, px, py, &dir, &k0, &k1)) {
         span_ray_t ray = span_ray(&v, o, dir, cam.step);
         for (int k = k0; k <= k1; k += SPAN) {
             int kend = min(k1, k + SPAN - 1);

@@ -1103,6 +1103,44 @@ inline float span_tf_alpha(const float *P, const tf_t *tf, float s)
 }
 #endif
 
+/* The owned samples *k0 .. *k1 of the light ray o + s dir, 0 <= s < dist,
+ * s_k = k step (ray_depth's): the clip widened by half a cell, so that float
+ * rounding in it never drops an owned sample, then ownership decided
+ * exactly at the run's ends (owned_run); 0 if there are none. */
+inline int light_run(const volume_t *v, float3 o, float3 dir, float dist, float step,
+                     int *k0, int *k1)
+{
+    float3 lo, hi, sp = 1.0f / v->inv_spacing.xyz;
+    owned_box(v, &lo, &hi);
+    float t0, t1;
+    if (!clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)) return 0;
+    t1 = fmin(t1, dist);
+    if (t1 < 0.0f) return 0;
+    return owned_run(v, o, dir, step, max(0, (int)floor(t0 / step) - 1),
+                     (int)ceil(t1 / step) + 1, k0, k1);
+}
+
+/* A light sample's opacity for ray_depth and the sweep's segments in
+ * spans: the light table's w (tau1), or the exact function's alpha from
+ * the points P (SPAN_TF_POINTS declares and fills P; none with the table). */
+#ifdef TF_TABLE
+#define SPAN_TF_POINTS(P_, PTS_) const float *P_ = 0
+#elif defined(TF_POINTS)
+#define SPAN_TF_POINTS(P_, PTS_) float P_[5 * TF_POINTS]; span_tf_points((PTS_), P_)
+#endif
+#if defined(TF_TABLE) || defined(TF_POINTS)
+inline float span_light_w(__constant const float *pts, const float *P, const tf_t *tf, float s)
+{
+#ifdef TF_TABLE
+    float r, g, b, w;
+    span_view_sample(pts, tf, s, &r, &g, &b, &w);
+    return w;
+#else
+    return span_tf_alpha(P, tf, s);
+#endif
+}
+#endif
+
 #if defined(SPAN_DEPTH) && (defined(TF_TABLE) || defined(TF_POINTS))
 /* ray_depth with its samples in spans of SPAN_DEPTH (a CPU device,
  * kernels.py span_defines): each span's values and depths in loops over
@@ -1116,22 +1154,12 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
                        __constant const float *pts, const tf_t *tf,
                        float3 o, float3 dir, float dist, float step, float r)
 {
-    float3 lo, hi, sp = 1.0f / v->inv_spacing.xyz;
-    owned_box(v, &lo, &hi);
-    float t0, t1;
-    if (!clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)) return 0.0f;
-    t1 = fmin(t1, dist);
-    if (t1 < 0.0f) return 0.0f;
-    int k0 = max(0, (int)floor(t0 / step) - 1);
-    int k1 = (int)ceil(t1 / step) + 1;
-    if (!owned_run(v, o, dir, step, k0, k1, &k0, &k1)) return 0.0f;
+    int k0, k1;
+    if (!light_run(v, o, dir, dist, step, &k0, &k1)) return 0.0f;
     float tau = 0.0f, comp = 0.0f;
     skip_state_t skip = skip_start(dir, sk);
     span_ray_t ray = span_ray(v, o, dir, step);
-#ifndef TF_TABLE
-    float P[5 * TF_POINTS];
-    span_tf_points(pts, P);
-#endif
+    SPAN_TF_POINTS(P, pts);
     for (int k = k0, next = k0; k <= k1; k = next) {
         next = k + 1;
         if (!((float)k * step < dist)) break;
@@ -1149,12 +1177,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
             float s = span_sample(vol, v, gx, gy, gz);
             val[q] = s;
             nan_any |= isnan(s);
-#ifdef TF_TABLE
-            float cr, cg, cb;
-            span_view_sample(pts, tf, s, &cr, &cg, &cb, &a[q]);   /* w: tau1 */
-#else
-            a[q] = span_tf_alpha(P, tf, s);
-#endif
+            a[q] = span_light_w(pts, P, tf, s);
         }
         if (nan_any)                             /* rare: the exact rule (sample_volume) */
             for (int q = 0; q <= kend - k; ++q)
@@ -1182,17 +1205,8 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
                        __constant const float *pts, const tf_t *tf,
                        float3 o, float3 dir, float dist, float step, float r)
 {
-    float3 lo, hi, sp = 1.0f / v->inv_spacing.xyz;
-    owned_box(v, &lo, &hi);
-    float t0, t1;
-    /* Widen by half a cell so that float rounding in the clip never drops an
-     * owned sample; ownership is decided exactly below. */
-    if (!clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)) return 0.0f;
-    t1 = fmin(t1, dist);
-    if (t1 < 0.0f) return 0.0f;
-    int k0 = max(0, (int)floor(t0 / step) - 1);
-    int k1 = (int)ceil(t1 / step) + 1;
-    if (!owned_run(v, o, dir, step, k0, k1, &k0, &k1)) return 0.0f;
+    int k0, k1;
+    if (!light_run(v, o, dir, dist, step, &k0, &k1)) return 0.0f;
     float tau = 0.0f, comp = 0.0f;
     skip_state_t skip = skip_start(dir, sk);
     for (int k = k0, next = k0; k <= k1; k = next) {

@@ -62,23 +62,31 @@ inline float specular_power(float x, float s)
     __constant const float *tf_pts, tf_t tf, __global const uchar *occ, int4 mdim, \
     camera_t cam, VIEW_TABLE_ARG SHADING_ARGS __global float4 *out
 
+/* Pixel (px, py) of the partial image (render, render_spans): its view
+ * ray's unit direction (MODEL.md 3) and its owned samples k0 .. k1 (k0 > k1:
+ * none), from the clip widened by half a cell, so that float rounding in it
+ * never drops an owned sample, and owned_run; 0 if the ray misses. */
+inline int view_run(const volume_t *v, const camera_t *cam, int px, int py, float3 *dir,
+                    int *k0, int *k1)
+{
+    *dir = pixel_ray(cam, cam->rect.x + px, cam->rect.y + py);
+    float3 o = cam->eye.xyz, lo, hi, sp = 1.0f / v->inv_spacing.xyz;
+    owned_box(v, &lo, &hi);
+    float t0, t1;
+    if (!(clip_ray(o, *dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1) && t1 >= 0.0f)) return 0;
+    owned_run(v, o, *dir, cam->step, max(0, (int)floor(t0 / cam->step) - 1),
+              (int)ceil(t1 / cam->step) + 1, k0, k1);
+    return 1;
+}
+
 __kernel void render(RENDER_PARAMS)
 {
     int px = get_global_id(0), py = get_global_id(1);
     if (px >= cam.rect.z || py >= cam.rect.w) return;
-    int i = cam.rect.x + px, j = cam.rect.y + py;
-
-    float3 dir = pixel_ray(&cam, i, j);          /* MODEL.md 3 */
-    float3 o = cam.eye.xyz;
-
-    float3 lo, hi, sp = 1.0f / v.inv_spacing.xyz;
-    owned_box(&v, &lo, &hi);
+    float3 dir, o = cam.eye.xyz;
+    int k0, k1;
     float4 result = (float4)(0.0f);
-    float t0, t1;
-    if (clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1) && t1 >= 0.0f) {
-        int k0 = max(0, (int)floor(t0 / cam.step) - 1);
-        int k1 = (int)ceil(t1 / cam.step) + 1;
-        owned_run(&v, o, dir, cam.step, k0, k1, &k0, &k1);   /* none: k0 > k1 */
+    if (view_run(&v, &cam, px, py, &dir, &k0, &k1)) {
 #if SHADING == 2
         skip_t wsk = {wocc, wmdim};
 #endif
@@ -299,19 +307,10 @@ __kernel void render_spans(RENDER_PARAMS)
 {
     int px = get_global_id(0), py = get_global_id(1);
     if (px >= cam.rect.z || py >= cam.rect.w) return;
-    int i = cam.rect.x + px, j = cam.rect.y + py;
-
-    float3 dir = pixel_ray(&cam, i, j);          /* MODEL.md 3 */
-    float3 o = cam.eye.xyz;
-
-    float3 lo, hi, sp = 1.0f / v.inv_spacing.xyz;
-    owned_box(&v, &lo, &hi);
+    float3 dir, o = cam.eye.xyz;
+    int k0, k1;
     float4 result = (float4)(0.0f);
-    float t0, t1;
-    if (clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1) && t1 >= 0.0f) {
-        int k0 = max(0, (int)floor(t0 / cam.step) - 1);
-        int k1 = (int)ceil(t1 / cam.step) + 1;
-        owned_run(&v, o, dir, cam.step, k0, k1, &k0, &k1);   /* none: k0 > k1 */
+    if (view_run(&v, &cam, px, py, &dir, &k0, &k1)) {
         skip_t sk = {occ, mdim};
         skip_state_t skip = skip_start(dir, &sk);
         ray_acc_t acc = ray_acc_init();

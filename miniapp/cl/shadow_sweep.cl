@@ -68,10 +68,7 @@ inline float segment_depth(__global const float *vol, const volume_t *v,
      * vectorises (a CPU device, kernels.py span_defines; as ray_depth): the
      * same positions, values and depths, summed in order, one by one, so
      * the sum is the one-sample loop's to the bit. */
-#ifndef TF_TABLE
-    float P[5 * TF_POINTS];
-    span_tf_points(pts, P);
-#endif
+    SPAN_TF_POINTS(P, pts);
     for (; m < n; m += SEGMENT_SPAN) {
         float val[SEGMENT_SPAN], a[SEGMENT_SPAN];
         int nan_any = 0;
@@ -83,12 +80,7 @@ inline float segment_depth(__global const float *vol, const volume_t *v,
             float s = span_sample(vol, v, gx, gy, gz);
             val[q] = s;
             nan_any |= isnan(s);
-#ifdef TF_TABLE
-            float cr, cg, cb;
-            span_view_sample(pts, tf, s, &cr, &cg, &cb, &a[q]);   /* w: tau1 */
-#else
-            a[q] = span_tf_alpha(P, tf, s);
-#endif
+            a[q] = span_light_w(pts, P, tf, s);
         }
         int e = min(SEGMENT_SPAN, n - m);
         if (nan_any)                             /* rare: the exact rule (sample_volume) */
