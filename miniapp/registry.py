@@ -15,7 +15,7 @@ RENDER_KERNELS = ("auto", "ray", "lanes", "spans")
 # the modes render_lanes (with transfer_function.table) and render_spans
 # (with or without it) are built for
 LANES_SHADING = ("none", "shadow")
-SPANS_SHADING = ("none", "shadow")
+SPANS_SHADING = ("none", "shadow", "phong")
 # shadow.exchange (paper 3.2.2): the paper's, its reviewer's, and ours
 EXCHANGE_MODES = ("allreduce", "allgather", "exit-faces")
 # shadow.traversal (paper 3.2.3)

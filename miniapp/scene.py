@@ -349,7 +349,8 @@ def _render(c: _Checker, v: dict) -> RenderSpec:
                      f"shading = {r.shading}); use ray, spans or auto")
     if r.kernel == "spans" and r.shading not in SPANS_SHADING:
         raise c.fail("render.kernel", f"spans is built for render.shading "
-                     f"{' or '.join(SPANS_SHADING)} (have {r.shading}); use ray or auto")
+                     f"{', '.join(SPANS_SHADING[:-1])} or {SPANS_SHADING[-1]} (have {r.shading}); "
+                     "use ray or auto")
     return r
 
 

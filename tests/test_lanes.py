@@ -34,6 +34,9 @@ def _variant(sc, kernel, table=256, **render):
 # with the table and with the exact function
 KINDS = [("lanes", 256), ("spans", 256), ("spans", 0)]
 KIND_IDS = ["lanes", "spans-table", "spans-exact"]
+# (kind, shading): the lanes are built for none and shadow, the spans for phong too
+MODES = [pytest.param(k, m, id=f"{i}-{m}") for k, i in zip(KINDS, KIND_IDS)
+         for m in ("none", "shadow", "phong") if not (k[0] == "lanes" and m == "phong")]
 NAMES = {"ray": "render", "lanes": "render_lanes", "spans": "render_spans"}
 
 
@@ -66,8 +69,7 @@ def _assert_same(out, same_samples=None):
         f"{np.count_nonzero(a != b)} values differ, largest {np.abs(a - b).max():.3g}"
 
 
-@pytest.mark.parametrize("kind", KINDS, ids=KIND_IDS)
-@pytest.mark.parametrize("shading", ["none", "shadow"])
+@pytest.mark.parametrize("kind,shading", MODES)
 @pytest.mark.parametrize("skip_empty", [True, False])
 def test_lanes_equal_one_ray_to_the_bit(device, kind, shading, skip_empty):
     """A width of 39 (the last work item has three lanes) on a sparse
@@ -96,11 +98,13 @@ def test_lanes_terminate_early_and_eye_inside(device, kind):
         _assert_same(_both(device, sc, whole_block(vol), kind))
 
 
-@pytest.mark.parametrize("kind", KINDS, ids=KIND_IDS)
-def test_lanes_nan_inf_data_and_hidden_grid_vertices(device, kind):
+@pytest.mark.parametrize("kind,shading", [m for m in MODES if m.values[1] != "none"])
+def test_lanes_nan_inf_data_and_hidden_grid_vertices(device, kind, shading):
     """NaN voxels (transparent), +-Inf voxels (the range's ends), and a
     shadow grid with NaN at the vertices skip_hidden leaves: an inactive
-    lane's NaN must never reach an active lane's colour."""
+    lane's NaN must never reach an active lane's colour; with phong, the
+    NaN and Inf gradients they make (gradient_at's corner-by-corner rule)
+    and a third light inside the volume."""
     vol = blob_volume((24, 22, 26), seed=5).astype(np.float32)
     rng = np.random.default_rng(11)
     idx = rng.integers(0, vol.size, 60)
@@ -108,18 +112,19 @@ def test_lanes_nan_inf_data_and_hidden_grid_vertices(device, kind):
     vol.flat[idx[30:45]] = np.inf
     vol.flat[idx[45:]] = -np.inf
     c = [0.5 * (n - 1) for n in vol.shape[::-1]]
-    sc = scene_for("shadow", points=SPARSE_POINTS, look_at=c, width=41, height=34,
-                   position=(c[0] + 50, c[1] + 35, c[2] + 60),
-                   lights=[dict(position=(c[0] - 40, c[1] + 50, c[2]), intensity=0.7),
-                           dict(direction=(0.3, -1.0, 0.2), intensity=0.4)],
+    lights = [dict(position=(c[0] - 40, c[1] + 50, c[2]), intensity=0.7),
+              dict(direction=(0.3, -1.0, 0.2), intensity=0.4)]
+    if shading == "phong":
+        lights.append(dict(position=tuple(c), intensity=0.3))
+    sc = scene_for(shading, points=SPARSE_POINTS, look_at=c, width=41, height=34,
+                   position=(c[0] + 50, c[1] + 35, c[2] + 60), lights=lights,
                    resolution=(9, 9, 9))
     out = _both(device, sc, whole_block(vol), kind, shadow={"skip_hidden": True})
     _assert_same(out)
     assert np.isfinite(out[kind[0]][0]).all()
 
 
-@pytest.mark.parametrize("kind", KINDS, ids=KIND_IDS)
-@pytest.mark.parametrize("shading", ["none", "shadow"])
+@pytest.mark.parametrize("kind,shading", MODES)
 def test_lanes_on_blocks_with_rays_in_block_planes(device, kind, shading):
     """2 x 2 x 2 blocks, the camera on the line through the middle planes:
     the central rays lie in block planes (d == 0 on two axes), where

@@ -556,8 +556,8 @@ BAD_MESSAGES = {
     'render-kernel-lanes-phong': 'render.kernel: lanes is built for transfer_function.table > 0 '
                                  'and render.shading none or shadow (have table = 256, '
                                  'shading = phong); use ray, spans or auto',
-    'render-kernel-spans-exact': 'render.kernel: spans is built for render.shading none or '
-                                 'shadow (have exact); use ray or auto',
+    'render-kernel-spans-exact': 'render.kernel: spans is built for render.shading none, '
+                                 'shadow or phong (have exact); use ray or auto',
 }
 
 

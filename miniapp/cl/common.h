@@ -82,6 +82,7 @@
  * holds them to float64 numpy on a sweep and the edge cases).  A GPU keeps
  * its own (fast, in hardware); LIBRARY_MATH=1 keeps the library's. */
 #if (defined(__x86_64__) || defined(__aarch64__) || defined(__i386__)) && !defined(LIBRARY_MATH)
+#define OWN_MATH 1
 /* 2^n for an integer n in [-252, 254] as two normal factors' product. */
 inline float exp2i_mul(float e, int n)
 {
@@ -267,12 +268,6 @@ inline int light_ray(const light_t *l, float3 x, float3 *o, float3 *d, float *di
     *d = dvec / len;
     *dist = len;
     return 1;
-}
-
-/* The direction from x towards the light (phong's l, MODEL.md 5). */
-inline float3 towards_light(const light_t *l, float3 x)
-{
-    return l->directional ? -l->direction.xyz : normalize(l->position.xyz - x);
 }
 
 /* A shadow grid of res vertices spanning the domain [lo, hi] (MODEL.md 6). */

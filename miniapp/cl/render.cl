@@ -47,12 +47,93 @@ inline float3 gradient_at(__global const float4 *grad, const cell_t *cell)
     return n;
 }
 
-/* x^s for x >= 0 (MODEL.md 5's specular term) as exp2(s log2 x): within an
- * ulp or two of pow (measured 1.2e-7 on the images), half its cost on PoCL,
- * where pow was half of phong's render time; 0^s = 0 for s > 0, 0^0 = 1. */
+/* gradient_at's sum for a span's sample at global index (gx, gy, gz): the
+ * same cell (cell_at), weights and order, over scalars; NaN where that sum
+ * is NaN (the caller then takes gradient_at itself). */
+inline void span_gradient(__global const float4 *grad, const volume_t *v, float gx, float gy,
+                          float gz, float *nx, float *ny, float *nz)
+{
+    float lx = gx - (float)v->off.x, ly = gy - (float)v->off.y, lz = gz - (float)v->off.z;
+    int ix = clamp((int)floor(lx), 0, max(v->dim.x - 2, 0));
+    int iy = clamp((int)floor(ly), 0, max(v->dim.y - 2, 0));
+    int iz = clamp((int)floor(lz), 0, max(v->dim.z - 2, 0));
+    float fx = clamp(lx - (float)ix, 0.0f, 1.0f);
+    float fy = clamp(ly - (float)iy, 0.0f, 1.0f);
+    float fz = clamp(lz - (float)iz, 0.0f, 1.0f);
+    int sy = v->dim.x, sz = v->dim.x * v->dim.y, b = ix + sy * iy + sz * iz;
+    float x = 0.0f, y = 0.0f, z = 0.0f;
+#pragma unroll
+    for (int cc = 0; cc < 8; ++cc) {
+        int dx = cc & 1, dy = (cc >> 1) & 1, dz = cc >> 2;
+        float w = (dx ? fx : 1.0f - fx) * (dy ? fy : 1.0f - fy) * (dz ? fz : 1.0f - fz);
+        __global const float *g = (__global const float *)(grad + (b + dx + dy * sy + dz * sz));
+        x += w * g[0];
+        y += w * g[1];
+        z += w * g[2];
+    }
+    *nx = x; *ny = y; *nz = z;
+}
+
+/* x^s for x >= 0 (MODEL.md 5's specular term) as exp2(s log2 x), or on a
+ * CPU target as common.h's own exp(s log x) (inlined, so render_spans
+ * vectorises it): within an ulp or two of pow (measured 1.2e-7 on the
+ * images), half its cost on PoCL, where pow was half of phong's render
+ * time; 0^s = 0 for s > 0, 0^0 = 1. */
 inline float specular_power(float x, float s)
 {
+#ifdef OWN_MATH
+    return x > 0.0f ? m_exp(s * m_log_pos(x)) : (s == 0.0f ? 1.0f : 0.0f);
+#else
     return x > 0.0f ? exp2(s * log2(x)) : (s == 0.0f ? 1.0f : 0.0f);
+#endif
+}
+
+/* Phong's vector arithmetic (MODEL.md 5) on three scalars, the same in
+ * render and render_spans: the length scaled by the largest component (no
+ * square overflows or underflows; NaN or inf give a length that is not
+ * finite, which the caller tests), a unit vector (a zero vector stays
+ * zero, as OpenCL's normalize), a dot product. */
+#ifdef OWN_MATH
+#define SQRT3(X_) __builtin_sqrtf(X_)   /* llvm.sqrt, correctly rounded: vectorisable */
+#else
+#define SQRT3(X_) sqrt(X_)
+#endif
+inline float len3(float x, float y, float z)
+{
+    float m = fmax(fabs(x), fmax(fabs(y), fabs(z)));
+    float a = x / m, b = y / m, c = z / m;
+    float r = m * SQRT3(a * a + b * b + c * c);   /* unconditional: no branch around it */
+    return m > 0.0f ? r : m + x + y + z;
+}
+
+inline void unit3(float *x, float *y, float *z)
+{
+    float l = len3(*x, *y, *z);
+    *x = l > 0.0f ? *x / l : *x;
+    *y = l > 0.0f ? *y / l : *y;
+    *z = l > 0.0f ? *z / l : *z;
+}
+
+inline float dot3(float ax, float ay, float az, float bx, float by, float bz)
+{
+    return ax * bx + ay * by + az * bz;
+}
+
+/* Light l's diffuse and specular terms at p for the unit normal n and the
+ * unit direction vv to the eye (MODEL.md 5: VTK's two-sided Blinn-Phong). */
+inline void phong_terms(const light_t *l, float px, float py, float pz, float nx, float ny,
+                        float nz, float vx, float vy, float vz, float shininess,
+                        float *diffuse, float *spec)
+{
+    float lx = -l->direction.x, ly = -l->direction.y, lz = -l->direction.z;   /* towards the light */
+    if (!l->directional) {
+        lx = l->position.x - px; ly = l->position.y - py; lz = l->position.z - pz;
+        unit3(&lx, &ly, &lz);
+    }
+    float hx = lx + vx, hy = ly + vy, hz = lz + vz;
+    unit3(&hx, &hy, &hz);
+    *diffuse += l->intensity * fabs(dot3(nx, ny, nz, lx, ly, lz));
+    *spec += l->intensity * specular_power(fabs(dot3(nx, ny, nz, hx, hy, hz)), shininess);
 }
 #endif
 
@@ -132,17 +213,14 @@ __kernel void render(RENDER_PARAMS)
              * summed over the lights. */
             cell_t cell = cell_at(&v, g);
             float3 n = gradient_at(grad, &cell);
-            float nl = length(n);
-            if (nl > 0.0f && isfinite(nl)) {
+            float nl = len3(n.x, n.y, n.z);
+            if (nl > 0.0f && nl < INFINITY) {      /* finite, not NaN */
                 n /= nl;
-                float3 vv = -dir;
                 float diffuse = 0.0f, spec = 0.0f;
                 for (int l = 0; l < nlights; ++l) {
                     light_t light = lights[l];
-                    float3 lv = towards_light(&light, p);
-                    float3 h = normalize(lv + vv);
-                    diffuse += light.intensity * fabs(dot(n, lv));
-                    spec += light.intensity * specular_power(fabs(dot(n, h)), ph.shininess);
+                    phong_terms(&light, p.x, p.y, p.z, n.x, n.y, n.z, -dir.x, -dir.y, -dir.z,
+                                ph.shininess, &diffuse, &spec);
                 }
                 rgb = rgb * (cam.ambient + ph.diffuse * diffuse) + ph.specular * spec;
             } else {
@@ -276,7 +354,7 @@ __kernel void render_lanes(RENDER_PARAMS)
 }
 #endif
 
-#if (SHADING == 0 || SHADING == 1) && (defined(TF_TABLE) || defined(TF_POINTS))
+#if (SHADING == 0 || SHADING == 1 || SHADING == 3) && (defined(TF_TABLE) || defined(TF_POINTS))
 /* render_spans: one ray per work item, as render, its samples taken in
  * spans of SPAN consecutive samples.  First every sample of the span (its
  * position, trilinear value, colour and opacity and, with shadows, its
@@ -291,7 +369,7 @@ __kernel void render_lanes(RENDER_PARAMS)
  * first sample, whenever that sample lies past the occupied macrocell last
  * seen (skip_sample).  A span may run on into an empty macrocell, whose
  * samples are transparent (fetching is never wrong).  Built for the modes
- * none and shadow, with the view table (TF_TABLE) or the exact function
+ * none, shadow and phong, with the view table (TF_TABLE) or the exact function
  * (its number of points TF_POINTS fixed at build time: a scene with another
  * number builds another program); blocks of fewer than 2^31 held vertices (32-bit cell indices,
  * render/__init__.py). */
@@ -300,6 +378,8 @@ __kernel void render_lanes(RENDER_PARAMS)
 #endif
 #if SHADING == 1
 #define span_rgb(Q_) ((float3)(cr[Q_], cg[Q_], cb[Q_]) * (cam.ambient + (1.0f - cam.ambient) * S[Q_]))
+#elif SHADING == 3
+#define span_rgb(Q_) ((float3)(sr[Q_], sg[Q_], sb[Q_]))   /* shaded below */
 #else
 #define span_rgb(Q_) ((float3)(cr[Q_], cg[Q_], cb[Q_]))
 #endif
@@ -339,6 +419,8 @@ __kernel void render_spans(RENDER_PARAMS)
             float val[SPAN], cr[SPAN], cg[SPAN], cb[SPAN], ca[SPAN];
 #if SHADING == 1
             float sx[SPAN], sy[SPAN], sz[SPAN], S[SPAN];
+#elif SHADING == 3
+            float sx[SPAN], sy[SPAN], sz[SPAN], nx[SPAN], ny[SPAN], nz[SPAN];
 #endif
             int nan_any = 0;
             for (int q = 0; q < SPAN; ++q) {     /* the span's values: vectorised */
@@ -353,6 +435,10 @@ __kernel void render_spans(RENDER_PARAMS)
 #if SHADING == 1
                 span_point(&ray, min(k + q, kend), &sx[q], &sy[q], &sz[q]);
                 S[q] = 0.0f;
+#elif SHADING == 3
+                span_point(&ray, min(k + q, kend), &sx[q], &sy[q], &sz[q]);
+                span_gradient(grad, &v, gx, gy, gz, &nx[q], &ny[q], &nz[q]);
+                nan_any |= isnan(nx[q]) | isnan(ny[q]) | isnan(nz[q]);
 #endif
             }
 #ifndef TF_TABLE
@@ -365,7 +451,14 @@ __kernel void render_spans(RENDER_PARAMS)
             }
 #endif
             if (nan_any) {                       /* rare: the exact rule (sample_volume) */
-                for (int q = 0; q < m; ++q)
+                for (int q = 0; q < m; ++q) {
+#if SHADING == 3
+                    if (isnan(nx[q]) || isnan(ny[q]) || isnan(nz[q])) {   /* gradient_at's rule */
+                        cell_t cell = cell_at(&v, world_to_index(&v, ray_point(o, dir, k + q, cam.step)));
+                        float3 n3 = gradient_at(grad, &cell);
+                        nx[q] = n3.x; ny[q] = n3.y; nz[q] = n3.z;
+                    }
+#endif
                     if (isnan(val[q])) {
                         float3 g = world_to_index(&v, ray_point(o, dir, k + q, cam.step));
                         float4 c = view_sample(tf_pts, VIEW_TABLE, &tf, sample_volume(vol, &v, g));
@@ -375,6 +468,7 @@ __kernel void render_spans(RENDER_PARAMS)
                         ak[q] = -expm1(-tk[q]);
 #endif
                     }
+                }
             }
 #if SHADING == 1
             for (int l = 0; l < nlights; ++l) {  /* MODEL.md 4-6, as render */
@@ -389,6 +483,31 @@ __kernel void render_spans(RENDER_PARAMS)
              * so the transparent samples' rgb stays finite (below). */
             for (int q = 0; q < SPAN; ++q)       /* vectorised */
                 S[q] = ca[q] > 0.0f ? S[q] : 0.0f;
+#elif SHADING == 3
+            /* render's phong, sample by sample: the unit normal, each light's
+             * terms in order, the shaded colour; 0 for a transparent sample,
+             * which render does not shade (its terms may not be finite). */
+            float dif[SPAN], spc[SPAN], sr[SPAN], sg[SPAN], sb[SPAN];
+            int lit[SPAN];
+            for (int q = 0; q < SPAN; ++q) {     /* vectorised */
+                float nl = len3(nx[q], ny[q], nz[q]);
+                lit[q] = nl > 0.0f && nl < INFINITY;   /* finite, not NaN */
+                nx[q] /= nl; ny[q] /= nl; nz[q] /= nl;
+                dif[q] = 0.0f; spc[q] = 0.0f;
+            }
+            for (int l = 0; l < nlights; ++l) {
+                light_t light = lights[l];
+                for (int q = 0; q < SPAN; ++q)   /* vectorised */
+                    phong_terms(&light, sx[q], sy[q], sz[q], nx[q], ny[q], nz[q], -dir.x, -dir.y,
+                                -dir.z, ph.shininess, &dif[q], &spc[q]);
+            }
+            for (int q = 0; q < SPAN; ++q) {     /* vectorised */
+                float shade = cam.ambient + ph.diffuse * dif[q], add = ph.specular * spc[q];
+                int on = ca[q] > 0.0f, full = on && lit[q];
+                sr[q] = full ? cr[q] * shade + add : (on ? cr[q] * cam.ambient : 0.0f);
+                sg[q] = full ? cg[q] * shade + add : (on ? cg[q] * cam.ambient : 0.0f);
+                sb[q] = full ? cb[q] * shade + add : (on ? cb[q] * cam.ambient : 0.0f);
+            }
 #endif
 #ifdef TF_TABLE
             /* ray_acc_add over the whole span without a branch: a' = 0 (a

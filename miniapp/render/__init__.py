@@ -35,7 +35,7 @@ def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0) -> st
     `lanes` (render_lanes, four in float4 lanes: transfer_function.table and
     shading none or shadow), `spans` (render_spans, one ray per work item
     whose samples are computed in spans vectorised along the ray: shading
-    none or shadow, blocks of fewer than 2^31 held vertices), or `auto`:
+    none, shadow or phong, blocks of fewer than 2^31 held vertices), or `auto`:
     spans on a CPU device where it is built, where PoCL vectorises those
     loops with gathers (1.4-1.7x the one-ray rate here, docs/performance.md
     2), else ray (a GPU runs one ray per work item).  All give the same
@@ -48,7 +48,7 @@ def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0) -> st
                           f"and shading {' or '.join(LANES_SHADING)}")
     if s.kernel == "spans" and not spans_built:
         raise DeviceError(f"render.kernel = spans is built for shading "
-                          f"{' or '.join(SPANS_SHADING)} and blocks of fewer than 2^31 "
+                          f"{', '.join(SPANS_SHADING)} and blocks of fewer than 2^31 "
                           f"held vertices (have {s.shading}, {held_vertices} vertices)")
     if s.kernel == "auto":
         return "spans" if spans_built and device.type & cl.device_type.CPU else "ray"

@@ -7,7 +7,9 @@ change meant to keep behaviour shows as a bit difference, and again in
 issue 8 for the lerp trilinear and the exp2/log2 specular power (images
 moved by <= 6.6e-7), and for the inlined built-in functions (cl/common.h:
 mad contracted to fma, LERP for sampled values; <= 2.7e-7), and for
-common.h's own exp, expm1 and log1p on a CPU (<= 1.2e-7;
+common.h's own exp, expm1 and log1p on a CPU (<= 1.2e-7), and for phong's
+vector arithmetic over scalars with the specular power as common.h's own
+exp(s log x) on a CPU (render_spans; phong images only, <= 5.4e-7;
 tests/test_golden.py).  Rerun this only for a change
 that is meant to change images, and say so in the commit.
 """
