@@ -125,7 +125,8 @@ inline void phong_terms(const light_t *l, float px, float py, float pz, float nx
                         float nz, float vx, float vy, float vz, float shininess,
                         float *diffuse, float *spec)
 {
-    float lx = -l->direction.x, ly = -l->direction.y, lz = -l->direction.z;   /* towards the light */
+    /* towards the light */
+    float lx = -l->direction.x, ly = -l->direction.y, lz = -l->direction.z;
     if (!l->directional) {
         lx = l->position.x - px; ly = l->position.y - py; lz = l->position.z - pz;
         unit3(&lx, &ly, &lz);
@@ -369,15 +370,16 @@ __kernel void render_lanes(RENDER_PARAMS)
  * first sample, whenever that sample lies past the occupied macrocell last
  * seen (skip_sample).  A span may run on into an empty macrocell, whose
  * samples are transparent (fetching is never wrong).  Built for the modes
- * none, shadow and phong, with the view table (TF_TABLE) or the exact function
- * (its number of points TF_POINTS fixed at build time: a scene with another
- * number builds another program); blocks of fewer than 2^31 held vertices (32-bit cell indices,
- * render/__init__.py). */
+ * none, shadow and phong, with the view table (TF_TABLE) or the exact
+ * function (its number of points TF_POINTS fixed at build time: a scene with
+ * another number builds another program); blocks of fewer than 2^31 held
+ * vertices (32-bit cell indices, render/__init__.py). */
 #ifndef SPAN
 #define SPAN 16
 #endif
 #if SHADING == 1
-#define span_rgb(Q_) ((float3)(cr[Q_], cg[Q_], cb[Q_]) * (cam.ambient + (1.0f - cam.ambient) * S[Q_]))
+#define span_rgb(Q_) \
+    ((float3)(cr[Q_], cg[Q_], cb[Q_]) * (cam.ambient + (1.0f - cam.ambient) * S[Q_]))
 #elif SHADING == 3
 #define span_rgb(Q_) ((float3)(sr[Q_], sg[Q_], sb[Q_]))   /* shaded below */
 #else
@@ -454,7 +456,8 @@ __kernel void render_spans(RENDER_PARAMS)
                 for (int q = 0; q < m; ++q) {
 #if SHADING == 3
                     if (isnan(nx[q]) || isnan(ny[q]) || isnan(nz[q])) {   /* gradient_at's rule */
-                        cell_t cell = cell_at(&v, world_to_index(&v, ray_point(o, dir, k + q, cam.step)));
+                        cell_t cell = cell_at(&v, world_to_index(
+                            &v, ray_point(o, dir, k + q, cam.step)));
                         float3 n3 = gradient_at(grad, &cell);
                         nx[q] = n3.x; ny[q] = n3.y; nz[q] = n3.z;
                     }
