@@ -974,19 +974,28 @@ inline void span_index(const span_ray_t *r, int k, float *gx, float *gy, float *
     *gz = (z - r->gz) * r->sz;
 }
 
-/* sample_volume's fast path (its seven lerps), NaN where that is NaN: the
- * caller then takes sample_volume's exact rule. */
-inline float span_sample(__global const float *vol, const volume_t *v, float gx, float gy, float gz)
+/* cell_at for global index (gx, gy, gz): the flat index of the cell's first
+ * held vertex (32-bit) and the fractions. */
+inline int span_cell(const volume_t *v, float gx, float gy, float gz, float *fx, float *fy,
+                     float *fz)
 {
     float lx = gx - (float)v->off.x, ly = gy - (float)v->off.y, lz = gz - (float)v->off.z;
     int ix = clamp((int)floor(lx), 0, max(v->dim.x - 2, 0));
     int iy = clamp((int)floor(ly), 0, max(v->dim.y - 2, 0));
     int iz = clamp((int)floor(lz), 0, max(v->dim.z - 2, 0));
-    float fx = clamp(lx - (float)ix, 0.0f, 1.0f);
-    float fy = clamp(ly - (float)iy, 0.0f, 1.0f);
-    float fz = clamp(lz - (float)iz, 0.0f, 1.0f);
+    *fx = clamp(lx - (float)ix, 0.0f, 1.0f);
+    *fy = clamp(ly - (float)iy, 0.0f, 1.0f);
+    *fz = clamp(lz - (float)iz, 0.0f, 1.0f);
+    return iz * (v->dim.x * v->dim.y) + (ix + v->dim.x * iy);
+}
+
+/* sample_volume's fast path (its seven lerps), NaN where that is NaN: the
+ * caller then takes sample_volume's exact rule. */
+inline float span_sample(__global const float *vol, const volume_t *v, float gx, float gy, float gz)
+{
+    float fx, fy, fz;
+    int b = span_cell(v, gx, gy, gz, &fx, &fy, &fz);
     int sy = v->dim.x, sz = v->dim.x * v->dim.y;
-    int b = iz * sz + (ix + sy * iy);
     float c00 = mad(fx, vol[b + 1] - vol[b], vol[b]);
     float c10 = mad(fx, vol[b + sy + 1] - vol[b + sy], vol[b + sy]);
     float c01 = mad(fx, vol[b + sz + 1] - vol[b + sz], vol[b + sz]);

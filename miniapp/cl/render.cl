@@ -53,14 +53,9 @@ inline float3 gradient_at(__global const float4 *grad, const cell_t *cell)
 inline void span_gradient(__global const float4 *grad, const volume_t *v, float gx, float gy,
                           float gz, float *nx, float *ny, float *nz)
 {
-    float lx = gx - (float)v->off.x, ly = gy - (float)v->off.y, lz = gz - (float)v->off.z;
-    int ix = clamp((int)floor(lx), 0, max(v->dim.x - 2, 0));
-    int iy = clamp((int)floor(ly), 0, max(v->dim.y - 2, 0));
-    int iz = clamp((int)floor(lz), 0, max(v->dim.z - 2, 0));
-    float fx = clamp(lx - (float)ix, 0.0f, 1.0f);
-    float fy = clamp(ly - (float)iy, 0.0f, 1.0f);
-    float fz = clamp(lz - (float)iz, 0.0f, 1.0f);
-    int sy = v->dim.x, sz = v->dim.x * v->dim.y, b = ix + sy * iy + sz * iz;
+    float fx, fy, fz;
+    int b = span_cell(v, gx, gy, gz, &fx, &fy, &fz);
+    int sy = v->dim.x, sz = v->dim.x * v->dim.y;
     float x = 0.0f, y = 0.0f, z = 0.0f;
 #pragma unroll
     for (int cc = 0; cc < 8; ++cc) {
