@@ -37,8 +37,9 @@ def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0) -> st
     whose samples are computed in spans vectorised along the ray: shading
     none, shadow or phong, blocks of fewer than 2^31 held vertices), or `auto`:
     spans on a CPU device where it is built, where PoCL vectorises those
-    loops with gathers (1.4-1.7x the one-ray rate here, docs/performance.md
-    2), else ray (a GPU runs one ray per work item).  All give the same
+    loops with gathers (1.8-2.0x the one-ray rate here with the exact
+    function, docs/performance.md 2), else ray (a GPU runs one ray per work
+    item).  All give the same
     image, to the bit on one device."""
     s = scene.render
     lanes_built = bool(scene.transfer_function.table) and s.shading in LANES_SHADING
@@ -65,7 +66,8 @@ class Renderer:
     def __init__(self, dev: Device, db: DeviceBlock, scene: Scene, *, lights=None, **_needs):
         self.dev, self.db, self.scene, self.lights = dev, db, scene, lights
         self.lo, self.hi = db.block.bounds()
-        # render.termination (ERT_TAU), transfer_function.table (TF_TABLE).
+        # render.termination (ERT_TAU), transfer_function.table (TF_TABLE),
+        # on a CPU the light marches in spans (kernels.span_defines).
         self.defines = {"SHADING": SHADING_CODES[self.shading],
                         **scene_defines(scene, dev.device)}
         self.kind = render_kernel(scene, dev.device, int(np.prod(db.block.held)))
