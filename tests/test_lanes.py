@@ -240,3 +240,34 @@ def test_light_marches_in_spans_equal_one_sample_at_a_time(device, method, table
     a, b = images["one"], images["spans"]
     assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
     assert a[..., 3].max() > 0.2
+
+
+def test_render_kernel_choice_and_span_defines():
+    """render.kernel resolved (render/__init__.py render_kernel) for a CPU
+    and a GPU device type: auto takes the spans on a CPU for none, shadow
+    and phong and one ray otherwise; a block of 2^31 held vertices or more
+    (past the spans' 32-bit cell indices) falls back to one ray, or is
+    refused when spans are asked for by name; the light marches' span
+    defines are a CPU's only, TF_POINTS without the table."""
+    import types
+    import pyopencl as cl
+    from miniapp.errors import DeviceError
+    from miniapp.kernels import SPAN_DEPTH, span_defines
+    from miniapp.render import render_kernel
+    cpu = types.SimpleNamespace(type=cl.device_type.CPU)
+    gpu = types.SimpleNamespace(type=cl.device_type.GPU)
+    big = 1 << 31
+    for shading in ("none", "shadow", "exact", "phong"):
+        sc = _variant(scene_for(shading), "auto", table=0)
+        want = "ray" if shading == "exact" else "spans"
+        assert render_kernel(sc, cpu, 1000) == want, shading
+        assert render_kernel(sc, gpu, 1000) == "ray"
+        assert render_kernel(sc, cpu, big) == "ray"
+    sc = _variant(scene_for("none"), "spans", table=0)
+    assert render_kernel(sc, gpu, 1000) == "spans"          # asked for by name
+    with pytest.raises(DeviceError, match="2\\^31"):
+        render_kernel(sc, cpu, big)
+    exact_tf = scene_for("none")
+    assert span_defines(exact_tf, cpu) == {"SPAN_DEPTH": SPAN_DEPTH, "TF_POINTS": len(POINTS)}
+    assert span_defines(_variant(exact_tf, "auto", table=256), cpu) == {"SPAN_DEPTH": SPAN_DEPTH}
+    assert span_defines(exact_tf, gpu) == {}
