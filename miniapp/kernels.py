@@ -151,7 +151,11 @@ def span_defines(scene, device) -> dict:
     import pyopencl as cl
     if not device.type & cl.device_type.CPU:
         return {}
-    d = {"SPAN_DEPTH": SPAN_DEPTH}
-    if not scene.transfer_function.table:
-        d["TF_POINTS"] = len(scene.transfer_function.points)
-    return d
+    return {"SPAN_DEPTH": SPAN_DEPTH, **tf_points_define(scene)}
+
+
+def tf_points_define(scene) -> dict:
+    """TF_POINTS, the exact function's number of points, which the span
+    loops unroll (cl/common.h span_tf_lookup); none with the table."""
+    tf = scene.transfer_function
+    return {} if tf.table else {"TF_POINTS": len(tf.points)}

@@ -15,7 +15,7 @@ import pyopencl as cl
 from ..device import Device
 from ..device_block import DeviceBlock, tf_table
 from ..errors import DeviceError
-from ..kernels import camera_struct, i4, f4, phong_struct, scene_defines
+from ..kernels import camera_struct, i4, f4, phong_struct, scene_defines, tf_points_define
 from ..registry import LANES_SHADING, SPANS_SHADING
 from ..scene import Camera, Scene
 from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
@@ -73,9 +73,8 @@ class Renderer:
         self.kind = render_kernel(scene, dev.device, int(np.prod(db.block.held)))
         self.lanes = self.kind == "lanes"
         self.kernel_name = KERNEL_NAMES[self.kind]
-        if self.kind == "spans" and not scene.transfer_function.table:
-            # render_spans unrolls the exact function's points (cl/render.cl)
-            self.defines["TF_POINTS"] = len(scene.transfer_function.points)
+        if self.kind == "spans":        # on any device, not only where span_defines applies
+            self.defines.update(tf_points_define(scene))
         self.kernel = dev.kernel("render.cl", self.kernel_name, self.defines)
         self.local = dev.local_size(self.kernel, self.kernel_name, 2)
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
