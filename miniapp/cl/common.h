@@ -1036,12 +1036,15 @@ inline void span_view_sample(__constant const float *tab, const tf_t *tf, float 
     float x = u * (float)(tf->n - 1);
     int i = min((int)x, tf->n - 2);
     float f = x - (float)i;
-    __constant const float *a = tab + 4 * i, *c = a + 4;   /* 16-byte entries */
-    float mid = (1.0f - f) * a[3] + f * c[3];
-    *r = bad ? 0.0f : LERP(a[0], c[0], f);
-    *g = bad ? 0.0f : LERP(a[1], c[1], f);
-    *b = bad ? 0.0f : LERP(a[2], c[2], f);
-    *w = bad ? 0.0f : (f == 0.0f ? a[3] : (f == 1.0f ? c[3] : mid));
+    /* 16-byte entries, read by int index: the vectoriser then gathers eight
+     * lanes with 32-bit indices (pointer arithmetic gave 64-bit addresses,
+     * four lanes a gather). */
+    int e = 4 * i;
+    float mid = (1.0f - f) * tab[e + 3] + f * tab[e + 7];
+    *r = bad ? 0.0f : LERP(tab[e], tab[e + 4], f);
+    *g = bad ? 0.0f : LERP(tab[e + 1], tab[e + 5], f);
+    *b = bad ? 0.0f : LERP(tab[e + 2], tab[e + 6], f);
+    *w = bad ? 0.0f : (f == 0.0f ? tab[e + 3] : (f == 1.0f ? tab[e + 7] : mid));
 }
 #endif
 
@@ -1181,8 +1184,9 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
             float s = span_sample(vol, v, gx, gy, gz);
             val[q] = s;
             nan_any |= isnan(s);
-            a[q] = span_light_w(pts, P, tf, s);
         }
+        for (int q = 0; q < SPAN_DEPTH; ++q)   /* vectorised; apart: render_spans' reason */
+            a[q] = span_light_w(pts, P, tf, val[q]);
         if (nan_any)                             /* rare: the exact rule (sample_volume) */
             for (int q = 0; q <= kend - k; ++q)
                 if (isnan(val[q]))

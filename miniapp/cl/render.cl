@@ -426,9 +426,6 @@ __kernel void render_spans(RENDER_PARAMS)
                 float s = span_sample(vol, &v, gx, gy, gz);
                 val[q] = s;
                 nan_any |= isnan(s);
-#ifdef TF_TABLE
-                span_view_sample(VIEW_TABLE, &tf, s, &cr[q], &cg[q], &cb[q], &ca[q]);
-#endif
 #if SHADING == 1
                 span_point(&ray, min(k + q, kend), &sx[q], &sy[q], &sz[q]);
                 S[q] = 0.0f;
@@ -438,7 +435,14 @@ __kernel void render_spans(RENDER_PARAMS)
                 nan_any |= isnan(nx[q]) | isnan(ny[q]) | isnan(nz[q]);
 #endif
             }
-#ifndef TF_TABLE
+#ifdef TF_TABLE
+            /* The table's lookups in a loop of their own, after the span's
+             * fetches: a lookup waits for its value, and in one loop with the
+             * fetches that wait held back the next samples' fetches (measured
+             * 1.2x faster apart, docs/performance.md 2). */
+            for (int q = 0; q < SPAN; ++q)       /* vectorised */
+                span_view_sample(VIEW_TABLE, &tf, val[q], &cr[q], &cg[q], &cb[q], &ca[q]);
+#else
             /* tf_lookup (MODEL.md 2) for the span's values (span_tf_lookup) */
             float tk[SPAN], ak[SPAN];
             for (int q = 0; q < SPAN; ++q) {     /* vectorised */

@@ -80,8 +80,9 @@ inline float segment_depth(__global const float *vol, const volume_t *v,
             float s = span_sample(vol, v, gx, gy, gz);
             val[q] = s;
             nan_any |= isnan(s);
-            a[q] = span_light_w(pts, P, tf, s);
         }
+        for (int q = 0; q < SEGMENT_SPAN; ++q)   /* vectorised; apart: render_spans' reason */
+            a[q] = span_light_w(pts, P, tf, val[q]);
         int e = min(SEGMENT_SPAN, n - m);
         if (nan_any)                             /* rare: the exact rule (sample_volume) */
             for (int q = 0; q < e; ++q)
