@@ -122,7 +122,7 @@ __kernel void sweep_level(
     __constant const float *tf_pts, tf_t tf,
     __global const uchar *occ, int4 mdim,
     light_t light, grid_t grid,
-    __global const int *order, __global const int *level, int start, int count, int first,
+    __global const int *order, __global const int *level_axes, int start, int count, int first,
     int grid_offset, __global float *transmittance)
 {
     int w = get_global_id(0);
@@ -206,7 +206,8 @@ __kernel void sweep_level(
                 }
                 if (wgt == 0.0f) continue;
                 int m = vi[0] + res.x * (vi[1] + res.y * vi[2]);
-                if (level[m] >= first) { direct = 1; break; }   /* not computed yet */
+                if (level_axes[vi[0]] + level_axes[res.x + vi[1]] + level_axes[res.x + res.y + vi[2]]
+                    >= first) { direct = 1; break; }   /* not computed yet */
                 /* A vertex whose ray runs in a bounding face holds only this
                  * domain's share of that ray (ownership): not this ray's T. */
                 for (int b = 0; b < 3; ++b)

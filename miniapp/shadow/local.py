@@ -115,7 +115,17 @@ def sweep_levels(res, lo, hi, light) -> np.ndarray:
     a point light the sum over axes of ceil(|v_a - l_a|), l its fractional
     grid index; for a directional light d the sum of the index distances from
     the grid's faces that it meets first (i where d_a > 0, n - 1 - i where
-    d_a < 0, nothing where d_a = 0)."""
+    d_a < 0, nothing where d_a = 0).  The sum of sweep_level_axes' terms."""
+    per = sweep_level_axes(res, lo, hi, light)
+    lev = per[2][:, None, None] + per[1][None, :, None] + per[0][None, None, :]
+    return np.ascontiguousarray(lev, dtype=np.int32).ravel()
+
+
+def sweep_level_axes(res, lo, hi, light) -> list[np.ndarray]:
+    """sweep_levels' per-axis terms (int32, one array per axis): the level of
+    vertex (i, j, k) is per[0][i] + per[1][j] + per[2][k]; the kernel sums
+    them itself (a few hundred ints that stay in cache, where a level per
+    vertex was a scattered read per face vertex)."""
     res = np.asarray(res, dtype=np.int64)
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     if light.directional:
@@ -127,8 +137,7 @@ def sweep_levels(res, lo, hi, light) -> np.ndarray:
     else:
         l = (np.asarray(light.position, np.float64) - lo) / (hi - lo) * (res - 1)
         per = [np.ceil(np.abs(np.arange(n) - l[a])).astype(np.int32) for a, n in enumerate(res)]
-    lev = per[2][:, None, None] + per[1][None, :, None] + per[0][None, None, :]
-    return np.ascontiguousarray(lev, dtype=np.int32).ravel()
+    return per
 
 
 class SweepLocal:
@@ -151,7 +160,7 @@ class SweepLocal:
         self._tables = None
 
     def _order(self, grid_t):
-        """Per light: (order, level, runs), for this grid (made once)."""
+        """Per light: (order, level axes, runs), for this grid (made once)."""
         res = tuple(int(r) for r in grid_t["res"].item()[:3])
         lo = [float(x) for x in grid_t["lo"].item()[:3]]
         hi = [float(x) for x in grid_t["hi"].item()[:3]]
@@ -166,7 +175,8 @@ class SweepLocal:
                 starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
                 runs = [(int(s), int(c), b * self.span)
                         for b, (s, c) in enumerate(zip(starts, counts)) if c > 0]
-                per_light.append((self.dev.buffer(order), self.dev.buffer(lev), runs))
+                axes = np.concatenate(sweep_level_axes(res, lo, hi, light)).astype(np.int32)
+                per_light.append((self.dev.buffer(order), self.dev.buffer(axes), runs))
             self._tables = (key, per_light)
         return self._tables[1]
 
