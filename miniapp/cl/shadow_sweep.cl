@@ -29,6 +29,8 @@
  * that would read such a vertex (a light exactly on a block's face: the
  * local T is discontinuous there).
  *
+ * level_axes holds each axis' terms (shadow/local.py sweep_level_axes: x's
+ * res.x, then y's, then z's), summed here for a face vertex's level.
  * Vertices are processed through `order` (flat indices sorted by level):
  * this launch takes order[start .. start + count), of levels >= first.
  * One light per launch sequence (its grid at transmittance + grid_offset):
