@@ -30,6 +30,7 @@ DEFAULTS: dict[str, tuple[int, int, int]] = {
     "shadow_local": (8, 8, 1),
     "shadow_global": (8, 8, 1),
     "sweep_level": (64, 1, 1),
+    "sweep_lanes": (2, 1, 1),
     "sweep_finish": (64, 1, 1),
     "fetch_march": (8, 8, 1),
     "fetch_march4": (8, 8, 1),

@@ -44,4 +44,5 @@ def test_cold_cache_compiles_in_build_only(tmp_path):
         assert after == built, f"{mode}: compiled outside build: {sorted(set(after) - set(built))}"
         seen |= set(after)
     kernels = {p.split("/")[-3] for p in seen}
-    assert {"render", "shadow_local", "shadow_global", "vertex_gradient", "sweep_level"} <= kernels, kernels
+    # PoCL's device is a CPU: the sweep runs as sweep_lanes there (shadow/local.py)
+    assert {"render", "shadow_local", "shadow_global", "vertex_gradient", "sweep_lanes"} <= kernels, kernels

@@ -119,30 +119,43 @@ inline float segment_depth(__global const float *vol, const volume_t *v,
     return tau;
 }
 
-__kernel void sweep_level(
-    __global const float *vol, volume_t v,
-    __constant const float *tf_pts, tf_t tf,
-    __global const uchar *occ, int4 mdim,
-    light_t light, grid_t grid,
-    __global const int *order, __global const int *level_axes, int start, int count, int first,
-    int grid_offset, __global float *transmittance)
+/* What vertex idx of this launch needs (sweep_level, sweep_lanes):
+ * SWEEP_ONE, T = 1 (no light ray: the vertex is the light, or not past a
+ * directional light's plane); SWEEP_DIRECT, marched directly
+ * (light_depth_skip from x); SWEEP_EXIT, the ray leaves the grid before the
+ * plane: T = exp(-(tau + *extra)) over the segment x - t dir, t in [0,
+ * *len], *extra the light's own sample's depth where *has_extra (a light on
+ * the domain's boundary that the domain owns); SWEEP_FACE, T = T(q) exp(-tau)
+ * over the segment back to the plane, T(q) bilinear in it: sum_c cw[c]
+ * T[cm[c]] over the *nc face vertices, in order (sweep_face).  The face
+ * vertices' T are read by the caller, after the set-up: in sweep_lanes a
+ * read waited on was most of a vertex's set-up (perf), and the lanes' reads
+ * together overlap. */
+#define SWEEP_ONE 0
+#define SWEEP_DIRECT 1
+#define SWEEP_EXIT 2
+#define SWEEP_FACE 3
+inline int sweep_setup(__global const float *vol, const volume_t *v,
+                       __constant const float *tf_pts, const tf_t *tf, const light_t *light,
+                       const grid_t *grid, __global const int *level_axes, int first, int idx,
+                       float3 *x_out, float3 *dir_out, float *len, int *cm, float *cw, int *nc,
+                       int *has_extra, float *extra)
 {
-    int w = get_global_id(0);
-    if (w >= count) return;
-    transmittance += grid_offset;             /* this light's grid */
-    int idx = order[start + w];
-    int4 res = grid.res;
+    int4 res = grid->res;
     int i = idx % res.x, j = (idx / res.x) % res.y, k = idx / (res.x * res.y);
-    float3 x = shadow_vertex(&grid, i, j, k);
+    float3 x = shadow_vertex(grid, i, j, k);
+    *x_out = x;
+    *has_extra = 0;
     /* The light ray to x (cl/common.h light_ray): from a point light, or from
      * a directional light's start plane; lp is where it starts. */
     float3 lp, dir;
     float dist;
-    if (!light_ray(&light, x, &lp, &dir, &dist)) { transmittance[idx] = 1.0f; return; }
+    if (!light_ray(light, x, &lp, &dir, &dist)) return SWEEP_ONE;
+    *dir_out = dir;
 
     int id[3] = {i, j, k}, rr[3] = {res.x, res.y, res.z};
     float xx[3] = {x.x, x.y, x.z}, dd[3] = {dir.x, dir.y, dir.z};
-    float ll[3] = {grid.lo.x, grid.lo.y, grid.lo.z}, hh[3] = {grid.hi.x, grid.hi.y, grid.hi.z};
+    float ll[3] = {grid->lo.x, grid->lo.y, grid->lo.z}, hh[3] = {grid->hi.x, grid->hi.y, grid->hi.z};
     float lpp[3] = {lp.x, lp.y, lp.z};
     /* Back along the ray: where it leaves the grid (texit), and the dominant
      * axis (most planes crossed per unit length). */
@@ -161,73 +174,226 @@ __kernel void sweep_level(
     int in_face = 0;
     for (int a = 0; a < 3; ++a)
         in_face |= fabs(dd[a]) < FLT_MIN && (id[a] == 0 || id[a] == rr[a] - 1);
-    float T = 1.0f;
-    int direct = ax < 0 || in_face;
-    if (!direct) {
-        int sa = dd[ax] > 0.0f ? 1 : -1;
-        int n = id[ax] - SWEEP_SPAN * sa;     /* the plane to step back to */
-        float tp = (n < 0 || n >= rr[ax]) ? INFINITY
-                 : (xx[ax] - grid_coord(ll[ax], hh[ax], n, rr[ax])) / dd[ax];
-        if (!(fmin(tp, texit) < dist)) {
-            direct = 1;                       /* the light is nearer than both */
-        } else if (!(tp < texit)) {
-            /* The ray leaves the grid first: nothing of this domain beyond,
-             * but the light's own sample s_0 where it leaves at the light (a
-             * light on the domain's boundary), if the domain owns it. */
-            float tau = segment_depth(vol, &v, tf_pts, &tf, x, dir, fmax(texit, 0.0f), light.step,
-                                      light.step / light.r);
-            if (!(texit < dist * (1.0f - 1e-5f))) {
-                float3 g0 = world_to_index(&v, lp);
-                if (owns(&v, g0, dir)) {
-                    float a0 = tf_sample(tf_pts, &tf, sample_volume(vol, &v, g0)).w;
-                    if (a0 > 0.0f) tau += sample_depth(a0, light.r);
-                }
+    if (ax < 0 || in_face) return SWEEP_DIRECT;
+    int sa = dd[ax] > 0.0f ? 1 : -1;
+    int n = id[ax] - SWEEP_SPAN * sa;         /* the plane to step back to */
+    float tp = (n < 0 || n >= rr[ax]) ? INFINITY
+             : (xx[ax] - grid_coord(ll[ax], hh[ax], n, rr[ax])) / dd[ax];
+    if (!(fmin(tp, texit) < dist)) return SWEEP_DIRECT;   /* the light is nearer than both */
+    if (!(tp < texit)) {
+        /* The ray leaves the grid first: nothing of this domain beyond, but
+         * the light's own sample s_0 where it leaves at the light (a light
+         * on the domain's boundary), if the domain owns it. */
+        *len = fmax(texit, 0.0f);
+        if (!(texit < dist * (1.0f - 1e-5f))) {
+            float3 g0 = world_to_index(v, lp);
+            if (owns(v, g0, dir)) {
+                float a0 = tf_sample(tf_pts, tf, sample_volume(vol, v, g0)).w;
+                if (a0 > 0.0f) { *has_extra = 1; *extra = sample_depth(a0, light->r); }
             }
-            T = exp(-tau);
-        } else {
-            float3 q = x - tp * dir;
-            float qq[3] = {q.x, q.y, q.z};
-            int base[3];
-            float f[3];
-            for (int b = 0; b < 3; ++b) {
-                if (b == ax) { base[b] = n; f[b] = 0.0f; continue; }
-                float g = (qq[b] - ll[b]) / (hh[b] - ll[b]) * (float)(rr[b] - 1);
-                int n0 = clamp((int)floor(g), 0, max(rr[b] - 2, 0));
-                base[b] = n0;
-                f[b] = rr[b] < 2 ? 0.0f : clamp(g - (float)n0, 0.0f, 1.0f);
-            }
-            float acc = 0.0f;
-            for (int c = 0; c < 8 && !direct; ++c) {
-                int o[3] = {c & 1, (c >> 1) & 1, c >> 2};
-                if (o[ax]) continue;
-                float wgt = 1.0f;
-                int vi[3];
-                for (int b = 0; b < 3; ++b) {
-                    vi[b] = base[b] + o[b];
-                    if (b != ax) wgt *= o[b] ? f[b] : 1.0f - f[b];
-                }
-                if (wgt == 0.0f) continue;
-                int m = vi[0] + res.x * (vi[1] + res.y * vi[2]);
-                if (level_axes[vi[0]] + level_axes[res.x + vi[1]] + level_axes[res.x + res.y + vi[2]]
-                    >= first) { direct = 1; break; }   /* not computed yet */
-                /* A vertex whose ray runs in a bounding face holds only this
-                 * domain's share of that ray (ownership): not this ray's T. */
-                for (int b = 0; b < 3; ++b)
-                    if ((vi[b] == 0 || vi[b] == rr[b] - 1)
-                        && (light.directional ? fabs(dd[b]) < FLT_MIN
-                                              : grid_coord(ll[b], hh[b], vi[b], rr[b]) == lpp[b]))
-                        direct = 1;
-                if (direct) break;
-                acc += wgt * transmittance[m];
-            }
-            if (!direct)
-                T = acc * exp(-segment_depth(vol, &v, tf_pts, &tf, x, dir, tp, light.step,
-                                             light.step / light.r));
         }
+        return SWEEP_EXIT;
     }
-    if (direct) {
-        skip_t sk = {occ, mdim};
-        T = exp(-light_depth_skip(vol, &v, &sk, tf_pts, &tf, &light, x));
+    float3 q = x - tp * dir;
+    float qq[3] = {q.x, q.y, q.z};
+    int base[3];
+    float f[3];
+    for (int b = 0; b < 3; ++b) {
+        if (b == ax) { base[b] = n; f[b] = 0.0f; continue; }
+        float g = (qq[b] - ll[b]) / (hh[b] - ll[b]) * (float)(rr[b] - 1);
+        int n0 = clamp((int)floor(g), 0, max(rr[b] - 2, 0));
+        base[b] = n0;
+        f[b] = rr[b] < 2 ? 0.0f : clamp(g - (float)n0, 0.0f, 1.0f);
+    }
+    int nf = 0;
+    for (int c = 0; c < 8; ++c) {
+        int o[3] = {c & 1, (c >> 1) & 1, c >> 2};
+        if (o[ax]) continue;
+        float wgt = 1.0f;
+        int vi[3];
+        for (int b = 0; b < 3; ++b) {
+            vi[b] = base[b] + o[b];
+            if (b != ax) wgt *= o[b] ? f[b] : 1.0f - f[b];
+        }
+        if (wgt == 0.0f) continue;
+        int m = vi[0] + res.x * (vi[1] + res.y * vi[2]);
+        if (level_axes[vi[0]] + level_axes[res.x + vi[1]] + level_axes[res.x + res.y + vi[2]]
+            >= first) return SWEEP_DIRECT;    /* not computed yet */
+        /* A vertex whose ray runs in a bounding face holds only this
+         * domain's share of that ray (ownership): not this ray's T. */
+        for (int b = 0; b < 3; ++b)
+            if ((vi[b] == 0 || vi[b] == rr[b] - 1)
+                && (light->directional ? fabs(dd[b]) < FLT_MIN
+                                       : grid_coord(ll[b], hh[b], vi[b], rr[b]) == lpp[b]))
+                return SWEEP_DIRECT;
+        cm[nf] = m;
+        cw[nf] = wgt;
+        ++nf;
+    }
+    *len = tp;
+    *nc = nf;
+    return SWEEP_FACE;
+}
+
+/* T(q): the face vertices' weighted sum, in sweep_setup's order. */
+inline float sweep_face(__global const float *transmittance, const int *cm, const float *cw,
+                        int nc)
+{
+    float acc = 0.0f;
+    for (int c = 0; c < nc; ++c) acc += cw[c] * transmittance[cm[c]];
+    return acc;
+}
+
+/* T of a vertex marched directly (SWEEP_DIRECT), as shadow_local does. */
+inline float sweep_direct(__global const float *vol, const volume_t *v, __global const uchar *occ,
+                          int4 mdim, __constant const float *tf_pts, const tf_t *tf,
+                          const light_t *light, float3 x)
+{
+    skip_t sk = {occ, mdim};
+    return exp(-light_depth_skip(vol, v, &sk, tf_pts, tf, light, x));
+}
+
+#define SWEEP_PARAMS __global const float *vol, volume_t v, \
+    __constant const float *tf_pts, tf_t tf, __global const uchar *occ, int4 mdim, \
+    light_t light, grid_t grid, \
+    __global const int *order, __global const int *level_axes, int start, int count, int first, \
+    int grid_offset, __global float *transmittance
+
+/* One vertex per work item: order[start + w]. */
+__kernel void sweep_level(SWEEP_PARAMS)
+{
+    int w = get_global_id(0);
+    if (w >= count) return;
+    transmittance += grid_offset;             /* this light's grid */
+    int idx = order[start + w];
+    float3 x, dir;
+    float len, extra, cw[4];
+    int has_extra, cm[4], nc;
+    int kind = sweep_setup(vol, &v, tf_pts, &tf, &light, &grid, level_axes, first, idx, &x, &dir,
+                           &len, cm, cw, &nc, &has_extra, &extra);
+    float T = 1.0f;
+    if (kind == SWEEP_FACE) {
+        T = sweep_face(transmittance, cm, cw, nc) * exp(-segment_depth(vol, &v, tf_pts, &tf, x, dir, len, light.step,
+                                     light.step / light.r));
+    } else if (kind == SWEEP_EXIT) {
+        float tau = segment_depth(vol, &v, tf_pts, &tf, x, dir, len, light.step,
+                                  light.step / light.r);
+        if (has_extra) tau += extra;
+        T = exp(-tau);
+    } else if (kind == SWEEP_DIRECT) {
+        T = sweep_direct(vol, &v, occ, mdim, tf_pts, &tf, &light, x);
     }
     transmittance[idx] = T;
 }
+
+#if defined(SPAN_DEPTH) && (defined(TF_TABLE) || defined(TF_POINTS))
+/* sweep_lanes: SWEEP_LANES vertices per work item, order[start + SWEEP_LANES
+ * w + q], their segments' samples taken together (a CPU device,
+ * kernels.span_defines): each vertex is set up alone (sweep_setup), then
+ * sample m of every vertex's segment is taken in loops over the lanes that
+ * the compiler vectorises (position, value, opacity, depth), and each
+ * lane's compensated sum adds its depth in its own order, as segment_depth
+ * does sample by sample: the same T to the bit as sweep_level.  A lane past
+ * its segment's end, or at a transparent sample, adds nothing (kahan_lane).
+ * Where segment_depth's spans ran a vertex's ~10 samples as two spans of 8,
+ * with its sum and log1p one sample at a time, here the lanes run them
+ * side by side. */
+#ifndef SWEEP_LANES
+#define SWEEP_LANES 16
+#endif
+
+/* kahan_add where `on`, else nothing: the same operations on the same
+ * values, as selects (no branch in a vectorised loop). */
+inline void kahan_lane(float *sum, float *comp, float x, int on)
+{
+    int inf = isinf(x) || isinf(*sum);
+    float y = x - *comp;
+    float t = *sum + y;
+    float c = (t - *sum) - y;
+    *comp = on ? (inf ? 0.0f : c) : *comp;
+    *sum = on ? (inf ? INFINITY : t) : *sum;
+}
+
+__kernel void sweep_lanes(SWEEP_PARAMS)
+{
+    int w = get_global_id(0);
+    if (w * SWEEP_LANES >= count) return;
+    transmittance += grid_offset;             /* this light's grid */
+    int vid[SWEEP_LANES], kind[SWEEP_LANES], has_extra[SWEEP_LANES], n[SWEEP_LANES];
+    int cm[SWEEP_LANES][4], nc[SWEEP_LANES];
+    float cw[SWEEP_LANES][4];
+    float px[SWEEP_LANES], py[SWEEP_LANES], pz[SWEEP_LANES];
+    float dx[SWEEP_LANES], dy[SWEEP_LANES], dz[SWEEP_LANES];
+    float acc[SWEEP_LANES], extra[SWEEP_LANES], h[SWEEP_LANES], r[SWEEP_LANES];
+    float tau[SWEEP_LANES], comp[SWEEP_LANES];
+    int nmax = 0;
+    float unit = light.step / light.r;
+#pragma clang loop vectorize(disable)
+    for (int q = 0; q < SWEEP_LANES; ++q) {   /* each vertex alone: sweep_setup */
+        int at = w * SWEEP_LANES + q;
+        float3 x = (float3)(0.0f), dir = (float3)(0.0f, 0.0f, 1.0f);
+        float len = 0.0f;
+        extra[q] = 0.0f; has_extra[q] = 0; nc[q] = 0;
+        vid[q] = at < count ? order[start + at] : -1;
+        kind[q] = vid[q] < 0 ? SWEEP_ONE
+                : sweep_setup(vol, &v, tf_pts, &tf, &light, &grid, level_axes, first, vid[q],
+                              &x, &dir, &len, cm[q], cw[q], &nc[q], &has_extra[q], &extra[q]);
+        px[q] = x.x; py[q] = x.y; pz[q] = x.z;
+        dx[q] = dir.x; dy[q] = dir.y; dz[q] = dir.z;
+        /* segment_depth's n equal parts of the segment, their opacity
+         * corrected for their length */
+        int seg = kind[q] == SWEEP_FACE || kind[q] == SWEEP_EXIT;
+        n[q] = seg ? max(1, (int)ceil(len / light.step)) : 0;
+        h[q] = seg ? len / (float)n[q] : 0.0f;
+        r[q] = h[q] / unit;
+        tau[q] = 0.0f; comp[q] = 0.0f;
+        nmax = max(nmax, n[q]);
+    }
+#pragma clang loop vectorize(disable)
+    for (int q = 0; q < SWEEP_LANES; ++q)     /* the face vertices' T, all lanes' reads at once */
+        acc[q] = sweep_face(transmittance, cm[q], cw[q], nc[q]);
+    SPAN_TF_POINTS(P, tf_pts);
+    for (int m = 0; m < nmax; ++m) {
+        float val[SWEEP_LANES], a[SWEEP_LANES];
+        int nan_any = 0;
+        for (int q = 0; q < SWEEP_LANES; ++q) {   /* vectorised: segment_depth's positions */
+            float t = ((float)min(m, max(n[q] - 1, 0)) + 0.5f) * h[q];
+            float gx = (px[q] - t * dx[q] - v.origin.x) * v.inv_spacing.x;
+            float gy = (py[q] - t * dy[q] - v.origin.y) * v.inv_spacing.y;
+            float gz = (pz[q] - t * dz[q] - v.origin.z) * v.inv_spacing.z;
+            float s = span_sample(vol, &v, gx, gy, gz);
+            val[q] = s;
+            nan_any |= isnan(s) & (m < n[q]);
+        }
+#pragma clang loop unroll(disable)
+        for (int q = 0; q < SWEEP_LANES; ++q)     /* vectorised */
+            a[q] = span_light_w(tf_pts, P, &tf, val[q]);
+        if (nan_any)                              /* rare: the exact rule (sample_volume) */
+            for (int q = 0; q < SWEEP_LANES; ++q)
+                if (m < n[q] && isnan(val[q])) {
+                    float3 x = (float3)(px[q], py[q], pz[q]), dir = (float3)(dx[q], dy[q], dz[q]);
+                    a[q] = tf_sample(tf_pts, &tf, sample_volume(&vol[0], &v, world_to_index(
+                               &v, x - (((float)m + 0.5f) * h[q]) * dir))).w;
+                }
+#pragma clang loop unroll(disable)
+        for (int q = 0; q < SWEEP_LANES; ++q)     /* vectorised: each lane's sum in its order */
+            kahan_lane(&tau[q], &comp[q], sample_depth(a[q], r[q]), m < n[q] && a[q] > 0.0f);
+    }
+#pragma clang loop vectorize(disable)
+    for (int q = 0; q < SWEEP_LANES; ++q) {
+        if (vid[q] < 0) continue;
+        float T = 1.0f;
+        if (kind[q] == SWEEP_FACE) {
+            T = acc[q] * exp(-tau[q]);
+        } else if (kind[q] == SWEEP_EXIT) {
+            float t = tau[q];
+            if (has_extra[q]) t += extra[q];
+            T = exp(-t);
+        } else if (kind[q] == SWEEP_DIRECT) {
+            T = sweep_direct(vol, &v, occ, mdim, tf_pts, &tf, &light,
+                             (float3)(px[q], py[q], pz[q]));
+        }
+        transmittance[vid[q]] = T;
+    }
+}
+#endif

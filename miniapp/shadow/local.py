@@ -109,6 +109,9 @@ class MarchLocal:
         self.dev.queue.finish()
 
 
+SWEEP_LANES = 16     # cl/shadow_sweep.cl sweep_lanes' default
+
+
 def sweep_levels(res, lo, hi, light) -> np.ndarray:
     """Each vertex's level (int32, x fastest) for cl/shadow_sweep.cl; the
     vertices a vertex reads are at lower levels.  `light` a scene Light: for
@@ -154,9 +157,14 @@ class SweepLocal:
         feeds the next levels' vertices, so all are computed)."""
         self.dev, self.db, self.lights = dev, db, lights
         span = self.span = int(spec.sweep_span)
-        self.kernel = dev.kernel("shadow_sweep.cl", "sweep_level",
-                                 {**(defines or {}), "SWEEP_SPAN": int(span)})
-        self.local = dev.local_size(self.kernel, "sweep_level", 1)
+        defines = {**(defines or {}), "SWEEP_SPAN": int(span)}
+        # With the light marches in spans (a CPU device, kernels.span_defines),
+        # SWEEP_LANES vertices per work item, their segments side by side
+        # (cl/shadow_sweep.cl sweep_lanes; the same grid to the bit).
+        name = "sweep_lanes" if "SPAN_DEPTH" in defines else "sweep_level"
+        self.lanes = int(defines.get("SWEEP_LANES", SWEEP_LANES)) if name == "sweep_lanes" else 1
+        self.kernel = dev.kernel("shadow_sweep.cl", name, defines)
+        self.local = dev.local_size(self.kernel, name, 1)
         self._tables = None
 
     def _order(self, grid_t):
@@ -190,7 +198,8 @@ class SweepLocal:
             k.set_arg(n_args + 2, np.int32(start))
             k.set_arg(n_args + 3, np.int32(count))
             k.set_arg(n_args + 4, np.int32(first))
-            cl.enqueue_nd_range_kernel(q, k, (max(1, -(-count // loc)) * loc,), (loc,))
+            items = -(-count // self.lanes)
+            cl.enqueue_nd_range_kernel(q, k, (max(1, -(-items // loc)) * loc,), (loc,))
 
     def warm(self, grid, grid_t) -> None:
         """Compile for the launch shape now (build), and make the tables."""
