@@ -242,6 +242,61 @@ def test_light_marches_in_spans_equal_one_sample_at_a_time(device, method, table
     assert a[..., 3].max() > 0.2
 
 
+SWEEP_LIGHTS = {
+    # inside the volume, between grid planes: the sweep goes outward from it
+    "inside": [dict(position=(9.3, 7.9, 12.2), intensity=1.0)],
+    # on grid vertex planes on all three axes and on the blocks' inner faces
+    # (x = 10.5, y = 9.5 are both; z between planes): in-plane rays, face
+    # vertices whose rays lie in the light's planes, light on a block face
+    "on_planes": [dict(position=(10.5, 9.5, 12.2), intensity=1.0)],
+    # on the volume's lower x face, and far beyond a corner
+    "on_face_and_corner": [dict(position=(0.0, 6.3, 9.1), intensity=0.6),
+                           dict(position=(-60.0, 75.0, -40.0), intensity=0.4)],
+    # directional along an axis (two zero components) and oblique
+    "directional": [dict(direction=(0.0, -1.0, 0.0), intensity=0.5),
+                    dict(direction=(0.3, -1.0, 0.2), intensity=0.5)],
+}
+
+
+@pytest.mark.parametrize("blocks", [(1, 1, 1), (2, 2, 1)], ids=["one", "2x2x1"])
+@pytest.mark.parametrize("lights", sorted(SWEEP_LIGHTS))
+def test_sweep_lanes_equal_sweep_level(device, lights, blocks):
+    """cl/shadow_sweep.cl sweep_lanes (a CPU device's sweep: 16 vertices per
+    work item, the common case set up in vectorised loops, the others by
+    sweep_setup alone, the segments side by side) against sweep_level (one
+    vertex per work item, one sample at a time): every block's local grid to
+    the bit, for lights inside the volume, on grid planes and block faces,
+    on the volume's face, beyond a corner, and directional along an axis, on
+    data with NaN and Inf voxels and empty space."""
+    from miniapp.kernels import scene_defines
+    from miniapp.shadow.local import LOCAL_METHODS
+    vol = blob_volume((22, 20, 24), seed=9).astype(np.float32)
+    idx = np.random.default_rng(5).integers(0, vol.size, 30)
+    vol.flat[idx[:15]] = np.nan
+    vol.flat[idx[15:]] = np.inf
+    c = [0.5 * (n - 1) for n in vol.shape[::-1]]
+    sc = scene_for("shadow", points=SPARSE_POINTS, look_at=c, width=9, height=9,
+                   position=(c[0] + 50, c[1] + 35, c[2] + 60), lights=SWEEP_LIGHTS[lights],
+                   resolution=(11, 10, 12))
+    sc = dataclasses.replace(sc, shadow=dataclasses.replace(sc.shadow, method="sweep"))
+    _, bl = blocks_of(vol, blocks)
+    kernels = set()
+    for b in bl:
+        r = OneBlock(device, sc, b, (0.0, 1.0))
+        grids = {}
+        for name, defines in (("level", scene_defines(sc)), ("lanes", scene_defines(sc, device.device))):
+            r.shadow.local = LOCAL_METHODS["sweep"](device, r.db, r.shadow.lights, defines,
+                                                   sc.shadow)
+            kernels.add(r.shadow.local.kernel.function_name)
+            r.shadow_local()
+            grids[name] = r.read_shadows()
+        a, z = grids["level"], grids["lanes"]
+        assert np.array_equal(a.view(np.uint32), z.view(np.uint32)), \
+            f"{np.count_nonzero(a != z)} vertices differ, largest {np.nanmax(np.abs(a - z)):.3g}"
+        assert np.isfinite(a).all() and (a < 0.9).any()
+    assert kernels == {"sweep_level", "sweep_lanes"}
+
+
 def test_render_kernel_choice_and_span_defines():
     """render.kernel resolved (render/__init__.py render_kernel) for a CPU
     and a GPU device type: auto takes the spans on a CPU for none, shadow

@@ -240,7 +240,8 @@ inline float sweep_face(__global const float *transmittance, const int *cm, cons
                         int nc)
 {
     float acc = 0.0f;
-    for (int c = 0; c < nc; ++c) acc += cw[c] * transmittance[cm[c]];
+    for (int c = 0; c < nc; ++c)
+        if (cw[c] != 0.0f) acc += cw[c] * transmittance[cm[c]];   /* sweep_setup never lists a 0 */
     return acc;
 }
 
@@ -314,6 +315,147 @@ inline void kahan_lane(float *sum, float *comp, float x, int on)
     *sum = on ? (inf ? INFINITY : t) : *sum;
 }
 
+
+/* sweep_setup's common case for one lane, without a branch, so that a loop
+ * over the lanes vectorises: a point or directional light whose ray to x
+ * steps back to the plane inside the grid (SWEEP_FACE), every face vertex of
+ * a lower level and none on a bounding face where the light's ray lies in
+ * it.  The same operations on the same values, in the same order, as
+ * sweep_setup, with the library's length, dot and mix written out as PoCL
+ * computes them (not fused; measured the same bits on 2^21 vectors, for
+ * lengths whose square lies in [1e-30, 1e30], the range this path keeps),
+ * and fmin as a select (the same value but for the sign of a zero, which
+ * only meets comparisons here; the vectoriser left fmin's loop scalar).
+ * Returns 0 where the lane is not that case (sweep_setup then takes it). */
+inline float lane_mix(float lo, float hi, float f)
+{
+#pragma OPENCL FP_CONTRACT OFF
+    float d = (hi - lo) * f;
+    return lo + d;
+}
+
+inline float lane_coord(float lo, float hi, int n, int res)
+{
+    float c = lane_mix(lo, hi, (float)n / (float)(res - 1));
+    return n == res - 1 ? hi : c;
+}
+
+inline float lane_sumsq(float x, float y, float z, float a, float b, float c)
+{
+#pragma OPENCL FP_CONTRACT OFF
+    float p = x * a, q = y * b, r = z * c;
+    return (p + q) + r;
+}
+
+inline int sweep_setup_fast(const light_t *light, const grid_t *grid,
+                            __global const int *level_axes, int first, int idx,
+                            float *px, float *py, float *pz, float *dx, float *dy, float *dz,
+                            float *len, int *cm, float *cw)
+{
+    int4 res = grid->res;
+    int i = idx % res.x, j = (idx / res.x) % res.y, k = idx / (res.x * res.y);
+    /* shadow_vertex */
+    float x = lane_mix(grid->lo.x, grid->hi.x, (float)i / (float)(res.x - 1));
+    float y = lane_mix(grid->lo.y, grid->hi.y, (float)j / (float)(res.y - 1));
+    float z = lane_mix(grid->lo.z, grid->hi.z, (float)k / (float)(res.z - 1));
+    x = i == res.x - 1 ? grid->hi.x : x;
+    y = j == res.y - 1 ? grid->hi.y : y;
+    z = k == res.z - 1 ? grid->hi.z : z;
+    *px = x; *py = y; *pz = z;
+    /* light_ray */
+    float ex = x - light->position.x, ey = y - light->position.y, ez = z - light->position.z;
+    float ss = lane_sumsq(ex, ey, ez, ex, ey, ez);
+    float ln = __builtin_sqrtf(ss);
+    float D = lane_sumsq(ex, ey, ez, light->direction.x, light->direction.y, light->direction.z);
+    int dl = light->directional;
+    float d0 = dl ? light->direction.x : ex / ln;
+    float d1 = dl ? light->direction.y : ey / ln;
+    float d2 = dl ? light->direction.z : ez / ln;
+    float dist = dl ? D : ln;
+    int ok = dl ? D > 0.0f : ((ss >= 1e-30f) & (ss <= 1e30f));
+    float lp0 = dl ? x - D * d0 : light->position.x;
+    float lp1 = dl ? y - D * d1 : light->position.y;
+    float lp2 = dl ? z - D * d2 : light->position.z;
+    *dx = d0; *dy = d1; *dz = d2;
+    /* texit and the dominant axis, axis by axis in order */
+    float texit = INFINITY, best = 0.0f;
+    int ax = -1;
+    int u0 = !((fabs(d0) < FLT_MIN) | (res.x < 2));
+    float t0 = (x - (d0 > 0.0f ? grid->lo.x : grid->hi.x)) / d0;
+    texit = (u0 & (t0 < texit)) ? t0 : texit;
+    float r0 = fabs(d0) * (float)(res.x - 1) / (grid->hi.x - grid->lo.x);
+    int b0 = u0 & (r0 > best); best = b0 ? r0 : best; ax = b0 ? 0 : ax;
+    int u1 = !((fabs(d1) < FLT_MIN) | (res.y < 2));
+    float t1 = (y - (d1 > 0.0f ? grid->lo.y : grid->hi.y)) / d1;
+    texit = (u1 & (t1 < texit)) ? t1 : texit;
+    float r1 = fabs(d1) * (float)(res.y - 1) / (grid->hi.y - grid->lo.y);
+    int b1 = u1 & (r1 > best); best = b1 ? r1 : best; ax = b1 ? 1 : ax;
+    int u2 = !((fabs(d2) < FLT_MIN) | (res.z < 2));
+    float t2 = (z - (d2 > 0.0f ? grid->lo.z : grid->hi.z)) / d2;
+    texit = (u2 & (t2 < texit)) ? t2 : texit;
+    float r2 = fabs(d2) * (float)(res.z - 1) / (grid->hi.z - grid->lo.z);
+    int b2 = u2 & (r2 > best); ax = b2 ? 2 : ax;
+    int in_face = ((fabs(d0) < FLT_MIN) & ((i == 0) | (i == res.x - 1)))
+                | ((fabs(d1) < FLT_MIN) & ((j == 0) | (j == res.y - 1)))
+                | ((fabs(d2) < FLT_MIN) & ((k == 0) | (k == res.z - 1)));
+    ok = ok & (ax >= 0) & !in_face;
+    /* the plane to step back to, on the dominant axis */
+    int a1 = ax == 1, a2 = ax == 2;
+    int id_ax = a2 ? k : (a1 ? j : i), rr_ax = a2 ? res.z : (a1 ? res.y : res.x);
+    float x_ax = a2 ? z : (a1 ? y : x), d_ax = a2 ? d2 : (a1 ? d1 : d0);
+    float lo_ax = a2 ? grid->lo.z : (a1 ? grid->lo.y : grid->lo.x);
+    float hi_ax = a2 ? grid->hi.z : (a1 ? grid->hi.y : grid->hi.x);
+    int sa = d_ax > 0.0f ? 1 : -1;
+    int n = id_ax - SWEEP_SPAN * sa;
+    float tq = (x_ax - lane_coord(lo_ax, hi_ax, n, rr_ax)) / d_ax;
+    float tp = ((n < 0) | (n >= rr_ax)) ? INFINITY : tq;
+    ok = ok & (((tp < texit) ? tp : texit) < dist) & (tp < texit);
+    /* q, and the cell of the plane around it */
+    float q0 = x - tp * d0, q1 = y - tp * d1, q2 = z - tp * d2;
+    float g0 = (q0 - grid->lo.x) / (grid->hi.x - grid->lo.x) * (float)(res.x - 1);
+    float g1 = (q1 - grid->lo.y) / (grid->hi.y - grid->lo.y) * (float)(res.y - 1);
+    float g2 = (q2 - grid->lo.z) / (grid->hi.z - grid->lo.z) * (float)(res.z - 1);
+    int n0 = clamp((int)floor(g0), 0, max(res.x - 2, 0));
+    int n1 = clamp((int)floor(g1), 0, max(res.y - 2, 0));
+    int n2 = clamp((int)floor(g2), 0, max(res.z - 2, 0));
+    float f0 = res.x < 2 ? 0.0f : clamp(g0 - (float)n0, 0.0f, 1.0f);
+    float f1 = res.y < 2 ? 0.0f : clamp(g1 - (float)n1, 0.0f, 1.0f);
+    float f2 = res.z < 2 ? 0.0f : clamp(g2 - (float)n2, 0.0f, 1.0f);
+    int c0 = ax == 0 ? n : n0, c1 = a1 ? n : n1, c2 = a2 ? n : n2;
+    f0 = ax == 0 ? 0.0f : f0; f1 = a1 ? 0.0f : f1; f2 = a2 ? 0.0f : f2;
+    /* the four face vertices in sweep_setup's order: the two other axes
+     * (b < c) with offsets (0,0), (1,0), (0,1), (1,1) */
+#pragma unroll
+    for (int s = 0; s < 4; ++s) {
+        int ob = s & 1, oc = s >> 1;
+        int o0 = ax == 0 ? 0 : ob;
+        int o1 = a1 ? 0 : (ax == 0 ? ob : oc);
+        int o2 = a2 ? 0 : oc;
+        float w0 = o0 ? f0 : 1.0f - f0, w1 = o1 ? f1 : 1.0f - f1, w2 = o2 ? f2 : 1.0f - f2;
+        /* (1 w_b) w_c: sweep_setup's product over the axes but ax, in order */
+        float wb = ax == 0 ? w1 : w0, wc = a2 ? w1 : w2;
+        float wgt = (1.0f * wb) * wc;
+        int v0 = c0 + o0, v1 = c1 + o1, v2 = c2 + o2;
+        int used = wgt != 0.0f;
+        int lev = used ? level_axes[clamp(v0, 0, res.x - 1)]
+                         + level_axes[res.x + clamp(v1, 0, res.y - 1)]
+                         + level_axes[res.x + res.y + clamp(v2, 0, res.z - 1)] : 0;
+        int bad = used & (lev >= first);
+        int face0 = ((v0 == 0) | (v0 == res.x - 1))
+                  & (dl ? fabs(d0) < FLT_MIN : lane_coord(grid->lo.x, grid->hi.x, v0, res.x) == lp0);
+        int face1 = ((v1 == 0) | (v1 == res.y - 1))
+                  & (dl ? fabs(d1) < FLT_MIN : lane_coord(grid->lo.y, grid->hi.y, v1, res.y) == lp1);
+        int face2 = ((v2 == 0) | (v2 == res.z - 1))
+                  & (dl ? fabs(d2) < FLT_MIN : lane_coord(grid->lo.z, grid->hi.z, v2, res.z) == lp2);
+        bad |= used & (face0 | face1 | face2);
+        ok = ok & !bad;
+        cm[s] = v0 + res.x * (v1 + res.y * v2);
+        cw[s] = used ? wgt : 0.0f;
+    }
+    *len = tp;
+    return ok;
+}
+
 __kernel void sweep_lanes(SWEEP_PARAMS)
 {
     int w = get_global_id(0);
@@ -328,18 +470,31 @@ __kernel void sweep_lanes(SWEEP_PARAMS)
     float tau[SWEEP_LANES], comp[SWEEP_LANES];
     int nmax = 0;
     float unit = light.step / light.r;
-#pragma clang loop vectorize(disable)
-    for (int q = 0; q < SWEEP_LANES; ++q) {   /* each vertex alone: sweep_setup */
+    float lens[SWEEP_LANES];
+    int fast[SWEEP_LANES];
+#pragma clang loop unroll(disable)
+    for (int q = 0; q < SWEEP_LANES; ++q) {   /* vectorised: the common case, all lanes */
         int at = w * SWEEP_LANES + q;
-        float3 x = (float3)(0.0f), dir = (float3)(0.0f, 0.0f, 1.0f);
-        float len = 0.0f;
-        extra[q] = 0.0f; has_extra[q] = 0; nc[q] = 0;
-        vid[q] = at < count ? order[start + at] : -1;
-        kind[q] = vid[q] < 0 ? SWEEP_ONE
-                : sweep_setup(vol, &v, tf_pts, &tf, &light, &grid, level_axes, first, vid[q],
-                              &x, &dir, &len, cm[q], cw[q], &nc[q], &has_extra[q], &extra[q]);
-        px[q] = x.x; py[q] = x.y; pz[q] = x.z;
-        dx[q] = dir.x; dy[q] = dir.y; dz[q] = dir.z;
+        vid[q] = at < count ? order[start + min(at, count - 1)] : -1;
+        fast[q] = sweep_setup_fast(&light, &grid, level_axes, first, max(vid[q], 0), &px[q], &py[q],
+                                   &pz[q], &dx[q], &dy[q], &dz[q], &lens[q], cm[q], cw[q])
+                  && vid[q] >= 0;
+    }
+#pragma clang loop vectorize(disable)
+    for (int q = 0; q < SWEEP_LANES; ++q) {   /* the other lanes alone: sweep_setup */
+        float len = lens[q];
+        extra[q] = 0.0f; has_extra[q] = 0; nc[q] = 4;
+        if (fast[q]) {
+            kind[q] = SWEEP_FACE;
+        } else {
+            float3 x = (float3)(0.0f), dir = (float3)(0.0f, 0.0f, 1.0f);
+            nc[q] = 0;
+            kind[q] = vid[q] < 0 ? SWEEP_ONE
+                    : sweep_setup(vol, &v, tf_pts, &tf, &light, &grid, level_axes, first, vid[q],
+                                  &x, &dir, &len, cm[q], cw[q], &nc[q], &has_extra[q], &extra[q]);
+            px[q] = x.x; py[q] = x.y; pz[q] = x.z;
+            dx[q] = dir.x; dy[q] = dir.y; dz[q] = dir.z;
+        }
         /* segment_depth's n equal parts of the segment, their opacity
          * corrected for their length */
         int seg = kind[q] == SWEEP_FACE || kind[q] == SWEEP_EXIT;
