@@ -128,9 +128,9 @@ inline float segment_depth(__global const float *vol, const volume_t *v,
  * the domain's boundary that the domain owns); SWEEP_FACE, T = T(q) exp(-tau)
  * over the segment back to the plane, T(q) bilinear in it: sum_c cw[c]
  * T[cm[c]] over the *nc face vertices, in order (sweep_face).  The face
- * vertices' T are read by the caller, after the set-up: in sweep_lanes a
- * read waited on was most of a vertex's set-up (perf), and the lanes' reads
- * together overlap. */
+ * vertices' T are read by the caller, after the set-up: in sweep_lanes,
+ * read within each lane's set-up, they were a fifth of the kernel's time
+ * (perf), waited on one lane at a time; all lanes' reads together overlap. */
 #define SWEEP_ONE 0
 #define SWEEP_DIRECT 1
 #define SWEEP_EXIT 2
@@ -289,16 +289,17 @@ __kernel void sweep_level(SWEEP_PARAMS)
 
 #if defined(SPAN_DEPTH) && (defined(TF_TABLE) || defined(TF_POINTS))
 /* sweep_lanes: SWEEP_LANES vertices per work item, order[start + SWEEP_LANES
- * w + q], their segments' samples taken together (a CPU device,
- * kernels.span_defines): each vertex is set up alone (sweep_setup), then
- * sample m of every vertex's segment is taken in loops over the lanes that
- * the compiler vectorises (position, value, opacity, depth), and each
- * lane's compensated sum adds its depth in its own order, as segment_depth
- * does sample by sample: the same T to the bit as sweep_level.  A lane past
- * its segment's end, or at a transparent sample, adds nothing (kahan_lane).
- * Where segment_depth's spans ran a vertex's ~10 samples as two spans of 8,
- * with its sum and log1p one sample at a time, here the lanes run them
- * side by side. */
+ * w + q], side by side (a CPU device, kernels.span_defines): the common
+ * case's set-up for every lane in one loop the compiler vectorises
+ * (sweep_setup_fast), the other lanes set up alone (sweep_setup); the face
+ * vertices' T for all lanes; then sample m of every vertex's segment in
+ * vectorised loops over the lanes (position, value, opacity, depth), each
+ * lane's compensated sum adding its depth in its own order, as
+ * segment_depth does sample by sample: the same T to the bit as
+ * sweep_level.  A lane past its segment's end, or at a transparent sample,
+ * adds nothing (kahan_lane).  Where segment_depth's spans ran a vertex's ~10
+ * samples as two spans of 8, with its sum and log1p one sample at a time,
+ * here the lanes run them side by side. */
 #ifndef SWEEP_LANES
 #define SWEEP_LANES 16
 #endif
