@@ -109,7 +109,7 @@ class MarchLocal:
         self.dev.queue.finish()
 
 
-SWEEP_LANES = 16     # cl/shadow_sweep.cl sweep_lanes' default
+SWEEP_LANES = 16     # sweep_lanes' vertices per work item (8, 16, 32, 64: within 10 % at 128^3)
 
 
 def sweep_levels(res, lo, hi, light) -> np.ndarray:
@@ -162,7 +162,9 @@ class SweepLocal:
         # SWEEP_LANES vertices per work item, their segments side by side
         # (cl/shadow_sweep.cl sweep_lanes; the same grid to the bit).
         name = "sweep_lanes" if "SPAN_DEPTH" in defines else "sweep_level"
-        self.lanes = int(defines.get("SWEEP_LANES", SWEEP_LANES)) if name == "sweep_lanes" else 1
+        if name == "sweep_lanes":
+            defines.setdefault("SWEEP_LANES", SWEEP_LANES)   # the launch and the kernel agree
+        self.lanes = int(defines.get("SWEEP_LANES", 1))
         self.kernel = dev.kernel("shadow_sweep.cl", name, defines)
         self.local = dev.local_size(self.kernel, name, 1)
         self._tables = None
