@@ -114,8 +114,8 @@ def test_remembered_group_shape_is_used_and_changes_nothing(device, tmp_path, mo
 
 
 def test_tune_remembers_one_candidate_per_kernel(tmp_path, monkeypatch, capsys):
-    """miniapp-bench --tune times every candidate shape of render and
-    shadow_local on the scene and writes the fastest of each for this
+    """miniapp-bench --tune times every candidate shape of render,
+    shadow_local and the sweep's kernel on the scene and writes the fastest of each for this
     device; the next local_size reads it back.  (Which is fastest is not
     asserted: that is a measurement.)"""
     from pathlib import Path
@@ -136,6 +136,10 @@ def test_tune_remembers_one_candidate_per_kernel(tmp_path, monkeypatch, capsys):
     assert f"{name}:" in out and "shadow_local:" in out
     assert tuple(entry[name])[:2] in {c[:2] for c in tuning.CANDIDATES[name]}
     assert tuple(entry["shadow_local"]) in {tuple(c) for c in tuning.CANDIDATES["shadow_local"]}
+    # the sweep's kernel: sweep_lanes on a CPU, sweep_level elsewhere
+    (sweep,) = [k for k in entry if k.startswith("sweep")]
+    assert f"{sweep}:" in out
+    assert tuple(entry[sweep]) in {tuple(c) for c in tuning.CANDIDATES[sweep]}
     dev = open_device()
     k = dev.kernel("render.cl", name, {"SHADING": 1, "TF_TABLE": 1})   # builds every render kernel
     assert dev.local_size(k, name, 2) == tuple(entry[name])[:2]

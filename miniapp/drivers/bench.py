@@ -258,8 +258,9 @@ def _print_rates(rates, modes, med, d, scene) -> None:
 
 
 def _tune(comm, scene, select) -> int:
-    """Time each candidate group shape of render and shadow_local on this
-    scene (alternating, medians of 3) and remember the fastest."""
+    """Time each candidate group shape of render, shadow_local and the
+    sweep's kernel on this scene (alternating, medians of 3) and remember
+    the fastest."""
     import time
     from miniapp import tuning
     from miniapp.device import open_device
@@ -273,16 +274,22 @@ def _tune(comm, scene, select) -> int:
     sh = ShadowVolume(dev, db, sc, d, comm)
     sh.compute(PhaseTimer(comm.rank))        # render reads the real grid, not the allocation
     r = make_renderer(dev, db, sc, shadow=sh, lights=sh.lights)
+    sw = ShadowVolume(dev, db, replace(sc, shadow=replace(sc.shadow, method="sweep")), d, comm)
+    sweep = sw.local                         # sweep_lanes on a CPU, else sweep_level
     best = {}
-    for name, obj in ((r.kernel_name, r), ("shadow_local", sh.local)):
-        ndim = 2 if obj is r else 3          # render or render_lanes (render.kernel)
+    for name, obj, ndim, warm, run in (
+            (r.kernel_name, r, 2, r.warm, r.render),     # the render.kernel in use
+            ("shadow_local", sh.local, 3, lambda: sh.local.warm(sh.grid, sh.grid_t),
+             lambda: sh.local.run(sh.grid, sh.grid_t)),
+            (sweep.kernel.function_name, sweep, 1, lambda: sweep.warm(sw.grid, sw.grid_t),
+             lambda: sweep.run(sw.grid, sw.grid_t))):
         times: dict[tuple, list[float]] = {c: [] for c in tuning.CANDIDATES[name]}
         for _ in range(3):
             for c in times:
-                obj.local = c[:ndim]
-                (obj.warm() if obj is r else obj.warm(sh.grid, sh.grid_t))
+                obj.local = c if ndim == 1 else c[:ndim]   # the sweep launches use local[0]
+                warm()
                 t = time.perf_counter()
-                (r.render() if obj is r else obj.run(sh.grid, sh.grid_t))
+                run()
                 times[c].append(time.perf_counter() - t)
         med = {c: statistics.median(v) for c, v in times.items()}
         best[name] = min(med, key=med.get)
