@@ -56,11 +56,9 @@
 #define ceil(X_) __builtin_elementwise_ceil(X_)
 #define fabs(X_) __builtin_elementwise_abs(X_)
 /* mad as the expression it stands for; a * b + c contracts to one fma
- * where the device has it (OpenCL C's default FP_CONTRACT on).  mix stays
- * the library's: the grid vertices' positions (shadow_vertex) are made
- * with it, and the vertices neighbouring domains share on their faces and
- * the light rays lying in block planes depend on its rounding to the bit
- * (tests/test_lights_mpi.py); sampled values interpolate with LERP. */
+ * where the device has it (OpenCL C's default FP_CONTRACT on).  The grid
+ * vertices' positions are grid_coord's (below), never fused; sampled
+ * values interpolate with LERP. */
 #define mad(A_, B_, C_) ((A_) * (B_) + (C_))
 /* The vector ?: is select (by each component's most significant bit). */
 #define select(A_, B_, C_) ((C_) ? (B_) : (A_))
@@ -297,16 +295,30 @@ inline float3 pixel_ray(const camera_t *cam, int i, int j)
     return normalize(cam->forward.xyz + xn * cam->right.xyz + yn * cam->up.xyz);
 }
 
+/* Coordinate of grid index n on an axis of res vertices over [lo, hi]: lo
+ * + (hi - lo) (n / (res - 1)), rounded twice and never fused (OpenCL's mix
+ * as PoCL computes it: the bits it gave, measured on 2^20 values), exactly
+ * hi at the last index.  Every kernel forms a vertex coordinate here
+ * (shadow_vertex, the sweep's planes, cl/shadow_sweep.cl sweep_setup_fast's
+ * lanes), so they agree to the bit on any device: the vertices neighbouring
+ * domains share on their faces and the light rays lying in block planes
+ * depend on it (tests/test_lights_mpi.py).  Without a branch, so that a
+ * loop over lanes vectorises. */
+inline float grid_coord(float lo, float hi, int n, int res)
+{
+#pragma OPENCL FP_CONTRACT OFF
+    float d = (hi - lo) * ((float)n / (float)(res - 1));
+    float c = lo + d;
+    return n == res - 1 ? hi : c;
+}
+
 /* World position of shadow-grid vertex (i, j, k): exact at both ends of each
  * axis, so that neighbouring domains' face vertices coincide. */
 inline float3 shadow_vertex(const grid_t *g, int i, int j, int k)
 {
-    float3 f = (float3)((float)i, (float)j, (float)k) / convert_float3(g->res.xyz - 1);
-    float3 x = mix(g->lo.xyz, g->hi.xyz, f);
-    if (i == g->res.x - 1) x.x = g->hi.x;
-    if (j == g->res.y - 1) x.y = g->hi.y;
-    if (k == g->res.z - 1) x.z = g->hi.z;
-    return x;
+    return (float3)(grid_coord(g->lo.x, g->hi.x, i, g->res.x),
+                    grid_coord(g->lo.y, g->hi.y, j, g->res.y),
+                    grid_coord(g->lo.z, g->hi.z, k, g->res.z));
 }
 
 inline float3 world_to_index(const volume_t *v, float3 p)

@@ -45,14 +45,6 @@
 #define SEGMENT_SPAN 8
 #endif
 
-/* Grid coordinate of index n on an axis of `res` vertices over [lo, hi],
- * as shadow_vertex forms it (exact at both ends). */
-inline float grid_coord(float lo, float hi, int n, int res)
-{
-    if (n == res - 1) return hi;
-    return mix(lo, hi, (float)n / (float)(res - 1));
-}
-
 /* Optical depth of the segment x - t dir, t in [0, len]: n = ceil(len /
  * step) samples at the midpoints of n equal parts, each part's opacity
  * corrected for its length (MODEL.md 2). */
@@ -322,25 +314,12 @@ inline void kahan_lane(float *sum, float *comp, float x, int on)
  * steps back to the plane inside the grid (SWEEP_FACE), every face vertex of
  * a lower level and none on a bounding face where the light's ray lies in
  * it.  The same operations on the same values, in the same order, as
- * sweep_setup, with the library's length, dot and mix written out as PoCL
+ * sweep_setup, with the library's length and dot written out as PoCL
  * computes them (not fused; measured the same bits on 2^21 vectors, for
  * lengths whose square lies in [1e-30, 1e30], the range this path keeps),
  * and fmin as a select (the same value but for the sign of a zero, which
  * only meets comparisons here; the vectoriser left fmin's loop scalar).
  * Returns 0 where the lane is not that case (sweep_setup then takes it). */
-inline float lane_mix(float lo, float hi, float f)
-{
-#pragma OPENCL FP_CONTRACT OFF
-    float d = (hi - lo) * f;
-    return lo + d;
-}
-
-inline float lane_coord(float lo, float hi, int n, int res)
-{
-    float c = lane_mix(lo, hi, (float)n / (float)(res - 1));
-    return n == res - 1 ? hi : c;
-}
-
 inline float lane_sumsq(float x, float y, float z, float a, float b, float c)
 {
 #pragma OPENCL FP_CONTRACT OFF
@@ -356,12 +335,9 @@ inline int sweep_setup_fast(const light_t *light, const grid_t *grid,
     int4 res = grid->res;
     int i = idx % res.x, j = (idx / res.x) % res.y, k = idx / (res.x * res.y);
     /* shadow_vertex */
-    float x = lane_mix(grid->lo.x, grid->hi.x, (float)i / (float)(res.x - 1));
-    float y = lane_mix(grid->lo.y, grid->hi.y, (float)j / (float)(res.y - 1));
-    float z = lane_mix(grid->lo.z, grid->hi.z, (float)k / (float)(res.z - 1));
-    x = i == res.x - 1 ? grid->hi.x : x;
-    y = j == res.y - 1 ? grid->hi.y : y;
-    z = k == res.z - 1 ? grid->hi.z : z;
+    float x = grid_coord(grid->lo.x, grid->hi.x, i, res.x);
+    float y = grid_coord(grid->lo.y, grid->hi.y, j, res.y);
+    float z = grid_coord(grid->lo.z, grid->hi.z, k, res.z);
     *px = x; *py = y; *pz = z;
     /* light_ray */
     float ex = x - light->position.x, ey = y - light->position.y, ez = z - light->position.z;
@@ -408,7 +384,7 @@ inline int sweep_setup_fast(const light_t *light, const grid_t *grid,
     float hi_ax = a2 ? grid->hi.z : (a1 ? grid->hi.y : grid->hi.x);
     int sa = d_ax > 0.0f ? 1 : -1;
     int n = id_ax - SWEEP_SPAN * sa;
-    float tq = (x_ax - lane_coord(lo_ax, hi_ax, n, rr_ax)) / d_ax;
+    float tq = (x_ax - grid_coord(lo_ax, hi_ax, n, rr_ax)) / d_ax;
     float tp = ((n < 0) | (n >= rr_ax)) ? INFINITY : tq;
     ok = ok & (((tp < texit) ? tp : texit) < dist) & (tp < texit);
     /* q, and the cell of the plane around it */
@@ -443,11 +419,11 @@ inline int sweep_setup_fast(const light_t *light, const grid_t *grid,
                          + level_axes[res.x + res.y + clamp(v2, 0, res.z - 1)] : 0;
         int bad = used & (lev >= first);
         int face0 = ((v0 == 0) | (v0 == res.x - 1))
-                  & (dl ? fabs(d0) < FLT_MIN : lane_coord(grid->lo.x, grid->hi.x, v0, res.x) == lp0);
+                  & (dl ? fabs(d0) < FLT_MIN : grid_coord(grid->lo.x, grid->hi.x, v0, res.x) == lp0);
         int face1 = ((v1 == 0) | (v1 == res.y - 1))
-                  & (dl ? fabs(d1) < FLT_MIN : lane_coord(grid->lo.y, grid->hi.y, v1, res.y) == lp1);
+                  & (dl ? fabs(d1) < FLT_MIN : grid_coord(grid->lo.y, grid->hi.y, v1, res.y) == lp1);
         int face2 = ((v2 == 0) | (v2 == res.z - 1))
-                  & (dl ? fabs(d2) < FLT_MIN : lane_coord(grid->lo.z, grid->hi.z, v2, res.z) == lp2);
+                  & (dl ? fabs(d2) < FLT_MIN : grid_coord(grid->lo.z, grid->hi.z, v2, res.z) == lp2);
         bad |= used & (face0 | face1 | face2);
         ok = ok & !bad;
         cm[s] = v0 + res.x * (v1 + res.y * v2);
