@@ -316,7 +316,9 @@ inline void kahan_lane(float *sum, float *comp, float x, int on)
  * it.  The same operations on the same values, in the same order, as
  * sweep_setup, with the library's length and dot written out as PoCL
  * computes them (not fused; measured the same bits on 2^21 vectors, for
- * lengths whose square lies in [1e-30, 1e30], the range this path keeps),
+ * lengths whose square lies in [1e-30, 1e30], the range this path keeps;
+ * another CPU runtime's library may round them otherwise, and its lanes
+ * then differ from sweep_level's by that rounding),
  * and fmin as a select (the same value but for the sign of a zero, which
  * only meets comparisons here; the vectoriser left fmin's loop scalar).
  * Returns 0 where the lane is not that case (sweep_setup then takes it). */
