@@ -1197,17 +1197,26 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
             val[q] = s;
             nan_any |= isnan(s);
         }
-        for (int q = 0; q < SPAN_DEPTH; ++q)   /* vectorised; apart: render_spans' reason */
+        float dq[SPAN_DEPTH];
+        /* vectorised, apart from the fetches (render_spans' reason); the
+         * depths of every sample, transparent ones too: with the exact
+         * function 12-13 % faster on the dense scenes than a log1p per
+         * opaque sample in the loop below (docs/performance.md 2) */
+        for (int q = 0; q < SPAN_DEPTH; ++q) {
             a[q] = span_light_w(pts, P, tf, val[q]);
+            dq[q] = sample_depth(a[q], r);
+        }
         if (nan_any)                             /* rare: the exact rule (sample_volume) */
             for (int q = 0; q <= kend - k; ++q)
-                if (isnan(val[q]))
+                if (isnan(val[q])) {
                     a[q] = tf_sample(pts, tf, sample_volume(vol, v,
                                      world_to_index(v, ray_point(o, dir, k + q, step)))).w;
+                    dq[q] = sample_depth(a[q], r);
+                }
         for (int q = 0; q <= kend - k; ++q) {    /* in order, as ray_depth */
             if (!((float)(k + q) * step < dist)) return tau;
             if (a[q] > 0.0f) {
-                kahan_add(&tau, &comp, sample_depth(a[q], r));
+                kahan_add(&tau, &comp, dq[q]);
                 if (tau > ERT_TAU) return tau;
             }
         }

@@ -41,13 +41,11 @@
 #ifndef SWEEP_SPAN
 #define SWEEP_SPAN 2
 #endif
-#ifndef SEGMENT_SPAN
-#define SEGMENT_SPAN 8
-#endif
 
 /* Optical depth of the segment x - t dir, t in [0, len]: n = ceil(len /
  * step) samples at the midpoints of n equal parts, each part's opacity
- * corrected for its length (MODEL.md 2). */
+ * corrected for its length (MODEL.md 2).  sweep_level's; sweep_lanes (a
+ * CPU device) takes the same samples of 16 segments side by side. */
 inline float segment_depth(__global const float *vol, const volume_t *v,
                            __constant const float *pts, const tf_t *tf,
                            float3 x, float3 dir, float len, float step, float unit)
@@ -57,36 +55,7 @@ inline float segment_depth(__global const float *vol, const volume_t *v,
     float r = h / unit;
     float tau = 0.0f, comp = 0.0f;
     int m = 0;
-#if defined(SPAN_DEPTH) && (defined(TF_TABLE) || defined(TF_POINTS))
-    /* SEGMENT_SPAN samples at a time in a loop over scalars the compiler
-     * vectorises (a CPU device, kernels.py span_defines; as ray_depth): the
-     * same positions, values and depths, summed in order, one by one, so
-     * the sum is the one-sample loop's to the bit. */
-    SPAN_TF_POINTS(P, pts);
-    for (; m < n; m += SEGMENT_SPAN) {
-        float val[SEGMENT_SPAN], a[SEGMENT_SPAN];
-        int nan_any = 0;
-        for (int q = 0; q < SEGMENT_SPAN; ++q) {     /* vectorised */
-            float t = ((float)min(m + q, n - 1) + 0.5f) * h;
-            float gx = (x.x - t * dir.x - v->origin.x) * v->inv_spacing.x;
-            float gy = (x.y - t * dir.y - v->origin.y) * v->inv_spacing.y;
-            float gz = (x.z - t * dir.z - v->origin.z) * v->inv_spacing.z;
-            float s = span_sample(vol, v, gx, gy, gz);
-            val[q] = s;
-            nan_any |= isnan(s);
-        }
-        for (int q = 0; q < SEGMENT_SPAN; ++q)   /* vectorised; apart: render_spans' reason */
-            a[q] = span_light_w(pts, P, tf, val[q]);
-        int e = min(SEGMENT_SPAN, n - m);
-        if (nan_any)                             /* rare: the exact rule (sample_volume) */
-            for (int q = 0; q < e; ++q)
-                if (isnan(val[q]))
-                    a[q] = tf_sample(pts, tf, sample_volume(vol, v, world_to_index(
-                               v, x - (((float)(m + q) + 0.5f) * h) * dir))).w;
-        for (int q = 0; q < e; ++q)
-            if (a[q] > 0.0f) kahan_add(&tau, &comp, sample_depth(a[q], r));
-    }
-#elif defined(TF_TABLE)
+#if defined(TF_TABLE)
     /* Four samples at a time in float4 lanes (common.h "four rays"): the
      * same positions, values and depths; summed in order, one by one, so
      * the sum is the one-sample loop's to the bit. */
