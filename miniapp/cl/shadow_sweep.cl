@@ -475,7 +475,7 @@ __kernel void sweep_lanes(SWEEP_PARAMS)
             for (int q = 0; q < SWEEP_LANES; ++q)
                 if (m < n[q] && isnan(val[q])) {
                     float3 x = (float3)(px[q], py[q], pz[q]), dir = (float3)(dx[q], dy[q], dz[q]);
-                    a[q] = tf_sample(tf_pts, &tf, sample_volume(&vol[0], &v, world_to_index(
+                    a[q] = tf_sample(tf_pts, &tf, sample_volume(vol, &v, world_to_index(
                                &v, x - (((float)m + 0.5f) * h[q]) * dir))).w;
                 }
 #pragma clang loop unroll(disable)
