@@ -112,23 +112,22 @@ class MarchLocal:
 SWEEP_LANES = 16     # sweep_lanes' vertices per work item (8, 16, 32, 64: within 10 % at 128^3)
 
 
-def sweep_levels(res, lo, hi, light) -> np.ndarray:
-    """Each vertex's level (int32, x fastest) for cl/shadow_sweep.cl; the
-    vertices a vertex reads are at lower levels.  `light` a scene Light: for
-    a point light the sum over axes of ceil(|v_a - l_a|), l its fractional
-    grid index; for a directional light d the sum of the index distances from
-    the grid's faces that it meets first (i where d_a > 0, n - 1 - i where
-    d_a < 0, nothing where d_a = 0).  The sum of sweep_level_axes' terms."""
-    per = sweep_level_axes(res, lo, hi, light)
+def sweep_levels(per) -> np.ndarray:
+    """Each vertex's level (int32, x fastest) for cl/shadow_sweep.cl, from
+    sweep_level_axes' per-axis terms `per`; the vertices a vertex reads are
+    at lower levels.  For a point light the sum over axes of ceil(|v_a -
+    l_a|), l its fractional grid index; for a directional light d the sum of
+    the index distances from the grid's faces that it meets first (i where
+    d_a > 0, n - 1 - i where d_a < 0, nothing where d_a = 0)."""
     lev = per[2][:, None, None] + per[1][None, :, None] + per[0][None, None, :]
     return np.ascontiguousarray(lev, dtype=np.int32).ravel()
 
 
 def sweep_level_axes(res, lo, hi, light) -> list[np.ndarray]:
-    """sweep_levels' per-axis terms (int32, one array per axis): the level of
-    vertex (i, j, k) is per[0][i] + per[1][j] + per[2][k]; the kernel sums
-    them itself (a few hundred ints that stay in cache, where a level per
-    vertex was a scattered read per face vertex)."""
+    """The levels' per-axis terms (int32, one array per axis; `light` a scene
+    Light): the level of vertex (i, j, k) is per[0][i] + per[1][j] +
+    per[2][k]; the kernel sums them itself (a few hundred ints that stay in
+    cache, where a level per vertex was a scattered read per face vertex)."""
     res = np.asarray(res, dtype=np.int64)
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     if light.directional:
@@ -178,14 +177,15 @@ class SweepLocal:
         if self._tables is None or self._tables[0] != key:
             per_light = []
             for light in self.lights.lights:
-                lev = sweep_levels(res, lo, hi, light)
+                per = sweep_level_axes(res, lo, hi, light)
+                lev = sweep_levels(per)
                 order = np.argsort(lev, kind="stable").astype(np.int32)
                 # SWEEP_SPAN consecutive levels per launch (cl/shadow_sweep.cl).
                 counts = np.bincount(lev // self.span)
                 starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
                 runs = [(int(s), int(c), b * self.span)
                         for b, (s, c) in enumerate(zip(starts, counts)) if c > 0]
-                axes = np.concatenate(sweep_level_axes(res, lo, hi, light)).astype(np.int32)
+                axes = np.concatenate(per).astype(np.int32)
                 per_light.append((self.dev.buffer(order), self.dev.buffer(axes), runs))
             self._tables = (key, per_light)
         return self._tables[1]
