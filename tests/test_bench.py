@@ -32,13 +32,20 @@ def _model_samples(sc, vol):
     return field, np.concatenate(pts)
 
 
+# A transfer function clear below 0.3: whole spans of transparent samples,
+# which render_spans classifies and then does no more work for (still taken).
+CLEAR_LOW = ((0.0, 0.0, 0.0, 0.0, 0.0), (0.3, 0.9, 0.5, 0.1, 0.0),
+             (0.6, 0.2, 0.8, 0.4, 0.35), (1.0, 1.0, 1.0, 1.0, 0.8))
+
+
 @pytest.mark.parametrize("shading", ["none", "phong"])
-def test_count_samples_is_the_models_sample_count(device, shading):
+@pytest.mark.parametrize("points", ["default", "clear-low"])
+def test_count_samples_is_the_models_sample_count(device, shading, points):
     """No skipping, no termination: the kernel takes every sample the model
     does (float rounding at the volume's faces may move one, no more than
     1 in 10^4); with skipping and termination it takes fewer."""
     vol = blob_volume()
-    sc = scene_for(shading)
+    sc = scene_for(shading, **({"points": CLEAR_LOW} if points == "clear-low" else {}))
     _, pts = _model_samples(sc, vol)
     full = dataclasses.replace(sc, render=dataclasses.replace(sc.render, termination=0.0))
     n = OneBlock(device, full, whole_block(vol), (0.0, 1.0), skip_empty=False).renderer.count_samples()

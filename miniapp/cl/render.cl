@@ -431,8 +431,6 @@ __kernel void render_spans(RENDER_PARAMS)
                 S[q] = 0.0f;
 #elif SHADING == 3
                 span_point(&ray, min(k + q, kend), &sx[q], &sy[q], &sz[q]);
-                span_gradient(grad, &v, gx, gy, gz, &nx[q], &ny[q], &nz[q]);
-                nan_any |= isnan(nx[q]) | isnan(ny[q]) | isnan(nz[q]);
 #endif
             }
 #ifdef TF_TABLE
@@ -449,6 +447,27 @@ __kernel void render_spans(RENDER_PARAMS)
                 span_tf_lookup(P, &tf, val[q], &cr[q], &cg[q], &cb[q], &ca[q]);
                 tk[q] = view_step(ca[q], cam.r_view);   /* optical depth, MODEL.md 2 */
                 ak[q] = -expm1(-tk[q]);                  /* a'_k */
+            }
+#endif
+            /* A span whose samples are all transparent adds +0 to C and
+             * leaves T (tau) as it is: the same bits without its shadow
+             * lookups, gradients, shading and composite (compute only what
+             * the scene needs; docs/performance.md 2).  A NaN value may be
+             * opaque by the exact rule below, so such a span goes on. */
+            int visible = nan_any;
+            for (int q = 0; q < SPAN; ++q) visible |= ca[q] > 0.0f;
+            if (!visible) {
+#ifdef COUNT_SAMPLES
+                nsamp += m;                      /* fetched and classified: taken */
+#endif
+                continue;
+            }
+#if SHADING == 3
+            for (int q = 0; q < SPAN; ++q) {     /* the gradients: vectorised */
+                float gx, gy, gz;
+                span_index(&ray, min(k + q, kend), &gx, &gy, &gz);
+                span_gradient(grad, &v, gx, gy, gz, &nx[q], &ny[q], &nz[q]);
+                nan_any |= isnan(nx[q]) | isnan(ny[q]) | isnan(nz[q]);
             }
 #endif
             if (nan_any) {                       /* rare: the exact rule (sample_volume) */
