@@ -443,11 +443,8 @@ __kernel void render_spans(RENDER_PARAMS)
 #else
             /* tf_lookup (MODEL.md 2) for the span's values (span_tf_lookup) */
             float tk[SPAN], ak[SPAN];
-            for (int q = 0; q < SPAN; ++q) {     /* vectorised */
+            for (int q = 0; q < SPAN; ++q)       /* vectorised */
                 span_tf_lookup(P, &tf, val[q], &cr[q], &cg[q], &cb[q], &ca[q]);
-                tk[q] = view_step(ca[q], cam.r_view);   /* optical depth, MODEL.md 2 */
-                ak[q] = -expm1(-tk[q]);                  /* a'_k */
-            }
 #endif
             /* A span whose samples are all transparent adds +0 to C and
              * leaves T (tau) as it is: the same bits without its shadow
@@ -462,6 +459,12 @@ __kernel void render_spans(RENDER_PARAMS)
 #endif
                 continue;
             }
+#ifndef TF_TABLE
+            for (int q = 0; q < SPAN; ++q) {     /* vectorised */
+                tk[q] = view_step(ca[q], cam.r_view);   /* optical depth, MODEL.md 2 */
+                ak[q] = -expm1(-tk[q]);                  /* a'_k */
+            }
+#endif
 #if SHADING == 3
             for (int q = 0; q < SPAN; ++q) {     /* the gradients: vectorised */
                 float gx, gy, gz;
