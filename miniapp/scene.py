@@ -81,7 +81,8 @@ class RenderSpec:
     shading: str
     step: float
     ambient: float = 0.2
-    skip_empty: bool = True        # macrocell skipping (device_block.py), same image
+    skip_empty: bool = True        # macrocells and clear spans skipped (device_block.py,
+                                   # render_spans, ray_depth), same image
     termination: float = 1e-6      # a ray stops once its transmittance is below this
                                    # (0: never; docs/numerics.md 2 gives the error bound)
     kernel: str = "auto"           # ray | lanes (four rays per work item, float4) | spans

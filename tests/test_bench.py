@@ -54,6 +54,23 @@ def test_count_samples_is_the_models_sample_count(device, shading, points):
     assert 0 < fewer <= n
 
 
+@pytest.mark.parametrize("shading", ["none", "phong"])
+def test_count_samples_counts_clear_spans(device, shading):
+    """Skipping on, but no macrocell empty (a vertex of value 1 in each, 0
+    elsewhere, under a function clear below 0.3): no jump, so the kernel
+    still takes every sample the model does, the clear spans' included,
+    which render_spans only classifies."""
+    vol = np.zeros((21, 21, 21))
+    vol[4::8, 4::8, 4::8] = 1.0                  # vertices 4, 12, 20: one per 8^3 macrocell
+    sc = scene_for(shading, points=CLEAR_LOW)
+    _, pts = _model_samples(sc, vol)
+    full = dataclasses.replace(sc, render=dataclasses.replace(sc.render, termination=0.0))
+    r = OneBlock(device, full, whole_block(vol), (0.0, 1.0)).renderer
+    assert r.kernel_name == "render_spans"
+    n = r.count_samples()
+    assert abs(n - len(pts)) <= max(2, len(pts) // 10_000), (n, len(pts))
+
+
 def test_fetch_ceiling_fetches_the_models_values(device):
     from miniapp.ceilings import fetch_march, stream_bandwidth
     vol = blob_volume()

@@ -1202,7 +1202,9 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
          * depths of every sample, transparent ones too: with the exact
          * function 12-13 % faster on the dense scenes than a log1p per
          * opaque sample in the loop below (docs/performance.md 2) */
-        int opaque = nan_any;                    /* a NaN may be opaque by the exact rule */
+        /* a NaN may be opaque by the exact rule; without skipping
+         * (render.skip_empty = false) every span does all its work */
+        int opaque = nan_any || sk->occ == 0;
         for (int q = 0; q < SPAN_DEPTH; ++q) {
             a[q] = span_light_w(pts, P, tf, val[q]);
             opaque |= a[q] > 0.0f;

@@ -449,9 +449,11 @@ __kernel void render_spans(RENDER_PARAMS)
             /* A span whose samples are all transparent adds +0 to C and
              * leaves T (tau) as it is: the same bits without its shadow
              * lookups, gradients, shading and composite (compute only what
-             * the scene needs; docs/performance.md 2).  A NaN value may be
-             * opaque by the exact rule below, so such a span goes on. */
-            int visible = nan_any;
+             * the scene needs; docs/performance.md 2).  Part of
+             * render.skip_empty (sk.occ != 0), as the macrocells are: off,
+             * every span does all its work.  A NaN value may be opaque by
+             * the exact rule below, so such a span goes on. */
+            int visible = nan_any || sk.occ == 0;
             for (int q = 0; q < SPAN; ++q) visible |= ca[q] > 0.0f;
             if (!visible) {
 #ifdef COUNT_SAMPLES
