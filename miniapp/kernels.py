@@ -139,7 +139,7 @@ def scene_defines(scene, device=None) -> dict:
     return d
 
 
-SPAN_DEPTH = 16     # light-ray samples per span (cl/common.h ray_depth)
+SPAN_DEPTH = 32     # light-ray samples per span (cl/common.h ray_depth; 16 -> 32: march 1.06x)
 
 
 def span_defines(scene, device) -> dict:
