@@ -33,6 +33,11 @@
  * res.x, then y's, then z's), summed here for a face vertex's level.
  * Vertices are processed through `order` (flat indices sorted by level):
  * this launch takes order[start .. start + count), of levels >= first.
+ * Those three come from `runs` (one int4 per launch, made once per light)
+ * at the launch's index b, which rides in its global work offset ((b + 1)
+ * << run_shift, never 0, so PoCL compiles one variant): no kernel argument
+ * is set per launch (pyopencl's set_arg costs 8 us here, three of them a
+ * launch were a tenth of the sweep at 128^3).
  * One light per launch sequence (its grid at transmittance + grid_offset):
  * a point light, or a directional light, whose rays start on its plane
  * (light_ray) and whose levels count from the faces it meets first. */
@@ -218,13 +223,19 @@ inline float sweep_direct(__global const float *vol, const volume_t *v, __global
 #define SWEEP_PARAMS __global const float *vol, volume_t v, \
     __constant const float *tf_pts, tf_t tf, __global const uchar *occ, int4 mdim, \
     light_t light, grid_t grid, \
-    __global const int *order, __global const int *level_axes, int start, int count, int first, \
-    int grid_offset, __global float *transmittance
+    __global const int *order, __global const int *level_axes, __global const int4 *runs, \
+    int run_shift, int grid_offset, __global float *transmittance
+
+/* This launch's run (above) and its work item w within the launch. */
+#define SWEEP_RUN \
+    size_t run_off_ = get_global_offset(0); \
+    int4 run_ = runs[(run_off_ >> run_shift) - 1]; \
+    int start = run_.x, count = run_.y, first = run_.z, w = (int)(get_global_id(0) - run_off_)
 
 /* One vertex per work item: order[start + w]. */
 __kernel void sweep_level(SWEEP_PARAMS)
 {
-    int w = get_global_id(0);
+    SWEEP_RUN;
     if (w >= count) return;
     transmittance += grid_offset;             /* this light's grid */
     int idx = order[start + w];
@@ -406,7 +417,7 @@ inline int sweep_setup_fast(const light_t *light, const grid_t *grid,
 
 __kernel void sweep_lanes(SWEEP_PARAMS)
 {
-    int w = get_global_id(0);
+    SWEEP_RUN;
     if (w * SWEEP_LANES >= count) return;
     transmittance += grid_offset;             /* this light's grid */
     int vid[SWEEP_LANES], kind[SWEEP_LANES], has_extra[SWEEP_LANES], n[SWEEP_LANES];

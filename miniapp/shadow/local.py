@@ -186,27 +186,36 @@ class SweepLocal:
                 runs = [(int(s), int(c), b * self.span)
                         for b, (s, c) in enumerate(zip(starts, counts)) if c > 0]
                 axes = np.concatenate(per).astype(np.int32)
-                per_light.append((self.dev.buffer(order), self.dev.buffer(axes), runs))
+                per_light.append((self.dev.buffer(order), self.dev.buffer(axes),
+                                  self._runs(runs)))
             self._tables = (key, per_light)
         return self._tables[1]
+
+    def _runs(self, runs):
+        """A light's launches: their runs on the device, one int4 (start,
+        count, first, 0) each, read at the index in the launch's global
+        offset (cl/shadow_sweep.cl SWEEP_RUN), and each one's vertex count."""
+        table = np.zeros((max(1, len(runs)), 4), np.int32)
+        if runs:
+            table[:, :3] = runs
+        return self.dev.buffer(table), [c for _, c, _ in runs]
 
     def _launch(self, grid, grid_t, light: int, order, level, runs) -> None:
         k, q, loc = self.kernel, self.dev.queue, self.local[0]
         n = int(np.prod(grid_t["res"].item()[:3]))
+        table, counts = runs
+        items = [-(-c // self.lanes) for c in counts]          # work items per launch
+        sizes = [max(1, -(-i // loc)) * loc for i in items]     # whole work groups
+        shift = max(sizes, default=1).bit_length()   # launch b at (b + 1) << shift
         k.set_args(*self.db.args, np.array(self.lights.array[light]), grid_t, order, level,
-                   np.int32(0), np.int32(0), np.int32(0), np.int32(light * n), grid)
-        n_args = len(self.db.args) + 2
-        for start, count, first in runs:
-            k.set_arg(n_args + 2, np.int32(start))
-            k.set_arg(n_args + 3, np.int32(count))
-            k.set_arg(n_args + 4, np.int32(first))
-            items = -(-count // self.lanes)
-            cl.enqueue_nd_range_kernel(q, k, (max(1, -(-items // loc)) * loc,), (loc,))
+                   table, np.int32(shift), np.int32(light * n), grid)
+        for b, size in enumerate(sizes):      # launch b's run: table[b]
+            cl.enqueue_nd_range_kernel(q, k, (size,), (loc,), global_work_offset=((b + 1) << shift,))
 
     def warm(self, grid, grid_t) -> None:
         """Compile for the launch shape now (build), and make the tables."""
         order, level, _ = self._order(grid_t)[0]
-        self._launch(grid, grid_t, 0, order, level, [(0, 0, 0)])
+        self._launch(grid, grid_t, 0, order, level, self._runs([(0, 0, 0)]))
         self.dev.queue.finish()
 
     def run(self, grid, grid_t) -> None:
