@@ -15,7 +15,8 @@
 # Every step has a time cap (the tool's device time is 15 minutes a session,
 # the machine's start included), and a failed step does not stop the next.
 # A dry run on this machine's PoCL (a Python 3.12 like the device's, whose
-# own packages stand in for the image's):
+# own packages stand in for the image's, and an ICD file for the wheel's PoCL
+# in OCL_ICD_VENDORS):
 #     PY=/path/python3.12 DEVICE=pthread QUICK=1 OUT=/tmp/dc bash reports/performance/device_check.sh
 set -uo pipefail
 cd "$(dirname "$0")/../.."
@@ -29,19 +30,28 @@ LOG="$OUT/log.txt"
 step() { echo "== $(date -u +%H:%M:%S) $*" >>"$LOG"; }
 fail() { echo "!! $*" >>"$LOG"; }
 
-# 1. The carried wheels and this checkout (its console scripts too) into a
-# prefix of its own: the image's interpreter and site-packages stay as they are.
-P="$PWD/.device/prefix"
-step "install into $P ($("$PY" --version 2>&1))"
-rm -rf "$P" build
-if ! "$PY" -m pip install -q --no-index --no-deps --prefix "$P" .device/wheels/*.whl >>"$LOG" 2>&1 ||
-   ! "$PY" -m pip install -q --no-index --no-deps --no-build-isolation --prefix "$P" . >>"$LOG" 2>&1; then
+# 1. A virtual environment of its own that also sees the image's packages
+# (a .pth file naming the image's site-packages: a plain venv made from the
+# image's Python would not see them), with the carried wheels and this
+# checkout installed into it: the tests find mpiexec and the console scripts
+# beside sys.executable, as in the README's set-up.
+V="$PWD/.device/venv"
+step "venv $V from $("$PY" --version 2>&1) with the carried wheels"
+rm -rf "$V" build
+if ! "$PY" -m venv --without-pip "$V" >>"$LOG" 2>&1; then
+    fail "python -m venv failed"
+    exit 1
+fi
+"$PY" -c "import site, sysconfig; print('\n'.join(site.getsitepackages() + [sysconfig.get_path('purelib')]))" \
+    >"$("$V/bin/python" -c "import sysconfig; print(sysconfig.get_path('purelib'))")/device-image.pth"
+PIP=("$PY" -m pip --python "$V/bin/python" install -q --no-index --no-deps)   # the image's pip
+if ! "${PIP[@]}" .device/wheels/*.whl >>"$LOG" 2>&1 ||
+   ! "${PIP[@]}" --no-build-isolation -e . >>"$LOG" 2>&1; then
     fail "install failed (wheels for another Python? DEVICE_PYTHON in device_prepare.sh)"
     exit 1
 fi
-SITE=$("$PY" -c "import sysconfig as s; v={'base': '$P', 'platbase': '$P'}; print(s.get_path('purelib', vars=v) + ':' + s.get_path('platlib', vars=v))")
-export PATH="$P/bin:$PATH" PYTHONPATH="$SITE${PYTHONPATH:+:$PYTHONPATH}"
-export LD_LIBRARY_PATH="$P/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"   # the mpich wheel's libmpi
+PY="$V/bin/python"
+export PATH="$V/bin:$PATH"
 export MINIAPP_TUNING="$OUT/workgroups.json" PYTHONDONTWRITEBYTECODE=1
 
 # 2. NVIDIA's OpenCL driver as an ICD, where the loader does not list one:
@@ -114,7 +124,7 @@ bench $S/perlin-256.toml --modes shadow --runs $RUNS --vs shadow.method=sweep --
 # image's pytest-timeout caps each test.
 step "pytest"
 TESTS=(tests)
-[ "$QUICK" = 1 ] && TESTS=(tests/test_render.py tests/test_lanes.py)
+[ "$QUICK" = 1 ] && TESTS=(tests/test_render.py tests/test_lanes.py tests/test_cold_cache.py tests/test_cli.py)
 TO=()
 "$PY" -c "import pytest_timeout" 2>/dev/null && TO=(--timeout=120)
 MINIAPP_TEST_DEVICE="$DEVICE" timeout 240 "$PY" -m pytest -q -p no:cacheprovider --maxfail=30 "${TO[@]}" \
