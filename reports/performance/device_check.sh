@@ -4,7 +4,7 @@
 # the test suite on that GPU.  Prepare the wheels here first
 # (reports/performance/device_prepare.sh), then:
 #     run(command="bash reports/performance/device_check.sh",
-#         carry=[".device"], timeout_s=540)
+#         carry=[".device/wheels"], timeout_s=540)
 # Under $OUT (the tool's; /tmp/device-check elsewhere) it writes, as each
 # step ends, so a run cut short still returns what it has:
 #     device.txt       the machine, its OpenCL platforms and the versions

@@ -7,7 +7,7 @@
 # which the device tool's run carries:
 #     reports/performance/device_prepare.sh            # here, once
 #     run(command="bash reports/performance/device_check.sh",
-#         carry=[".device"], timeout_s=540)           # the device tool
+#         carry=[".device/wheels"], timeout_s=540)           # the device tool
 # The versions are this machine's (bench-cpu.txt's), so the two reports
 # compare the same code.  DEVICE_PYTHON=3.13 for a machine with another
 # Python.
