@@ -1198,21 +1198,22 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
             nan_any |= isnan(s);
         }
         float dq[SPAN_DEPTH];
-        /* vectorised, apart from the fetches (render_spans' reason); the
-         * depths of every sample, transparent ones too: with the exact
-         * function 12-13 % faster on the dense scenes than a log1p per
-         * opaque sample in the loop below (docs/performance.md 2) */
-        /* a NaN may be opaque by the exact rule; without skipping
-         * (render.skip_empty = false) every span does all its work */
+        /* The opacities, vectorised apart from the fetches (render_spans'
+         * reason).  A clear span adds nothing: no depths, no sum (2-4 %);
+         * a NaN may be opaque by the exact rule, and without skipping
+         * (render.skip_empty = false) every span does all its work. */
         int opaque = nan_any || sk->occ == 0;
         for (int q = 0; q < SPAN_DEPTH; ++q) {
             a[q] = span_light_w(pts, P, tf, val[q]);
             opaque |= a[q] > 0.0f;
         }
-        if (!opaque) {                           /* a clear span adds nothing: */
-            next = kend + 1;                     /* no depths, no sum (2-4 %) */
+        if (!opaque) {
+            next = kend + 1;
             continue;
         }
+        /* the depths of every sample, transparent ones too: with the exact
+         * function 12-13 % faster on the dense scenes than a log1p per
+         * opaque sample in the loop below (docs/performance.md 2) */
         for (int q = 0; q < SPAN_DEPTH; ++q)
             dq[q] = sample_depth(a[q], r);
         if (nan_any)                             /* rare: the exact rule (sample_volume) */
