@@ -63,13 +63,44 @@ def fetch_march(dev: Device, db: DeviceBlock, scene, runs: int = 3,
     empty = camera_struct(frame, (0, 0, 0, 0), scene.render.step, db.ratio(scene.render.step),
                           scene.render.ambient)
     dev.warm(k, loc, db.vol, db.volume, empty, out)
+    return _timed(dev, k, (-(-w // lanes), h), loc, [db.vol, db.volume, cam, out], out, w * h,
+                  runs)
+
+
+def _timed(dev: Device, k, size, loc, args, out, items: int, runs: int) -> tuple[int, float]:
+    """(samples, seconds) of a ceiling kernel writing (sum, count) per item
+    to `out`: its count summed, the median of `runs` launches."""
     times = []
     for _ in range(runs):
         t = time.perf_counter()
-        dev.launch(k, (-(-w // lanes), h), loc, db.vol, db.volume, cam, out)
+        dev.launch(k, size, loc, *args)
         dev.queue.finish()
         times.append(time.perf_counter() - t)
-    res = np.empty((h, w, 2), np.float32)
+    res = np.empty((items, 2), np.float32)
     cl.enqueue_copy(dev.queue, res, out)
     dev.queue.finish()
-    return int(res[..., 1].astype(np.int64).sum()), statistics.median(times)
+    return int(res[:, 1].astype(np.int64).sum()), statistics.median(times)
+
+
+# fetch_light's kinds (cl/bench.cl): one sample at a time, or in spans
+LIGHT_KERNELS = {"ray": "fetch_light", "spans": "fetch_light_spans"}
+
+
+def fetch_light(dev: Device, db: DeviceBlock, lights, grid_t, runs: int = 3,
+                kind: str = "ray") -> tuple[int, float]:
+    """(samples, seconds): the local phase's light rays (the march, every
+    light to every vertex of grid_t over this block), every sample a
+    trilinear fetch and nothing else (no transfer function, skipping or
+    stopping); seconds the median of `runs`.  kind: one sample at a time
+    (`ray`) or in spans of the march's SPAN_DEPTH vectorised along the ray
+    (`spans`), as the march's two builds (kernels.span_defines)."""
+    from .kernels import SPAN_DEPTH
+    from .shadow.local import empty_grid
+    name = LIGHT_KERNELS[kind]
+    k = dev.kernel("bench.cl", name, {"LIGHT_SPAN": SPAN_DEPTH})
+    loc = dev.local_size(k, name, 3)
+    res = tuple(int(r) for r in grid_t["res"].item()[:3])
+    n = int(np.prod(res))
+    out = dev.empty(8 * n)
+    dev.warm(k, loc, db.vol, db.volume, *lights.args, empty_grid(grid_t), out)
+    return _timed(dev, k, res, loc, [db.vol, db.volume, *lights.args, grid_t, out], out, n, runs)

@@ -35,6 +35,8 @@ DEFAULTS: dict[str, tuple[int, int, int]] = {
     "fetch_march": (8, 8, 1),
     "fetch_march4": (8, 8, 1),
     "fetch_spans": (8, 8, 1),
+    "fetch_light": (8, 8, 1),
+    "fetch_light_spans": (8, 8, 1),
     "stream_copy": (64, 1, 1),
 }
 

@@ -86,6 +86,96 @@ def test_fetch_ceiling_fetches_the_models_values(device):
         assert n4 == n and secs4 > 0
 
 
+def _model_light_samples(field, light, points) -> int:
+    """The light samples of MODEL.md 4 for the rays of `light` to `points`:
+    s_k = k step from the ray's start, k >= 0, s_k < the distance, inside
+    the bounds (the sample set ref._march_light multiplies over)."""
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    o = ref.light_origins(field, light, P)
+    if light.direction is not None:
+        dirs = np.broadcast_to(np.asarray(light.direction, dtype=np.float64), P.shape)
+        dist = np.maximum(np.einsum("ij,ij->i", P - o, dirs), 0.0)
+    else:
+        diff = P - o
+        dist = np.linalg.norm(diff, axis=-1)
+        dirs = diff / np.where(dist > 0, dist, 1.0)[:, None]
+    step = float(light.step)
+    kmin, kmax = ref._candidate_k(o, dirs, field.lo, field.hi, step, dist)
+    n = 0
+    for r in range(P.shape[0]):
+        k = np.arange(kmin[r], kmax[r] + 1)
+        s = k * step
+        q = o[r] + s[:, None] * dirs[r]
+        n += int(np.count_nonzero((s < dist[r]) & field.inside(q)))
+    return n
+
+
+TWO_LIGHTS = [{"position": (-15.0, 40.0, 5.0), "step": 0.7},
+              {"direction": (0.3, -1.0, 0.2), "step": 0.6}]
+
+
+def test_light_counts_are_the_models_light_samples(device):
+    """The local phase's count (MarchLocal.count_samples: shadow_local built
+    with COUNT_LIGHT_SAMPLES) and both light ceilings (fetch_light, one
+    sample at a time and in spans) against MODEL.md 4's light samples to
+    every grid vertex, a point and a directional light: without skipping
+    or stopping, every one of them (float rounding at the volume's faces may
+    move one in 10^4); with them, the march takes fewer.  The ceilings'
+    two kinds fetch the same values."""
+    import pyopencl as cl
+    from miniapp.ceilings import fetch_light
+    vol = blob_volume()
+    sc = scene_for("shadow", lights=TWO_LIGHTS, resolution=(9, 8, 10))
+    full = dataclasses.replace(sc, render=dataclasses.replace(sc.render, termination=0.0))
+    r = OneBlock(device, full, whole_block(vol), (0.0, 1.0), skip_empty=False)
+    field = ref.Field(vol)
+    pts = ref.grid_vertices(sc.shadow.resolution, field.lo, field.hi)
+    want = sum(_model_light_samples(field, light, pts) for light in sc.lights)
+    tol = max(2, want // 10_000)
+    n = r.shadow.local.count_samples(r.shadow.grid_t)
+    assert abs(n - want) <= tol, (n, want)
+    sums = {}
+    for kind in ("ray", "spans"):
+        got, secs = fetch_light(device, r.db, r.shadow.lights, r.shadow.grid_t, runs=1, kind=kind)
+        assert abs(got - want) <= tol and secs > 0, (kind, got, want)
+    for kind, name in (("ray", "fetch_light"), ("spans", "fetch_light_spans")):
+        from miniapp.kernels import SPAN_DEPTH
+        k = device.kernel("bench.cl", name, {"LIGHT_SPAN": SPAN_DEPTH})
+        nv = int(np.prod(sc.shadow.resolution))
+        out = device.empty(8 * nv)
+        device.launch(k, tuple(sc.shadow.resolution), device.local_size(k, name, 3), r.db.vol,
+                      r.db.volume, *r.shadow.lights.args, r.shadow.grid_t, out)
+        a = np.empty((nv, 2), np.float32)
+        cl.enqueue_copy(device.queue, a, out)
+        device.queue.finish()
+        sums[kind] = a
+    np.testing.assert_array_equal(sums["spans"][:, 1], sums["ray"][:, 1])
+    np.testing.assert_allclose(sums["spans"][:, 0], sums["ray"][:, 0], rtol=1e-5, atol=1e-5)
+    # Skipping: under CLEAR_LOW the values below 0.3 are clear, so the
+    # macrocells where the blobs are faint are empty.
+    clear = scene_for("shadow", lights=TWO_LIGHTS, resolution=(9, 8, 10), points=CLEAR_LOW)
+    sh = {skip: OneBlock(device, clear, whole_block(vol), (0.0, 1.0), skip_empty=skip).shadow
+          for skip in (False, True)}
+    assert 0 < sh[True].local.count_samples(sh[True].grid_t) < sh[False].local.count_samples(
+        sh[False].grid_t)
+
+
+def test_light_count_counts_clear_spans(device):
+    """Skipping on, no macrocell empty, most light spans clear (the volume
+    of test_count_samples_counts_clear_spans): the march classifies the
+    clear spans and goes on, and counts their samples as taken."""
+    vol = np.zeros((21, 21, 21))
+    vol[4::8, 4::8, 4::8] = 1.0
+    sc = scene_for("shadow", lights=TWO_LIGHTS, resolution=(7, 6, 8), points=CLEAR_LOW)
+    full = dataclasses.replace(sc, render=dataclasses.replace(sc.render, termination=0.0))
+    sh = OneBlock(device, full, whole_block(vol), (0.0, 1.0)).shadow
+    field = ref.Field(vol)
+    pts = ref.grid_vertices(sc.shadow.resolution, field.lo, field.hi)
+    want = sum(_model_light_samples(field, light, pts) for light in sc.lights)
+    n = sh.local.count_samples(sh.grid_t)
+    assert abs(n - want) <= max(2, want // 10_000), (n, want)
+
+
 def test_fetch4_lanes_fetch_what_the_one_ray_march_fetches(device):
     """fetch_march4's and fetch_spans' per-pixel sums and counts against
     fetch_march's, on an image whose width is not a multiple of 4 (the last

@@ -6,7 +6,12 @@
  * positions, cl/render.cl), every sample a trilinear fetch and nothing else
  * (no transfer function, shading, compositing, ownership or skipping); out
  * holds the sum (so the fetches are not optimised away) and the number of
- * samples taken per pixel. */
+ * samples taken per pixel.
+ * fetch_light, fetch_light_spans: the same for the local phase's light rays
+ * (cl/shadow_local.cl, the march): every light's ray to every shadow-grid
+ * vertex, the samples ray_depth would take without skipping or stopping,
+ * each a trilinear fetch; out per vertex the sum and the number of samples
+ * over the lights. */
 #include "common.h"
 
 __kernel void stream_copy(__global const float4 *in, __global float4 *out, int n)
@@ -120,4 +125,69 @@ __kernel void fetch_spans(__global const float *vol, volume_t v, camera_t cam,
         }
     }
     out[py * cam.rect.z + px] = (float2)(sum, (float)n);
+}
+
+/* Light l's ray to vertex x (the march's: light_ray, then light_run's owned
+ * samples k0 .. k1 with k step < dist); 0 if it has none. */
+inline int fetch_light_run(const volume_t *v, const light_t *l, float3 x, float3 *o,
+                           float3 *dir, float *dist, int *k0, int *k1)
+{
+    if (!light_ray(l, x, o, dir, dist)) return 0;
+    if (!light_run(v, *o, *dir, *dist, l->step, k0, k1)) return 0;
+    while (*k1 >= *k0 && !((float)*k1 * l->step < *dist)) --*k1;
+    return *k1 >= *k0;
+}
+
+/* The light ceilings' arguments: the block, the lights, the grid, the output. */
+#define FETCH_LIGHT_PARAMS __global const float *vol, volume_t v, \
+    __constant const light_t *lights, int nlights, grid_t grid, __global float2 *out
+
+__kernel void fetch_light(FETCH_LIGHT_PARAMS)
+{
+    int i = get_global_id(0), j = get_global_id(1), kz = get_global_id(2);
+    if (i >= grid.res.x || j >= grid.res.y || kz >= grid.res.z) return;
+    float3 x = shadow_vertex(&grid, i, j, kz), o, dir;
+    float sum = 0.0f, dist;
+    int n = 0, k0, k1;
+    for (int l = 0; l < nlights; ++l) {
+        light_t light = lights[l];
+        if (!fetch_light_run(&v, &light, x, &o, &dir, &dist, &k0, &k1)) continue;
+        for (int k = k0; k <= k1; ++k)
+            sum += sample_volume(vol, &v, world_to_index(&v, ray_point(o, dir, k, light.step)));
+        n += k1 - k0 + 1;
+    }
+    out[i + grid.res.x * (j + grid.res.y * (size_t)kz)] = (float2)(sum, (float)n);
+}
+
+/* fetch_light in spans of LIGHT_SPAN samples (the march's SPAN_DEPTH on a
+ * CPU device, kernels.py), vectorised along the ray as ray_depth in spans. */
+#ifndef LIGHT_SPAN
+#define LIGHT_SPAN 32
+#endif
+__kernel void fetch_light_spans(FETCH_LIGHT_PARAMS)
+{
+    int i = get_global_id(0), j = get_global_id(1), kz = get_global_id(2);
+    if (i >= grid.res.x || j >= grid.res.y || kz >= grid.res.z) return;
+    float3 x = shadow_vertex(&grid, i, j, kz), o, dir;
+    float sum = 0.0f, dist;
+    int n = 0, k0, k1;
+    for (int l = 0; l < nlights; ++l) {
+        light_t light = lights[l];
+        if (!fetch_light_run(&v, &light, x, &o, &dir, &dist, &k0, &k1)) continue;
+        span_ray_t ray = span_ray(&v, o, dir, light.step);
+        for (int k = k0; k <= k1; k += LIGHT_SPAN) {
+            int kend = min(k1, k + LIGHT_SPAN - 1);
+            float val[LIGHT_SPAN];
+            for (int q = 0; q < LIGHT_SPAN; ++q) {   /* vectorised */
+                float gx, gy, gz;
+                span_index(&ray, min(k + q, kend), &gx, &gy, &gz);
+                val[q] = k + q <= kend ? span_sample(vol, &v, gx, gy, gz) : 0.0f;
+            }
+            float s = 0.0f;
+            for (int q = 0; q < LIGHT_SPAN; ++q) s += val[q];
+            sum += s;
+        }
+        n += k1 - k0 + 1;
+    }
+    out[i + grid.res.x * (j + grid.res.y * (size_t)kz)] = (float2)(sum, (float)n);
 }

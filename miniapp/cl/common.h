@@ -1160,6 +1160,19 @@ inline float span_light_w(__constant const float *pts, const float *P, const tf_
 }
 #endif
 
+/* Built with COUNT_LIGHT_SAMPLES (miniapp-bench only: MarchLocal.count_samples)
+ * ray_depth returns the number of samples it took (fetched, after skipping,
+ * up to where it stops) in place of the depth. */
+#ifdef COUNT_LIGHT_SAMPLES
+#define LIGHT_TAKEN_INIT int taken = 0
+#define LIGHT_TAKEN_ADD ++taken
+#define LIGHT_DEPTH(TAU_) ((float)taken)
+#else
+#define LIGHT_TAKEN_INIT
+#define LIGHT_TAKEN_ADD
+#define LIGHT_DEPTH(TAU_) (TAU_)
+#endif
+
 #if defined(SPAN_DEPTH) && (defined(TF_TABLE) || defined(TF_POINTS))
 /* ray_depth with its samples in spans of SPAN_DEPTH (a CPU device,
  * kernels.py span_defines): each span's values and depths in loops over
@@ -1176,6 +1189,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
     int k0, k1;
     if (!light_run(v, o, dir, dist, step, &k0, &k1)) return 0.0f;
     float tau = 0.0f, comp = 0.0f;
+    LIGHT_TAKEN_INIT;
     skip_state_t skip = skip_start(dir, sk);
     span_ray_t ray = span_ray(v, o, dir, step);
     SPAN_TF_POINTS(P, pts);
@@ -1208,6 +1222,9 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
             opaque |= a[q] > 0.0f;
         }
         if (!opaque) {
+#ifdef COUNT_LIGHT_SAMPLES
+            for (int q = k; q <= kend && (float)q * step < dist; ++q) ++taken;   /* classified */
+#endif
             next = kend + 1;
             continue;
         }
@@ -1224,15 +1241,16 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
                     dq[q] = sample_depth(a[q], r);
                 }
         for (int q = 0; q <= kend - k; ++q) {    /* in order, as ray_depth */
-            if (!((float)(k + q) * step < dist)) return tau;
+            if (!((float)(k + q) * step < dist)) return LIGHT_DEPTH(tau);
+            LIGHT_TAKEN_ADD;
             if (a[q] > 0.0f) {
                 kahan_add(&tau, &comp, dq[q]);
-                if (tau > ERT_TAU) return tau;
+                if (tau > ERT_TAU) return LIGHT_DEPTH(tau);
             }
         }
         next = kend + 1;
     }
-    return tau;
+    return LIGHT_DEPTH(tau);
 }
 #else
 /* Optical depth along the light ray o + s dir, 0 <= s < dist, through the
@@ -1247,6 +1265,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
     int k0, k1;
     if (!light_run(v, o, dir, dist, step, &k0, &k1)) return 0.0f;
     float tau = 0.0f, comp = 0.0f;
+    LIGHT_TAKEN_INIT;
     skip_state_t skip = skip_start(dir, sk);
     for (int k = k0, next = k0; k <= k1; k = next) {
         next = k + 1;
@@ -1254,6 +1273,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
         float3 p = ray_point(o, dir, k, step);
         float3 g = world_to_index(v, p);
         if (skip_sample(&skip, sk, v, g, o, dir, step, k, &next)) continue;
+        LIGHT_TAKEN_ADD;
         float a = tf_sample(pts, tf, sample_volume(vol, v, g)).w;
         if (a > 0.0f) {
             kahan_add(&tau, &comp, sample_depth(a, r));
@@ -1262,7 +1282,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
             skip.on = 1;                     /* transparent: look for empty space */
         }
     }
-    return tau;
+    return LIGHT_DEPTH(tau);
 }
 #endif
 

@@ -8,6 +8,14 @@
  * visible sample reads marches no ray and holds NaN ("not computed"). */
 #include "common.h"
 
+/* A COUNT_LIGHT_SAMPLES build (miniapp-bench) writes each light ray's
+ * samples taken (common.h ray_depth) in place of T. */
+#ifdef COUNT_LIGHT_SAMPLES
+#define COUNTED(T_, N_) (N_)
+#else
+#define COUNTED(T_, N_) (T_)
+#endif
+
 #ifdef SKIP_HIDDEN
 #define HIDDEN_ARG __global const uchar *needed,
 #else
@@ -30,13 +38,13 @@ __kernel void shadow_local(
     size_t idx = i + grid.res.x * (j + grid.res.y * (size_t)k);
 #ifdef SKIP_HIDDEN
     if (!needed[idx]) {
-        for (int l = 0; l < nlights; ++l) transmittance[l * n + idx] = NAN;
+        for (int l = 0; l < nlights; ++l) transmittance[l * n + idx] = COUNTED(NAN, 0.0f);
         return;
     }
 #endif
     for (int l = 0; l < nlights; ++l) {
         light_t light = lights[l];
         float tau = light_depth_skip(vol, &v, &sk, tf_pts, &tf, &light, x);
-        transmittance[l * n + idx] = exp(-tau);
+        transmittance[l * n + idx] = COUNTED(exp(-tau), tau);
     }
 }

@@ -19,13 +19,18 @@ spans vectorised along the ray (fetchS); per mode the samples the render
 kernel takes (after skipping) per second, timed alternating with the
 ceilings, and the ratio of a ceiling's rate to it (fetch/render: 1.25 means
 the kernel's samples cost 1.25x a bare one-ray fetch; best/render against
-the fastest of the three); shadow local and global in vertices per second.  Timings are wall seconds of the slowest rank; on a
-machine shared with other work, compare only numbers from one run.
+the fastest of the three); shadow local and global in vertices per second;
+and, with the march, the local phase's light samples (after skipping) per
+second against a fetch-only march along the same light rays, one sample at
+a time (fetchL) and in spans (fetchLS).  Timings are wall seconds of the
+slowest rank; on a machine shared with other work, compare only numbers
+from one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import sys
 from dataclasses import replace
@@ -225,8 +230,30 @@ def _rates(comm, scene, modes, dev) -> dict:
         out[mode] = (comm.allreduce(r.count_samples()), comm.allreduce(statistics.median(rt)),
                      {kind: (comm.allreduce(n[kind]), comm.allreduce(statistics.median(ft[kind])))
                       for kind in FETCH_KERNELS}, r.kind)
+        if sh is not None and hasattr(sh.local, "count_samples"):
+            out["light"] = _light_rates(comm, dev, db, sh)
     out["vertices"] = comm.allreduce(int(np.prod(scene.shadow.resolution)))
     return out
+
+
+def _light_rates(comm, dev, db, sh) -> tuple:
+    """The march's light samples taken (after skipping) and its local
+    phase's seconds, timed alternating with the light ceilings (3 each,
+    medians): (samples, seconds, {kind: (samples, seconds)})."""
+    from miniapp.ceilings import LIGHT_KERNELS, fetch_light
+    import time
+    lt, ft, n = [], {kind: [] for kind in LIGHT_KERNELS}, {}
+    for _ in range(3):
+        t = time.perf_counter()
+        sh.local.run(sh.grid, sh.grid_t)
+        lt.append(time.perf_counter() - t)
+        for kind in LIGHT_KERNELS:
+            n[kind], secs = fetch_light(dev, db, sh.lights, sh.grid_t, runs=1, kind=kind)
+            ft[kind].append(secs)
+    return (comm.allreduce(sh.local.count_samples(sh.grid_t)),
+            comm.allreduce(statistics.median(lt)),
+            {kind: (comm.allreduce(n[kind]), comm.allreduce(statistics.median(ft[kind])))
+             for kind in LIGHT_KERNELS})
 
 
 def _print_rates(rates, modes, med, d, scene) -> None:
@@ -236,7 +263,7 @@ def _print_rates(rates, modes, med, d, scene) -> None:
           f"timed alternating with each mode's render kernel (medians of 3)")
     print(f"{'mode':<8}{'kernel':>7}{'samples':>12}{'render s':>10}{'M samples/s':>13}"
           f"{'fetch M/s':>11}{'fetch4 M/s':>12}{'fetchS M/s':>12}{'fetch/render':>14}"
-          f"{'best/render':>13}{'local Mvert/s':>15}{'global Mvert/s':>16}")
+          f"{'best/render':>13}{'local Mvert/s':>15}{'global Mvert/s':>16}{'global/copy':>13}")
     nan = float("nan")
     for mode in modes:
         if mode not in rates:
@@ -254,7 +281,31 @@ def _print_rates(rates, modes, med, d, scene) -> None:
             tl, tg = med[(d, mode, "shadow.local")], med[(d, mode, "shadow.global")]
             line += f"{v / tl / 1e6:>15.3f}" if tl else f"{'-':>15}"
             line += f"{v / tg / 1e6:>16.3f}" if tg else f"{'-':>16} (one rank: no global phase)"
+            if tg:
+                # The global phase reads and writes each of its grid values
+                # at least once: that at the streaming copy's bandwidth.
+                copy = 8 * math.prod(scene.shadow.resolution) * len(scene.lights) / rates["bandwidth"]
+                line += f"{tg / copy:>13.1f}"
         print(line)
+    if "light" in rates:
+        _print_light_rates(rates["light"])
+
+
+def _print_light_rates(light) -> None:
+    """The local phase's light rays (the march) against their ceilings."""
+    nan = float("nan")
+    s, t, ceilings = light
+    rate = s / t if t > 0 else nan
+    fetch = {k: (m / secs if secs > 0 else nan) for k, (m, secs) in ceilings.items()}
+    print("light rays of shadow.local (march): samples taken after skipping, against a "
+          "fetch-only march along the same light rays (every sample, no skipping or "
+          "stopping), one sample at a time (fetchL) and in spans (fetchLS), timed "
+          "alternating (medians of 3)")
+    print(f"{'kernel':<8}{'samples':>12}{'local s':>10}{'M samples/s':>13}{'fetchL M/s':>12}"
+          f"{'fetchLS M/s':>13}{'fetchL/local':>14}{'best/local':>12}")
+    print(f"{'march':<8}{s:>12}{t:>10.3f}{rate / 1e6:>13.2f}{fetch['ray'] / 1e6:>12.2f}"
+          f"{fetch['spans'] / 1e6:>13.2f}{fetch['ray'] / rate if rate else nan:>14.2f}"
+          f"{max(fetch.values()) / rate if rate else nan:>12.2f}")
 
 
 def _tune(comm, scene, select) -> int:

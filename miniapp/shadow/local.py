@@ -108,6 +108,23 @@ class MarchLocal:
                         *self.needed(grid_t), grid)
         self.dev.queue.finish()
 
+    def count_samples(self, grid_t) -> int:
+        """The light samples run() takes, every light's rays (fetched after
+        empty-space skipping, up to where each ray stops): the same kernel
+        built with COUNT_LIGHT_SAMPLES, for miniapp-bench's rates."""
+        if self.db.transparent:              # ShadowVolume.compute marches nothing
+            return 0
+        k = self.dev.kernel("shadow_local.cl", "shadow_local",
+                            {**self.defines, "COUNT_LIGHT_SAMPLES": 1})
+        res = tuple(int(r) for r in grid_t["res"].item()[:3])
+        counts = np.empty(int(np.prod(res)) * self.lights.count, np.float32)
+        out = self.dev.empty(counts.nbytes)
+        self.dev.launch(k, res, self.local, *self.db.args, *self.lights.args, grid_t,
+                        *self.needed(grid_t), out)
+        cl.enqueue_copy(self.dev.queue, counts, out)
+        self.dev.queue.finish()
+        return int(counts.astype(np.int64).sum())
+
 
 SWEEP_LANES = 16     # sweep_lanes' vertices per work item (8, 16, 32, 64: within 10 % at 128^3)
 
