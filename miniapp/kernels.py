@@ -25,7 +25,7 @@ LIGHT_T = np.dtype([("position", ct.float4), ("direction", ct.float4), ("step", 
                     ("r", np.float32), ("intensity", np.float32), ("directional", np.int32)])
 GRID_T = np.dtype([("res", ct.int4), ("lo", ct.float4), ("hi", ct.float4)])
 PHONG_T = np.dtype([("diffuse", np.float32), ("specular", np.float32),
-                    ("shininess", np.float32), ("pad", np.float32)])
+                    ("shininess", np.float32), ("pad", np.float32), ("spacing", ct.float4)])
 
 
 def i4(v) -> np.ndarray:
@@ -99,8 +99,11 @@ def grid_struct(res, lo, hi) -> np.ndarray:
     return pack(GRID_T, res=i4(res), lo=f4(lo), hi=f4(hi))
 
 
-def phong_struct(diffuse: float, specular: float, shininess: float) -> np.ndarray:
-    return pack(PHONG_T, diffuse=diffuse, specular=specular, shininess=shininess)
+def phong_struct(diffuse: float, specular: float, shininess: float, spacing) -> np.ndarray:
+    """phong_t: the coefficients, and the volume's spacing (x, y, z), which
+    the gradient's central differences divide by (cl/render.cl vertex_diff)."""
+    return pack(PHONG_T, diffuse=diffuse, specular=specular, shininess=shininess,
+                spacing=f4(spacing))
 
 
 def camera_struct(frame, rect, step: float, r_view, ambient: float) -> np.ndarray:

@@ -25,7 +25,6 @@ DEFAULTS: dict[str, tuple[int, int, int]] = {
     "render": (8, 8, 1),
     "render_lanes": (8, 8, 1),
     "render_spans": (8, 8, 1),
-    "vertex_gradient": (16, 4, 1),
     "macrocell_range": (4, 4, 4),
     "shadow_local": (8, 8, 1),
     "shadow_global": (8, 8, 1),

@@ -45,4 +45,4 @@ def test_cold_cache_compiles_in_build_only(tmp_path):
         seen |= set(after)
     kernels = {p.split("/")[-3] for p in seen}
     # PoCL's device is a CPU: the sweep runs as sweep_lanes there (shadow/local.py)
-    assert {"render", "shadow_local", "shadow_global", "vertex_gradient", "sweep_lanes"} <= kernels, kernels
+    assert {"render", "shadow_local", "shadow_global", "sweep_lanes"} <= kernels, kernels

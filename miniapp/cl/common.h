@@ -274,9 +274,11 @@ typedef struct {
     float4 lo, hi;
 } grid_t;
 
-/* Blinn-Phong coefficients (MODEL.md 5). */
+/* Blinn-Phong coefficients (MODEL.md 5), and the spacing the gradient's
+ * differences divide by (numpy.gradient's). */
 typedef struct {
     float diffuse, specular, shininess, pad;
+    float4 spacing;
 } phong_t;
 
 /* Sample k of a ray from o along the unit direction d, at t = k * step: the
@@ -373,10 +375,12 @@ inline int owned_run(const volume_t *v, float3 o, float3 d, float step, int k0, 
  * non-zero weight (MODEL.md 5).  Zero weights are skipped, so 0 * NaN and
  * 0 * Inf never enter the sum. */
 /* The cell of the held vertices that holds global index g: the flat index of
- * its first vertex, the strides, and the fractions f in [0, 1]. */
+ * its first vertex, the strides, the fractions f in [0, 1], and its first
+ * vertex's held index per axis. */
 typedef struct {
     size_t base, sy, sz;
     float3 f;
+    int ix, iy, iz;
 } cell_t;
 
 inline cell_t cell_at(const volume_t *v, float3 g)
@@ -388,6 +392,7 @@ inline cell_t cell_at(const volume_t *v, float3 g)
     c.sy = (size_t)v->dim.x;
     c.sz = (size_t)v->dim.x * (size_t)v->dim.y;
     c.base = (size_t)i0.x + c.sy * (size_t)i0.y + c.sz * (size_t)i0.z;
+    c.ix = i0.x; c.iy = i0.y; c.iz = i0.z;
     return c;
 }
 

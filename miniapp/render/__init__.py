@@ -15,7 +15,7 @@ import pyopencl as cl
 from ..device import Device
 from ..device_block import DeviceBlock, tf_table
 from ..errors import DeviceError
-from ..kernels import camera_struct, i4, f4, phong_struct, scene_defines, tf_points_define
+from ..kernels import camera_struct, phong_struct, scene_defines, tf_points_define
 from ..registry import LANES_SHADING, SPANS_SHADING
 from ..scene import Camera, Scene
 from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
@@ -187,17 +187,13 @@ class PhongRenderer(Renderer):
 
     def __init__(self, dev, db, scene, *, lights, **needs):
         super().__init__(dev, db, scene, lights=lights)
-        b = db.block
-        k = dev.kernel("render.cl", "vertex_gradient", self.defines)
-        self.grad = dev.empty(16 * int(np.prod(b.held)))
-        dev.launch(k, b.held, dev.local_size(k, "vertex_gradient", 3),
-                   db.vol, i4(b.held), f4(b.spacing), self.grad)
-        dev.queue.finish()
+        # The gradient is taken from the volume where a sample needs it
+        # (cl/render.cl gradient_at): no gradient volume to build or hold.
         ph = scene.phong
-        self.phong_t = phong_struct(ph.diffuse, ph.specular, ph.shininess)
+        self.phong_t = phong_struct(ph.diffuse, ph.specular, ph.shininess, db.block.spacing)
 
     def mode_args(self) -> list:
-        return [self.grad, *self.lights.args, self.phong_t]
+        return [*self.lights.args, self.phong_t]
 
 
 RENDERERS = {cls.shading: cls for cls in (Renderer, ShadowRenderer, ExactRenderer, PhongRenderer)}
