@@ -93,10 +93,33 @@ __kernel void fetch_march4(__global const float *vol, volume_t v, camera_t cam,
         if (qx * 4 + r < cam.rect.z) out[py * cam.rect.z + qx * 4 + r] = (float2)(s4[r], n4[r]);
 }
 
+/* The values of samples k0 .. k1 of `ray`, summed span by span, `span`
+ * samples a span (a constant where this is inlined, at most 32) in loops
+ * over scalars that the compiler vectorises along the ray, as the render's
+ * and the march's loops in spans (common.h "one span"). */
+inline float span_run_sum(__global const float *vol, const volume_t *v, const span_ray_t *ray,
+                          int k0, int k1, int span)
+{
+    float sum = 0.0f;
+    for (int k = k0; k <= k1; k += span) {
+        int kend = min(k1, k + span - 1);
+        float val[32];
+        for (int q = 0; q < span; ++q) {         /* vectorised */
+            float gx, gy, gz;
+            span_index(ray, min(k + q, kend), &gx, &gy, &gz);
+            val[q] = k + q <= kend ? span_sample(vol, v, gx, gy, gz) : 0.0f;
+        }
+        float s = 0.0f;
+        for (int q = 0; q < span; ++q) s += val[q];
+        sum += s;
+    }
+    return sum;
+}
+
 /* fetch_spans: fetch_march's rays and samples, taken in spans of SPAN
- * consecutive samples through render_spans' scalar functions (common.h "one
- * span"), which the compiler vectorises along the ray: the fetch ceiling of
- * render_spans.  Each span's sum is added in order; out as fetch_march. */
+ * consecutive samples through render_spans' scalar functions: the fetch
+ * ceiling of render_spans.  Each span's sum is added in order; out as
+ * fetch_march. */
 #ifndef SPAN
 #define SPAN 16
 #endif
@@ -110,19 +133,8 @@ __kernel void fetch_spans(__global const float *vol, volume_t v, camera_t cam,
     int n = 0, k0, k1;
     if (fetch_run(&v, &cam, px, py, &dir, &k0, &k1)) {
         span_ray_t ray = span_ray(&v, o, dir, cam.step);
-        for (int k = k0; k <= k1; k += SPAN) {
-            int kend = min(k1, k + SPAN - 1);
-            float val[SPAN];
-            for (int q = 0; q < SPAN; ++q) {     /* vectorised */
-                float gx, gy, gz;
-                span_index(&ray, min(k + q, kend), &gx, &gy, &gz);
-                val[q] = k + q <= kend ? span_sample(vol, &v, gx, gy, gz) : 0.0f;
-            }
-            float s = 0.0f;
-            for (int q = 0; q < SPAN; ++q) s += val[q];
-            sum += s;
-            n += kend - k + 1;
-        }
+        sum = span_run_sum(vol, &v, &ray, k0, k1, SPAN);
+        n = max(k1 - k0 + 1, 0);
     }
     out[py * cam.rect.z + px] = (float2)(sum, (float)n);
 }
@@ -164,6 +176,9 @@ __kernel void fetch_light(FETCH_LIGHT_PARAMS)
 #ifndef LIGHT_SPAN
 #define LIGHT_SPAN 32
 #endif
+#if LIGHT_SPAN > 32 || SPAN > 32
+#error "span_run_sum holds at most 32 samples a span"
+#endif
 __kernel void fetch_light_spans(FETCH_LIGHT_PARAMS)
 {
     int i = get_global_id(0), j = get_global_id(1), kz = get_global_id(2);
@@ -175,18 +190,7 @@ __kernel void fetch_light_spans(FETCH_LIGHT_PARAMS)
         light_t light = lights[l];
         if (!fetch_light_run(&v, &light, x, &o, &dir, &dist, &k0, &k1)) continue;
         span_ray_t ray = span_ray(&v, o, dir, light.step);
-        for (int k = k0; k <= k1; k += LIGHT_SPAN) {
-            int kend = min(k1, k + LIGHT_SPAN - 1);
-            float val[LIGHT_SPAN];
-            for (int q = 0; q < LIGHT_SPAN; ++q) {   /* vectorised */
-                float gx, gy, gz;
-                span_index(&ray, min(k + q, kend), &gx, &gy, &gz);
-                val[q] = k + q <= kend ? span_sample(vol, &v, gx, gy, gz) : 0.0f;
-            }
-            float s = 0.0f;
-            for (int q = 0; q < LIGHT_SPAN; ++q) s += val[q];
-            sum += s;
-        }
+        sum += span_run_sum(vol, &v, &ray, k0, k1, LIGHT_SPAN);
         n += k1 - k0 + 1;
     }
     out[i + grid.res.x * (j + grid.res.y * (size_t)kz)] = (float2)(sum, (float)n);
