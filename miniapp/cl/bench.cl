@@ -150,27 +150,6 @@ inline int fetch_light_run(const volume_t *v, const light_t *l, float3 x, float3
     return *k1 >= *k0;
 }
 
-/* The light ceilings' arguments: the block, the lights, the grid, the output. */
-#define FETCH_LIGHT_PARAMS __global const float *vol, volume_t v, \
-    __constant const light_t *lights, int nlights, grid_t grid, __global float2 *out
-
-__kernel void fetch_light(FETCH_LIGHT_PARAMS)
-{
-    int i = get_global_id(0), j = get_global_id(1), kz = get_global_id(2);
-    if (i >= grid.res.x || j >= grid.res.y || kz >= grid.res.z) return;
-    float3 x = shadow_vertex(&grid, i, j, kz), o, dir;
-    float sum = 0.0f, dist;
-    int n = 0, k0, k1;
-    for (int l = 0; l < nlights; ++l) {
-        light_t light = lights[l];
-        if (!fetch_light_run(&v, &light, x, &o, &dir, &dist, &k0, &k1)) continue;
-        for (int k = k0; k <= k1; ++k)
-            sum += sample_volume(vol, &v, world_to_index(&v, ray_point(o, dir, k, light.step)));
-        n += k1 - k0 + 1;
-    }
-    out[i + grid.res.x * (j + grid.res.y * (size_t)kz)] = (float2)(sum, (float)n);
-}
-
 /* fetch_light in spans of LIGHT_SPAN samples (the march's SPAN_DEPTH on a
  * CPU device, kernels.py), vectorised along the ray as ray_depth in spans. */
 #ifndef LIGHT_SPAN
@@ -179,19 +158,42 @@ __kernel void fetch_light(FETCH_LIGHT_PARAMS)
 #if LIGHT_SPAN > 32 || SPAN > 32
 #error "span_run_sum holds at most 32 samples a span"
 #endif
-__kernel void fetch_light_spans(FETCH_LIGHT_PARAMS)
+
+/* The light ceilings' work item: every light's ray to grid vertex (i, j,
+ * kz), its samples fetched one at a time or in spans; (sum, samples). */
+inline void fetch_light_vertex(__global const float *vol, const volume_t *v,
+                               __constant const light_t *lights, int nlights,
+                               const grid_t *grid, __global float2 *out, int spans)
 {
     int i = get_global_id(0), j = get_global_id(1), kz = get_global_id(2);
-    if (i >= grid.res.x || j >= grid.res.y || kz >= grid.res.z) return;
-    float3 x = shadow_vertex(&grid, i, j, kz), o, dir;
+    if (i >= grid->res.x || j >= grid->res.y || kz >= grid->res.z) return;
+    float3 x = shadow_vertex(grid, i, j, kz), o, dir;
     float sum = 0.0f, dist;
     int n = 0, k0, k1;
     for (int l = 0; l < nlights; ++l) {
         light_t light = lights[l];
-        if (!fetch_light_run(&v, &light, x, &o, &dir, &dist, &k0, &k1)) continue;
-        span_ray_t ray = span_ray(&v, o, dir, light.step);
-        sum += span_run_sum(vol, &v, &ray, k0, k1, LIGHT_SPAN);
+        if (!fetch_light_run(v, &light, x, &o, &dir, &dist, &k0, &k1)) continue;
+        if (spans) {
+            span_ray_t ray = span_ray(v, o, dir, light.step);
+            sum += span_run_sum(vol, v, &ray, k0, k1, LIGHT_SPAN);
+        } else {
+            for (int k = k0; k <= k1; ++k)
+                sum += sample_volume(vol, v, world_to_index(v, ray_point(o, dir, k, light.step)));
+        }
         n += k1 - k0 + 1;
     }
-    out[i + grid.res.x * (j + grid.res.y * (size_t)kz)] = (float2)(sum, (float)n);
+    out[i + grid->res.x * (j + grid->res.y * (size_t)kz)] = (float2)(sum, (float)n);
+}
+
+__kernel void fetch_light(__global const float *vol, volume_t v, __constant const light_t *lights,
+                          int nlights, grid_t grid, __global float2 *out)
+{
+    fetch_light_vertex(vol, &v, lights, nlights, &grid, out, 0);
+}
+
+__kernel void fetch_light_spans(__global const float *vol, volume_t v,
+                                __constant const light_t *lights, int nlights, grid_t grid,
+                                __global float2 *out)
+{
+    fetch_light_vertex(vol, &v, lights, nlights, &grid, out, 1);
 }
