@@ -82,6 +82,30 @@ def _timed(dev: Device, k, size, loc, args, out, items: int, runs: int) -> tuple
     return int(res[:, 1].astype(np.int64).sum()), statistics.median(times)
 
 
+def fetch_reads(dev: Device, db: DeviceBlock, scene, mode: str, mode_args: list,
+                spans: bool, runs: int = 3) -> tuple[int, float]:
+    """(samples, seconds): fetch_march's rays and samples, each sample's
+    value and what `mode`'s render must read besides (cl/bench.cl
+    fetch_reads_shadow: each light's grid lookup, mode_args = [grid,
+    grid_t, nlights]; fetch_reads_phong: the gradient, mode_args =
+    [spacing]), in render_spans' shape (`spans`) or one sample at a time."""
+    name = f"fetch_reads_{mode}"
+    k = dev.kernel("bench.cl", name, {"READ_SPANS": int(spans)})
+    loc = dev.local_size(k, name, 2)
+    frame = camera_frame(scene.camera)
+    lo, hi = db.block.bounds()
+    x, y, w, h = rect = screen_rect(frame, lo, hi)
+    if w == 0 or h == 0:
+        return 0, 0.0
+    step, ratio, amb = scene.render.step, db.ratio(scene.render.step), scene.render.ambient
+    cam = camera_struct(frame, rect, step, ratio, amb)
+    out = dev.empty(8 * w * h)
+    dev.warm(k, loc, db.vol, db.volume, camera_struct(frame, (0, 0, 0, 0), step, ratio, amb),
+             *mode_args, out)
+    return _timed(dev, k, (w, h), loc, [db.vol, db.volume, cam, *mode_args, out], out, w * h,
+                  runs)
+
+
 # fetch_light's kinds (cl/bench.cl): one sample at a time, or in spans
 LIGHT_KERNELS = {"ray": "fetch_light", "spans": "fetch_light_spans"}
 

@@ -34,6 +34,8 @@ DEFAULTS: dict[str, tuple[int, int, int]] = {
     "fetch_march": (8, 8, 1),
     "fetch_march4": (8, 8, 1),
     "fetch_spans": (8, 8, 1),
+    "fetch_reads_shadow": (8, 8, 1),
+    "fetch_reads_phong": (8, 8, 1),
     "fetch_light": (8, 8, 1),
     "fetch_light_spans": (8, 8, 1),
     "stream_copy": (64, 1, 1),

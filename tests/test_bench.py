@@ -176,6 +176,57 @@ def test_light_count_counts_clear_spans(device):
     assert abs(n - want) <= max(2, want // 10_000), (n, want)
 
 
+@pytest.mark.parametrize("mode", ["shadow", "phong"])
+def test_reads_ceilings_read_what_the_mode_reads(device, mode):
+    """fetch_reads_shadow and fetch_reads_phong take fetch_march's samples
+    and sum each one's value and what the mode reads besides (each light's
+    grid interpolated at the sample; the gradient's three components),
+    against the float64 model's sum over the same points (the grids as the
+    kernels computed them, interpolated by reference.interp_grid; the
+    gradient by reference.Field.gradient), one sample at a time and in
+    spans alike."""
+    from miniapp.ceilings import fetch_march, fetch_reads
+    from miniapp.kernels import f4
+    vol = blob_volume()
+    sc = scene_for(mode, lights=TWO_LIGHTS, resolution=(9, 8, 10))
+    r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0), skip_empty=False)
+    field, pts = _model_samples(sc, vol)
+    want = field.value(pts)[0]
+    if mode == "shadow":
+        r.shadow_local()
+        args = [r.shadow.grid, r.shadow.grid_t, np.int32(r.shadow.lights.count)]
+        for grid in r.read_shadows():
+            want = want + ref.interp_grid(grid, field.lo, field.hi, pts)
+    else:
+        args = [f4(r.db.block.spacing)]
+        want = want + field.gradient(pts).sum(axis=-1)
+    n, _ = fetch_march(device, r.db, sc, runs=1)
+    for spans in (False, True):
+        got = _reads_sum(device, r.db, sc, mode, args, spans)
+        assert got[1] == n, (spans, got[1], n)
+        np.testing.assert_allclose(got[0], want.sum(), rtol=2e-4)
+        samples, secs = fetch_reads(device, r.db, sc, mode, args, spans, runs=1)
+        assert samples == n and secs > 0
+
+
+def _reads_sum(device, db, sc, mode, args, spans) -> tuple[float, int]:
+    """fetch_reads_<mode>'s sum over every pixel (float64) and its samples."""
+    import pyopencl as cl
+    from miniapp.kernels import camera_struct
+    from miniapp.render.camera import camera_frame, screen_rect
+    frame = camera_frame(sc.camera)
+    x, y, w, h = rect = screen_rect(frame, *db.block.bounds())
+    cam = camera_struct(frame, rect, sc.render.step, db.ratio(sc.render.step), 0.2)
+    name = f"fetch_reads_{mode}"
+    k = device.kernel("bench.cl", name, {"READ_SPANS": int(spans)})
+    out = device.empty(8 * w * h)
+    device.launch(k, (w, h), device.local_size(k, name, 2), db.vol, db.volume, cam, *args, out)
+    a = np.empty((h * w, 2), np.float32)
+    cl.enqueue_copy(device.queue, a, out)
+    device.queue.finish()
+    return float(a[:, 0].astype(np.float64).sum()), int(a[:, 1].astype(np.int64).sum())
+
+
 def test_fetch4_lanes_fetch_what_the_one_ray_march_fetches(device):
     """fetch_march4's and fetch_spans' per-pixel sums and counts against
     fetch_march's, on an image whose width is not a multiple of 4 (the last

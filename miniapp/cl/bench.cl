@@ -197,3 +197,104 @@ __kernel void fetch_light_spans(__global const float *vol, volume_t v,
 {
     fetch_light_vertex(vol, &v, lights, nlights, &grid, out, 1);
 }
+
+/* fetch_reads_shadow, fetch_reads_phong: fetch_march's rays and samples,
+ * each sample's value and what the mode's render must read besides, and
+ * nothing else (no transfer function, shading, compositing, ownership or
+ * skipping): `shadow` each light's trilinear lookup in its grid
+ * (shadow_lookup), `phong` the trilinear gradient (gradient_at, 32 vertices
+ * of the volume).  The ceiling of a mode's reads, in the shape of its render
+ * kernel: READ_SPANS 1 render_spans' (spans of SPAN, vectorised along the
+ * ray), else one sample at a time.  out as fetch_march, the sum over the
+ * value and the reads. */
+#ifndef READ_SPANS
+#define READ_SPANS 0
+#endif
+/* A reads ceiling's work item: pixel (px, py) of the camera's rectangle,
+ * its view ray and samples k0 .. k1 (none: k1 < k0); 0 outside it. */
+inline int read_ray(const volume_t *v, const camera_t *cam, float3 *dir, int *k0, int *k1)
+{
+    int px = get_global_id(0), py = get_global_id(1);
+    if (px >= cam->rect.z || py >= cam->rect.w) return 0;
+    if (!fetch_run(v, cam, px, py, dir, k0, k1)) { *k0 = 0; *k1 = -1; }
+    return 1;
+}
+#define READ_OUT(CAM_) out[get_global_id(1) * (CAM_).rect.z + get_global_id(0)]
+
+__kernel void fetch_reads_shadow(__global const float *vol, volume_t v, camera_t cam,
+                                 __global const float *shadow, grid_t sgrid, int nlights,
+                                 __global float2 *out)
+{
+    float3 dir, o = cam.eye.xyz;
+    float sum = 0.0f;
+    int n = 0, k0, k1;
+    if (!read_ray(&v, &cam, &dir, &k0, &k1)) return;
+    span_ray_t ray = span_ray(&v, o, dir, cam.step);
+    size_t ng = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;
+    for (int k = k0; k <= k1; k += READ_SPANS ? SPAN : 1) {
+#if READ_SPANS
+        int kend = min(k1, k + SPAN - 1);
+        float val[SPAN], sx[SPAN], sy[SPAN], sz[SPAN], S[SPAN];
+        for (int q = 0; q < SPAN; ++q) {         /* vectorised */
+            float gx, gy, gz;
+            span_index(&ray, min(k + q, kend), &gx, &gy, &gz);
+            val[q] = span_sample(vol, &v, gx, gy, gz);
+            span_point(&ray, min(k + q, kend), &sx[q], &sy[q], &sz[q]);
+            S[q] = 0.0f;
+        }
+        for (int l = 0; l < nlights; ++l)
+            for (int q = 0; q < SPAN; ++q)       /* vectorised */
+                S[q] += span_shadow_lookup(shadow + l * ng, sgrid.res, sgrid.lo.xyz,
+                                           sgrid.hi.xyz, sx[q], sy[q], sz[q]);
+        float s = 0.0f;
+        for (int q = 0; q < SPAN; ++q) s += k + q <= kend ? val[q] + S[q] : 0.0f;
+        sum += s;
+        n += kend - k + 1;
+#else
+        float3 p = ray_point(o, dir, k, cam.step);
+        float s = sample_volume(vol, &v, world_to_index(&v, p));
+        for (int l = 0; l < nlights; ++l)
+            s += shadow_lookup(shadow + l * ng, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p);
+        sum += s;
+        ++n;
+#endif
+    }
+    READ_OUT(cam) = (float2)(sum, (float)n);
+}
+
+__kernel void fetch_reads_phong(__global const float *vol, volume_t v, camera_t cam,
+                                float4 spacing, __global float2 *out)
+{
+    float3 dir, o = cam.eye.xyz;
+    float sum = 0.0f;
+    int n = 0, k0, k1;
+    if (!read_ray(&v, &cam, &dir, &k0, &k1)) return;
+    span_ray_t ray = span_ray(&v, o, dir, cam.step);
+    for (int k = k0; k <= k1; k += READ_SPANS ? SPAN : 1) {
+#if READ_SPANS
+        int kend = min(k1, k + SPAN - 1);
+        float val[SPAN], nx[SPAN], ny[SPAN], nz[SPAN];
+        for (int q = 0; q < SPAN; ++q) {         /* vectorised */
+            float gx, gy, gz;
+            span_index(&ray, min(k + q, kend), &gx, &gy, &gz);
+            val[q] = span_sample(vol, &v, gx, gy, gz);
+        }
+        for (int q = 0; q < SPAN; ++q) {         /* vectorised, as render_spans */
+            float gx, gy, gz;
+            span_index(&ray, min(k + q, kend), &gx, &gy, &gz);
+            span_gradient(vol, &v, spacing.xyz, gx, gy, gz, &nx[q], &ny[q], &nz[q]);
+        }
+        float s = 0.0f;
+        for (int q = 0; q < SPAN; ++q) s += k + q <= kend ? val[q] + nx[q] + ny[q] + nz[q] : 0.0f;
+        sum += s;
+        n += kend - k + 1;
+#else
+        float3 g = world_to_index(&v, ray_point(o, dir, k, cam.step));
+        cell_t cell = cell_at(&v, g);
+        float3 gr = gradient_at(vol, &v, spacing.xyz, &cell);
+        sum += sample_volume(vol, &v, g) + gr.x + gr.y + gr.z;
+        ++n;
+#endif
+    }
+    READ_OUT(cam) = (float2)(sum, (float)n);
+}

@@ -1327,4 +1327,104 @@ inline float shadow_lookup(__global const float *grid, int4 res, float3 lo, floa
     return LERP(LERP(c00, c10, f.y), LERP(c01, c11, f.y), f.z);
 }
 
+/* The gradient (MODEL.md 5): numpy.gradient with the spacing at the held
+ * vertices (central differences, one-sided first order at the held block's
+ * ends: the global bounds, or ghost vertices that no owned sample's cell
+ * has as a corner), interpolated trilinearly.  A vertex's difference is
+ * taken from the volume where a sample needs it, with the arithmetic a
+ * gradient volume computed once per vertex would use (the same bits), so
+ * phong holds no gradient volume (16 bytes a vertex, 4x the volume) and its
+ * build computes none.  `central`: the vertex has neighbours on both sides
+ * along the axis (then up and down are they, else the vertex itself and its
+ * one neighbour); s the spacing along the axis. */
+inline float vertex_diff(float up, float down, int central, float s)
+{
+    return (up - down) / (central ? 2.0f * s : s);
+}
+
+/* Corner cc (x fastest) of the cell at held (ix, iy, iz), flat index o:
+ * its vertex's gradient, one corner at a time (render's rule). */
+inline float3 corner_gradient(__global const float *vol, const volume_t *v, float3 sp, int ix,
+                              int iy, int iz, size_t o, int cc)
+{
+    int p[3] = {ix + (cc & 1), iy + ((cc >> 1) & 1), iz + (cc >> 2)};
+    int n[3] = {v->dim.x, v->dim.y, v->dim.z};
+    size_t st[3] = {1, (size_t)v->dim.x, (size_t)v->dim.x * (size_t)v->dim.y};
+    float s[3] = {sp.x, sp.y, sp.z}, g[3];
+    for (int a = 0; a < 3; ++a) {
+        int lo = p[a] > 0, hi = p[a] < n[a] - 1;
+        g[a] = vertex_diff(vol[o + (hi ? st[a] : 0)], vol[o - (lo ? st[a] : 0)], lo && hi, s[a]);
+    }
+    return (float3)(g[0], g[1], g[2]);
+}
+
+/* The trilinear gradient at the cell's point: zero weights skipped, so a
+ * non-finite gradient with weight 0 never enters.  Summed first without
+ * branches, all eight corners in the same order (a zero weight adds +-0 to a
+ * sum that is never -0: the same bits); only a NaN result, which a
+ * non-finite corner may cause, takes the corner-by-corner rule. */
+inline float3 gradient_at(__global const float *vol, const volume_t *v, float3 sp,
+                          const cell_t *cell)
+{
+    float3 n = (float3)(0.0f);
+#pragma unroll
+    for (int cc = 0; cc < 8; ++cc)
+        n += corner_weight(cell, cc) * corner_gradient(vol, v, sp, cell->ix, cell->iy, cell->iz,
+                                                       corner_index(cell, cc), cc);
+    if (!(isnan(n.x) || isnan(n.y) || isnan(n.z))) return n;
+    n = (float3)(0.0f);
+    for (int cc = 0; cc < 8; ++cc) {
+        float wgt = corner_weight(cell, cc);
+        if (wgt != 0.0f)
+            n += wgt * corner_gradient(vol, v, sp, cell->ix, cell->iy, cell->iz,
+                                       corner_index(cell, cc), cc);
+    }
+    return n;
+}
+
+/* gradient_at's sum for a span's sample at global index (gx, gy, gz), over
+ * scalars: the same cell (span_cell), weights, differences and order, NaN
+ * where that sum is NaN (the caller then takes gradient_at itself).  The 32
+ * vertices the eight corners' differences read are gathered once each: the
+ * corners, then one outer neighbour per corner and axis (the corner itself
+ * where the held block ends). */
+inline void span_gradient(__global const float *vol, const volume_t *v, float3 sp, float gx,
+                          float gy, float gz, float *nx, float *ny, float *nz)
+{
+    float lx = gx - (float)v->off.x, ly = gy - (float)v->off.y, lz = gz - (float)v->off.z;
+    int ix = clamp((int)floor(lx), 0, max(v->dim.x - 2, 0));
+    int iy = clamp((int)floor(ly), 0, max(v->dim.y - 2, 0));
+    int iz = clamp((int)floor(lz), 0, max(v->dim.z - 2, 0));
+    float fx = clamp(lx - (float)ix, 0.0f, 1.0f);
+    float fy = clamp(ly - (float)iy, 0.0f, 1.0f);
+    float fz = clamp(lz - (float)iz, 0.0f, 1.0f);
+    int sy = v->dim.x, sz = v->dim.x * v->dim.y;
+    int b = iz * sz + (ix + sy * iy);
+    /* The cell's low corners have a neighbour below them, its high ones
+     * above them, where these hold (the other side is the cell itself). */
+    int xl = ix > 0, xh = ix + 1 < v->dim.x - 1;
+    int yl = iy > 0, yh = iy + 1 < v->dim.y - 1;
+    int zl = iz > 0, zh = iz + 1 < v->dim.z - 1;
+    float c[8];
+#pragma unroll
+    for (int cc = 0; cc < 8; ++cc) c[cc] = vol[b + (cc & 1) + ((cc >> 1) & 1) * sy + (cc >> 2) * sz];
+    float x = 0.0f, y = 0.0f, z = 0.0f;
+#pragma unroll
+    for (int cc = 0; cc < 8; ++cc) {
+        int dx = cc & 1, dy = (cc >> 1) & 1, dz = cc >> 2;
+        float w = (dx ? fx : 1.0f - fx) * (dy ? fy : 1.0f - fy) * (dz ? fz : 1.0f - fz);
+        int o = b + dx + dy * sy + dz * sz;
+        float gxc = dx ? vertex_diff(vol[o + (xh ? 1 : 0)], c[cc - 1], xh, sp.x)
+                       : vertex_diff(c[cc + 1], vol[o - (xl ? 1 : 0)], xl, sp.x);
+        float gyc = dy ? vertex_diff(vol[o + (yh ? sy : 0)], c[cc - 2], yh, sp.y)
+                       : vertex_diff(c[cc + 2], vol[o - (yl ? sy : 0)], yl, sp.y);
+        float gzc = dz ? vertex_diff(vol[o + (zh ? sz : 0)], c[cc - 4], zh, sp.z)
+                       : vertex_diff(c[cc + 4], vol[o - (zl ? sz : 0)], zl, sp.z);
+        x += w * gxc;
+        y += w * gyc;
+        z += w * gzc;
+    }
+    *nx = x; *ny = y; *nz = z;
+}
+
 #endif

@@ -19,7 +19,10 @@ spans vectorised along the ray (fetchS); per mode the samples the render
 kernel takes (after skipping) per second, timed alternating with the
 ceilings, and the ratio of a ceiling's rate to it (fetch/render: 1.25 means
 the kernel's samples cost 1.25x a bare one-ray fetch; best/render against
-the fastest of the three); shadow local and global in vertices per second;
+the fastest of the three), and against a ceiling of what the mode reads
+(reads/render: the value and, for shadow, each light's grid lookup, for
+phong the gradient, in the render kernel's shape); shadow local and global
+in vertices per second;
 and, with the march, the local phase's light samples (after skipping) per
 second against a fetch-only march along the same light rays, one sample at
 a time (fetchL) and in spans (fetchLS).  Timings are wall seconds of the
@@ -217,23 +220,44 @@ def _rates(comm, scene, modes, dev) -> dict:
         if sh is not None:       # the grid the kernel reads: computed, not left as allocated
             sh.compute(PhaseTimer(comm.rank))
         r = make_renderer(dev, db, sc, shadow=sh, whole=whole, lights=lights)
-        # The render kernel and the fetch ceilings alternating, 3 each, medians.
-        rt, ft = [], {kind: [] for kind in FETCH_KERNELS}
-        n = {}
+        # The render kernel and the ceilings alternating, 3 each, medians.
+        ceilings = {kind: (lambda kind=kind: fetch_march(dev, db, scene, runs=1, kind=kind))
+                    for kind in FETCH_KERNELS}
+        reads = _reads_ceiling(mode, dev, db, sc, sh, r)
+        if reads is not None:
+            ceilings["reads"] = reads
+        rt, ft, n = [], {kind: [] for kind in ceilings}, {}
         for _ in range(3):
             t = time.perf_counter()
             r.render()
             rt.append(time.perf_counter() - t)
-            for kind in FETCH_KERNELS:
-                n[kind], secs = fetch_march(dev, db, scene, runs=1, kind=kind)
+            for kind, ceiling in ceilings.items():
+                n[kind], secs = ceiling()
                 ft[kind].append(secs)
         out[mode] = (comm.allreduce(r.count_samples()), comm.allreduce(statistics.median(rt)),
                      {kind: (comm.allreduce(n[kind]), comm.allreduce(statistics.median(ft[kind])))
-                      for kind in FETCH_KERNELS}, r.kind)
+                      for kind in ceilings}, r.kind)
         if sh is not None and hasattr(sh.local, "count_samples"):
             out["light"] = _light_rates(comm, dev, db, sh)
     out["vertices"] = comm.allreduce(int(np.prod(scene.shadow.resolution)))
     return out
+
+
+def _reads_ceiling(mode, dev, db, scene, sh, r):
+    """The ceiling of what `mode`'s render reads beyond the value (shadow:
+    each light's grid; phong: the gradient), in the render kernel's shape,
+    as a call giving (samples, seconds); None for the modes without one
+    (none reads the value alone: its fetch ceiling of that shape)."""
+    import numpy as np
+    from miniapp.ceilings import fetch_reads
+    from miniapp.kernels import f4
+    if mode == "shadow":
+        args = [sh.grid, sh.grid_t, np.int32(sh.lights.count)]
+    elif mode == "phong":
+        args = [f4(db.block.spacing)]
+    else:
+        return None
+    return lambda: fetch_reads(dev, db, scene, mode, args, r.kind == "spans", runs=1)
 
 
 def _light_rates(comm, dev, db, sh) -> tuple:
@@ -263,7 +287,8 @@ def _print_rates(rates, modes, med, d, scene) -> None:
           f"timed alternating with each mode's render kernel (medians of 3)")
     print(f"{'mode':<8}{'kernel':>7}{'samples':>12}{'render s':>10}{'M samples/s':>13}"
           f"{'fetch M/s':>11}{'fetch4 M/s':>12}{'fetchS M/s':>12}{'fetch/render':>14}"
-          f"{'best/render':>13}{'local Mvert/s':>15}{'global Mvert/s':>16}{'global/copy':>13}")
+          f"{'best/render':>13}{'reads M/s':>11}{'reads/render':>14}"
+          f"{'local Mvert/s':>15}{'global Mvert/s':>16}{'global/copy':>13}")
     nan = float("nan")
     for mode in modes:
         if mode not in rates:
@@ -271,11 +296,14 @@ def _print_rates(rates, modes, med, d, scene) -> None:
         s, t, ceilings, kind = rates[mode]
         rate = s / t if t > 0 else nan
         fetch = {k: (m / secs if secs > 0 else nan) for k, (m, secs) in ceilings.items()}
-        best = max(fetch.values())
+        best = max(fetch[k] for k in ("ray", "lanes", "spans"))
+        # The reads ceiling: the mode's own kernel, or none's fetch of its shape.
+        reads = fetch.get("reads", fetch[kind] if mode == "none" else nan)
         line = (f"{mode:<8}{kind:>7}{s:>12}{t:>10.3f}{rate / 1e6:>13.2f}"
                 f"{fetch['ray'] / 1e6:>11.2f}{fetch['lanes'] / 1e6:>12.2f}"
                 f"{fetch['spans'] / 1e6:>12.2f}{fetch['ray'] / rate if rate else nan:>14.2f}"
-                f"{best / rate if rate else nan:>13.2f}")
+                f"{best / rate if rate else nan:>13.2f}{reads / 1e6:>11.2f}"
+                f"{reads / rate if rate else nan:>14.2f}")
         if mode == "shadow":
             v = rates["vertices"]
             tl, tg = med[(d, mode, "shadow.local")], med[(d, mode, "shadow.global")]
