@@ -101,7 +101,7 @@ def grid_struct(res, lo, hi) -> np.ndarray:
 
 def phong_struct(diffuse: float, specular: float, shininess: float, spacing) -> np.ndarray:
     """phong_t: the coefficients, and the volume's spacing (x, y, z), which
-    the gradient's central differences divide by (cl/render.cl vertex_diff)."""
+    the gradient's central differences divide by (cl/common.h vertex_diff)."""
     return pack(PHONG_T, diffuse=diffuse, specular=specular, shininess=shininess,
                 spacing=f4(spacing))
 

@@ -188,7 +188,7 @@ class PhongRenderer(Renderer):
     def __init__(self, dev, db, scene, *, lights, **needs):
         super().__init__(dev, db, scene, lights=lights)
         # The gradient is taken from the volume where a sample needs it
-        # (cl/render.cl gradient_at): no gradient volume to build or hold.
+        # (cl/common.h gradient_at): no gradient volume to build or hold.
         ph = scene.phong
         self.phong_t = phong_struct(ph.diffuse, ph.specular, ph.shininess, db.block.spacing)
 
