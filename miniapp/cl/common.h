@@ -1343,7 +1343,7 @@ inline float vertex_diff(float up, float down, int central, float s)
 }
 
 /* Corner cc (x fastest) of the cell at held (ix, iy, iz), flat index o:
- * its vertex's gradient, one corner at a time (render's rule). */
+ * its vertex's gradient, one corner at a time (gradient_at's NaN rule). */
 inline float3 corner_gradient(__global const float *vol, const volume_t *v, float3 sp, int ix,
                               int iy, int iz, size_t o, int cc)
 {
@@ -1358,19 +1358,75 @@ inline float3 corner_gradient(__global const float *vol, const volume_t *v, floa
     return (float3)(g[0], g[1], g[2]);
 }
 
+/* The 32 vertices the eight corners' differences read, gathered once each
+ * (gradient_at and span_gradient load them, each with its own index width):
+ * the corners c (x fastest), and per corner one outer neighbour along each
+ * axis, ox oy oz (the corner itself where the held block ends there).  The
+ * cell's low corners have a neighbour below them if `*l`, its high ones one
+ * above them if `*h`. */
+typedef struct {
+    float c[8], ox[8], oy[8], oz[8];
+    int xl, xh, yl, yh, zl, zh;
+} cell_vertices_t;
+
+inline cell_vertices_t cell_flags(const volume_t *v, int ix, int iy, int iz)
+{
+    cell_vertices_t cv;
+    cv.xl = ix > 0; cv.xh = ix + 1 < v->dim.x - 1;
+    cv.yl = iy > 0; cv.yh = iy + 1 < v->dim.y - 1;
+    cv.zl = iz > 0; cv.zh = iz + 1 < v->dim.z - 1;
+    return cv;
+}
+
+/* Corner cc's outer neighbours' offsets from it, per axis (signed: below a
+ * low corner, above a high one; 0 where the block ends). */
+#define OUTER_X(CV_, CC_) ((CC_) & 1 ? ((CV_).xh ? 1 : 0) : -((CV_).xl ? 1 : 0))
+#define OUTER_Y(CV_, CC_, SY_) (((CC_) >> 1) & 1 ? ((CV_).yh ? (SY_) : 0) : -((CV_).yl ? (SY_) : 0))
+#define OUTER_Z(CV_, CC_, SZ_) ((CC_) >> 2 ? ((CV_).zh ? (SZ_) : 0) : -((CV_).zl ? (SZ_) : 0))
+
+/* The trilinear sum of the corners' gradients at fractions (fx, fy, fz),
+ * corners in order, from the loaded vertices (the same arithmetic whoever
+ * loaded them: the same bits). */
+inline float3 cell_gradient(const cell_vertices_t *cv, float fx, float fy, float fz, float3 sp)
+{
+    float x = 0.0f, y = 0.0f, z = 0.0f;
+#pragma unroll
+    for (int cc = 0; cc < 8; ++cc) {
+        int dx = cc & 1, dy = (cc >> 1) & 1, dz = cc >> 2;
+        float w = (dx ? fx : 1.0f - fx) * (dy ? fy : 1.0f - fy) * (dz ? fz : 1.0f - fz);
+        float gxc = dx ? vertex_diff(cv->ox[cc], cv->c[cc - 1], cv->xh, sp.x)
+                       : vertex_diff(cv->c[cc + 1], cv->ox[cc], cv->xl, sp.x);
+        float gyc = dy ? vertex_diff(cv->oy[cc], cv->c[cc - 2], cv->yh, sp.y)
+                       : vertex_diff(cv->c[cc + 2], cv->oy[cc], cv->yl, sp.y);
+        float gzc = dz ? vertex_diff(cv->oz[cc], cv->c[cc - 4], cv->zh, sp.z)
+                       : vertex_diff(cv->c[cc + 4], cv->oz[cc], cv->zl, sp.z);
+        x += w * gxc;
+        y += w * gyc;
+        z += w * gzc;
+    }
+    return (float3)(x, y, z);
+}
+
 /* The trilinear gradient at the cell's point: zero weights skipped, so a
  * non-finite gradient with weight 0 never enters.  Summed first without
  * branches, all eight corners in the same order (a zero weight adds +-0 to a
  * sum that is never -0: the same bits); only a NaN result, which a
- * non-finite corner may cause, takes the corner-by-corner rule. */
+ * non-finite corner may cause, takes the corner-by-corner rule.  64-bit
+ * indices (any block). */
 inline float3 gradient_at(__global const float *vol, const volume_t *v, float3 sp,
                           const cell_t *cell)
 {
-    float3 n = (float3)(0.0f);
+    cell_vertices_t cv = cell_flags(v, cell->ix, cell->iy, cell->iz);
+    long sy = (long)cell->sy, sz = (long)cell->sz;
 #pragma unroll
-    for (int cc = 0; cc < 8; ++cc)
-        n += corner_weight(cell, cc) * corner_gradient(vol, v, sp, cell->ix, cell->iy, cell->iz,
-                                                       corner_index(cell, cc), cc);
+    for (int cc = 0; cc < 8; ++cc) {
+        size_t o = corner_index(cell, cc);
+        cv.c[cc] = vol[o];
+        cv.ox[cc] = vol[(long)o + OUTER_X(cv, cc)];
+        cv.oy[cc] = vol[(long)o + OUTER_Y(cv, cc, sy)];
+        cv.oz[cc] = vol[(long)o + OUTER_Z(cv, cc, sz)];
+    }
+    float3 n = cell_gradient(&cv, cell->f.x, cell->f.y, cell->f.z, sp);
     if (!(isnan(n.x) || isnan(n.y) || isnan(n.z))) return n;
     n = (float3)(0.0f);
     for (int cc = 0; cc < 8; ++cc) {
@@ -1383,11 +1439,9 @@ inline float3 gradient_at(__global const float *vol, const volume_t *v, float3 s
 }
 
 /* gradient_at's sum for a span's sample at global index (gx, gy, gz), over
- * scalars: the same cell (span_cell), weights, differences and order, NaN
- * where that sum is NaN (the caller then takes gradient_at itself).  The 32
- * vertices the eight corners' differences read are gathered once each: the
- * corners, then one outer neighbour per corner and axis (the corner itself
- * where the held block ends). */
+ * scalars: the same cell (span_cell's), vertices and arithmetic with 32-bit
+ * indices; NaN where that sum is NaN (the caller then takes gradient_at
+ * itself). */
 inline void span_gradient(__global const float *vol, const volume_t *v, float3 sp, float gx,
                           float gy, float gz, float *nx, float *ny, float *nz)
 {
@@ -1400,31 +1454,17 @@ inline void span_gradient(__global const float *vol, const volume_t *v, float3 s
     float fz = clamp(lz - (float)iz, 0.0f, 1.0f);
     int sy = v->dim.x, sz = v->dim.x * v->dim.y;
     int b = iz * sz + (ix + sy * iy);
-    /* The cell's low corners have a neighbour below them, its high ones
-     * above them, where these hold (the other side is the cell itself). */
-    int xl = ix > 0, xh = ix + 1 < v->dim.x - 1;
-    int yl = iy > 0, yh = iy + 1 < v->dim.y - 1;
-    int zl = iz > 0, zh = iz + 1 < v->dim.z - 1;
-    float c[8];
-#pragma unroll
-    for (int cc = 0; cc < 8; ++cc) c[cc] = vol[b + (cc & 1) + ((cc >> 1) & 1) * sy + (cc >> 2) * sz];
-    float x = 0.0f, y = 0.0f, z = 0.0f;
+    cell_vertices_t cv = cell_flags(v, ix, iy, iz);
 #pragma unroll
     for (int cc = 0; cc < 8; ++cc) {
-        int dx = cc & 1, dy = (cc >> 1) & 1, dz = cc >> 2;
-        float w = (dx ? fx : 1.0f - fx) * (dy ? fy : 1.0f - fy) * (dz ? fz : 1.0f - fz);
-        int o = b + dx + dy * sy + dz * sz;
-        float gxc = dx ? vertex_diff(vol[o + (xh ? 1 : 0)], c[cc - 1], xh, sp.x)
-                       : vertex_diff(c[cc + 1], vol[o - (xl ? 1 : 0)], xl, sp.x);
-        float gyc = dy ? vertex_diff(vol[o + (yh ? sy : 0)], c[cc - 2], yh, sp.y)
-                       : vertex_diff(c[cc + 2], vol[o - (yl ? sy : 0)], yl, sp.y);
-        float gzc = dz ? vertex_diff(vol[o + (zh ? sz : 0)], c[cc - 4], zh, sp.z)
-                       : vertex_diff(c[cc + 4], vol[o - (zl ? sz : 0)], zl, sp.z);
-        x += w * gxc;
-        y += w * gyc;
-        z += w * gzc;
+        int o = b + (cc & 1) + ((cc >> 1) & 1) * sy + (cc >> 2) * sz;
+        cv.c[cc] = vol[o];
+        cv.ox[cc] = vol[o + OUTER_X(cv, cc)];
+        cv.oy[cc] = vol[o + OUTER_Y(cv, cc, sy)];
+        cv.oz[cc] = vol[o + OUTER_Z(cv, cc, sz)];
     }
-    *nx = x; *ny = y; *nz = z;
+    float3 n = cell_gradient(&cv, fx, fy, fz, sp);
+    *nx = n.x; *ny = n.y; *nz = n.z;
 }
 
 #endif
