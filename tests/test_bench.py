@@ -158,6 +158,10 @@ def test_light_counts_are_the_models_light_samples(device):
           for skip in (False, True)}
     assert 0 < sh[True].local.count_samples(sh[True].grid_t) < sh[False].local.count_samples(
         sh[False].grid_t)
+    # shadow.skip_hidden: the vertices no visible sample reads march nothing.
+    hidden = dataclasses.replace(clear, shadow=dataclasses.replace(clear.shadow, skip_hidden=True))
+    sh_h = OneBlock(device, hidden, whole_block(vol), (0.0, 1.0)).shadow
+    assert 0 < sh_h.local.count_samples(sh_h.grid_t) < sh[True].local.count_samples(sh[True].grid_t)
 
 
 def test_light_count_counts_clear_spans(device):
