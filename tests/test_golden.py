@@ -15,7 +15,11 @@ files before (measured, 1 and 4 ranks); and for common.h's own exp, expm1
 and log1p on a CPU target (within 2 ulp of float64): at most 1.2e-7; and
 for phong in spans (cl/render.cl len3, unit3, dot3, the specular power as
 common.h's own exp(s log x) on a CPU): the phong images only, at most
-5.4e-7 (1 and 4 ranks), every other image and grid to the bit.
+5.4e-7 (1 and 4 ranks), every other image and grid to the bit; and for the
+shadow lookup's grid index as one multiply per axis by (res - 1) / (hi -
+lo) instead of a division (cl/common.h shadow_lookup, 5 % of the shadow
+render): the shadow images only, at most 4.8e-7 (1 and 4 ranks), the grids
+to the bit.
 
 Bit identity is a property of one device's arithmetic: on the device that made
 the files (recorded in them) the test asks for equality to the bit; on another

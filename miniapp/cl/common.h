@@ -873,9 +873,9 @@ inline float4 sample_volume4(__global const float *vol, const volume_t *v, lanes
 /* Trilinear shadow-grid lookup (shadow_lookup), four lanes. */
 inline float4 shadow_lookup4(__global const float *grid, int4 res, float3 lo, float3 hi, lanes3_t p)
 {
-    float4 qx = (p.x - lo.x) / (hi.x - lo.x) * (float)(res.x - 1);
-    float4 qy = (p.y - lo.y) / (hi.y - lo.y) * (float)(res.y - 1);
-    float4 qz = (p.z - lo.z) / (hi.z - lo.z) * (float)(res.z - 1);
+    float4 qx = (p.x - lo.x) * ((float)(res.x - 1) / (hi.x - lo.x));
+    float4 qy = (p.y - lo.y) * ((float)(res.y - 1) / (hi.y - lo.y));
+    float4 qz = (p.z - lo.z) * ((float)(res.z - 1) / (hi.z - lo.z));
     int4 ix = clamp(convert_int4(floor(qx)), 0, res.x - 2);
     int4 iy = clamp(convert_int4(floor(qy)), 0, res.y - 2);
     int4 iz = clamp(convert_int4(floor(qz)), 0, res.z - 2);
@@ -1025,9 +1025,9 @@ inline float span_sample(__global const float *vol, const volume_t *v, float gx,
 inline float span_shadow_lookup(__global const float *grid, int4 res, float3 lo, float3 hi,
                                 float x, float y, float z)
 {
-    float qx = (x - lo.x) / (hi.x - lo.x) * (float)(res.x - 1);
-    float qy = (y - lo.y) / (hi.y - lo.y) * (float)(res.y - 1);
-    float qz = (z - lo.z) / (hi.z - lo.z) * (float)(res.z - 1);
+    float qx = (x - lo.x) * ((float)(res.x - 1) / (hi.x - lo.x));
+    float qy = (y - lo.y) * ((float)(res.y - 1) / (hi.y - lo.y));
+    float qz = (z - lo.z) * ((float)(res.z - 1) / (hi.z - lo.z));
     int ix = clamp((int)floor(qx), 0, res.x - 2);
     int iy = clamp((int)floor(qy), 0, res.y - 2);
     int iz = clamp((int)floor(qz), 0, res.z - 2);
@@ -1314,7 +1314,10 @@ inline float light_depth(__global const float *vol, const volume_t *v,
  * (MODEL.md 6); layout x fastest: index i + L (j + W k). */
 inline float shadow_lookup(__global const float *grid, int4 res, float3 lo, float3 hi, float3 p)
 {
-    float3 q = (p - lo) / (hi - lo) * convert_float3(res.xyz - 1);
+    /* The grid index: one multiply per axis by (res - 1) / (hi - lo), which
+     * a loop over samples computes once (the lookups of a ray: 5 % of the
+     * shadow render against a division per axis and sample). */
+    float3 q = (p - lo) * (convert_float3(res.xyz - 1) / (hi - lo));
     int3 i0 = clamp(convert_int3(floor(q)), (int3)(0), res.xyz - 2);
     float3 f = clamp(q - convert_float3(i0), 0.0f, 1.0f);
     /* One 64-bit base, 32-bit offsets within the cell (as sample_volume). */
