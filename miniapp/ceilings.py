@@ -49,22 +49,27 @@ def fetch_march(dev: Device, db: DeviceBlock, scene, runs: int = 3,
     fetch_march4), or one with its samples in spans vectorised along the ray
     (`spans`, fetch_spans), as the render kernels of those names."""
     name, lanes = FETCH_KERNELS[kind]
-    k = dev.kernel("bench.cl", name)
+    return _view_ceiling(dev, db, scene, dev.kernel("bench.cl", name), name, lanes, [], runs)
+
+
+def _view_ceiling(dev: Device, db: DeviceBlock, scene, k, name: str, lanes: int,
+                  mode_args: list, runs: int) -> tuple[int, float]:
+    """(samples, seconds) of a ceiling kernel over the render's rays
+    (cl/bench.cl: vol, volume, camera, mode_args, out), `lanes` rays per
+    work item, warmed for its launch shape first."""
     loc = dev.local_size(k, name, 2)
     frame = camera_frame(scene.camera)
     lo, hi = db.block.bounds()
-    rect = screen_rect(frame, lo, hi)
-    x, y, w, h = rect
+    x, y, w, h = rect = screen_rect(frame, lo, hi)
     if w == 0 or h == 0:
         return 0, 0.0
-    cam = camera_struct(frame, rect, scene.render.step, db.ratio(scene.render.step),
-                        scene.render.ambient)
+    step, ratio, amb = scene.render.step, db.ratio(scene.render.step), scene.render.ambient
+    cam = camera_struct(frame, rect, step, ratio, amb)
     out = dev.empty(8 * w * h)
-    empty = camera_struct(frame, (0, 0, 0, 0), scene.render.step, db.ratio(scene.render.step),
-                          scene.render.ambient)
-    dev.warm(k, loc, db.vol, db.volume, empty, out)
-    return _timed(dev, k, (-(-w // lanes), h), loc, [db.vol, db.volume, cam, out], out, w * h,
-                  runs)
+    dev.warm(k, loc, db.vol, db.volume, camera_struct(frame, (0, 0, 0, 0), step, ratio, amb),
+             *mode_args, out)
+    return _timed(dev, k, (-(-w // lanes), h), loc, [db.vol, db.volume, cam, *mode_args, out],
+                  out, w * h, runs)
 
 
 def _timed(dev: Device, k, size, loc, args, out, items: int, runs: int) -> tuple[int, float]:
@@ -91,19 +96,7 @@ def fetch_reads(dev: Device, db: DeviceBlock, scene, mode: str, mode_args: list,
     [spacing]), in render_spans' shape (`spans`) or one sample at a time."""
     name = f"fetch_reads_{mode}"
     k = dev.kernel("bench.cl", name, {"READ_SPANS": int(spans)})
-    loc = dev.local_size(k, name, 2)
-    frame = camera_frame(scene.camera)
-    lo, hi = db.block.bounds()
-    x, y, w, h = rect = screen_rect(frame, lo, hi)
-    if w == 0 or h == 0:
-        return 0, 0.0
-    step, ratio, amb = scene.render.step, db.ratio(scene.render.step), scene.render.ambient
-    cam = camera_struct(frame, rect, step, ratio, amb)
-    out = dev.empty(8 * w * h)
-    dev.warm(k, loc, db.vol, db.volume, camera_struct(frame, (0, 0, 0, 0), step, ratio, amb),
-             *mode_args, out)
-    return _timed(dev, k, (w, h), loc, [db.vol, db.volume, cam, *mode_args, out], out, w * h,
-                  runs)
+    return _view_ceiling(dev, db, scene, k, name, 1, mode_args, runs)
 
 
 # fetch_light's kinds (cl/bench.cl): one sample at a time, or in spans

@@ -207,7 +207,6 @@ def _rates(comm, scene, modes, dev) -> dict:
     from miniapp.shadow import ShadowVolume
     from miniapp.timing import PhaseTimer
     import numpy as np
-    import time
     d, db = _blocks(comm, scene, dev)
     out = {"bandwidth": stream_bandwidth(dev)}
     for mode in modes:
@@ -226,17 +225,8 @@ def _rates(comm, scene, modes, dev) -> dict:
         reads = _reads_ceiling(mode, dev, db, sc, sh, r)
         if reads is not None:
             ceilings["reads"] = reads
-        rt, ft, n = [], {kind: [] for kind in ceilings}, {}
-        for _ in range(3):
-            t = time.perf_counter()
-            r.render()
-            rt.append(time.perf_counter() - t)
-            for kind, ceiling in ceilings.items():
-                n[kind], secs = ceiling()
-                ft[kind].append(secs)
-        out[mode] = (comm.allreduce(r.count_samples()), comm.allreduce(statistics.median(rt)),
-                     {kind: (comm.allreduce(n[kind]), comm.allreduce(statistics.median(ft[kind])))
-                      for kind in ceilings}, r.kind)
+        secs, per = _alternating(comm, r.render, ceilings)
+        out[mode] = (comm.allreduce(r.count_samples()), secs, per, r.kind)
         if sh is not None and hasattr(sh.local, "count_samples"):
             out["light"] = _light_rates(comm, dev, db, sh)
     out["vertices"] = comm.allreduce(int(np.prod(scene.shadow.resolution)))
@@ -265,19 +255,29 @@ def _light_rates(comm, dev, db, sh) -> tuple:
     phase's seconds, timed alternating with the light ceilings (3 each,
     medians): (samples, seconds, {kind: (samples, seconds)})."""
     from miniapp.ceilings import LIGHT_KERNELS, fetch_light
+    ceilings = {kind: (lambda kind=kind: fetch_light(dev, db, sh.lights, sh.grid_t, runs=1,
+                                                     kind=kind))
+                for kind in LIGHT_KERNELS}
+    secs, per = _alternating(comm, lambda: sh.local.run(sh.grid, sh.grid_t), ceilings)
+    return comm.allreduce(sh.local.count_samples(sh.grid_t)), secs, per
+
+
+def _alternating(comm, work, ceilings, rounds: int = 3) -> tuple:
+    """`work` and each ceiling call (giving (samples, seconds)) in turn,
+    `rounds` times: work's median seconds and {kind: (samples, median
+    seconds)}, each summed over the ranks."""
     import time
-    lt, ft, n = [], {kind: [] for kind in LIGHT_KERNELS}, {}
-    for _ in range(3):
+    wt, ft, n = [], {kind: [] for kind in ceilings}, {}
+    for _ in range(rounds):
         t = time.perf_counter()
-        sh.local.run(sh.grid, sh.grid_t)
-        lt.append(time.perf_counter() - t)
-        for kind in LIGHT_KERNELS:
-            n[kind], secs = fetch_light(dev, db, sh.lights, sh.grid_t, runs=1, kind=kind)
+        work()
+        wt.append(time.perf_counter() - t)
+        for kind, ceiling in ceilings.items():
+            n[kind], secs = ceiling()
             ft[kind].append(secs)
-    return (comm.allreduce(sh.local.count_samples(sh.grid_t)),
-            comm.allreduce(statistics.median(lt)),
+    return (comm.allreduce(statistics.median(wt)),
             {kind: (comm.allreduce(n[kind]), comm.allreduce(statistics.median(ft[kind])))
-             for kind in LIGHT_KERNELS})
+             for kind in ceilings})
 
 
 def _print_rates(rates, modes, med, d, scene) -> None:
