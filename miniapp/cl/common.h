@@ -669,11 +669,12 @@ inline void owned_box(const volume_t *v, float3 *lo, float3 *hi)
  * two being exact, so it needs no fetch.  After a transparent sample a ray
  * checks the macrocell of each next sample first (empty_macrocell, one byte
  * read) and jumps over an empty one (macrocell_jump, once per macrocell):
- * it lands on the last sample at or before the macrocell's exit t1, which is
- * checked like any other (float rounding may put it on either side of the
- * face), and passes over only samples at least a step inside.  The samples
- * it passes over are transparent: the image is the one without skipping, to
- * the bit. */
+ * it lands past the macrocell's exit t1, on the first sample after the last
+ * one at or before t1 (n), where sample n lies inside the macrocell by more
+ * than its float rounding could move it (jump_past), else on sample n, which
+ * is then checked like any other (rounding may put it on either side of the
+ * face).  The samples it passes over are transparent: the image is the one
+ * without skipping, to the bit. */
 #ifndef MACRO
 #define MACRO 8
 #endif
@@ -724,9 +725,16 @@ inline int empty_macrocell(const skip_t *sk, const volume_t *v, float3 g, int3 *
 typedef struct {
     int on, last, last_super, full_end;
     float3 inv_d;
+    float inv_step;              /* 1 / step: a jump's sample index (jump_past) */
+    float err;                   /* jump_past's bound on the rounding of a position */
 } skip_state_t;
 
-inline skip_state_t skip_start(float3 d, const skip_t *sk)
+/* The ray o + t d with samples `step` apart through block v.  err: 2^-18
+ * (32 float ulps) of the largest coordinate the ray's positions in the
+ * block, their index and the macrocells' faces are made from (the ray's
+ * origin and the held box), a bound on the rounding each carries. */
+inline skip_state_t skip_start(const volume_t *v, float3 o, float3 d, float step,
+                               const skip_t *sk)
 {
     skip_state_t s;
     s.on = sk->occ != 0;                         /* the first sample: checked first */
@@ -735,43 +743,59 @@ inline skip_state_t skip_start(float3 d, const skip_t *sk)
     s.inv_d = (float3)(fabs(d.x) < FLT_MIN ? 0.0f : 1.0f / d.x,
                        fabs(d.y) < FLT_MIN ? 0.0f : 1.0f / d.y,
                        fabs(d.z) < FLT_MIN ? 0.0f : 1.0f / d.z);
+    s.inv_step = 1.0f / step;
+    float3 sp = 1.0f / v->inv_spacing.xyz;
+    float3 lo = v->origin.xyz + convert_float3(v->off.xyz) * sp;
+    float3 hi = lo + convert_float3(v->dim.xyz - 1) * sp;
+    float3 m = fmax(fabs(o), fmax(fabs(lo), fabs(hi)));
+    s.err = 0x1p-18f * fmax(m.x, fmax(m.y, m.z));
     return s;
 }
 
 /* The exit of the ray o + t d from the box [lo, hi]: clip_ray's t1, the
  * same arithmetic (each axis' far plane times the same 1 / d), without the
- * entry; a point of the box has t <= it. */
-inline float box_exit(float3 o, float3 d, float3 inv_d, float3 lo, float3 hi)
+ * entry; a point of the box has t <= it.  *ie: |1 / d| of the axis it
+ * leaves by (0 where it leaves by none). */
+inline float box_exit_axis(float3 o, float3 d, float3 inv_d, float3 lo, float3 hi, float *ie)
 {
     float3 far = select(lo, hi, d > 0.0f);
     float3 t = (far - o) * inv_d;
     t = select(t, (float3)(INFINITY), inv_d == 0.0f);
-    return fmin(t.x, fmin(t.y, t.z));
+    float te = fmin(t.x, fmin(t.y, t.z));
+    *ie = fabs(te == t.x ? inv_d.x : (te == t.y ? inv_d.y : inv_d.z));
+    return te;
+}
+
+/* Where a ray at sample k inside an empty box goes on, the box's exit te
+ * by the axis of |1 / d| ie (box_exit_axis): sample n + 1, n the last at t
+ * <= te (from te / step, which may round either way: the test below is on
+ * sample n itself), if sample n lies inside the box by more than the
+ * rounding of its position and of te could carry it across the face (s->err
+ * along that axis, so s->err ie along the ray, and 2^-20 te for te's own);
+ * else n, which is then checked.  At least k + 1. */
+inline int jump_past(const skip_state_t *s, float te, float ie, float step, int k)
+{
+    int n = (int)floor(te * s->inv_step);
+    float margin = fabs(te) * 0x1p-20f + s->err * ie;
+    return max(k + 1, (float)n * step < te - margin ? n + 1 : n);
 }
 
 /* The exit t of the ray o + t d from the box of n cells a side from held
- * cell c0 (cut at the held vertices), box_exit of its world box. */
+ * cell c0 (cut at the held vertices), box_exit_axis of its world box. */
 inline float cells_exit(const volume_t *v, int3 c0, int n, const skip_state_t *s, float3 o,
-                        float3 d)
+                        float3 d, float *ie)
 {
     float3 sp = 1.0f / v->inv_spacing.xyz;
     float3 ilo = convert_float3(v->off.xyz + c0);
     float3 ihi = fmin(ilo + (float)n, convert_float3(v->off.xyz + v->dim.xyz - 1));
-    return box_exit(o, d, s->inv_d, v->origin.xyz + ilo * sp, v->origin.xyz + ihi * sp);
+    return box_exit_axis(o, d, s->inv_d, v->origin.xyz + ilo * sp, v->origin.xyz + ihi * sp, ie);
 }
 
 /* The exit t of the ray o + t d from macrocell m. */
-inline float macrocell_exit(const volume_t *v, int3 m, const skip_state_t *s, float3 o, float3 d)
+inline float macrocell_exit(const volume_t *v, int3 m, const skip_state_t *s, float3 o, float3 d,
+                            float *ie)
 {
-    return cells_exit(v, m * MACRO, MACRO, s, o, d);
-}
-
-/* From sample k of the ray o + t d inside empty macrocell m: the sample to
- * go on from, the last one at t <= the macrocell's exit (at least k + 1). */
-inline int macrocell_jump(const volume_t *v, int3 m, const skip_state_t *s, float3 o, float3 d,
-                          float step, int k)
-{
-    return max(k + 1, (int)floor(macrocell_exit(v, m, s, o, d) / step));
+    return cells_exit(v, m * MACRO, MACRO, s, o, d, ie);
 }
 
 /* Before fetching sample k at index g: 1 if it lies in an empty macrocell
@@ -783,9 +807,11 @@ inline int skip_sample(skip_state_t *s, const skip_t *sk, const volume_t *v, flo
     if (k <= s->full_end) { s->on = 0; return 0; }   /* the occupied macrocell last seen */
     int3 m;
     int f = empty_macrocell(sk, v, g, &m);
+    float ie;
     if (f < 0) {
         s->on = 0;
-        if (sk->occ != 0) s->full_end = (int)floor(macrocell_exit(v, m, s, o, d) / step);
+        /* up to here no check: a sample a rounding beyond may be fetched */
+        if (sk->occ != 0) s->full_end = (int)floor(macrocell_exit(v, m, s, o, d, &ie) * s->inv_step);
         return 0;
     }
     if (f == s->last) {
@@ -794,11 +820,11 @@ inline int skip_sample(skip_state_t *s, const skip_t *sk, const volume_t *v, flo
         int3 S;
         int sf = empty_super(sk, m, &S);
         if (sf >= 0 && sf != s->last_super) {    /* over the whole super-macrocell */
-            float t1 = cells_exit(v, S * (SUPER * MACRO), SUPER * MACRO, s, o, d);
-            *next = max(k + 1, (int)floor(t1 / step));
+            float t1 = cells_exit(v, S * (SUPER * MACRO), SUPER * MACRO, s, o, d, &ie);
+            *next = jump_past(s, t1, ie, step, k);
             s->last_super = sf;
         } else {
-            *next = macrocell_jump(v, m, s, o, d, step, k);
+            *next = jump_past(s, macrocell_exit(v, m, s, o, d, &ie), ie, step, k);
         }
     }
     s->last = f;
@@ -905,7 +931,7 @@ inline int4 empty_macrocell4(const skip_t *sk, const volume_t *v, lanes3_t g,
     return occ == 0;
 }
 
-/* One axis of box_exit, four lanes: the far plane's t, inf where parallel. */
+/* One axis of box_exit_axis, four lanes: the far plane's t, inf where parallel. */
 inline float4 box_exit_axis4(float o, float4 d, float4 inv_d, float4 lo, float4 hi)
 {
     float4 t = (select(lo, hi, d > 0.0f) - o) * inv_d;
@@ -1195,7 +1221,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
     if (!light_run(v, o, dir, dist, step, &k0, &k1)) return 0.0f;
     float tau = 0.0f, comp = 0.0f;
     LIGHT_TAKEN_INIT;
-    skip_state_t skip = skip_start(dir, sk);
+    skip_state_t skip = skip_start(v, o, dir, step, sk);
     span_ray_t ray = span_ray(v, o, dir, step);
     SPAN_TF_POINTS(P, pts);
     for (int k = k0, next = k0; k <= k1; k = next) {
@@ -1271,7 +1297,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
     if (!light_run(v, o, dir, dist, step, &k0, &k1)) return 0.0f;
     float tau = 0.0f, comp = 0.0f;
     LIGHT_TAKEN_INIT;
-    skip_state_t skip = skip_start(dir, sk);
+    skip_state_t skip = skip_start(v, o, dir, step, sk);
     for (int k = k0, next = k0; k <= k1; k = next) {
         next = k + 1;
         if (!((float)k * step < dist)) break;

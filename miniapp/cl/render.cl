@@ -125,7 +125,7 @@ __kernel void render(RENDER_PARAMS)
         skip_t wsk = {wocc, wmdim};
 #endif
         skip_t sk = {occ, mdim};
-        skip_state_t skip = skip_start(dir, &sk);
+        skip_state_t skip = skip_start(&v, o, dir, cam.step, &sk);
         ray_acc_t acc = ray_acc_init();
 #ifdef COUNT_SAMPLES
         int nsamp = 0;                           /* miniapp-bench: samples taken */
@@ -221,7 +221,7 @@ __kernel void render_lanes(RENDER_PARAMS)
             k1[r] = (int)ceil(t1 / cam.step) + 1;
             owned_run(&v, o, dir, cam.step, k0[r], k1[r], &k0[r], &k1[r]);
         }
-        skip_state_t s = skip_start(dir, &sk);
+        skip_state_t s = skip_start(&v, o, dir, cam.step, &sk);
         d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
         id[0][r] = s.inv_d.x; id[1][r] = s.inv_d.y; id[2][r] = s.inv_d.z;
     }
@@ -346,7 +346,7 @@ __kernel void render_spans(RENDER_PARAMS)
     float4 result = (float4)(0.0f);
     if (view_run(&v, &cam, px, py, &dir, &k0, &k1)) {
         skip_t sk = {occ, mdim};
-        skip_state_t skip = skip_start(dir, &sk);
+        skip_state_t skip = skip_start(&v, o, dir, cam.step, &sk);
         ray_acc_t acc = ray_acc_init();
         span_ray_t ray = span_ray(&v, o, dir, cam.step);
 #ifndef TF_TABLE
