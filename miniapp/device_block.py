@@ -19,6 +19,7 @@ from .kernels import i4, lights_array, tf_struct, volume_struct
 
 MACRO = 8   # macrocell size in cells (cl/common.h MACRO)
 SUPER = 4   # macrocells a side of a super-macrocell (cl/common.h SUPER)
+OCC_SUPER, OCC_BOX = 1, 2   # mdim.w: what follows the macrocells (cl/common.h skip_t)
 
 
 def super_occupancy(occ: np.ndarray) -> np.ndarray:
@@ -28,6 +29,27 @@ def super_occupancy(occ: np.ndarray) -> np.ndarray:
     o = np.pad(occ, pad)
     sz, sy, sx = (n // SUPER for n in o.shape)
     return o.reshape(sz, SUPER, sy, SUPER, sx, SUPER).max(axis=(1, 3, 5)).astype(np.uint8)
+
+
+def occupied_box(occ: np.ndarray) -> np.ndarray:
+    """int32 (6,): the first and the last occupied macrocell per axis (x, y,
+    z; cl/common.h occupied_run), the bounding box of the occupied ones; (1,
+    1, 1, 0, 0, 0) if none is."""
+    nz = np.nonzero(occ)                      # (z, y, x) indices
+    if not len(nz[0]):
+        return np.array([1, 1, 1, 0, 0, 0], dtype=np.int32)
+    first = [int(nz[a].min()) for a in (2, 1, 0)]
+    last = [int(nz[a].max()) for a in (2, 1, 0)]
+    return np.array(first + last, dtype=np.int32)
+
+
+def skip_levels(occ: np.ndarray) -> np.ndarray:
+    """The bytes of the skipping buffer (cl/common.h skip_t): the
+    macrocells, their super-macrocells, then, at the next multiple of 4
+    bytes, the occupied box."""
+    levels = np.concatenate([occ.ravel(), super_occupancy(occ).ravel()]).astype(np.uint8)
+    pad = np.zeros(-len(levels) % 4, dtype=np.uint8)
+    return np.concatenate([levels, pad, occupied_box(occ).view(np.uint8)])
 
 
 def fold_ranges(values: np.ndarray, axis: int, first: np.ndarray, last: np.ndarray, fn):
@@ -207,13 +229,17 @@ class DeviceBlock:
         pts = tf_points or dev.buffer(host)
         unit = tf.unit_distance if tf.unit_distance is not None else min(block.spacing)
         transparent = skip_empty and _transparent(block, ranges, tf.points, tf_range)
-        # The macrocells, then their super-macrocells, in one buffer; mdim.w
-        # = 1 says the second level is there.
+        # The macrocells, their super-macrocells and the occupied box in one
+        # buffer (skip_levels); mdim.w says what follows the macrocells, the
+        # box only where it is smaller than the block's macrocells (else
+        # cutting rays to it would cost a clip per ray and cut nothing).
         levels, mdim, empty = None, i4((1, 1, 1)), 0.0
         if occ is not None:
-            levels = dev.buffer(np.concatenate([occ.ravel(), super_occupancy(occ).ravel()]))
+            levels = dev.buffer(skip_levels(occ))
             mdim = i4(occ.shape[::-1])
-            mdim["w"] = 1
+            box, whole = occupied_box(occ), np.array(occ.shape[::-1]) - 1
+            cuts = bool((box[:3] > 0).any() or (box[3:] < whole).any())
+            mdim["w"] = OCC_SUPER | (OCC_BOX if cuts else 0)
             empty = 1.0 - float(occ.mean())
         return cls(block, vol, _volume_t(block), pts,
                    tf_struct(n_table or len(tf.points), tf_range), levels,

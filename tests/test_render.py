@@ -216,6 +216,67 @@ def test_empty_space_skipping_changes_nothing(device, shading):
     assert np.abs(img - want).max() <= MAX_ABS
 
 
+def _ball_volume(n=(40, 36, 44), c=(22.0, 18.0, 24.0), r=3.0):
+    """numpy (nz, ny, nx): one Gaussian ball, small enough that the
+    macrocells it makes occupied lie inside the volume's on every axis."""
+    z, y, x = np.meshgrid(*(np.arange(k, dtype=np.float64) for k in n[::-1]), indexing="ij")
+    return np.exp(-((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2) / (2 * r * r))
+
+
+def test_occupied_box_bounds_the_occupied_macrocells():
+    """device_block.occupied_box: every occupied macrocell lies inside it,
+    and each of its six faces holds one (it is the bounding box); none
+    occupied gives an empty box (first > last on every axis)."""
+    from miniapp.device_block import occupied_box
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        occ = (rng.random((5, 7, 6)) < 0.08).astype(np.uint8)
+        occ[tuple(rng.integers(0, k) for k in occ.shape)] = 1
+        b = occupied_box(occ)
+        first, last = b[:3], b[3:]
+        zz, yy, xx = np.nonzero(occ)
+        pts = np.stack([xx, yy, zz], axis=1)
+        assert (pts >= first).all() and (pts <= last).all()
+        for a in range(3):
+            assert (pts[:, a] == first[a]).any() and (pts[:, a] == last[a]).any()
+    empty = occupied_box(np.zeros((3, 4, 5), np.uint8))
+    assert (empty[:3] > empty[3:]).all()
+
+
+@pytest.mark.parametrize("shading", ["none", "exact", "shadow", "phong"])
+def test_occupied_box_cut_changes_nothing(device, shading):
+    """View and light rays are cut to the occupied box (cl/common.h
+    occupied_run), which here is well inside the volume on every axis,
+    most rays missing it or grazing its faces: the image and the shadow grid
+    are bit-identical to the plain march's, and the image matches the
+    reference."""
+    from miniapp.device_block import occupancy, occupied_box
+    vol = _ball_volume()
+    c = [0.5 * (n - 1) for n in vol.shape[::-1]]
+    sc = scene_for(shading, points=SPARSE_POINTS, look_at=(22.0, 18.0, 24.0),
+                   position=(c[0] + 50, c[1] + 45, c[2] + 60), light=(c[0] - 40, c[1] + 50, c[2]),
+                   resolution=(11, 9, 10), width=48, height=40, fov=40.0)
+    box = occupied_box(occupancy(vol, SPARSE_POINTS, (0.0, 1.0)))
+    mdim = np.array([-(-(n - 1) // 8) for n in vol.shape[::-1]])
+    assert (box[:3] > 0).all() and (box[3:] < mdim - 1).all(), box
+    out = []
+    for skip in (True, False):
+        r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0), skip_empty=skip)
+        if skip:
+            from miniapp.device_block import OCC_BOX
+            assert int(r.db.mdim["w"]) & OCC_BOX, "the rays must be cut to the box"
+        if shading == "shadow":
+            r.shadow_local()
+        out.append((r.render()[1], r.read_shadow() if shading == "shadow" else None))
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    if shading == "shadow":
+        np.testing.assert_array_equal(out[0][1], out[1][1])
+    img, _ = kernel_render(device, sc, vol)
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    assert want[..., 3].max() > 0.3
+    assert np.abs(img - want).max() <= MAX_ABS
+
+
 # ---------------------------------------------------------------------------
 # Several lights, directional lights (MODEL.md 4, 5, 6)
 

@@ -689,14 +689,16 @@ inline void owned_box(const volume_t *v, float3 *lo, float3 *hi)
 
 typedef struct {
     __global const uchar *occ;   /* 0: no skipping */
-    int4 mdim;                   /* macrocells per axis; w: 1 if the coarse level follows */
+    int4 mdim;                   /* macrocells per axis; w: OCC_SUPER | OCC_BOX, what follows */
 } skip_t;
+#define OCC_SUPER 1              /* the coarse level follows the macrocells */
+#define OCC_BOX 2                /* then the occupied box (occupied_run) */
 
 /* The super-macrocell of macrocell m: *S, and its flat index if it is
  * empty, else -1 (always -1 without the coarse level). */
 inline int empty_super(const skip_t *sk, int3 m, int3 *S)
 {
-    if (!sk->mdim.w) return -1;
+    if (!(sk->mdim.w & OCC_SUPER)) return -1;
     *S = m / SUPER;                              /* m >= 0 */
     int3 sd = (sk->mdim.xyz + SUPER - 1) / SUPER;
     int f = S->x + sd.x * (S->y + sd.y * S->z);
@@ -750,6 +752,39 @@ inline skip_state_t skip_start(const volume_t *v, float3 o, float3 d, float step
     float3 m = fmax(fabs(o), fmax(fabs(lo), fabs(hi)));
     s.err = 0x1p-18f * fmax(m.x, fmax(m.y, m.z));
     return s;
+}
+
+/* The occupied box: the bounding box of the occupied macrocells, as six
+ * ints (first and last macrocell per axis; first > last: none occupied)
+ * after the two levels, at the next multiple of 4 bytes (device_block.py
+ * `occupied_box`).  Every macrocell outside it is empty, so a sample more
+ * than half a cell outside its cells (float rounding at its faces, as
+ * view_run's clip) lies in an empty macrocell: the run k0 .. k1 of the ray
+ * o + t d is cut to the samples within a step of the box so widened, and
+ * the samples cut off are transparent (the image is the same to the bit).
+ * Returns 0 if none is left.  Without the box (skip_empty off), the run as
+ * it is. */
+inline int occupied_run(const skip_t *sk, const volume_t *v, float3 o, float3 d, float step,
+                        int *k0, int *k1)
+{
+    if (sk->occ == 0 || !(sk->mdim.w & OCC_BOX)) return *k0 <= *k1;
+    int3 sd = (sk->mdim.xyz + SUPER - 1) / SUPER;
+    int at = sk->mdim.x * sk->mdim.y * sk->mdim.z + sd.x * sd.y * sd.z;
+    __global const int *box = (__global const int *)(sk->occ + ((at + 3) & ~3));
+    int3 first = (int3)(box[0], box[1], box[2]), last = (int3)(box[3], box[4], box[5]);
+    if (first.x > last.x || first.y > last.y || first.z > last.z) { *k1 = *k0 - 1; return 0; }
+    float3 sp = 1.0f / v->inv_spacing.xyz;
+    float3 ilo = convert_float3(v->off.xyz + first * MACRO) - 0.5f;
+    float3 ihi = convert_float3(min(v->off.xyz + (last + 1) * MACRO,
+                                    v->off.xyz + v->dim.xyz - 1)) + 0.5f;
+    float t0, t1;
+    if (!clip_ray(o, d, v->origin.xyz + ilo * sp, v->origin.xyz + ihi * sp, &t0, &t1)) {
+        *k1 = *k0 - 1;
+        return 0;
+    }
+    *k0 = max(*k0, (int)floor(t0 / step) - 1);
+    *k1 = min(*k1, (int)ceil(t1 / step) + 1);
+    return *k0 <= *k1;
 }
 
 /* The exit of the ray o + t d from the box [lo, hi]: clip_ray's t1, the
@@ -1218,7 +1253,8 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
                        float3 o, float3 dir, float dist, float step, float r)
 {
     int k0, k1;
-    if (!light_run(v, o, dir, dist, step, &k0, &k1)) return 0.0f;
+    if (!light_run(v, o, dir, dist, step, &k0, &k1)
+        || !occupied_run(sk, v, o, dir, step, &k0, &k1)) return 0.0f;
     float tau = 0.0f, comp = 0.0f;
     LIGHT_TAKEN_INIT;
     skip_state_t skip = skip_start(v, o, dir, step, sk);
@@ -1294,7 +1330,8 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
                        float3 o, float3 dir, float dist, float step, float r)
 {
     int k0, k1;
-    if (!light_run(v, o, dir, dist, step, &k0, &k1)) return 0.0f;
+    if (!light_run(v, o, dir, dist, step, &k0, &k1)
+        || !occupied_run(sk, v, o, dir, step, &k0, &k1)) return 0.0f;
     float tau = 0.0f, comp = 0.0f;
     LIGHT_TAKEN_INIT;
     skip_state_t skip = skip_start(v, o, dir, step, sk);

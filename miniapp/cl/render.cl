@@ -120,11 +120,11 @@ __kernel void render(RENDER_PARAMS)
     float3 dir, o = cam.eye.xyz;
     int k0, k1;
     float4 result = (float4)(0.0f);
-    if (view_run(&v, &cam, px, py, &dir, &k0, &k1)) {
+    skip_t sk = {occ, mdim};
+    if (view_run(&v, &cam, px, py, &dir, &k0, &k1) && occupied_run(&sk, &v, o, dir, cam.step, &k0, &k1)) {
 #if SHADING == 2
         skip_t wsk = {wocc, wmdim};
 #endif
-        skip_t sk = {occ, mdim};
         skip_state_t skip = skip_start(&v, o, dir, cam.step, &sk);
         ray_acc_t acc = ray_acc_init();
 #ifdef COUNT_SAMPLES
@@ -344,8 +344,8 @@ __kernel void render_spans(RENDER_PARAMS)
     float3 dir, o = cam.eye.xyz;
     int k0, k1;
     float4 result = (float4)(0.0f);
-    if (view_run(&v, &cam, px, py, &dir, &k0, &k1)) {
-        skip_t sk = {occ, mdim};
+    skip_t sk = {occ, mdim};
+    if (view_run(&v, &cam, px, py, &dir, &k0, &k1) && occupied_run(&sk, &v, o, dir, cam.step, &k0, &k1)) {
         skip_state_t skip = skip_start(&v, o, dir, cam.step, &sk);
         ray_acc_t acc = ray_acc_init();
         span_ray_t ray = span_ray(&v, o, dir, cam.step);
