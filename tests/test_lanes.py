@@ -86,6 +86,19 @@ def test_lanes_equal_one_ray_to_the_bit(device, kind, shading, skip_empty):
     assert img[..., 3].max() > 0.3
 
 
+@pytest.mark.parametrize("kind,shading", MODES)
+def test_lanes_equal_one_ray_cut_to_the_occupied_box(device, kind, shading):
+    """Rays cut to the occupied box (cl/common.h occupied_run), which lies
+    inside the volume on every axis: each kernel cuts its own rays (the
+    lanes lane by lane), and all give the one-ray kernel's bits."""
+    from test_render import _ball_volume
+    vol = _ball_volume()
+    sc = scene_for(shading, points=SPARSE_POINTS, look_at=(22.0, 18.0, 24.0),
+                   position=(70.0, 62.0, 81.0), width=41, height=35, fov=40.0,
+                   resolution=(11, 9, 10))
+    _assert_same(_both(device, sc, whole_block(vol), kind))
+
+
 @pytest.mark.parametrize("kind", KINDS, ids=KIND_IDS)
 def test_lanes_terminate_early_and_eye_inside(device, kind):
     """Opaque data and termination at 0.05: lanes stop at different

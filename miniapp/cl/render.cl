@@ -220,6 +220,7 @@ __kernel void render_lanes(RENDER_PARAMS)
             k0[r] = max(0, (int)floor(t0 / cam.step) - 1);
             k1[r] = (int)ceil(t1 / cam.step) + 1;
             owned_run(&v, o, dir, cam.step, k0[r], k1[r], &k0[r], &k1[r]);
+            occupied_run(&sk, &v, o, dir, cam.step, &k0[r], &k1[r]);
         }
         skip_state_t s = skip_start(&v, o, dir, cam.step, &sk);
         d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
