@@ -43,13 +43,13 @@ def occupied_box(occ: np.ndarray) -> np.ndarray:
     return np.array(first + last, dtype=np.int32)
 
 
-def skip_levels(occ: np.ndarray) -> np.ndarray:
+def skip_levels(occ: np.ndarray, box: np.ndarray) -> np.ndarray:
     """The bytes of the skipping buffer (cl/common.h skip_t): the
     macrocells, their super-macrocells, then, at the next multiple of 4
-    bytes, the occupied box."""
+    bytes, the occupied box (occupied_box(occ))."""
     levels = np.concatenate([occ.ravel(), super_occupancy(occ).ravel()]).astype(np.uint8)
     pad = np.zeros(-len(levels) % 4, dtype=np.uint8)
-    return np.concatenate([levels, pad, occupied_box(occ).view(np.uint8)])
+    return np.concatenate([levels, pad, box.astype(np.int32).view(np.uint8)])
 
 
 def fold_ranges(values: np.ndarray, axis: int, first: np.ndarray, last: np.ndarray, fn):
@@ -235,9 +235,9 @@ class DeviceBlock:
         # cutting rays to it would cost a clip per ray and cut nothing).
         levels, mdim, empty = None, i4((1, 1, 1)), 0.0
         if occ is not None:
-            levels = dev.buffer(skip_levels(occ))
-            mdim = i4(occ.shape[::-1])
             box, whole = occupied_box(occ), np.array(occ.shape[::-1]) - 1
+            levels = dev.buffer(skip_levels(occ, box))
+            mdim = i4(occ.shape[::-1])
             cuts = bool((box[:3] > 0).any() or (box[3:] < whole).any())
             mdim["w"] = OCC_SUPER | (OCC_BOX if cuts else 0)
             empty = 1.0 - float(occ.mean())

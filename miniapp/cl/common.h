@@ -668,7 +668,7 @@ inline void owned_box(const volume_t *v, float3 *lo, float3 *hi)
  * off) lies inside macrocell floor(l / MACRO), the division by a power of
  * two being exact, so it needs no fetch.  After a transparent sample a ray
  * checks the macrocell of each next sample first (empty_macrocell, one byte
- * read) and jumps over an empty one (macrocell_jump, once per macrocell):
+ * read) and jumps over an empty one (jump_past, once per macrocell):
  * it lands past the macrocell's exit t1, on the first sample after the last
  * one at or before t1 (n), where sample n lies inside the macrocell by more
  * than its float rounding could move it (jump_past), else on sample n, which
