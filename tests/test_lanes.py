@@ -339,3 +339,34 @@ def test_render_kernel_choice_and_span_defines():
     assert span_defines(exact_tf, cpu) == {"SPAN_DEPTH": SPAN_DEPTH, "TF_POINTS": len(POINTS)}
     assert span_defines(_variant(exact_tf, "auto", table=256), cpu) == {"SPAN_DEPTH": SPAN_DEPTH}
     assert span_defines(exact_tf, gpu) == {}
+
+
+@pytest.mark.parametrize("lights", ["point", "directional"])
+def test_sweep_skips_segments_outside_the_occupied_box(device, lights):
+    """The sweep takes no sample of a segment outside the occupied box
+    (cl/shadow_sweep.cl segment_clear), which here lies inside the volume on
+    every axis: sweep_level's and sweep_lanes' grids are the bits of the
+    sweep with skip_empty off, which samples every segment."""
+    from miniapp.device_block import OCC_BOX
+    from miniapp.kernels import scene_defines
+    from miniapp.shadow.local import LOCAL_METHODS
+    from test_render import _ball_volume
+    vol = _ball_volume()
+    light = ([dict(position=(-20.0, 60.0, 10.0))] if lights == "point"
+             else [dict(direction=(0.5, -1.0, 0.3))])
+    sc = scene_for("shadow", points=SPARSE_POINTS, look_at=(22.0, 18.0, 24.0), width=9, height=9,
+                   position=(70.0, 62.0, 81.0), lights=light, resolution=(11, 9, 10))
+    sc = dataclasses.replace(sc, shadow=dataclasses.replace(sc.shadow, method="sweep"))
+    grids = {}
+    for skip in (True, False):
+        r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0), skip_empty=skip)
+        assert bool(int(r.db.mdim["w"]) & OCC_BOX) == skip
+        for name, defines in (("level", scene_defines(sc)), ("lanes", scene_defines(sc, device.device))):
+            r.shadow.local = LOCAL_METHODS["sweep"](device, r.db, r.shadow.lights, defines,
+                                                   sc.shadow)
+            r.shadow_local()
+            grids[name, skip] = r.read_shadows()
+    want = grids["level", False]
+    assert (want < 0.9).any() and (want == 1.0).any()
+    for key, g in grids.items():
+        assert np.array_equal(g.view(np.uint32), want.view(np.uint32)), (key, np.abs(g - want).max())

@@ -757,34 +757,59 @@ inline skip_state_t skip_start(const volume_t *v, float3 o, float3 d, float step
 /* The occupied box: the bounding box of the occupied macrocells, as six
  * ints (first and last macrocell per axis; first > last: none occupied)
  * after the two levels, at the next multiple of 4 bytes (device_block.py
- * `occupied_box`).  Every macrocell outside it is empty, so a sample more
- * than half a cell outside its cells (float rounding at its faces, as
- * view_run's clip) lies in an empty macrocell: the run k0 .. k1 of the ray
- * o + t d is cut to the samples within a step of the box so widened, and
- * the samples cut off are transparent (the image is the same to the bit).
- * Returns 0 if none is left.  Without the box (skip_empty off), the run as
- * it is. */
-inline int occupied_run(const skip_t *sk, const volume_t *v, float3 o, float3 d, float step,
-                        int *k0, int *k1)
+ * `occupied_box`).  Every macrocell outside it is empty, so a point of the
+ * held block more than half a cell outside its cells (float rounding at its
+ * faces, as view_run's clip) lies in an empty macrocell and samples
+ * transparent.  occupied_world_box: that box so widened, in world
+ * coordinates (*lo > *hi on every axis where none is occupied); 0 where
+ * there is none to cut to (skip_empty off, or the box is the block's). */
+inline int occupied_world_box(const skip_t *sk, const volume_t *v, float3 *lo, float3 *hi)
 {
-    if (sk->occ == 0 || !(sk->mdim.w & OCC_BOX)) return *k0 <= *k1;
+    if (sk->occ == 0 || !(sk->mdim.w & OCC_BOX)) return 0;
     int3 sd = (sk->mdim.xyz + SUPER - 1) / SUPER;
     int at = sk->mdim.x * sk->mdim.y * sk->mdim.z + sd.x * sd.y * sd.z;
     __global const int *box = (__global const int *)(sk->occ + ((at + 3) & ~3));
     int3 first = (int3)(box[0], box[1], box[2]), last = (int3)(box[3], box[4], box[5]);
-    if (first.x > last.x || first.y > last.y || first.z > last.z) { *k1 = *k0 - 1; return 0; }
+    if (first.x > last.x || first.y > last.y || first.z > last.z) {
+        *lo = (float3)(INFINITY);
+        *hi = (float3)(-INFINITY);
+        return 1;
+    }
     float3 sp = 1.0f / v->inv_spacing.xyz;
     float3 ilo = convert_float3(v->off.xyz + first * MACRO) - 0.5f;
     float3 ihi = convert_float3(min(v->off.xyz + (last + 1) * MACRO,
                                     v->off.xyz + v->dim.xyz - 1)) + 0.5f;
+    *lo = v->origin.xyz + ilo * sp;
+    *hi = v->origin.xyz + ihi * sp;
+    return 1;
+}
+
+/* The run k0 .. k1 of the ray o + t d cut to the samples within a step of
+ * the occupied world box: those cut off are transparent (the image is the
+ * same to the bit); the samples a run may hold outside the held block are
+ * not owned, never taken.  Returns 0 if none is left. */
+inline int occupied_run(const skip_t *sk, const volume_t *v, float3 o, float3 d, float step,
+                        int *k0, int *k1)
+{
+    float3 lo, hi;
+    if (!occupied_world_box(sk, v, &lo, &hi)) return *k0 <= *k1;
     float t0, t1;
-    if (!clip_ray(o, d, v->origin.xyz + ilo * sp, v->origin.xyz + ihi * sp, &t0, &t1)) {
+    if (!(lo.x <= hi.x && clip_ray(o, d, lo, hi, &t0, &t1))) {
         *k1 = *k0 - 1;
         return 0;
     }
     *k0 = max(*k0, (int)floor(t0 / step) - 1);
     *k1 = min(*k1, (int)ceil(t1 / step) + 1);
     return *k0 <= *k1;
+}
+
+/* 1 if the segment a - b of the held block lies outside the box [lo, hi]
+ * (occupied_world_box): every point of it samples transparent. */
+inline int segment_outside(float3 lo, float3 hi, float3 a, float3 b)
+{
+    float3 smin = fmin(a, b), smax = fmax(a, b);
+    return smax.x < lo.x || smax.y < lo.y || smax.z < lo.z
+        || smin.x > hi.x || smin.y > hi.y || smin.z > hi.z;
 }
 
 /* The exit of the ray o + t d from the box [lo, hi]: clip_ray's t1, the

@@ -85,6 +85,16 @@ inline float segment_depth(__global const float *vol, const volume_t *v,
     return tau;
 }
 
+/* 1 if the segment x - t dir, t in [0, len], lies outside the box [lo,
+ * hi] (occupied_world_box): it is inside the grid, so inside the held
+ * block, and every sample of it is transparent. */
+inline int segment_clear(float3 lo, float3 hi, float x, float y, float z, float dx, float dy,
+                         float dz, float len)
+{
+    float3 a = (float3)(x, y, z);
+    return segment_outside(lo, hi, a, a - len * (float3)(dx, dy, dz));
+}
+
 /* What vertex idx of this launch needs (sweep_level, sweep_lanes):
  * SWEEP_ONE, T = 1 (no light ray: the vertex is the light, or not past a
  * directional light's plane); SWEEP_DIRECT, marched directly
@@ -245,12 +255,19 @@ __kernel void sweep_level(SWEEP_PARAMS)
     int kind = sweep_setup(vol, &v, tf_pts, &tf, &light, &grid, level_axes, first, idx, &x, &dir,
                            &len, cm, cw, &nc, &has_extra, &extra);
     float T = 1.0f;
+    skip_t sk = {occ, mdim};
+    float3 blo, bhi;
+    /* a segment outside the occupied box samples transparent: tau 0, the
+     * sum's own value with no sample taken (segment_clear) */
+    int clear = occupied_world_box(&sk, &v, &blo, &bhi)
+                && segment_clear(blo, bhi, x.x, x.y, x.z, dir.x, dir.y, dir.z, len);
     if (kind == SWEEP_FACE) {
-        T = sweep_face(transmittance, cm, cw, nc) * exp(-segment_depth(vol, &v, tf_pts, &tf, x, dir, len, light.step,
-                                     light.step / light.r));
+        T = sweep_face(transmittance, cm, cw, nc)
+          * exp(-(clear ? 0.0f : segment_depth(vol, &v, tf_pts, &tf, x, dir, len, light.step,
+                                               light.step / light.r)));
     } else if (kind == SWEEP_EXIT) {
-        float tau = segment_depth(vol, &v, tf_pts, &tf, x, dir, len, light.step,
-                                  light.step / light.r);
+        float tau = clear ? 0.0f : segment_depth(vol, &v, tf_pts, &tf, x, dir, len, light.step,
+                                                 light.step / light.r);
         if (has_extra) tau += extra;
         T = exp(-tau);
     } else if (kind == SWEEP_DIRECT) {
@@ -429,6 +446,9 @@ __kernel void sweep_lanes(SWEEP_PARAMS)
     float tau[SWEEP_LANES], comp[SWEEP_LANES];
     int nmax = 0;
     float unit = light.step / light.r;
+    skip_t sk = {occ, mdim};
+    float3 blo, bhi;
+    int cut = occupied_world_box(&sk, &v, &blo, &bhi);
     float lens[SWEEP_LANES];
     int fast[SWEEP_LANES];
 #pragma clang loop unroll(disable)
@@ -457,6 +477,9 @@ __kernel void sweep_lanes(SWEEP_PARAMS)
         /* segment_depth's n equal parts of the segment, their opacity
          * corrected for their length */
         int seg = kind[q] == SWEEP_FACE || kind[q] == SWEEP_EXIT;
+        /* a segment outside the occupied box samples transparent: tau 0,
+         * the sum's own value with no sample taken (segment_clear) */
+        seg = seg && !(cut && segment_clear(blo, bhi, px[q], py[q], pz[q], dx[q], dy[q], dz[q], len));
         n[q] = seg ? max(1, (int)ceil(len / light.step)) : 0;
         h[q] = seg ? len / (float)n[q] : 0.0f;
         r[q] = h[q] / unit;
