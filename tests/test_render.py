@@ -250,7 +250,7 @@ def test_occupied_box_cut_changes_nothing(device, shading):
     most rays missing it or grazing its faces: the image and the shadow grid
     are bit-identical to the plain march's, and the image matches the
     reference."""
-    from miniapp.device_block import occupancy, occupied_box
+    from miniapp.device_block import OCC_BOX, occupancy, occupied_box
     vol = _ball_volume()
     c = [0.5 * (n - 1) for n in vol.shape[::-1]]
     sc = scene_for(shading, points=SPARSE_POINTS, look_at=(22.0, 18.0, 24.0),
@@ -263,7 +263,6 @@ def test_occupied_box_cut_changes_nothing(device, shading):
     for skip in (True, False):
         r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0), skip_empty=skip)
         if skip:
-            from miniapp.device_block import OCC_BOX
             assert int(r.db.mdim["w"]) & OCC_BOX, "the rays must be cut to the box"
         if shading == "shadow":
             r.shadow_local()

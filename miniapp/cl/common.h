@@ -754,6 +754,18 @@ inline skip_state_t skip_start(const volume_t *v, float3 o, float3 d, float step
     return s;
 }
 
+/* The world box of the held cells c0 .. c1 - 1 (counted from the held
+ * block's first vertex; cut at its last vertex), widened by w cells a side:
+ * a macrocell's, a super-macrocell's (cells_exit) or the occupied box's. */
+inline void cells_box(const volume_t *v, int3 c0, int3 c1, float w, float3 *lo, float3 *hi)
+{
+    float3 sp = 1.0f / v->inv_spacing.xyz;
+    float3 ilo = convert_float3(v->off.xyz + c0) - w;
+    float3 ihi = convert_float3(min(v->off.xyz + c1, v->off.xyz + v->dim.xyz - 1)) + w;
+    *lo = v->origin.xyz + ilo * sp;
+    *hi = v->origin.xyz + ihi * sp;
+}
+
 /* The occupied box: the bounding box of the occupied macrocells, as six
  * ints (first and last macrocell per axis; first > last: none occupied)
  * after the two levels, at the next multiple of 4 bytes (device_block.py
@@ -775,12 +787,7 @@ inline int occupied_world_box(const skip_t *sk, const volume_t *v, float3 *lo, f
         *hi = (float3)(-INFINITY);
         return 1;
     }
-    float3 sp = 1.0f / v->inv_spacing.xyz;
-    float3 ilo = convert_float3(v->off.xyz + first * MACRO) - 0.5f;
-    float3 ihi = convert_float3(min(v->off.xyz + (last + 1) * MACRO,
-                                    v->off.xyz + v->dim.xyz - 1)) + 0.5f;
-    *lo = v->origin.xyz + ilo * sp;
-    *hi = v->origin.xyz + ihi * sp;
+    cells_box(v, first * MACRO, (last + 1) * MACRO, 0.5f, lo, hi);
     return 1;
 }
 
@@ -845,10 +852,9 @@ inline int jump_past(const skip_state_t *s, float te, float ie, float step, int 
 inline float cells_exit(const volume_t *v, int3 c0, int n, const skip_state_t *s, float3 o,
                         float3 d, float *ie)
 {
-    float3 sp = 1.0f / v->inv_spacing.xyz;
-    float3 ilo = convert_float3(v->off.xyz + c0);
-    float3 ihi = fmin(ilo + (float)n, convert_float3(v->off.xyz + v->dim.xyz - 1));
-    return box_exit_axis(o, d, s->inv_d, v->origin.xyz + ilo * sp, v->origin.xyz + ihi * sp, ie);
+    float3 lo, hi;
+    cells_box(v, c0, c0 + n, 0.0f, &lo, &hi);
+    return box_exit_axis(o, d, s->inv_d, lo, hi, ie);
 }
 
 /* The exit t of the ray o + t d from macrocell m. */

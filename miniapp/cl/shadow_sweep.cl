@@ -88,11 +88,9 @@ inline float segment_depth(__global const float *vol, const volume_t *v,
 /* 1 if the segment x - t dir, t in [0, len], lies outside the box [lo,
  * hi] (occupied_world_box): it is inside the grid, so inside the held
  * block, and every sample of it is transparent. */
-inline int segment_clear(float3 lo, float3 hi, float x, float y, float z, float dx, float dy,
-                         float dz, float len)
+inline int segment_clear(float3 lo, float3 hi, float3 x, float3 dir, float len)
 {
-    float3 a = (float3)(x, y, z);
-    return segment_outside(lo, hi, a, a - len * (float3)(dx, dy, dz));
+    return segment_outside(lo, hi, x, x - len * dir);
 }
 
 /* What vertex idx of this launch needs (sweep_level, sweep_lanes):
@@ -259,8 +257,8 @@ __kernel void sweep_level(SWEEP_PARAMS)
     float3 blo, bhi;
     /* a segment outside the occupied box samples transparent: tau 0, the
      * sum's own value with no sample taken (segment_clear) */
-    int clear = occupied_world_box(&sk, &v, &blo, &bhi)
-                && segment_clear(blo, bhi, x.x, x.y, x.z, dir.x, dir.y, dir.z, len);
+    int clear = (kind == SWEEP_FACE || kind == SWEEP_EXIT) && occupied_world_box(&sk, &v, &blo, &bhi)
+                && segment_clear(blo, bhi, x, dir, len);
     if (kind == SWEEP_FACE) {
         T = sweep_face(transmittance, cm, cw, nc)
           * exp(-(clear ? 0.0f : segment_depth(vol, &v, tf_pts, &tf, x, dir, len, light.step,
@@ -479,7 +477,8 @@ __kernel void sweep_lanes(SWEEP_PARAMS)
         int seg = kind[q] == SWEEP_FACE || kind[q] == SWEEP_EXIT;
         /* a segment outside the occupied box samples transparent: tau 0,
          * the sum's own value with no sample taken (segment_clear) */
-        seg = seg && !(cut && segment_clear(blo, bhi, px[q], py[q], pz[q], dx[q], dy[q], dz[q], len));
+        seg = seg && !(cut && segment_clear(blo, bhi, (float3)(px[q], py[q], pz[q]),
+                                            (float3)(dx[q], dy[q], dz[q]), len));
         n[q] = seg ? max(1, (int)ceil(len / light.step)) : 0;
         h[q] = seg ? len / (float)n[q] : 0.0f;
         r[q] = h[q] / unit;
