@@ -36,6 +36,28 @@ def stream_bandwidth(dev: Device, nbytes: int = 64 << 20, runs: int = 5) -> floa
     return 2.0 * 16 * n / statistics.median(times)
 
 
+SPIN_STEPS = 4096      # multiply-adds per work item and launch of cl/bench.cl spin
+
+
+def warm_up(dev: Device, seconds: float) -> int:
+    """Keep every compute unit of `dev` busy for at least `seconds` with
+    arithmetic alone (cl/bench.cl spin: no memory traffic, nothing read or
+    kept), launch after launch; returns the launches made (at least one).
+    miniapp-bench --warm-up: a CPU that has just been idle runs the next
+    phase slower (its clock, not its caches: reports/performance/README.md,
+    ninth session), which weighs most on the shortest phases."""
+    k = dev.kernel("bench.cl", "spin")
+    loc = dev.local_size(k, "spin", 1)
+    items = 4 * int(dev.device.max_compute_units) * int(loc[0])
+    out = dev.empty(8)
+    launches, t0 = 0, time.perf_counter()
+    while launches == 0 or time.perf_counter() - t0 < seconds:
+        dev.launch(k, (items,), loc, out, np.int32(SPIN_STEPS))
+        dev.queue.finish()
+        launches += 1
+    return launches
+
+
 # fetch_march's kinds: the kernel and the rays per work item (cl/bench.cl)
 FETCH_KERNELS = {"ray": ("fetch_march", 1), "lanes": ("fetch_march4", 4),
                  "spans": ("fetch_spans", 1)}

@@ -39,6 +39,7 @@ DEFAULTS: dict[str, tuple[int, int, int]] = {
     "fetch_light": (8, 8, 1),
     "fetch_light_spans": (8, 8, 1),
     "stream_copy": (64, 1, 1),
+    "spin": (64, 1, 1),
 }
 
 # What --tune tries per kernel (2D kernels ignore z).

@@ -312,3 +312,51 @@ def test_tune_remembers_one_candidate_per_kernel(tmp_path, monkeypatch, capsys):
     dev = open_device()
     k = dev.kernel("render.cl", name, {"SHADING": 1, "TF_TABLE": 1})   # builds every render kernel
     assert dev.local_size(k, name, 2) == tuple(entry[name])[:2]
+
+
+def test_warm_up_keeps_the_device_busy_at_least_that_long(device):
+    """ceilings.warm_up launches cl/bench.cl spin until its seconds have
+    passed (one launch at least, even for 0 s), and spin writes nothing: its
+    chain of multiply-adds stays positive, so the buffer keeps its bytes."""
+    import time
+    import pyopencl as cl
+    from miniapp import ceilings
+    t = time.perf_counter()
+    assert ceilings.warm_up(device, 0.0) == 1
+    n = ceilings.warm_up(device, 0.05)
+    assert n >= 1 and time.perf_counter() - t >= 0.05
+    k = device.kernel("bench.cl", "spin")
+    out = device.buffer(np.full(4, 7.0, np.float32))
+    device.launch(k, (256,), (64,), out, np.int32(ceilings.SPIN_STEPS))
+    got = np.empty(4, np.float32)
+    cl.enqueue_copy(device.queue, got, out)
+    device.queue.finish()
+    assert np.array_equal(got, np.full(4, 7.0, np.float32))
+
+
+def test_bench_warms_up_before_every_run(monkeypatch, capsys):
+    """miniapp-bench --warm-up S: ceilings.warm_up(S) on the run's device
+    before each of the --runs runs of every mode and variant, and the
+    report says so; a negative S is refused."""
+    from pathlib import Path
+    from miniapp import ceilings
+    from miniapp.drivers import bench
+    calls = []
+    real = ceilings.warm_up
+
+    def counting(dev, seconds):
+        calls.append(seconds)
+        return real(dev, seconds)
+
+    monkeypatch.setattr(ceilings, "warm_up", counting)
+    scene = str(Path(__file__).resolve().parents[1] / "inputs" / "default.toml")
+    small = ["--set", "camera.width=32", "--set", "camera.height=32",
+             "--set", "shadow.resolution=[8,8,8]"]
+    assert bench.main([scene, *small, "--modes", "none", "shadow", "--runs", "2",
+                       "--vs", "shadow.method=sweep", "--no-ceilings",
+                       "--warm-up", "0.01"]) == 0
+    out = capsys.readouterr().out
+    assert calls == [0.01] * (2 * 2 * 2)          # modes x runs x variants
+    assert "each run after 0.01 s of --warm-up" in out
+    with pytest.raises(SystemExit):
+        bench.main([scene, "--warm-up", "-1"])

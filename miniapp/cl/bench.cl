@@ -20,6 +20,19 @@ __kernel void stream_copy(__global const float4 *in, __global float4 *out, int n
     if (i < n) out[i] = in[i];
 }
 
+/* spin: arithmetic alone, no memory traffic (ceilings.py warm_up): a
+ * dependent chain of n multiply-adds per work item, converging to 1000
+ * from any start >= 0; out[0] is written only if x is not positive (never:
+ * the write keeps the loop from being optimised away).  It keeps the compute units
+ * busy, so that a timed phase after it does not run on a processor that
+ * has just been idle (reports/performance/README.md, ninth session). */
+__kernel void spin(__global float *out, int n)
+{
+    float x = (float)get_global_id(0);
+    for (int i = 0; i < n; ++i) x = mad(x, 0.999f, 1.0f);
+    if (!(x > 0.0f)) out[0] = x;
+}
+
 /* Pixel (px, py)'s view ray (MODEL.md 3) and its samples k0 .. k1 inside
  * the owned box (no slack and no ownership test: a ceiling, not a render);
  * 0 if the ray misses. */

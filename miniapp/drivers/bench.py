@@ -5,6 +5,7 @@
     miniapp-bench inputs/default.toml --devices 0:0 1:0      # two devices, alternating
     miniapp-bench inputs/default.toml --modes shadow --vs shadow.method=sweep   # two variants
     miniapp-bench inputs/default.toml --tune                 # pick and remember group shapes
+    miniapp-bench inputs/default.toml --warm-up 0.2          # each run after 0.2 s of arithmetic
 
 Each mode is run --runs times in one process, side by side (kernels built
 once per device, so `build` is the first run's and is reported apart, as is
@@ -56,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vs", nargs="+", metavar="KEY=VALUE",
                    help="a second variant of the scene (these overrides on top), runs "
                         "alternating with the first on the same device; reports first / second")
+    p.add_argument("--warm-up", type=float, default=0.0, metavar="SECONDS",
+                   help="before every run, keep the device busy this long with arithmetic "
+                        "alone (ceilings.warm_up), so that no run starts on a processor that "
+                        "has just been idle; default 0: none")
     p.add_argument("--no-ceilings", action="store_true", help="skip the ceilings and rates")
     p.add_argument("--tune", action="store_true",
                    help="time the candidate work-group shapes of render and shadow_local "
@@ -77,6 +82,8 @@ def main(argv=None) -> int:
     if args.devices and args.vs:
         p.error("--devices and --vs: one comparison at a time")
     devices = args.devices or [args.device] * (2 if args.vs else 1)
+    if not (args.warm_up >= 0.0 and math.isfinite(args.warm_up)):
+        p.error("--warm-up: seconds >= 0")
     try:
         scene = load_scene(args.scene, args.overrides)
         scenes = [scene] + ([load_scene(args.scene, args.overrides + args.vs)] if args.vs else [])
@@ -99,6 +106,7 @@ def main(argv=None) -> int:
 def _measure(args, comm, scenes, devices):
     """Every mode, run after run, the devices (or variants) alternating:
     per (variant, mode) the slowest rank's seconds per column, run by run."""
+    from miniapp.ceilings import warm_up
     from miniapp.pipeline import RunOptions, run
     from miniapp.timing import append_csv
     table: dict[tuple[int, str], dict[str, list[float]]] = {}
@@ -108,6 +116,9 @@ def _measure(args, comm, scenes, devices):
         for i in range(args.runs):
             for d, sel in enumerate(devices):
                 sc = replace(scenes[d], render=replace(scenes[d].render, shading=mode))
+                if args.warm_up > 0:
+                    opened[d] = opened[d] or _open(comm, sel or sc.device)
+                    warm_up(opened[d], args.warm_up)
                 # Two frames: frame 0 pays for the set-up, frame 1 does not.
                 res = run(sc, comm, RunOptions(device=sel, opened=opened[d], repeat=2))
                 names[d], opened[d] = res.device, res.opened
@@ -119,6 +130,13 @@ def _measure(args, comm, scenes, devices):
                 for ph, v in _slowest(res.records, first_run=i == 0).items():
                     per.setdefault(ph, []).append(v)
     return table, names, opened
+
+
+def _open(comm, select):
+    """The device a run would open on this rank (pipeline.plan's choice)."""
+    from miniapp.device import open_device, pick_device
+    from miniapp.pipeline import _node_rank, agree
+    return open_device(device=agree(comm, pick_device, select, _node_rank(comm)))
 
 
 def _slowest(records, first_run: bool) -> dict[str, float]:
@@ -151,7 +169,8 @@ def _report(args, scene, table, names, rates, ndevices) -> None:
           f"skip_empty {scene.render.skip_empty}, termination {scene.render.termination}); "
           f"median of {args.runs} runs, slowest rank, seconds; (JIT): the first run, whose "
           f"build compiles the kernels; build, first frame: the later runs' (programs kept); "
-          f"render, composite, later frame: frame 1 of each run (frame 0 pays the set-up)")
+          f"render, composite, later frame: frame 1 of each run (frame 0 pays the set-up)"
+          + (f"; each run after {args.warm_up:g} s of --warm-up" if args.warm_up > 0 else ""))
     cols = ["build (JIT)", "build", "first frame (JIT)", "first frame", *PHASES, "later frame"]
     med = {}
     for d, name in enumerate(names):
