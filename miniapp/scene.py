@@ -111,6 +111,7 @@ class ShadowSpec:
     traversal: str = "block-walk"
     method: str = "march"                 # local phase: march (the paper's) or sweep
     sweep_span: int = 2                   # sweep: grid planes per step back (cl/shadow_sweep.cl)
+    sweep_step: float = 2.0               # sweep: segment samples at most this x light.step apart
     skip_hidden: bool = False             # march: no light ray for a vertex no visible sample
                                           # reads (NaN there; docs/performance.md 1)
 
@@ -423,7 +424,8 @@ _SECTIONS: dict[str, Section] = {
         "exchange": _opt("choice", choices=EXCHANGE_MODES),
         "traversal": _opt("choice", choices=TRAVERSALS),
         "method": _opt("choice", choices=SHADOW_METHODS),
-        "sweep_span": _opt("int", _pixels), "skip_hidden": _opt("bool")}),
+        "sweep_span": _opt("int", _pixels), "sweep_step": _opt("float", _positive),
+        "skip_hidden": _opt("bool")}),
     "phong": Section(PhongSpec, {
         "diffuse": _opt("float", _non_negative), "specular": _opt("float", _non_negative),
         "shininess": _opt("float", _non_negative)}, optional=True),

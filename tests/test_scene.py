@@ -430,6 +430,7 @@ BAD = [
     ("skip-empty-string", [("render.skip_empty", "yes")], "render.skip_empty"),
     ("shadow-method-unknown", [("shadow.method", "raytrace")], "shadow.method"),
     ("sweep-span-zero", [("shadow.sweep_span", 0)], "shadow.sweep_span"),
+    ("sweep-step-zero", [("shadow.sweep_step", 0)], "shadow.sweep_step"),
     ("tf-table-one", [("transfer_function.table", 1)], "transfer_function.table"),
     ("render-kernel-unknown", [("render.kernel", "simd")], "render.kernel"),
     ("render-kernel-lanes-no-table", [("render.kernel", "lanes")], "render.kernel"),
@@ -548,6 +549,7 @@ BAD_MESSAGES = {
     'skip-empty-string': "render.skip_empty: must be true or false, got 'yes'",
     'shadow-method-unknown': "shadow.method: must be one of march, sweep, got 'raytrace'",
     'sweep-span-zero': 'shadow.sweep_span: must be >= 1, got 0',
+    'sweep-step-zero': 'shadow.sweep_step: must be > 0, got 0.0',
     'tf-table-one': 'transfer_function.table: must be 0 or >= 2, got 1',
     'render-kernel-unknown': "render.kernel: must be one of auto, ray, lanes, spans, got 'simd'",
     'render-kernel-lanes-no-table': 'render.kernel: lanes is built for transfer_function.table > 0 '
@@ -1010,9 +1012,9 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     assert ("camera", "fov") in covered and ("device", None) in covered
     expected = sum(len(dataclasses.fields(spec.cls)) if spec.cls else 1
                    for spec in S._SECTIONS.values())
-    assert len(covered) == expected == 36      # 25 + light direction, intensity + composite method, radix
-    #   + render skip_empty, termination, kernel + shadow method, sweep_span, skip_hidden
-    #   + transfer_function table
+    assert len(covered) == expected == 37      # 25 + light direction, intensity + composite method, radix
+    #   + render skip_empty, termination, kernel + shadow method, sweep_span, sweep_step,
+    #   skip_hidden + transfer_function table
 
 
 @pytest.mark.parametrize("override", [
@@ -1021,7 +1023,8 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     "light.position=[-100, 250, 61]", "light.step=0.25", "shadow.resolution=[64, 64, 65]",
     "shadow.exchange=allgather", "shadow.traversal=all-domains",
     "render.skip_empty=false", "render.termination=0.001", "render.termination=0",
-    "shadow.method=sweep", "shadow.sweep_span=4", "shadow.skip_hidden=true",
+    "shadow.method=sweep", "shadow.sweep_span=4", "shadow.sweep_step=3",
+    "shadow.skip_hidden=true",
     "transfer_function.table=1024",
     "transfer_function.range=auto", "transfer_function.unit_distance=2",
     "transfer_function.points=[[0, 0, 0, 0, 0], [1, 1, 1, 1, 0.7]]",
@@ -1040,7 +1043,7 @@ KNOWN_NAMES = sorted({"volume", "transfer_function", "camera", "render", "light"
                       "phong", "device", "file", "dataset", "origin", "spacing", "range",
                       "unit_distance", "points", "position", "look_at", "up", "fov", "width",
                       "height", "shading", "step", "ambient", "resolution", "exchange",
-                      "traversal", "method", "sweep_span", "skip_hidden", "table", "skip_empty", "termination", "diffuse", "specular", "shininess", "select"})
+                      "traversal", "method", "sweep_span", "sweep_step", "skip_hidden", "table", "skip_empty", "termination", "diffuse", "specular", "shininess", "select"})
 KNOWN_WORDS = [*SHADING_MODES, "auto", *EXCHANGE_MODES, *TRAVERSALS, "0:0", "", "/data", "x.h5"]
 
 _text = st.text(st.characters(exclude_categories=("Cs",)), max_size=12)

@@ -37,13 +37,16 @@ def _grids(device, light, span=4, res=(16, 16, 16), table=0):
     return out, exact
 
 
-# |T - exact T| over the 16^3 vertices, sweep_span 4, the default (max / 99th
-# percentile / mean), measured; the bounds are 1.5x.  The march takes the model's own light
-# samples: float rounding only (measured < 1e-6).  The sweep interpolates T in
-# a grid plane every fourth plane along the ray and samples the segment
-# between at its own points: a smoothing of sharp shadow edges.
-SWEEP_MEASURED = {"outside": (0.0731, 0.0419, 0.00473), "inside": (0.0667, 0.0611, 0.00687),
-                  "axis": (0.0703, 0.0421, 0.00636)}
+# |T - exact T| over the 16^3 vertices, sweep_span 4 and the default
+# sweep_step 2 (max / 99th percentile / mean), measured; the bounds are 1.5x.
+# The march takes the model's own light samples: float rounding only
+# (measured < 1e-6).  The sweep interpolates T in a grid plane every fourth
+# plane along the ray and samples the segment between at its own points,
+# at most two light steps apart: a smoothing of sharp shadow edges.  (With
+# sweep_step 1 the maxima were 0.0731, 0.0667, 0.0703; the 99th percentiles
+# and means within 4 % of these.)
+SWEEP_MEASURED = {"outside": (0.0890, 0.0421, 0.00476), "inside": (0.0682, 0.0609, 0.00663),
+                  "axis": (0.0735, 0.0423, 0.00640)}
 
 
 @pytest.mark.parametrize("light", list(LIGHTS))
@@ -79,8 +82,9 @@ def test_sweep_with_the_table_near_exact_transmittance(device, light):
 
 
 # sweep_span 4 on this small scene, where the march is nearly exact (58 and
-# 68 dB): measured 58.99 / 68.06 dB against the march's 58.65 / 68.67 (the
-# default span 2: 57.17 / 63.61, the smoothing shows at this level).
+# 68 dB): measured 58.90 / 68.08 dB against the march's 58.65 / 68.67
+# (sweep_step 1: 58.99 / 68.06; the default span 2: 57.17 / 63.61, the
+# smoothing shows at this level).
 @pytest.mark.parametrize("light", ["outside", "inside"])
 def test_sweep_image_within_1db_of_march(device, light):
     """The issue's bar: sweep's PSNR against exact shading within 1 dB of march's."""
@@ -107,8 +111,8 @@ def test_default_sweep_within_1db_of_march_on_the_default_scene(device):
     """The default sweep_span (2) at the issue's ratio of grid to volume (a
     32^3 grid over the 64^3 default volume; the issue's is 64^3 over 128^3):
     PSNR against the `exact` image within 1 dB of the march's (measured
-    36.66 against 36.89 dB at 96x96; at 128^3 with a 64^3 grid 38.25
-    against 38.76, docs/performance.md).  `exact` is the kernels' own (test_render holds it
+    36.66 against 36.89 dB at 96x96, sweep_step 2 and 1 alike; at 128^3
+    with a 64^3 grid 40.40 against 40.90 at 256^2, docs/performance.md 3).  `exact` is the kernels' own (test_render holds it
     to the float64 model at 100 dB)."""
     from pathlib import Path
     from mpi4py import MPI
@@ -156,10 +160,68 @@ def test_sweep_several_lights_with_a_directional_one(device):
         errs.append((float(e.max()), float(e.mean())))
     if os.environ.get("MINIAPP_MEASURE"):
         print(errs)
-    # measured (max, mean), sweep_span 4: the point light as in
+    # measured (max, mean), sweep_span 4, sweep_step 2: the point light as in
     # test_sweep_grid_near_exact_transmittance, the directional ones alike
     for (mx, mean), (bmx, bmean) in zip(errs, SWEEP_SEVERAL):
         assert mx <= 1.5 * bmx and mean <= 1.5 * bmean, errs
 
 
-SWEEP_SEVERAL = [(0.0731, 0.00473), (0.0842, 0.00497), (0.0674, 0.00296)]
+SWEEP_SEVERAL = [(0.0890, 0.00476), (0.0912, 0.00499), (0.0722, 0.00298)]   # sweep_step 2
+
+
+@pytest.mark.parametrize("kernel", ["sweep_lanes", "sweep_level"])
+@pytest.mark.parametrize("sweep_step", [0.5, 1.0, 2.0, 4.0])
+def test_sweep_step_spaces_the_segment_samples(device, sweep_step, kernel):
+    """shadow.sweep_step: a vertex's segment back to its face plane takes
+    n = ceil(len / (sweep_step light.step)) samples, at the midpoints of n
+    equal parts, each with its own length's opacity correction
+    (docs/performance.md 3).  A directional light along -y: every face
+    point q is a grid vertex (its bilinear weights 1, 0, 0, 0), so T(x) /
+    T(q) is the segment's exp(-tau), which the float64 model sums here from
+    MODEL.md 2 (trilinear value, transfer function, a' = 1 - (1 - a)^(h /
+    unit)).  The four steps give 7, 4, 2 and 1 samples a segment; the model
+    of another step differs by far more than the tolerance.  Both kernels:
+    sweep_lanes (a CPU's) and sweep_level (one vertex per work item)."""
+    from miniapp.kernels import scene_defines
+    from miniapp.shadow.local import LOCAL_METHODS
+    vol = blob_volume()
+    light = dict(direction=(0.0, -1.0, 0.0))
+    sc = scene_for("shadow", lights=[light], resolution=(16, 16, 16))
+    s = dataclasses.replace(sc, shadow=dataclasses.replace(sc.shadow, method="sweep",
+                                                            sweep_step=sweep_step))
+    r = OneBlock(device, s, whole_block(vol), (0.0, 1.0))
+    defines = scene_defines(s, device.device if kernel == "sweep_lanes" else None)
+    r.shadow.local = LOCAL_METHODS["sweep"](device, r.db, r.shadow.lights, defines, s.shadow)
+    assert r.shadow.local.kernel.function_name == kernel
+    r.shadow_local()
+    T = r.read_shadow().astype(np.float64)               # (H, W, L)
+    field = ref.Field(vol)
+    tf = ref.resolve_tf(sc.transfer_function, field)
+    V = ref.grid_vertices(sc.shadow.resolution, field.lo, field.hi)
+    span, step = sc.shadow.sweep_span, sc.lights[0].step
+    # interior columns (a ray in a bounding face is marched directly), and
+    # the vertices whose face plane lies inside the grid, below its top face
+    # (the light's start plane, where MODEL.md 4's first sample adds to T(q))
+    x = V[1:-1, :-span - 1, 1:-1]
+    q = V[1:-1, span:-1, 1:-1]
+    length = q[..., 1] - x[..., 1]
+
+    def ratio(st):
+        n = np.ceil(length / (st * step)).astype(int)
+        tau = np.zeros(length.shape)
+        for m in range(int(n.max())):
+            h = length / n
+            p = x.copy()
+            p[..., 1] += (m + 0.5) * h
+            vals, _ = field.value(p)
+            _, ap = tf.classify(vals, 1.0)          # a' for ds = unit: a itself
+            a = np.where(m < n, ap, 0.0)
+            tau += -(h / tf.unit_distance) * np.log1p(-a)
+        return np.exp(-tau)
+
+    want = T[1:-1, span:-1, 1:-1] * ratio(sweep_step)
+    got = T[1:-1, :-span - 1, 1:-1]
+    assert T.min() < 0.5, "the light must cast shadows"
+    assert np.abs(got - want).max() <= 3e-6       # measured 3.9e-7: float rounding
+    other = 1.0 if sweep_step != 1.0 else 2.0
+    assert np.abs(T[1:-1, span:-1, 1:-1] * (ratio(other) - ratio(sweep_step))).max() > 2e-4

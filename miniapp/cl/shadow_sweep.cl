@@ -46,6 +46,13 @@
 #ifndef SWEEP_SPAN
 #define SWEEP_SPAN 2
 #endif
+/* A segment's samples lie at most SWEEP_STEP light steps apart
+ * (shadow.sweep_step): its n = ceil(len / (SWEEP_STEP light.step)) parts.
+ * The sweep's error is its interpolation in the face planes, not the
+ * segment's sampling (docs/performance.md 3 measures both). */
+#ifndef SWEEP_STEP
+#define SWEEP_STEP 1.0f
+#endif
 
 /* Optical depth of the segment x - t dir, t in [0, len]: n = ceil(len /
  * step) samples at the midpoints of n equal parts, each part's opacity
@@ -261,11 +268,11 @@ __kernel void sweep_level(SWEEP_PARAMS)
                 && segment_clear(blo, bhi, x, dir, len);
     if (kind == SWEEP_FACE) {
         T = sweep_face(transmittance, cm, cw, nc)
-          * exp(-(clear ? 0.0f : segment_depth(vol, &v, tf_pts, &tf, x, dir, len, light.step,
-                                               light.step / light.r)));
+          * exp(-(clear ? 0.0f : segment_depth(vol, &v, tf_pts, &tf, x, dir, len,
+                                               light.step * SWEEP_STEP, light.step / light.r)));
     } else if (kind == SWEEP_EXIT) {
-        float tau = clear ? 0.0f : segment_depth(vol, &v, tf_pts, &tf, x, dir, len, light.step,
-                                                 light.step / light.r);
+        float tau = clear ? 0.0f : segment_depth(vol, &v, tf_pts, &tf, x, dir, len,
+                                                 light.step * SWEEP_STEP, light.step / light.r);
         if (has_extra) tau += extra;
         T = exp(-tau);
     } else if (kind == SWEEP_DIRECT) {
@@ -479,7 +486,7 @@ __kernel void sweep_lanes(SWEEP_PARAMS)
          * the sum's own value with no sample taken (segment_clear) */
         seg = seg && !(cut && segment_clear(blo, bhi, (float3)(px[q], py[q], pz[q]),
                                             (float3)(dx[q], dy[q], dz[q]), len));
-        n[q] = seg ? max(1, (int)ceil(len / light.step)) : 0;
+        n[q] = seg ? max(1, (int)ceil(len / (light.step * SWEEP_STEP))) : 0;
         h[q] = seg ? len / (float)n[q] : 0.0f;
         r[q] = h[q] / unit;
         tau[q] = 0.0f; comp[q] = 0.0f;

@@ -173,7 +173,10 @@ class SweepLocal:
         feeds the next levels' vertices, so all are computed)."""
         self.dev, self.db, self.lights = dev, db, lights
         span = self.span = int(spec.sweep_span)
-        defines = {**(defines or {}), "SWEEP_SPAN": int(span)}
+        # A segment's samples at most sweep_step light steps apart (SWEEP_STEP,
+        # a float literal; 1: the light's own step).
+        defines = {**(defines or {}), "SWEEP_SPAN": int(span),
+                   "SWEEP_STEP": f"{float(spec.sweep_step)!r}f"}
         # With the light marches in spans (a CPU device, kernels.span_defines),
         # SWEEP_LANES vertices per work item, their segments side by side
         # (cl/shadow_sweep.cl sweep_lanes; the same grid to the bit).
