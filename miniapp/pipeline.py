@@ -94,6 +94,7 @@ class Plan:
 def run_columns(s: Scene, ranks: int, d: Decomposition, cl_device, dataset: str) -> dict:
     """A run's parameters: the timings CSV's run columns (miniapp.timing)."""
     distributed = s.render.shading == "shadow" and ranks > 1
+    sweep = s.render.shading == "shadow" and s.shadow.method == "sweep"
     return {"dataset": dataset, "dims": "x".join(map(str, d.dims)),
             "shadow_resolution": "x".join(map(str, s.shadow.resolution)),
             "ranks": ranks, "blocks": "x".join(map(str, d.blocks_per_axis)),
@@ -106,6 +107,8 @@ def run_columns(s: Scene, ranks: int, d: Decomposition, cl_device, dataset: str)
             # the options that change speed (docs/performance.md 1)
             "lights": len(s.lights),
             "shadow_method": s.shadow.method if s.render.shading == "shadow" else "",
+            "sweep_span": s.shadow.sweep_span if sweep else 0,
+            "sweep_step": s.shadow.sweep_step if sweep else 0.0,
             "tf_table": s.transfer_function.table,
             "skip_empty": int(s.render.skip_empty),
             "skip_hidden": int(s.shadow.skip_hidden),

@@ -66,6 +66,11 @@ COLUMNS: dict[str, Column] = {
                      default=1),
     "shadow_method": Column("run", str, "`shadow.method`, march or sweep; empty unless "
                             "shading is shadow (absent: not recorded)", default=""),
+    "sweep_span": Column("run", int, "`shadow.sweep_span`; 0 unless shading is shadow with "
+                         "the sweep (absent: not recorded)", default=0),
+    "sweep_step": Column("run", float, "`shadow.sweep_step`; 0 unless shading is shadow with "
+                         "the sweep (absent: not recorded; a sweep before it sampled at 1)",
+                         default=0.0),
     "tf_table": Column("run", int, "`transfer_function.table`: 0 the exact function, N a "
                        "table of N entries", default=0),
     "skip_empty": Column("run", int, "`render.skip_empty`, 1 or 0", default=1),
