@@ -110,8 +110,8 @@ class ShadowSpec:
     exchange: str = "allreduce"
     traversal: str = "block-walk"
     method: str = "march"                 # local phase: march (the paper's) or sweep
-    sweep_span: int = 2                   # sweep: grid planes per step back (cl/shadow_sweep.cl)
-    sweep_step: float = 2.0               # sweep: segment samples at most this x light.step apart
+    sweep_span: int = 3                   # sweep: grid planes per step back (cl/shadow_sweep.cl)
+    sweep_step: float = 3.0               # sweep: segment samples at most this x light.step apart
     skip_hidden: bool = False             # march: no light ray for a vertex no visible sample
                                           # reads (NaN there; docs/performance.md 1)
 

@@ -65,7 +65,7 @@ def test_default_scene_renders_all_formats(tmp_path):
     last = list(csv.DictReader(csvp.open()))[-1]
     assert (last["shadow_method"], last["tf_table"], last["skip_empty"],
             float(last["termination"])) == ("sweep", "256", "0", 0.001)
-    assert (last["sweep_span"], float(last["sweep_step"])) == ("2", 2.0)   # the defaults
+    assert (last["sweep_span"], float(last["sweep_step"])) == ("3", 3.0)   # the defaults
     assert (first["sweep_span"], float(first["sweep_step"])) == ("0", 0.0)  # march: none
     none_rows = [r for r in csv.DictReader(csvp.open()) if r["shading"] == "none"]
     assert none_rows and all(r["shadow_method"] == "" for r in none_rows)

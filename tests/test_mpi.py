@@ -414,17 +414,20 @@ def test_light_at_block_corner_exact_at_every_vertex(work, shadow_job):
         assert err <= LOCAL_BOUND, f"corner light, rank {r}: max |T - exact T| {err:.3g}"
 
 
-# The sweep (shadow.method = "sweep", its default sweep_span 2) on the same
-# 8 ranks: its local phase approximates the local T (tests/test_sweep.py),
-# the face exchange and the global phase carry it as they carry the march's.
-# Every vertex against the reference's exact T, measured (max / 99th
-# percentile / mean over all 8000 vertices; the bounds are 1.5x); the two
-# exchanges agree to float rounding, and the error stays of the order of the
-# march's own:
-#   outside  0.141  / 0.0580 / 0.00789    inside  0.130  / 0.0744 / 0.00984
-#   face     0.345  / 0.114  / 0.0121     corner  0.0195 / 0.00381 / 0.00030
-SWEEP_MEASURED = {"outside": (0.141, 0.0580, 0.00789), "inside": (0.130, 0.0744, 0.00984),
-                  "face": (0.345, 0.114, 0.0121), "corner": (0.0195, 0.00381, 0.00030)}
+# The sweep (shadow.method = "sweep", its defaults sweep_span 3 and
+# sweep_step 3) on the same 8 ranks: its local phase approximates the local
+# T (tests/test_shadow_sweep.py), the face exchange and the global phase
+# carry it as they carry the march's.  Every vertex against the reference's
+# exact T, measured (max / 99th percentile / mean over all 8000 vertices;
+# the bounds are 1.5x); the two exchanges agree to float rounding, and the
+# error stays of the order of the march's own:
+#   outside  0.118  / 0.0504 / 0.00628    inside  0.116  / 0.0627 / 0.00848
+#   face     0.346  / 0.107  / 0.0104     corner  0.0143 / 0.00461 / 0.00030
+# (sweep_span 2 and sweep_step 1, the defaults before the ninth session:
+# 0.141 / 0.0580 / 0.00789, 0.130 / 0.0744 / 0.00984, 0.345 / 0.114 /
+# 0.0121, 0.0195 / 0.00381 / 0.00030.)
+SWEEP_MEASURED = {"outside": (0.118, 0.0504, 0.00628), "inside": (0.116, 0.0627, 0.00848),
+                  "face": (0.346, 0.107, 0.0104), "corner": (0.0143, 0.00461, 0.00030)}
 
 
 @pytest.mark.parametrize("light", list(SWEEP_MEASURED))

@@ -1023,7 +1023,7 @@ def test_every_scene_field_is_covered_by_the_hash_test():
     "light.position=[-100, 250, 61]", "light.step=0.25", "shadow.resolution=[64, 64, 65]",
     "shadow.exchange=allgather", "shadow.traversal=all-domains",
     "render.skip_empty=false", "render.termination=0.001", "render.termination=0",
-    "shadow.method=sweep", "shadow.sweep_span=4", "shadow.sweep_step=3",
+    "shadow.method=sweep", "shadow.sweep_span=4", "shadow.sweep_step=2",
     "shadow.skip_hidden=true",
     "transfer_function.table=1024",
     "transfer_function.range=auto", "transfer_function.unit_distance=2",

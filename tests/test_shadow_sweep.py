@@ -38,15 +38,15 @@ def _grids(device, light, span=4, res=(16, 16, 16), table=0):
 
 
 # |T - exact T| over the 16^3 vertices, sweep_span 4 and the default
-# sweep_step 2 (max / 99th percentile / mean), measured; the bounds are 1.5x.
+# sweep_step 3 (max / 99th percentile / mean), measured; the bounds are 1.5x.
 # The march takes the model's own light samples: float rounding only
 # (measured < 1e-6).  The sweep interpolates T in a grid plane every fourth
 # plane along the ray and samples the segment between at its own points,
-# at most two light steps apart: a smoothing of sharp shadow edges.  (With
+# at most three light steps apart: a smoothing of sharp shadow edges.  (With
 # sweep_step 1 the maxima were 0.0731, 0.0667, 0.0703; the 99th percentiles
-# and means within 4 % of these.)
-SWEEP_MEASURED = {"outside": (0.0890, 0.0421, 0.00476), "inside": (0.0682, 0.0609, 0.00663),
-                  "axis": (0.0735, 0.0423, 0.00640)}
+# and means within 6 % of these.)
+SWEEP_MEASURED = {"outside": (0.1005, 0.0432, 0.00488), "inside": (0.0667, 0.0577, 0.00639),
+                  "axis": (0.0777, 0.0423, 0.00642)}
 
 
 @pytest.mark.parametrize("light", list(LIGHTS))
@@ -82,9 +82,10 @@ def test_sweep_with_the_table_near_exact_transmittance(device, light):
 
 
 # sweep_span 4 on this small scene, where the march is nearly exact (58 and
-# 68 dB): measured 58.90 / 68.08 dB against the march's 58.65 / 68.67
-# (sweep_step 1: 58.99 / 68.06; the default span 2: 57.17 / 63.61, the
-# smoothing shows at this level).
+# 68 dB): measured 59.11 / 68.23 dB against the march's 58.65 / 68.67
+# (sweep_step 1: 58.99 / 68.06; the default span 3: 58.39 / 66.72, and
+# span 2 with step 1, the defaults before the ninth session: 57.17 / 63.61;
+# the smoothing shows at this level).
 @pytest.mark.parametrize("light", ["outside", "inside"])
 def test_sweep_image_within_1db_of_march(device, light):
     """The issue's bar: sweep's PSNR against exact shading within 1 dB of march's."""
@@ -108,11 +109,12 @@ def test_sweep_image_within_1db_of_march(device, light):
 
 
 def test_default_sweep_within_1db_of_march_on_the_default_scene(device):
-    """The default sweep_span (2) at the issue's ratio of grid to volume (a
-    32^3 grid over the 64^3 default volume; the issue's is 64^3 over 128^3):
-    PSNR against the `exact` image within 1 dB of the march's (measured
-    36.66 against 36.89 dB at 96x96, sweep_step 2 and 1 alike; at 128^3
-    with a 64^3 grid 40.40 against 40.90 at 256^2, docs/performance.md 3).  `exact` is the kernels' own (test_render holds it
+    """The default sweep (sweep_span 3, sweep_step 3) at the issue's ratio
+    of grid to volume (a 32^3 grid over the 64^3 default volume; the issue's
+    is 64^3 over 128^3): PSNR against the `exact` image within 1 dB of the
+    march's (measured 36.74 against 36.89 dB at 96x96; span 2 and step 1,
+    the defaults before the ninth session: 36.66; at 128^3 with a 64^3 grid
+    40.63 against 40.90 at 256^2, docs/performance.md 3).  `exact` is the kernels' own (test_render holds it
     to the float64 model at 100 dB)."""
     from pathlib import Path
     from mpi4py import MPI
@@ -160,13 +162,13 @@ def test_sweep_several_lights_with_a_directional_one(device):
         errs.append((float(e.max()), float(e.mean())))
     if os.environ.get("MINIAPP_MEASURE"):
         print(errs)
-    # measured (max, mean), sweep_span 4, sweep_step 2: the point light as in
+    # measured (max, mean), sweep_span 4, sweep_step 3: the point light as in
     # test_sweep_grid_near_exact_transmittance, the directional ones alike
     for (mx, mean), (bmx, bmean) in zip(errs, SWEEP_SEVERAL):
         assert mx <= 1.5 * bmx and mean <= 1.5 * bmean, errs
 
 
-SWEEP_SEVERAL = [(0.0890, 0.00476), (0.0912, 0.00499), (0.0722, 0.00298)]   # sweep_step 2
+SWEEP_SEVERAL = [(0.1005, 0.00488), (0.1028, 0.00503), (0.0776, 0.00303)]   # sweep_step 3
 
 
 @pytest.mark.parametrize("kernel", ["sweep_lanes", "sweep_level"])
@@ -179,8 +181,9 @@ def test_sweep_step_spaces_the_segment_samples(device, sweep_step, kernel):
     point q is a grid vertex (its bilinear weights 1, 0, 0, 0), so T(x) /
     T(q) is the segment's exp(-tau), which the float64 model sums here from
     MODEL.md 2 (trilinear value, transfer function, a' = 1 - (1 - a)^(h /
-    unit)).  The four steps give 7, 4, 2 and 1 samples a segment; the model
-    of another step differs by far more than the tolerance.  Both kernels:
+    unit)).  With the default sweep_span 3 the four steps give 10, 5, 3
+    and 2 samples a segment; the model of another step differs by far more
+    than the tolerance.  Both kernels:
     sweep_lanes (a CPU's) and sweep_level (one vertex per work item)."""
     from miniapp.kernels import scene_defines
     from miniapp.shadow.local import LOCAL_METHODS

@@ -44,14 +44,14 @@
 #include "common.h"
 
 #ifndef SWEEP_SPAN
-#define SWEEP_SPAN 2
+#define SWEEP_SPAN 3
 #endif
 /* A segment's samples lie at most SWEEP_STEP light steps apart
  * (shadow.sweep_step): its n = ceil(len / (SWEEP_STEP light.step)) parts.
  * The sweep's error is its interpolation in the face planes, not the
  * segment's sampling (docs/performance.md 3 measures both). */
 #ifndef SWEEP_STEP
-#define SWEEP_STEP 1.0f
+#define SWEEP_STEP 3.0f
 #endif
 
 /* Optical depth of the segment x - t dir, t in [0, len]: n = ceil(len /
