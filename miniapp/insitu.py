@@ -28,9 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from .decomposition import Decomposition, from_extents
-from .device import pick_device
 from .errors import MiniappError, SceneError
-from .pipeline import RenderState, _node_rank, agree, run_columns
+from .pipeline import RenderState, agree, rank_device, run_columns
 from .scene import Scene, read_table, scene_from_table
 from .timing import PhaseTimer
 from .volume.ghosts import check_owned, exchange_ghosts
@@ -60,7 +59,7 @@ class InSitu:
             table = agree(comm, read_table, self._path)
         self._table = table
         scene = agree(comm, scene_from_table, self._table, self._path, volume=False)
-        cl_device = agree(comm, pick_device, device or scene.device, _node_rank(comm))
+        cl_device = rank_device(comm, device or scene.device)
         self._state = RenderState(comm, scene, cl_device)
         self.timings: list[dict] = []      # the last render's rows (every rank's), as in the CSV
         self.run: dict = {}                # the last render's run columns

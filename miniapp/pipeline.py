@@ -151,8 +151,7 @@ def plan(scene: Scene, comm=None, options: RunOptions | None = None) -> Plan:
     spacing = scene.volume.spacing or info.spacing
     decomp = agree(comm, decompose, info.dims, comm.size, origin, spacing, opt.blocks, ghost=1)
     agree(comm, _check_exact_fits, scene, comm.size, info.dims)
-    cl_device = (opt.opened.device if opt.opened else
-                 agree(comm, pick_device, opt.device or scene.device, _node_rank(comm)))
+    cl_device = opt.opened.device if opt.opened else rank_device(comm, opt.device or scene.device)
     return Plan(scene, comm, opt, source, info, decomp, cl_device, t0, time.perf_counter() - t0)
 
 
@@ -364,6 +363,13 @@ def _write_frame(comm, outputs, image, frame: int, last: bool) -> list[str]:
                 out.append(str(write_image(o, image)))
         return out
     return agree(comm, write)
+
+
+def rank_device(comm, select: str | None):
+    """This rank's OpenCL device (a pyopencl Device) for `select`
+    (pick_device, by the rank's place on its node), chosen on every rank
+    together (agree): plan's, InSitu's and miniapp-bench --warm-up's."""
+    return agree(comm, pick_device, select, _node_rank(comm))
 
 
 def _node_rank(comm) -> int:

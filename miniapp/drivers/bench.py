@@ -134,9 +134,9 @@ def _measure(args, comm, scenes, devices):
 
 def _open(comm, select):
     """The device a run would open on this rank (pipeline.plan's choice)."""
-    from miniapp.device import open_device, pick_device
-    from miniapp.pipeline import _node_rank, agree
-    return open_device(device=agree(comm, pick_device, select, _node_rank(comm)))
+    from miniapp.device import open_device
+    from miniapp.pipeline import rank_device
+    return open_device(device=rank_device(comm, select))
 
 
 def _slowest(records, first_run: bool) -> dict[str, float]:
