@@ -15,7 +15,7 @@ import pyopencl as cl
 
 from .device import Device
 from .device_block import DeviceBlock
-from .kernels import camera_struct
+from .kernels import LANES_W, camera_struct
 from .render.camera import camera_frame, screen_rect
 
 
@@ -59,7 +59,7 @@ def warm_up(dev: Device, seconds: float) -> int:
 
 
 # fetch_march's kinds: the kernel and the rays per work item (cl/bench.cl)
-FETCH_KERNELS = {"ray": ("fetch_march", 1), "lanes": ("fetch_march4", 4),
+FETCH_KERNELS = {"ray": ("fetch_march", 1), "lanes": ("fetch_lanes", LANES_W),
                  "spans": ("fetch_spans", 1)}
 
 
@@ -67,11 +67,12 @@ def fetch_march(dev: Device, db: DeviceBlock, scene, runs: int = 3,
                 kind: str = "ray") -> tuple[int, float]:
     """(samples, seconds): the render kernel's rays over this block, every
     sample a trilinear fetch and nothing else; seconds the median of `runs`.
-    kind: one ray per work item (`ray`), four in float4 lanes (`lanes`,
-    fetch_march4), or one with its samples in spans vectorised along the ray
+    kind: one ray per work item (`ray`), LANES_W in lanes (`lanes`,
+    fetch_lanes), or one with its samples in spans vectorised along the ray
     (`spans`, fetch_spans), as the render kernels of those names."""
     name, lanes = FETCH_KERNELS[kind]
-    return _view_ceiling(dev, db, scene, dev.kernel("bench.cl", name), name, lanes, [], runs)
+    k = dev.kernel("bench.cl", name, {"LANES_W": lanes} if kind == "lanes" else None)
+    return _view_ceiling(dev, db, scene, k, name, lanes, [], runs)
 
 
 def _view_ceiling(dev: Device, db: DeviceBlock, scene, k, name: str, lanes: int,

@@ -142,6 +142,10 @@ def scene_defines(scene, device=None) -> dict:
     return d
 
 
+LANES_W = 8         # rays per work item of render_lanes and fetch_lanes (cl/common.h "rays in
+                    # lanes"; 4 -> 8 on an AMD EPYC: render_lanes 1.3x, fetch_lanes 1.27x,
+                    # docs/performance.md 2)
+
 SPAN_DEPTH = 32     # light-ray samples per span (cl/common.h ray_depth; 16 -> 32: march 1.06x)
 
 

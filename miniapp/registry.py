@@ -9,7 +9,7 @@ from __future__ import annotations
 
 # render.shading (MODEL.md 5)
 SHADING_MODES = ("none", "shadow", "exact", "phong")
-# render.kernel: one ray per work item, four in float4 lanes, or one in spans
+# render.kernel: one ray per work item, eight in float8 lanes, or one in spans
 # of samples vectorised along the ray (cl/render.cl)
 RENDER_KERNELS = ("auto", "ray", "lanes", "spans")
 # the modes render_lanes (with transfer_function.table) and render_spans

@@ -85,7 +85,7 @@ class RenderSpec:
                                    # render_spans, ray_depth), same image
     termination: float = 1e-6      # a ray stops once its transmittance is below this
                                    # (0: never; docs/numerics.md 2 gives the error bound)
-    kernel: str = "auto"           # ray | lanes (four rays per work item, float4) | spans
+    kernel: str = "auto"           # ray | lanes (eight rays per work item, float8) | spans
                                    # (samples vectorised along the ray) | auto: spans on a CPU
                                    # device where it is built, else ray (render/__init__.py)
 

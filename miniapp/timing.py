@@ -78,7 +78,7 @@ COLUMNS: dict[str, Column] = {
     "termination": Column("run", float, "`render.termination`, the transmittance a ray "
                           "stops below", default=1e-6),
     "render_kernel": Column("run", str, "the render kernel that ran: `ray` (one ray per work "
-                            "item), `lanes` (four in float4 lanes) or `spans` (samples "
+                            "item), `lanes` (eight in float8 lanes) or `spans` (samples "
                             "vectorised along the ray; `render.kernel`)",
                             default="ray"),
     "rank": Column("row", int, "the rank that recorded the row, 0 .. P-1"),

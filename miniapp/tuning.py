@@ -32,7 +32,7 @@ DEFAULTS: dict[str, tuple[int, int, int]] = {
     "sweep_lanes": (2, 1, 1),
     "sweep_finish": (64, 1, 1),
     "fetch_march": (8, 8, 1),
-    "fetch_march4": (8, 8, 1),
+    "fetch_lanes": (8, 8, 1),
     "fetch_spans": (8, 8, 1),
     "fetch_reads_shadow": (8, 8, 1),
     "fetch_reads_phong": (8, 8, 1),

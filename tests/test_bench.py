@@ -80,7 +80,7 @@ def test_fetch_ceiling_fetches_the_models_values(device):
     field, pts = _model_samples(sc, vol)
     assert abs(n - len(pts)) <= max(2, len(pts) // 10_000), (n, len(pts))
     assert secs > 0 and stream_bandwidth(device, 1 << 20, runs=1) > 0
-    # Four rays per work item in float4 lanes, and spans: the very same samples.
+    # Eight rays per work item in float8 lanes, and spans: the very same samples.
     for kind in ("lanes", "spans"):
         n4, secs4 = fetch_march(device, r.db, sc, runs=1, kind=kind)
         assert n4 == n and secs4 > 0
@@ -231,10 +231,11 @@ def _reads_sum(device, db, sc, mode, args, spans) -> tuple[float, int]:
     return float(a[:, 0].astype(np.float64).sum()), int(a[:, 1].astype(np.int64).sum())
 
 
-def test_fetch4_lanes_fetch_what_the_one_ray_march_fetches(device):
-    """fetch_march4's and fetch_spans' per-pixel sums and counts against
-    fetch_march's, on an image whose width is not a multiple of 4 (the last
-    lanes repeat a pixel and write nothing)."""
+@pytest.mark.parametrize("lanes", [4, 8])
+def test_fetch_lanes_and_spans_fetch_what_the_one_ray_march_fetches(device, lanes):
+    """fetch_lanes' (at both widths) and fetch_spans' per-pixel sums and
+    counts against fetch_march's, on an image whose width is not a multiple
+    of 4 or 8 (the last lanes repeat a pixel and write nothing)."""
     import pyopencl as cl
     from miniapp.kernels import camera_struct
     from miniapp.render.camera import camera_frame, screen_rect
@@ -246,8 +247,10 @@ def test_fetch4_lanes_fetch_what_the_one_ray_march_fetches(device):
     x, y, w, h = rect
     cam = camera_struct(frame, rect, sc.render.step, r.db.ratio(sc.render.step), 0.2)
     got = {}
-    for name, cols in (("fetch_march", w), ("fetch_march4", -(-w // 4)), ("fetch_spans", w)):
-        k = device.kernel("bench.cl", name)
+    for name, cols, defines in (("fetch_march", w, None),
+                                ("fetch_lanes", -(-w // lanes), {"LANES_W": lanes}),
+                                ("fetch_spans", w, None)):
+        k = device.kernel("bench.cl", name, defines)
         out = device.empty(8 * w * h)
         device.launch(k, (cols, h), device.local_size(k, name, 2), r.db.vol, r.db.volume, cam, out)
         a = np.empty((h, w, 2), np.float32)
@@ -255,7 +258,7 @@ def test_fetch4_lanes_fetch_what_the_one_ray_march_fetches(device):
         device.queue.finish()
         got[name] = a
     one = got["fetch_march"]
-    for other in (got["fetch_march4"], got["fetch_spans"]):
+    for other in (got["fetch_lanes"], got["fetch_spans"]):
         np.testing.assert_array_equal(other[..., 1], one[..., 1])
         np.testing.assert_allclose(other[..., 0], one[..., 0], rtol=1e-5, atol=1e-5)
     assert one[..., 1].sum() > 1000

@@ -1,4 +1,4 @@
-"""render_lanes (cl/render.cl: four rays per work item in float4 lanes) and
+"""render_lanes (cl/render.cl: eight rays per work item in float8 lanes) and
 render_spans (one ray per work item, its samples in spans vectorised along
 the ray; with the view table and with the exact transfer function) against
 render (one ray per work item): the same image to the bit on this device,
@@ -14,6 +14,7 @@ exact path's."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import numpy as np
@@ -27,17 +28,30 @@ from test_render import POINTS, SPARSE_POINTS, blob_volume, scene_for
 def _variant(sc, kernel, table=256, **render):
     return dataclasses.replace(
         sc, transfer_function=dataclasses.replace(sc.transfer_function, table=table),
-        render=dataclasses.replace(sc.render, kernel=kernel, **render))
+        render=dataclasses.replace(sc.render, kernel=kernel.rstrip("4"), **render))
 
 
-# (kernel, transfer_function.table): the lanes with the table, the spans
-# with the table and with the exact function
-KINDS = [("lanes", 256), ("spans", 256), ("spans", 0)]
-KIND_IDS = ["lanes", "spans-table", "spans-exact"]
+# (kernel, transfer_function.table): the lanes with the table (eight rays a
+# work item, kernels.LANES_W, and four: lanes4), the spans with the table
+# and with the exact function
+KINDS = [("lanes", 256), ("lanes4", 256), ("spans", 256), ("spans", 0)]
+KIND_IDS = ["lanes", "lanes4", "spans-table", "spans-exact"]
 # (kind, shading): the lanes are built for none and shadow, the spans for phong too
 MODES = [pytest.param(k, m, id=f"{i}-{m}") for k, i in zip(KINDS, KIND_IDS)
-         for m in ("none", "shadow", "phong") if not (k[0] == "lanes" and m == "phong")]
-NAMES = {"ray": "render", "lanes": "render_lanes", "spans": "render_spans"}
+         for m in ("none", "shadow", "phong") if not (k[0].startswith("lanes") and m == "phong")]
+NAMES = {"ray": "render", "lanes": "render_lanes", "lanes4": "render_lanes", "spans": "render_spans"}
+
+
+@contextlib.contextmanager
+def _lanes_width(kernel):
+    """render_lanes built and launched four rays a work item for `lanes4`."""
+    import miniapp.render as render
+    saved = render.LANES
+    render.LANES = 4 if kernel == "lanes4" else saved
+    try:
+        yield
+    finally:
+        render.LANES = saved
 
 
 def _both(device, sc, block, kind, rng=(0.0, 1.0), skip_empty=True, shadow=None):
@@ -48,11 +62,14 @@ def _both(device, sc, block, kind, rng=(0.0, 1.0), skip_empty=True, shadow=None)
         s = _variant(sc, k, table=table)
         if shadow is not None:
             s = dataclasses.replace(s, shadow=dataclasses.replace(s.shadow, **shadow))
-        r = OneBlock(device, s, block, rng, skip_empty=skip_empty)
-        assert r.renderer.kernel_name == NAMES[k]
-        if s.render.shading == "shadow":
-            r.shadow_local()
-        out[k] = (r.render()[1], r.renderer.count_samples())
+        with _lanes_width(k):
+            r = OneBlock(device, s, block, rng, skip_empty=skip_empty)
+            assert r.renderer.kernel_name == NAMES[k]
+            if k.startswith("lanes"):
+                assert r.renderer.defines["LANES_W"] == (4 if k == "lanes4" else 8)
+            if s.render.shading == "shadow":
+                r.shadow_local()
+            out[k] = (r.render()[1], r.renderer.count_samples())
     return out
 
 
@@ -63,7 +80,7 @@ def _assert_same(out, same_samples=None):
     (a, na), (b, nb) = out["ray"], out[kernel]
     assert a.shape == b.shape and a.size > 0
     assert na > 0 and nb > 0, (na, nb)
-    if same_samples if same_samples is not None else kernel == "lanes":
+    if same_samples if same_samples is not None else kernel.startswith("lanes"):
         assert na == nb, (na, nb)
     assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), \
         f"{np.count_nonzero(a != b)} values differ, largest {np.abs(a - b).max():.3g}"
@@ -72,7 +89,7 @@ def _assert_same(out, same_samples=None):
 @pytest.mark.parametrize("kind,shading", MODES)
 @pytest.mark.parametrize("skip_empty", [True, False])
 def test_lanes_equal_one_ray_to_the_bit(device, kind, shading, skip_empty):
-    """A width of 39 (the last work item has three lanes) on a sparse
+    """A width of 39 (the last work item has seven lanes, three at width 4) on a sparse
     transfer function, where neighbouring lanes jump over different
     macrocells and end at different samples."""
     vol = blob_volume((34, 30, 36), seed=7)

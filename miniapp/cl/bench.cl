@@ -66,44 +66,47 @@ __kernel void fetch_march(__global const float *vol, volume_t v, camera_t cam,
     out[py * cam.rect.z + px] = (float2)(sum, (float)n);
 }
 
-/* fetch_march4: the same march, four rays per work item (pixels 4i .. 4i+3
- * of a row) in float4 lanes, one lane per ray: SIMD across rays, which PoCL
- * does not find in the one-ray loop.  The same samples (the same k range per
- * ray), fetched by render_lanes' own sample_volume4; out as fetch_march.
- * It says how far the render loops are from this device's limit
- * (docs/performance.md 2). */
-__kernel void fetch_march4(__global const float *vol, volume_t v, camera_t cam,
-                           __global float2 *out)
+/* fetch_lanes: the same march, LANES_W rays per work item (pixels
+ * LANES_W i .. LANES_W i + LANES_W - 1 of a row) in floatL lanes, one lane
+ * per ray: SIMD across rays, which PoCL does not find in the one-ray loop.
+ * The same samples (the same k range per ray), fetched by render_lanes' own
+ * sample_volume_lanes; out as fetch_march.  It says how far the render
+ * loops are from this device's limit (docs/performance.md 2). */
+__kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam,
+                          __global float2 *out)
 {
     int qx = get_global_id(0), py = get_global_id(1);
-    if (qx >= (cam.rect.z + 3) / 4 || py >= cam.rect.w) return;
-    float d[3][4];
-    int k0[4], k1[4];
-    for (int r = 0; r < 4; ++r) {                /* each lane's ray, as fetch_march */
+    if (qx >= (cam.rect.z + LANES_W - 1) / LANES_W || py >= cam.rect.w) return;
+    float d[3][LANES_W];
+    int k0[LANES_W], k1[LANES_W];
+    for (int r = 0; r < LANES_W; ++r) {          /* each lane's ray, as fetch_march */
         float3 dir;
-        if (!fetch_run(&v, &cam, min(qx * 4 + r, cam.rect.z - 1), py, &dir, &k0[r], &k1[r])) {
+        if (!fetch_run(&v, &cam, min(qx * LANES_W + r, cam.rect.z - 1), py, &dir, &k0[r],
+                       &k1[r])) {
             k0[r] = 1; k1[r] = 0;                /* no samples */
         }
         d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
     }
-    int4 a = vload4(0, k0), b = vload4(0, k1);
-    float4 dx = vload4(0, d[0]), dy = vload4(0, d[1]), dz = vload4(0, d[2]);
-    float4 sum = 0.0f;
-    int4 n = 0;
-    int kmin = min(min(a.x, a.y), min(a.z, a.w)), kmax = max(max(b.x, b.y), max(b.z, b.w));
+    intL a = vloadL(0, k0), b = vloadL(0, k1);
+    floatL dx = vloadL(0, d[0]), dy = vloadL(0, d[1]), dz = vloadL(0, d[2]);
+    floatL sum = 0.0f;
+    intL n = 0;
+    int kmin = k0[0], kmax = k1[0];
+    for (int r = 1; r < LANES_W; ++r) { kmin = min(kmin, k0[r]); kmax = max(kmax, k1[r]); }
     for (int k = kmin; k <= kmax; ++k) {
-        int4 on = (int4)(k) >= a & (int4)(k) <= b;
-        float4 t = (float)k * cam.step;
+        intL on = (intL)(k) >= a & (intL)(k) <= b;
+        floatL t = (float)k * cam.step;
         lanes3_t p = {cam.eye.x + t * dx, cam.eye.y + t * dy, cam.eye.z + t * dz};
-        float4 val = sample_volume4(vol, &v, lanes_index(&v, p));   /* render_lanes' fetch */
-        sum += select((float4)(0.0f), val, on);
+        floatL val = sample_volume_lanes(vol, &v, lanes_index(&v, p));   /* render_lanes' fetch */
+        sum += select((floatL)(0.0f), val, on);
         n -= on;                                 /* a true lane is -1 */
     }
-    float s4[4], n4[4];
-    vstore4(sum, 0, s4);
-    vstore4(convert_float4(n), 0, n4);
-    for (int r = 0; r < 4; ++r)
-        if (qx * 4 + r < cam.rect.z) out[py * cam.rect.z + qx * 4 + r] = (float2)(s4[r], n4[r]);
+    float sl[LANES_W], nl[LANES_W];
+    vstoreL(sum, 0, sl);
+    vstoreL(convert_floatL(n), 0, nl);
+    for (int r = 0; r < LANES_W; ++r)
+        if (qx * LANES_W + r < cam.rect.z)
+            out[py * cam.rect.z + qx * LANES_W + r] = (float2)(sl[r], nl[r]);
 }
 
 /* The values of samples k0 .. k1 of `ray`, summed span by span, `span`

@@ -43,7 +43,6 @@
 #undef select
 #undef isnan
 #undef isinf
-#undef any
 #undef inline                    /* PoCL defines it (to nothing) */
 /* A second operand of another type (a scalar bound for a vector) is
  * converted to the first's type, as the OpenCL overloads do. */
@@ -64,7 +63,6 @@
 #define select(A_, B_, C_) ((C_) ? (B_) : (A_))
 #define isnan(X_) ((X_) != (X_))
 #define isinf(X_) (fabs(X_) == INFINITY)
-#define any(M_) ((((M_).x | (M_).y | (M_).z | (M_).w)) < 0)   /* int4 masks only */
 #define inline inline __attribute__((always_inline))
 #endif
 #endif
@@ -897,14 +895,42 @@ inline int skip_sample(skip_state_t *s, const skip_t *sk, const volume_t *v, flo
     return 1;
 }
 
-/* Four rays in float4 lanes (render.cl render_lanes): the same sample, the
- * same ownership, the same table lookup as the one-ray functions above,
- * lane by lane, each component of a lane's float3 in its own float4 (x, y,
- * z of four rays).  On a CPU, PoCL does not vectorise the one-ray loop
- * across work items; written this way it runs four rays per SIMD
- * instruction (docs/performance.md 2).  A lane's numbers are those of the
- * one-ray function on that ray (tests/test_lanes.py). */
-typedef struct { float4 x, y, z; } lanes3_t;
+/* Rays in lanes (render.cl render_lanes): LANES_W rays (4 or 8, a build
+ * define; 4 where none is given) in floatL / intL vectors, one lane per ray:
+ * the same sample, the same ownership, the same table lookup as the one-ray
+ * functions above, lane by lane, each component of a lane's float3 in its
+ * own vector (x, y, z of LANES_W rays).  On a CPU, PoCL does not vectorise
+ * the one-ray loop across work items; written this way it runs LANES_W rays
+ * per SIMD instruction (docs/performance.md 2).  A lane's numbers are those
+ * of the one-ray function on that ray (tests/test_lanes.py). */
+#ifndef LANES_W
+#define LANES_W 4
+#endif
+#if LANES_W != 4 && LANES_W != 8
+#error "LANES_W is 4 or 8"
+#endif
+#define LCAT_(A_, B_) A_##B_
+#define LCAT(A_, B_) LCAT_(A_, B_)
+#define floatL LCAT(float, LANES_W)
+#define intL LCAT(int, LANES_W)
+#define vloadL LCAT(vload, LANES_W)
+#define vstoreL LCAT(vstore, LANES_W)
+#define convert_intL LCAT(convert_int, LANES_W)
+#define convert_floatL LCAT(convert_float, LANES_W)
+
+typedef struct { floatL x, y, z; } lanes3_t;
+
+/* 1 if any lane of the mask m (-1 or 0 per lane) is set: OpenCL's any()
+ * inlined at either width (PoCL's any() is a library call; the lanes'
+ * loops test their masks every sample). */
+inline int lanes_any(intL m)
+{
+    int t[LANES_W], r = 0;
+    vstoreL(m, 0, t);
+#pragma unroll
+    for (int i = 0; i < LANES_W; ++i) r |= t[i];
+    return r < 0;
+}
 
 inline lanes3_t lanes_index(const volume_t *v, lanes3_t p)
 {
@@ -913,133 +939,158 @@ inline lanes3_t lanes_index(const volume_t *v, lanes3_t p)
     return g;
 }
 
-/* Four lanes' cells in a grid of rows and slices of sz values: each lane's
+/* The lanes' cells in a grid of rows and slices of sz values: each lane's
  * first vertex, from a 64-bit slice offset and a 32-bit one within (a
- * block of < 2^31 vertices per slice); CORNER4 reads corner o of each. */
-typedef struct { __global const float *b[4]; } cells4_t;
+ * block of < 2^31 vertices per slice); cells_corner reads corner o of each
+ * (the loops unroll: one load per lane, inserted into the vector). */
+typedef struct { __global const float *b[LANES_W]; } cells_lanes_t;
 
-inline cells4_t cells4(__global const float *grid, int4 row, int4 iz, int sz)
+inline cells_lanes_t cells_lanes(__global const float *grid, intL row, intL iz, int sz)
 {
-    cells4_t c;
-    c.b[0] = grid + ((size_t)iz.x * (size_t)sz + (size_t)row.x);
-    c.b[1] = grid + ((size_t)iz.y * (size_t)sz + (size_t)row.y);
-    c.b[2] = grid + ((size_t)iz.z * (size_t)sz + (size_t)row.z);
-    c.b[3] = grid + ((size_t)iz.w * (size_t)sz + (size_t)row.w);
+    int r_[LANES_W], z_[LANES_W];
+    vstoreL(row, 0, r_);
+    vstoreL(iz, 0, z_);
+    cells_lanes_t c;
+#pragma unroll
+    for (int r = 0; r < LANES_W; ++r)
+        c.b[r] = grid + ((size_t)z_[r] * (size_t)sz + (size_t)r_[r]);
     return c;
 }
-#define CORNER4(C_, O_) (float4)((C_).b[0][O_], (C_).b[1][O_], (C_).b[2][O_], (C_).b[3][O_])
 
-/* sample_volume, four lanes: the seven lerps per lane from four 64-bit cell
- * bases; a lane whose value is NaN takes the exact rule, as sample_volume. */
-inline float4 sample_volume4(__global const float *vol, const volume_t *v, lanes3_t g)
+inline floatL cells_corner(const cells_lanes_t *c, int o)
 {
-    float4 lx = g.x - (float)v->off.x, ly = g.y - (float)v->off.y, lz = g.z - (float)v->off.z;
-    int4 ix = clamp(convert_int4(floor(lx)), 0, max(v->dim.x - 2, 0));
-    int4 iy = clamp(convert_int4(floor(ly)), 0, max(v->dim.y - 2, 0));
-    int4 iz = clamp(convert_int4(floor(lz)), 0, max(v->dim.z - 2, 0));
-    float4 fx = clamp(lx - convert_float4(ix), 0.0f, 1.0f);
-    float4 fy = clamp(ly - convert_float4(iy), 0.0f, 1.0f);
-    float4 fz = clamp(lz - convert_float4(iz), 0.0f, 1.0f);
+    float t[LANES_W];
+#pragma unroll
+    for (int r = 0; r < LANES_W; ++r) t[r] = c->b[r][o];
+    return vloadL(0, t);
+}
+
+/* sample_volume, in lanes: the seven lerps per lane from the lanes' 64-bit
+ * cell bases; a lane whose value is NaN takes the exact rule, as
+ * sample_volume. */
+inline floatL sample_volume_lanes(__global const float *vol, const volume_t *v, lanes3_t g)
+{
+    floatL lx = g.x - (float)v->off.x, ly = g.y - (float)v->off.y, lz = g.z - (float)v->off.z;
+    intL ix = clamp(convert_intL(floor(lx)), 0, max(v->dim.x - 2, 0));
+    intL iy = clamp(convert_intL(floor(ly)), 0, max(v->dim.y - 2, 0));
+    intL iz = clamp(convert_intL(floor(lz)), 0, max(v->dim.z - 2, 0));
+    floatL fx = clamp(lx - convert_floatL(ix), 0.0f, 1.0f);
+    floatL fy = clamp(ly - convert_floatL(iy), 0.0f, 1.0f);
+    floatL fz = clamp(lz - convert_floatL(iz), 0.0f, 1.0f);
     int sy = v->dim.x, sz = v->dim.x * v->dim.y;
-    cells4_t c = cells4(vol, ix + sy * iy, iz, sz);
-    float4 c00 = mad(fx, CORNER4(c, 1) - CORNER4(c, 0), CORNER4(c, 0));
-    float4 c10 = mad(fx, CORNER4(c, sy + 1) - CORNER4(c, sy), CORNER4(c, sy));
-    float4 c01 = mad(fx, CORNER4(c, sz + 1) - CORNER4(c, sz), CORNER4(c, sz));
-    float4 c11 = mad(fx, CORNER4(c, sz + sy + 1) - CORNER4(c, sz + sy), CORNER4(c, sz + sy));
-    float4 c0 = mad(fy, c10 - c00, c00), c1 = mad(fy, c11 - c01, c01);
-    float4 val = mad(fz, c1 - c0, c0);
-    if (any(isnan(val))) {                   /* rare: the lanes' exact rule */
-        float gv[3][4], out[4];
-        vstore4(g.x, 0, gv[0]); vstore4(g.y, 0, gv[1]); vstore4(g.z, 0, gv[2]);
-        vstore4(val, 0, out);
-        for (int r = 0; r < 4; ++r)
+    cells_lanes_t c = cells_lanes(vol, ix + sy * iy, iz, sz);
+    floatL v0 = cells_corner(&c, 0), v1 = cells_corner(&c, 1);
+    floatL v2 = cells_corner(&c, sy), v3 = cells_corner(&c, sy + 1);
+    floatL v4 = cells_corner(&c, sz), v5 = cells_corner(&c, sz + 1);
+    floatL v6 = cells_corner(&c, sz + sy), v7 = cells_corner(&c, sz + sy + 1);
+    floatL c00 = mad(fx, v1 - v0, v0), c10 = mad(fx, v3 - v2, v2);
+    floatL c01 = mad(fx, v5 - v4, v4), c11 = mad(fx, v7 - v6, v6);
+    floatL c0 = mad(fy, c10 - c00, c00), c1 = mad(fy, c11 - c01, c01);
+    floatL val = mad(fz, c1 - c0, c0);
+    if (lanes_any(isnan(val))) {             /* rare: the lanes' exact rule */
+        float gv[3][LANES_W], out[LANES_W];
+        vstoreL(g.x, 0, gv[0]); vstoreL(g.y, 0, gv[1]); vstoreL(g.z, 0, gv[2]);
+        vstoreL(val, 0, out);
+        for (int r = 0; r < LANES_W; ++r)
             if (isnan(out[r])) {
-                cell_t c = cell_at(v, (float3)(gv[0][r], gv[1][r], gv[2][r]));
-                out[r] = sample_cell_exact(vol, &c);
+                cell_t cl = cell_at(v, (float3)(gv[0][r], gv[1][r], gv[2][r]));
+                out[r] = sample_cell_exact(vol, &cl);
             }
-        val = vload4(0, out);
+        val = vloadL(0, out);
     }
     return val;
 }
 
-/* Trilinear shadow-grid lookup (shadow_lookup), four lanes. */
-inline float4 shadow_lookup4(__global const float *grid, int4 res, float3 lo, float3 hi, lanes3_t p)
+/* Trilinear shadow-grid lookup (shadow_lookup), in lanes. */
+inline floatL shadow_lookup_lanes(__global const float *grid, int4 res, float3 lo, float3 hi,
+                                  lanes3_t p)
 {
-    float4 qx = (p.x - lo.x) * ((float)(res.x - 1) / (hi.x - lo.x));
-    float4 qy = (p.y - lo.y) * ((float)(res.y - 1) / (hi.y - lo.y));
-    float4 qz = (p.z - lo.z) * ((float)(res.z - 1) / (hi.z - lo.z));
-    int4 ix = clamp(convert_int4(floor(qx)), 0, res.x - 2);
-    int4 iy = clamp(convert_int4(floor(qy)), 0, res.y - 2);
-    int4 iz = clamp(convert_int4(floor(qz)), 0, res.z - 2);
-    float4 fx = clamp(qx - convert_float4(ix), 0.0f, 1.0f);
-    float4 fy = clamp(qy - convert_float4(iy), 0.0f, 1.0f);
-    float4 fz = clamp(qz - convert_float4(iz), 0.0f, 1.0f);
+    floatL qx = (p.x - lo.x) * ((float)(res.x - 1) / (hi.x - lo.x));
+    floatL qy = (p.y - lo.y) * ((float)(res.y - 1) / (hi.y - lo.y));
+    floatL qz = (p.z - lo.z) * ((float)(res.z - 1) / (hi.z - lo.z));
+    intL ix = clamp(convert_intL(floor(qx)), 0, res.x - 2);
+    intL iy = clamp(convert_intL(floor(qy)), 0, res.y - 2);
+    intL iz = clamp(convert_intL(floor(qz)), 0, res.z - 2);
+    floatL fx = clamp(qx - convert_floatL(ix), 0.0f, 1.0f);
+    floatL fy = clamp(qy - convert_floatL(iy), 0.0f, 1.0f);
+    floatL fz = clamp(qz - convert_floatL(iz), 0.0f, 1.0f);
     int L = res.x, LW = res.x * res.y;
-    cells4_t c = cells4(grid, ix + L * iy, iz, LW);
-    float4 c00 = LERP(CORNER4(c, 0), CORNER4(c, 1), fx);
-    float4 c10 = LERP(CORNER4(c, L), CORNER4(c, L + 1), fx);
-    float4 c01 = LERP(CORNER4(c, LW), CORNER4(c, LW + 1), fx);
-    float4 c11 = LERP(CORNER4(c, LW + L), CORNER4(c, LW + L + 1), fx);
+    cells_lanes_t c = cells_lanes(grid, ix + L * iy, iz, LW);
+    floatL c00 = LERP(cells_corner(&c, 0), cells_corner(&c, 1), fx);
+    floatL c10 = LERP(cells_corner(&c, L), cells_corner(&c, L + 1), fx);
+    floatL c01 = LERP(cells_corner(&c, LW), cells_corner(&c, LW + 1), fx);
+    floatL c11 = LERP(cells_corner(&c, LW + L), cells_corner(&c, LW + L + 1), fx);
     return LERP(LERP(c00, c10, fy), LERP(c01, c11, fy), fz);
 }
 
-/* The macrocell test of skip_sample, four lanes: the flat index of each
+/* The macrocell test of skip_sample, in lanes: the flat index of each
  * lane's macrocell (clamped as empty_macrocell) in *f, and -1 where it is
  * empty. */
-inline int4 empty_macrocell4(const skip_t *sk, const volume_t *v, lanes3_t g,
-                             int4 *mx, int4 *my, int4 *mz, int4 *f)
+inline intL empty_macrocell_lanes(const skip_t *sk, const volume_t *v, lanes3_t g,
+                                  intL *mx, intL *my, intL *mz, intL *f)
 {
-    *mx = clamp(convert_int4(floor((g.x - (float)v->off.x) / (float)MACRO)), 0, sk->mdim.x - 1);
-    *my = clamp(convert_int4(floor((g.y - (float)v->off.y) / (float)MACRO)), 0, sk->mdim.y - 1);
-    *mz = clamp(convert_int4(floor((g.z - (float)v->off.z) / (float)MACRO)), 0, sk->mdim.z - 1);
+    *mx = clamp(convert_intL(floor((g.x - (float)v->off.x) / (float)MACRO)), 0, sk->mdim.x - 1);
+    *my = clamp(convert_intL(floor((g.y - (float)v->off.y) / (float)MACRO)), 0, sk->mdim.y - 1);
+    *mz = clamp(convert_intL(floor((g.z - (float)v->off.z) / (float)MACRO)), 0, sk->mdim.z - 1);
     *f = *mx + sk->mdim.x * (*my + sk->mdim.y * *mz);
-    int4 occ = (int4)(sk->occ[f->x], sk->occ[f->y], sk->occ[f->z], sk->occ[f->w]);
-    return occ == 0;
+    int fi[LANES_W], oc[LANES_W];
+    vstoreL(*f, 0, fi);
+#pragma unroll
+    for (int r = 0; r < LANES_W; ++r) oc[r] = sk->occ[fi[r]];
+    return vloadL(0, oc) == 0;
 }
 
-/* One axis of box_exit_axis, four lanes: the far plane's t, inf where parallel. */
-inline float4 box_exit_axis4(float o, float4 d, float4 inv_d, float4 lo, float4 hi)
+/* One axis of box_exit_axis, in lanes: the far plane's t, inf where parallel. */
+inline floatL box_exit_axis_lanes(float o, floatL d, floatL inv_d, floatL lo, floatL hi)
 {
-    float4 t = (select(lo, hi, d > 0.0f) - o) * inv_d;
-    return select(t, (float4)(INFINITY), inv_d == 0.0f);
+    floatL t = (select(lo, hi, d > 0.0f) - o) * inv_d;
+    return select(t, (floatL)(INFINITY), inv_d == 0.0f);
 }
 
-/* macrocell_exit, four lanes (macrocell m per lane). */
-inline float4 macrocell_exit4(const volume_t *v, int4 mx, int4 my, int4 mz, lanes3_t inv_d,
-                              float3 o, lanes3_t d)
+/* macrocell_exit, in lanes (macrocell m per lane). */
+inline floatL macrocell_exit_lanes(const volume_t *v, intL mx, intL my, intL mz, lanes3_t inv_d,
+                                   float3 o, lanes3_t d)
 {
     float3 sp = 1.0f / v->inv_spacing.xyz;
-    float4 lx = convert_float4(v->off.x + mx * MACRO);
-    float4 ly = convert_float4(v->off.y + my * MACRO);
-    float4 lz = convert_float4(v->off.z + mz * MACRO);
-    float4 hx = fmin(lx + (float)MACRO, (float)(v->off.x + v->dim.x - 1));
-    float4 hy = fmin(ly + (float)MACRO, (float)(v->off.y + v->dim.y - 1));
-    float4 hz = fmin(lz + (float)MACRO, (float)(v->off.z + v->dim.z - 1));
-    float4 tx = box_exit_axis4(o.x, d.x, inv_d.x, v->origin.x + lx * sp.x, v->origin.x + hx * sp.x);
-    float4 ty = box_exit_axis4(o.y, d.y, inv_d.y, v->origin.y + ly * sp.y, v->origin.y + hy * sp.y);
-    float4 tz = box_exit_axis4(o.z, d.z, inv_d.z, v->origin.z + lz * sp.z, v->origin.z + hz * sp.z);
+    floatL lx = convert_floatL(v->off.x + mx * MACRO);
+    floatL ly = convert_floatL(v->off.y + my * MACRO);
+    floatL lz = convert_floatL(v->off.z + mz * MACRO);
+    floatL hx = fmin(lx + (float)MACRO, (float)(v->off.x + v->dim.x - 1));
+    floatL hy = fmin(ly + (float)MACRO, (float)(v->off.y + v->dim.y - 1));
+    floatL hz = fmin(lz + (float)MACRO, (float)(v->off.z + v->dim.z - 1));
+    floatL tx = box_exit_axis_lanes(o.x, d.x, inv_d.x, v->origin.x + lx * sp.x, v->origin.x + hx * sp.x);
+    floatL ty = box_exit_axis_lanes(o.y, d.y, inv_d.y, v->origin.y + ly * sp.y, v->origin.y + hy * sp.y);
+    floatL tz = box_exit_axis_lanes(o.z, d.z, inv_d.z, v->origin.z + lz * sp.z, v->origin.z + hz * sp.z);
     return fmin(tx, fmin(ty, tz));
 }
 
 #ifdef TF_TABLE
-/* tf_table_at, four lanes, as (r, g, b) and w; NaN values give 0. */
-inline void tf_table_at4(__constant const float *tab, const tf_t *tf, float4 s, lanes3_t *rgb,
-                         float4 *w)
+/* tf_table_at, in lanes, as (r, g, b) and w; NaN values give 0.  Each
+ * lane's two 16-byte entries, then the channels lane by lane. */
+inline void tf_table_at_lanes(__constant const float *tab, const tf_t *tf, floatL s,
+                              lanes3_t *rgb, floatL *w)
 {
-    int4 bad = isnan(s);
-    float4 u = select(clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f), (float4)(0.0f), bad);
-    float4 x = u * (float)(tf->n - 1);
-    int4 i = clamp(convert_int4(x), 0, tf->n - 2);
-    float4 f = x - convert_float4(i);
+    intL bad = isnan(s);
+    floatL u = select(clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f), (floatL)(0.0f), bad);
+    floatL x = u * (float)(tf->n - 1);
+    intL i = clamp(convert_intL(x), 0, tf->n - 2);
+    floatL f = x - convert_floatL(i);
     __constant const float4 *e = (__constant const float4 *)tab;   /* 16-byte entries */
-    float4 a0 = e[i.x], a1 = e[i.y], a2 = e[i.z], a3 = e[i.w];
-    float4 c0 = e[i.x + 1], c1 = e[i.y + 1], c2 = e[i.z + 1], c3 = e[i.w + 1];
-    float4 zero = (float4)(0.0f);
-    rgb->x = select(LERP((float4)(a0.x, a1.x, a2.x, a3.x), (float4)(c0.x, c1.x, c2.x, c3.x), f), zero, bad);
-    rgb->y = select(LERP((float4)(a0.y, a1.y, a2.y, a3.y), (float4)(c0.y, c1.y, c2.y, c3.y), f), zero, bad);
-    rgb->z = select(LERP((float4)(a0.z, a1.z, a2.z, a3.z), (float4)(c0.z, c1.z, c2.z, c3.z), f), zero, bad);
-    float4 aw = (float4)(a0.w, a1.w, a2.w, a3.w), cw = (float4)(c0.w, c1.w, c2.w, c3.w);
-    float4 mid = (1.0f - f) * aw + f * cw;
+    int ii[LANES_W];
+    float a[4][LANES_W], c[4][LANES_W];
+    vstoreL(i, 0, ii);
+#pragma unroll
+    for (int r = 0; r < LANES_W; ++r) {
+        float4 lo = e[ii[r]], hi = e[ii[r] + 1];
+        a[0][r] = lo.x; a[1][r] = lo.y; a[2][r] = lo.z; a[3][r] = lo.w;
+        c[0][r] = hi.x; c[1][r] = hi.y; c[2][r] = hi.z; c[3][r] = hi.w;
+    }
+    floatL zero = (floatL)(0.0f);
+    rgb->x = select(LERP(vloadL(0, a[0]), vloadL(0, c[0]), f), zero, bad);
+    rgb->y = select(LERP(vloadL(0, a[1]), vloadL(0, c[1]), f), zero, bad);
+    rgb->z = select(LERP(vloadL(0, a[2]), vloadL(0, c[2]), f), zero, bad);
+    floatL aw = vloadL(0, a[3]), cw = vloadL(0, c[3]);
+    floatL mid = (1.0f - f) * aw + f * cw;
     *w = select(select(select(mid, cw, f == 1.0f), aw, f == 0.0f), zero, bad);
 }
 #endif

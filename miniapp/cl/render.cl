@@ -191,8 +191,9 @@ __kernel void render(RENDER_PARAMS)
 }
 
 #if defined(TF_TABLE) && (SHADING == 0 || SHADING == 1)
-/* render_lanes: the render kernel with four rays per work item, pixels
- * 4 qx .. 4 qx + 3 of a row, in float4 lanes (common.h "four rays"): on a
+/* render_lanes: the render kernel with LANES_W rays per work item (4 or 8,
+ * render/__init__.py), pixels LANES_W qx .. LANES_W qx + LANES_W - 1 of a
+ * row, in floatL lanes (common.h "rays in lanes"): on a
  * CPU device, where PoCL runs one ray per work item in scalar code, this is
  * SIMD across rays (docs/performance.md 2).  The same arguments as render
  * and, lane by lane, the same samples, skips and arithmetic: each lane keeps
@@ -203,15 +204,15 @@ __kernel void render(RENDER_PARAMS)
 __kernel void render_lanes(RENDER_PARAMS)
 {
     int qx = get_global_id(0), py = get_global_id(1);
-    if (qx >= (cam.rect.z + 3) / 4 || py >= cam.rect.w) return;
+    if (qx >= (cam.rect.z + LANES_W - 1) / LANES_W || py >= cam.rect.w) return;
     float3 o = cam.eye.xyz;
     float3 lo, hi, sp = 1.0f / v.inv_spacing.xyz;
     owned_box(&v, &lo, &hi);
     skip_t sk = {occ, mdim};
-    float d[3][4], id[3][4];
-    int k0[4], k1[4];
-    for (int r = 0; r < 4; ++r) {                /* each lane's ray, as render */
-        int px = qx * 4 + r;
+    float d[3][LANES_W], id[3][LANES_W];
+    int k0[LANES_W], k1[LANES_W];
+    for (int r = 0; r < LANES_W; ++r) {          /* each lane's ray, as render */
+        int px = qx * LANES_W + r;
         float3 dir = pixel_ray(&cam, cam.rect.x + min(px, cam.rect.z - 1), cam.rect.y + py);
         float t0, t1;
         k0[r] = 1; k1[r] = 0;                    /* no samples */
@@ -226,38 +227,38 @@ __kernel void render_lanes(RENDER_PARAMS)
         d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
         id[0][r] = s.inv_d.x; id[1][r] = s.inv_d.y; id[2][r] = s.inv_d.z;
     }
-    lanes3_t dir = {vload4(0, d[0]), vload4(0, d[1]), vload4(0, d[2])};
-    lanes3_t inv_d = {vload4(0, id[0]), vload4(0, id[1]), vload4(0, id[2])};
-    int4 k = vload4(0, k0), kend = vload4(0, k1);
-    int4 live = k <= kend;                       /* -1: the lane's ray goes on */
-    int4 skip_on = occ != 0 ? -1 : 0, skip_last = -1, skip_full = -1;   /* skip_state_t, per lane */
-    lanes3_t C = {(float4)(0.0f), (float4)(0.0f), (float4)(0.0f)};
-    float4 T = 1.0f;
+    lanes3_t dir = {vloadL(0, d[0]), vloadL(0, d[1]), vloadL(0, d[2])};
+    lanes3_t inv_d = {vloadL(0, id[0]), vloadL(0, id[1]), vloadL(0, id[2])};
+    intL k = vloadL(0, k0), kend = vloadL(0, k1);
+    intL live = k <= kend;                       /* -1: the lane's ray goes on */
+    intL skip_on = occ != 0 ? -1 : 0, skip_last = -1, skip_full = -1;   /* skip_state_t, per lane */
+    lanes3_t C = {(floatL)(0.0f), (floatL)(0.0f), (floatL)(0.0f)};
+    floatL T = 1.0f;
     float T_stop = exp(-ERT_TAU);
 #if SHADING == 1
     size_t n = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;
 #endif
 #ifdef COUNT_SAMPLES
-    int4 nsamp = 0;
+    intL nsamp = 0;
 #endif
-    while (any(live)) {
-        int4 next = k + 1;
-        float4 t = convert_float4(k) * cam.step;  /* ray_point, per lane */
+    while (lanes_any(live)) {
+        intL next = k + 1;
+        floatL t = convert_floatL(k) * cam.step;  /* ray_point, per lane */
         lanes3_t p = {o.x + t * dir.x, o.y + t * dir.y, o.z + t * dir.z};
         lanes3_t g = lanes_index(&v, p);
-        int4 act = live;                         /* owned: k0 .. k1 is the owned run */
-        int4 check = act & skip_on;
-        int4 known = check & (k <= skip_full);   /* skip_sample, per lane */
+        intL act = live;                         /* owned: k0 .. k1 is the owned run */
+        intL check = act & skip_on;
+        intL known = check & (k <= skip_full);   /* skip_sample, per lane */
         skip_on &= ~known;
         check &= ~known;
-        if (any(check)) {
-            int4 mx, my, mz, f;
-            int4 empty = check & empty_macrocell4(&sk, &v, g, &mx, &my, &mz, &f);
-            int4 full = check & ~empty;          /* an occupied macrocell: fetch */
+        if (lanes_any(check)) {
+            intL mx, my, mz, f;
+            intL empty = check & empty_macrocell_lanes(&sk, &v, g, &mx, &my, &mz, &f);
+            intL full = check & ~empty;          /* an occupied macrocell: fetch */
             skip_on &= ~full;
-            int4 jump = empty & (f != skip_last);
-            if (any(full | jump)) {
-                int4 last = convert_int4(floor(macrocell_exit4(&v, mx, my, mz, inv_d, o, dir)
+            intL jump = empty & (f != skip_last);
+            if (lanes_any(full | jump)) {
+                intL last = convert_intL(floor(macrocell_exit_lanes(&v, mx, my, mz, inv_d, o, dir)
                                                / cam.step));
                 skip_full = select(skip_full, last, full);
                 next = select(next, max(k + 1, last), jump);
@@ -265,27 +266,27 @@ __kernel void render_lanes(RENDER_PARAMS)
             skip_last = select(skip_last, f, empty);
             act &= ~empty;
         }
-        if (any(act)) {
+        if (lanes_any(act)) {
 #ifdef COUNT_SAMPLES
             nsamp -= act;
 #endif
             lanes3_t rgb;
-            float4 a;
-            tf_table_at4(VIEW_TABLE, &tf, sample_volume4(vol, &v, g), &rgb, &a);
-            int4 clear = act & !(a > 0.0f);      /* transparent: look for empty space */
+            floatL a;
+            tf_table_at_lanes(VIEW_TABLE, &tf, sample_volume_lanes(vol, &v, g), &rgb, &a);
+            intL clear = act & !(a > 0.0f);      /* transparent: look for empty space */
             if (sk.occ != 0) skip_on |= clear;
             act &= a > 0.0f;
 #if SHADING == 1
-            if (any(act)) {                      /* MODEL.md 4-6, as render */
-                float4 S = 0.0f;
+            if (lanes_any(act)) {                      /* MODEL.md 4-6, as render */
+                floatL S = 0.0f;
                 for (int l = 0; l < nlights; ++l)
                     S += lights[l].intensity
-                       * shadow_lookup4(shadow + l * n, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p);
-                float4 lit = cam.ambient + (1.0f - cam.ambient) * S;
+                       * shadow_lookup_lanes(shadow + l * n, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p);
+                floatL lit = cam.ambient + (1.0f - cam.ambient) * S;
                 rgb.x *= lit; rgb.y *= lit; rgb.z *= lit;
             }
 #endif
-            float4 Ta = T * a;                   /* ray_acc_add, the active lanes */
+            floatL Ta = T * a;                   /* ray_acc_add, the active lanes */
             C.x = select(C.x, C.x + Ta * rgb.x, act);
             C.y = select(C.y, C.y + Ta * rgb.y, act);
             C.z = select(C.z, C.z + Ta * rgb.z, act);
@@ -295,16 +296,16 @@ __kernel void render_lanes(RENDER_PARAMS)
         k = next;
         live &= k <= kend;
     }
-    float res[4][4];
-    vstore4(C.x, 0, res[0]); vstore4(C.y, 0, res[1]); vstore4(C.z, 0, res[2]);
+    float res[4][LANES_W];
+    vstoreL(C.x, 0, res[0]); vstoreL(C.y, 0, res[1]); vstoreL(C.z, 0, res[2]);
 #ifdef COUNT_SAMPLES
-    vstore4(convert_float4(nsamp), 0, res[3]);   /* a counting build only */
+    vstoreL(convert_floatL(nsamp), 0, res[3]);   /* a counting build only */
 #else
-    vstore4(1.0f - T, 0, res[3]);
+    vstoreL(1.0f - T, 0, res[3]);
 #endif
-    for (int r = 0; r < 4; ++r)
-        if (qx * 4 + r < cam.rect.z)
-            out[py * cam.rect.z + qx * 4 + r] = (float4)(res[0][r], res[1][r], res[2][r], res[3][r]);
+    for (int r = 0; r < LANES_W; ++r)
+        if (qx * LANES_W + r < cam.rect.z)
+            out[py * cam.rect.z + qx * LANES_W + r] = (float4)(res[0][r], res[1][r], res[2][r], res[3][r]);
 }
 #endif
 

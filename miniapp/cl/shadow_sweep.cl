@@ -68,20 +68,21 @@ inline float segment_depth(__global const float *vol, const volume_t *v,
     float tau = 0.0f, comp = 0.0f;
     int m = 0;
 #if defined(TF_TABLE)
-    /* Four samples at a time in float4 lanes (common.h "four rays"): the
+    /* LANES_W samples at a time in lanes (common.h "rays in lanes"): the
      * same positions, values and depths; summed in order, one by one, so
      * the sum is the one-sample loop's to the bit. */
-    for (; m + 4 <= n; m += 4) {
-        float4 t = ((float4)((float)m, (float)(m + 1), (float)(m + 2), (float)(m + 3)) + 0.5f) * h;
+    for (; m + LANES_W <= n; m += LANES_W) {
+        float tq[LANES_W], aq[LANES_W], dq[LANES_W];
+        for (int q = 0; q < LANES_W; ++q) tq[q] = ((float)(m + q) + 0.5f) * h;
+        floatL t = vloadL(0, tq);
         lanes3_t p = {x.x - t * dir.x, x.y - t * dir.y, x.z - t * dir.z};
         lanes3_t rgb;
-        float4 a;
-        tf_table_at4(pts, tf, sample_volume4(vol, v, lanes_index(v, p)), &rgb, &a);
-        float4 d = a * r;                        /* sample_depth */
-        if (a.x > 0.0f) kahan_add(&tau, &comp, d.x);
-        if (a.y > 0.0f) kahan_add(&tau, &comp, d.y);
-        if (a.z > 0.0f) kahan_add(&tau, &comp, d.z);
-        if (a.w > 0.0f) kahan_add(&tau, &comp, d.w);
+        floatL a;
+        tf_table_at_lanes(pts, tf, sample_volume_lanes(vol, v, lanes_index(v, p)), &rgb, &a);
+        vstoreL(a, 0, aq);
+        vstoreL(a * r, 0, dq);                   /* sample_depth */
+        for (int q = 0; q < LANES_W; ++q)
+            if (aq[q] > 0.0f) kahan_add(&tau, &comp, dq[q]);
     }
 #endif
     for (; m < n; ++m) {

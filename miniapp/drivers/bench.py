@@ -15,7 +15,7 @@ on the same device), the runs alternate between the two and the last table
 gives the ratio (first / second).  Then the ceilings (cl/bench.cl):
 the streaming copy bandwidth and a fetch-only trilinear march along the same
 rays in the three shapes of the render kernels: one ray per work item
-(fetch), four in float4 lanes (fetch4) and one whose samples are taken in
+(fetch), eight in float8 lanes (fetch8) and one whose samples are taken in
 spans vectorised along the ray (fetchS); per mode the samples the render
 kernel takes (after skipping) per second, timed alternating with the
 ceilings, and the ratio of a ceiling's rate to it (fetch/render: 1.25 means
@@ -300,12 +300,14 @@ def _alternating(comm, work, ceilings, rounds: int = 3) -> tuple:
 
 
 def _print_rates(rates, modes, med, d, scene) -> None:
+    from miniapp.kernels import LANES_W
     print(f"ceilings: streaming copy {rates['bandwidth'] / 1e9:.2f} GB/s; fetch-only trilinear "
           f"march along the same rays (every sample, no skipping), one ray per work item "
-          f"(fetch), four in float4 lanes (fetch4) and in spans along the ray (fetchS), "
+          f"(fetch), {LANES_W} in float{LANES_W} lanes (fetch{LANES_W}) and in spans along the ray "
+          f"(fetchS), "
           f"timed alternating with each mode's render kernel (medians of 3)")
     print(f"{'mode':<8}{'kernel':>7}{'samples':>12}{'render s':>10}{'M samples/s':>13}"
-          f"{'fetch M/s':>11}{'fetch4 M/s':>12}{'fetchS M/s':>12}{'fetch/render':>14}"
+          f"{'fetch M/s':>11}{f'fetch{LANES_W} M/s':>12}{'fetchS M/s':>12}{'fetch/render':>14}"
           f"{'best/render':>13}{'reads M/s':>11}{'reads/render':>14}"
           f"{'local Mvert/s':>15}{'global Mvert/s':>16}{'global/copy':>13}")
     nan = float("nan")

@@ -15,7 +15,7 @@ import pyopencl as cl
 from ..device import Device
 from ..device_block import DeviceBlock, tf_table
 from ..errors import DeviceError
-from ..kernels import camera_struct, phong_struct, scene_defines, tf_points_define
+from ..kernels import LANES_W, camera_struct, phong_struct, scene_defines, tf_points_define
 from ..registry import LANES_SHADING, SPANS_SHADING
 from ..scene import Camera, Scene
 from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
@@ -24,7 +24,7 @@ __all__ = ["RENDERERS", "make_renderer", "Renderer", "CameraFrame", "camera_fram
            "orbit_cameras", "screen_rect", "render_kernel"]
 
 SHADING_CODES = {"none": 0, "shadow": 1, "exact": 2, "phong": 3}   # cl/render.cl SHADING
-LANES = 4                   # rays per work item of render_lanes (float4)
+LANES = LANES_W             # rays per work item of render_lanes (floatL lanes)
 
 
 SPANS_MAX_VERTICES = 1 << 31   # render_spans' 32-bit cell indices (cl/common.h "one span")
@@ -32,7 +32,7 @@ SPANS_MAX_VERTICES = 1 << 31   # render_spans' 32-bit cell indices (cl/common.h 
 
 def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0) -> str:
     """render.kernel, resolved: `ray` (render, one ray per work item),
-    `lanes` (render_lanes, four in float4 lanes: transfer_function.table and
+    `lanes` (render_lanes, LANES_W in lanes: transfer_function.table and
     shading none or shadow), `spans` (render_spans, one ray per work item
     whose samples are computed in spans vectorised along the ray: shading
     none, shadow or phong, blocks of fewer than 2^31 held vertices), or `auto`:
@@ -75,6 +75,8 @@ class Renderer:
         self.kernel_name = KERNEL_NAMES[self.kind]
         if self.kind == "spans":        # on any device, not only where span_defines applies
             self.defines.update(tf_points_define(scene))
+        if self.lanes:                  # the kernel's width is the launch's
+            self.defines["LANES_W"] = LANES
         self.kernel = dev.kernel("render.cl", self.kernel_name, self.defines)
         self.local = dev.local_size(self.kernel, self.kernel_name, 2)
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
