@@ -344,11 +344,9 @@ def _render(c: _Checker, v: dict) -> RenderSpec:
     """render.kernel = "lanes" or "spans" only where cl/render.cl builds
     render_lanes or render_spans."""
     r = RenderSpec(**v)
-    table = c.parts["transfer_function"].table
-    if r.kernel == "lanes" and not (table and r.shading in LANES_SHADING):
-        raise c.fail("render.kernel", "lanes is built for transfer_function.table > 0 and "
-                     f"render.shading {' or '.join(LANES_SHADING)} (have table = {table}, "
-                     f"shading = {r.shading}); use ray, spans or auto")
+    if r.kernel == "lanes" and r.shading not in LANES_SHADING:
+        raise c.fail("render.kernel", "lanes is built for render.shading "
+                     f"{' or '.join(LANES_SHADING)} (have {r.shading}); use ray, spans or auto")
     if r.kernel == "spans" and r.shading not in SPANS_SHADING:
         raise c.fail("render.kernel", f"spans is built for render.shading "
                      f"{', '.join(SPANS_SHADING[:-1])} or {SPANS_SHADING[-1]} (have {r.shading}); "

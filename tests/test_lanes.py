@@ -31,11 +31,13 @@ def _variant(sc, kernel, table=256, **render):
         render=dataclasses.replace(sc.render, kernel=kernel.rstrip("4"), **render))
 
 
-# (kernel, transfer_function.table): the lanes with the table (eight rays a
-# work item, kernels.LANES_W, and four: lanes4), the spans with the table
-# and with the exact function
-KINDS = [("lanes", 256), ("lanes4", 256), ("spans", 256), ("spans", 0)]
-KIND_IDS = ["lanes", "lanes4", "spans-table", "spans-exact"]
+# (kernel, transfer_function.table): the lanes (eight rays a work item,
+# kernels.LANES_W, and four: lanes4) and the spans, each with the table and
+# with the exact function
+KINDS = [("lanes", 256), ("lanes", 0), ("lanes4", 256), ("lanes4", 0), ("spans", 256),
+         ("spans", 0)]
+KIND_IDS = ["lanes-table", "lanes-exact", "lanes4-table", "lanes4-exact", "spans-table",
+            "spans-exact"]
 # (kind, shading): the lanes are built for none and shadow, the spans for phong too
 MODES = [pytest.param(k, m, id=f"{i}-{m}") for k, i in zip(KINDS, KIND_IDS)
          for m in ("none", "shadow", "phong") if not (k[0].startswith("lanes") and m == "phong")]
@@ -179,8 +181,8 @@ def test_lanes_on_blocks_with_rays_in_block_planes(device, kind, shading):
     assert seen == 8
 
 
-@pytest.mark.parametrize("kernel,table,bound", [("lanes", 1024, 1e-4), ("auto", 1024, 1e-4),
-                                                ("auto", 0, 2e-6)])
+@pytest.mark.parametrize("kernel,table,bound", [("lanes", 1024, 1e-4), ("lanes", 0, 2e-6),
+                                                ("auto", 1024, 1e-4), ("auto", 0, 2e-6)])
 def test_lanes_image_matches_the_model(device, kernel, table, bound):
     """The lanes, and the spans through the auto choice (a CPU device picks
     them), on one block: within the 1024-entry table's error of the float64

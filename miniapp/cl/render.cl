@@ -190,7 +190,7 @@ __kernel void render(RENDER_PARAMS)
     out[py * cam.rect.z + px] = result;
 }
 
-#if defined(TF_TABLE) && (SHADING == 0 || SHADING == 1)
+#if (defined(TF_TABLE) || defined(TF_POINTS)) && (SHADING == 0 || SHADING == 1)
 /* render_lanes: the render kernel with LANES_W rays per work item (4 or 8,
  * render/__init__.py), pixels LANES_W qx .. LANES_W qx + LANES_W - 1 of a
  * row, in floatL lanes (common.h "rays in lanes"): on a
@@ -199,8 +199,12 @@ __kernel void render(RENDER_PARAMS)
  * and, lane by lane, the same samples, skips and arithmetic: each lane keeps
  * its own sample index k, its own owned run (owned_run) and its own masks
  * (empty space, termination), so a lane takes the steps its ray takes in
- * render.  Built for the view table (TF_TABLE) and the modes none and
- * shadow. */
+ * render.  Built for the modes none and shadow, with the view table
+ * (TF_TABLE) or the exact function (its TF_POINTS points unrolled, as
+ * render_spans: a loop over the lanes of span_tf_lookup, the optical depth,
+ * a'_k, exp(-tau) and each lane's compensated sum, which the compiler
+ * vectorises across the lanes; the same operations as render's on each
+ * lane). */
 __kernel void render_lanes(RENDER_PARAMS)
 {
     int qx = get_global_id(0), py = get_global_id(1);
@@ -233,8 +237,14 @@ __kernel void render_lanes(RENDER_PARAMS)
     intL live = k <= kend;                       /* -1: the lane's ray goes on */
     intL skip_on = occ != 0 ? -1 : 0, skip_last = -1, skip_full = -1;   /* skip_state_t, per lane */
     lanes3_t C = {(floatL)(0.0f), (floatL)(0.0f), (floatL)(0.0f)};
+#ifdef TF_TABLE
     floatL T = 1.0f;
     float T_stop = exp(-ERT_TAU);
+#else
+    floatL tau = 0.0f, comp = 0.0f;              /* ray_acc_t's, per lane */
+    float P[5 * TF_POINTS];                      /* the points, private: registers */
+    span_tf_points(tf_pts, P);
+#endif
 #if SHADING == 1
     size_t n = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;
 #endif
@@ -272,7 +282,19 @@ __kernel void render_lanes(RENDER_PARAMS)
 #endif
             lanes3_t rgb;
             floatL a;
+#ifdef TF_TABLE
             tf_table_at_lanes(VIEW_TABLE, &tf, sample_volume_lanes(vol, &v, g), &rgb, &a);
+#else
+            {                                    /* tf_lookup per lane (span_tf_lookup) */
+                float vq[LANES_W], rq[LANES_W], gq[LANES_W], bq[LANES_W], aq[LANES_W];
+                vstoreL(sample_volume_lanes(vol, &v, g), 0, vq);
+#pragma clang loop unroll(disable) vectorize(enable)
+                for (int q = 0; q < LANES_W; ++q)    /* vectorised */
+                    span_tf_lookup(P, &tf, vq[q], &rq[q], &gq[q], &bq[q], &aq[q]);
+                rgb.x = vloadL(0, rq); rgb.y = vloadL(0, gq); rgb.z = vloadL(0, bq);
+                a = vloadL(0, aq);
+            }
+#endif
             intL clear = act & !(a > 0.0f);      /* transparent: look for empty space */
             if (sk.occ != 0) skip_on |= clear;
             act &= a > 0.0f;
@@ -286,12 +308,41 @@ __kernel void render_lanes(RENDER_PARAMS)
                 rgb.x *= lit; rgb.y *= lit; rgb.z *= lit;
             }
 #endif
+#ifdef TF_TABLE
             floatL Ta = T * a;                   /* ray_acc_add, the active lanes */
             C.x = select(C.x, C.x + Ta * rgb.x, act);
             C.y = select(C.y, C.y + Ta * rgb.y, act);
             C.z = select(C.z, C.z + Ta * rgb.z, act);
             T = select(T, T * (1.0f - a), act);
             live &= ~(act & (T < T_stop));
+#else
+            /* ray_acc_add (exact) on each active lane: a'_k = -expm1(-tau_k),
+             * C += exp(-tau) a'_k rgb, the compensated sum of tau_k; none
+             * where every lane's sample is transparent. */
+            if (lanes_any(act)) {
+            float aq[LANES_W], tq[LANES_W], kq[LANES_W], wq[LANES_W];
+            vstoreL(a, 0, aq);
+            vstoreL(tau, 0, tq);
+#pragma clang loop unroll(disable) vectorize(enable)
+            for (int q = 0; q < LANES_W; ++q) {      /* vectorised, as render_spans' */
+                kq[q] = view_step(aq[q], cam.r_view);    /* optical depth, MODEL.md 2 */
+                wq[q] = -expm1(-kq[q]);                  /* a'_k */
+            }
+#pragma clang loop unroll(disable) vectorize(enable)
+            for (int q = 0; q < LANES_W; ++q)        /* vectorised */
+                wq[q] = exp(-tq[q]) * wq[q];
+            floatL w = vloadL(0, wq), tk = vloadL(0, kq);
+            C.x = select(C.x, C.x + w * rgb.x, act);
+            C.y = select(C.y, C.y + w * rgb.y, act);
+            C.z = select(C.z, C.z + w * rgb.z, act);
+            /* kahan_add per lane, its infinite case by select */
+            floatL y = tk - comp, t = tau + y, c = (t - tau) - y;
+            intL absorbed = isinf(tk) | isinf(tau);
+            tau = select(tau, select(t, (floatL)(INFINITY), absorbed), act);
+            comp = select(comp, select(c, (floatL)(0.0f), absorbed), act);
+            live &= ~(act & (tau > ERT_TAU));
+            }
+#endif
         }
         k = next;
         live &= k <= kend;
@@ -300,8 +351,11 @@ __kernel void render_lanes(RENDER_PARAMS)
     vstoreL(C.x, 0, res[0]); vstoreL(C.y, 0, res[1]); vstoreL(C.z, 0, res[2]);
 #ifdef COUNT_SAMPLES
     vstoreL(convert_floatL(nsamp), 0, res[3]);   /* a counting build only */
-#else
+#elif defined(TF_TABLE)
     vstoreL(1.0f - T, 0, res[3]);
+#else
+    vstoreL(tau, 0, res[3]);
+    for (int r = 0; r < LANES_W; ++r) res[3][r] = -expm1(-res[3][r]);   /* ray_acc_result */
 #endif
     for (int r = 0; r < LANES_W; ++r)
         if (qx * LANES_W + r < cam.rect.z)

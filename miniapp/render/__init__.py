@@ -32,8 +32,8 @@ SPANS_MAX_VERTICES = 1 << 31   # render_spans' 32-bit cell indices (cl/common.h 
 
 def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0) -> str:
     """render.kernel, resolved: `ray` (render, one ray per work item),
-    `lanes` (render_lanes, LANES_W in lanes: transfer_function.table and
-    shading none or shadow), `spans` (render_spans, one ray per work item
+    `lanes` (render_lanes, LANES_W rays a work item in lanes: shading none
+    or shadow), `spans` (render_spans, one ray per work item
     whose samples are computed in spans vectorised along the ray: shading
     none, shadow or phong, blocks of fewer than 2^31 held vertices), or `auto`:
     spans on a CPU device where it is built, where PoCL vectorises those
@@ -42,11 +42,11 @@ def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0) -> st
     item).  All give the same
     image, to the bit on one device."""
     s = scene.render
-    lanes_built = bool(scene.transfer_function.table) and s.shading in LANES_SHADING
+    lanes_built = s.shading in LANES_SHADING
     spans_built = s.shading in SPANS_SHADING and held_vertices < SPANS_MAX_VERTICES
     if s.kernel == "lanes" and not lanes_built:
-        raise DeviceError("render.kernel = lanes is built for transfer_function.table > 0 "
-                          f"and shading {' or '.join(LANES_SHADING)}")
+        raise DeviceError(f"render.kernel = lanes is built for shading "
+                          f"{' or '.join(LANES_SHADING)} (have {s.shading})")
     if s.kernel == "spans" and not spans_built:
         raise DeviceError(f"render.kernel = spans is built for shading "
                           f"{', '.join(SPANS_SHADING)} and blocks of fewer than 2^31 "
@@ -73,7 +73,7 @@ class Renderer:
         self.kind = render_kernel(scene, dev.device, int(np.prod(db.block.held)))
         self.lanes = self.kind == "lanes"
         self.kernel_name = KERNEL_NAMES[self.kind]
-        if self.kind == "spans":        # on any device, not only where span_defines applies
+        if self.kind in ("spans", "lanes"):   # on any device, not only where span_defines applies
             self.defines.update(tf_points_define(scene))
         if self.lanes:                  # the kernel's width is the launch's
             self.defines["LANES_W"] = LANES
