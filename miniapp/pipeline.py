@@ -34,6 +34,7 @@ from .render import make_renderer, orbit_cameras, render_kernel
 from .scene import Camera, Scene
 from .shadow import ShadowVolume
 from .timing import PhaseTimer
+from .tuning import remembered_kernel
 from .volume import VolumeInfo, load_block, open_source
 from .volume.ghosts import gather_whole
 
@@ -114,7 +115,8 @@ def run_columns(s: Scene, ranks: int, d: Decomposition, cl_device, dataset: str)
             "skip_hidden": int(s.shadow.skip_hidden),
             "termination": s.render.termination,
             "render_kernel": render_kernel(s, cl_device,
-                                           max(int(np.prod(b.held)) for b in d.blocks))}
+                                           max(int(np.prod(b.held)) for b in d.blocks),
+                                           remembered_kernel(cl_device, s.render.shading))}
 
 
 def agree(comm, fn, *args, **kwargs):

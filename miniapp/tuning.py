@@ -9,7 +9,10 @@ CPU: docs/performance.md).  The file is ``$MINIAPP_TUNING`` if set, else
 ``~/.cache/miniapp/workgroups.json``.  The shape changes how fast a kernel
 runs, never what it computes (every work item does the same arithmetic in
 any group): tests/test_golden.py holds the images to the bit whatever the
-shape.
+shape.  --tune also measures which render kernel `render.kernel = "auto"`
+takes per shading mode (of those built: ray, lanes, spans), remembered in the
+same entry (AUTO_KERNELS); every kernel gives the same image to the bit
+(tests/test_lanes.py), so that choice, too, changes only the time.
 """
 
 from __future__ import annotations
@@ -61,7 +64,17 @@ def tuning_path() -> Path:
 
 
 def _device_key(dev) -> str:
-    return f"{dev.description} | driver {dev.device.driver_version.strip()}"
+    """A Device's or a cl.Device's key in the file: its description and driver."""
+    from .device import describe
+    cl_device = getattr(dev, "device", dev)
+    return f"{describe(cl_device)} | driver {cl_device.driver_version.strip()}"
+
+
+# The entry's key for render.kernel = auto's choice per shading mode, as
+# --tune measured it ({"none": "lanes", ...}); the other keys are kernels'
+# group shapes.
+AUTO_KERNELS = "auto_render_kernel"
+KERNEL_KINDS = ("ray", "lanes", "spans")
 
 
 _LOADED: dict[str, dict] = {}
@@ -69,14 +82,7 @@ _LOADED: dict[str, dict] = {}
 
 def remembered(dev) -> dict[str, tuple[int, int, int]]:
     """The shapes measured on this device, or {} (no file, unreadable, other device)."""
-    path = tuning_path()
-    key = str(path)
-    if key not in _LOADED:
-        try:
-            _LOADED[key] = json.loads(path.read_text())
-        except (OSError, ValueError):
-            _LOADED[key] = {}
-    entry = _LOADED[key].get(_device_key(dev), {})
+    entry = _entry(dev)
     out = {}
     for name, shape in entry.items():
         if (isinstance(shape, list) and len(shape) == 3
@@ -85,13 +91,37 @@ def remembered(dev) -> dict[str, tuple[int, int, int]]:
     return out
 
 
+def _entry(dev) -> dict:
+    """This device's entry in the file, or {}."""
+    path = tuning_path()
+    key = str(path)
+    if key not in _LOADED:
+        try:
+            _LOADED[key] = json.loads(path.read_text())
+        except (OSError, ValueError):
+            _LOADED[key] = {}
+    entry = _LOADED[key].get(_device_key(dev), {}) if isinstance(_LOADED[key], dict) else {}
+    return entry if isinstance(entry, dict) else {}
+
+
+def remembered_kernel(dev, shading: str) -> str | None:
+    """The render kernel --tune measured fastest for `shading` on this
+    device (Device or cl.Device), or None."""
+    kinds = _entry(dev).get(AUTO_KERNELS)
+    kind = kinds.get(shading) if isinstance(kinds, dict) else None
+    return kind if kind in KERNEL_KINDS else None
+
+
 def local_size(dev, name: str, ndim: int) -> tuple[int, ...]:
     shape = remembered(dev).get(name) or DEFAULTS[name]
     return tuple(shape[:ndim])
 
 
-def remember(dev, shapes: dict[str, tuple[int, int, int]]) -> Path:
-    """Store measured shapes for this device (merged with the file's others)."""
+def remember(dev, shapes: dict[str, tuple[int, int, int]],
+             kernels: dict[str, str] | None = None) -> Path:
+    """Store measured shapes, and render.kernel = auto's measured choice
+    per shading mode (`kernels`), for this device (merged with the file's
+    others)."""
     path = tuning_path()
     try:
         data = json.loads(path.read_text())
@@ -99,6 +129,8 @@ def remember(dev, shapes: dict[str, tuple[int, int, int]]) -> Path:
         data = {}
     entry = data.setdefault(_device_key(dev), {})
     entry.update({k: list(v) for k, v in shapes.items()})
+    if kernels:
+        entry.setdefault(AUTO_KERNELS, {}).update(kernels)
     text = json.dumps(data, indent=1, sort_keys=True) + "\n"
     atomic_write(path, lambda f: f.write(text), mode="w")
     _LOADED.pop(str(path), None)

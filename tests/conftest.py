@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,12 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(Path(__file__).resolve().parent))   # tests/reference.py
+
+# The suite runs on the defaults (miniapp/tuning.py DEFAULTS and auto's own
+# kernel choice), not on what miniapp-bench --tune remembered on this
+# machine: a tuning file that does not exist, for this process and the
+# ranks it starts.  Tests that need one set their own.
+os.environ["MINIAPP_TUNING"] = str(Path(tempfile.mkdtemp(prefix="miniapp-tests-")) / "none.json")
 
 
 @pytest.fixture(scope="session")

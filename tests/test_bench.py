@@ -285,6 +285,45 @@ def test_remembered_group_shape_is_used_and_changes_nothing(device, tmp_path, mo
     assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
 
 
+def test_remembered_kernel_choice_is_taken_by_auto_and_changes_nothing(device, tmp_path,
+                                                                       monkeypatch):
+    """tuning.remember's kernel choice per shading mode: render.kernel =
+    auto then takes it where it is built (lanes for none), and not where it
+    is not (lanes for phong: the CPU's spans, or one ray), the timings'
+    render_kernel column says the same, and the image is the one-ray
+    kernel's to the bit either way."""
+    import dataclasses
+    from miniapp import tuning
+    from miniapp.pipeline import run_columns
+    from miniapp.decomposition import decompose
+    vol = blob_volume()
+    images = {}
+    for tuned in (False, True):
+        if tuned:
+            monkeypatch.setenv("MINIAPP_TUNING", str(tmp_path / "wg.json"))
+            tuning.remember(device, {}, {"none": "lanes", "phong": "lanes"})
+            assert tuning.remembered_kernel(device, "none") == "lanes"
+            assert tuning.remembered_kernel(device.device, "none") == "lanes"
+            assert tuning.remembered_kernel(device, "shadow") is None
+        for mode in ("none", "phong"):
+            sc = scene_for(mode)
+            r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
+            default = "render_spans" if device.device.type & 2 else "render"
+            want = "render_lanes" if tuned and mode == "none" else default
+            assert r.renderer.kernel_name == want, (tuned, mode)
+            d = decompose(vol.shape[::-1], 1, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), None, ghost=1)
+            kind = run_columns(sc, 1, d, device.device, "blob")["render_kernel"]
+            assert "render_" + kind == want or (kind == "ray" and want == "render")
+            images[(tuned, mode)] = r.render()[1]
+    ray = OneBlock(device, dataclasses.replace(
+        scene_for("none"), render=dataclasses.replace(scene_for("none").render, kernel="ray")),
+        whole_block(vol), (0.0, 1.0)).render()[1]
+    for mode in ("none", "phong"):
+        assert np.array_equal(images[(True, mode)].view(np.uint32),
+                              images[(False, mode)].view(np.uint32))
+    assert np.array_equal(images[(True, "none")].view(np.uint32), ray.view(np.uint32))
+
+
 def test_tune_remembers_one_candidate_per_kernel(tmp_path, monkeypatch, capsys):
     """miniapp-bench --tune times every candidate shape of render,
     shadow_local and the sweep's kernel on the scene and writes the fastest of each for this
@@ -312,6 +351,12 @@ def test_tune_remembers_one_candidate_per_kernel(tmp_path, monkeypatch, capsys):
     (sweep,) = [k for k in entry if k.startswith("sweep")]
     assert f"{sweep}:" in out
     assert tuple(entry[sweep]) in {tuple(c) for c in tuning.CANDIDATES[sweep]}
+    # render.kernel = auto's choice per mode, among the kernels built for it
+    kinds = entry[tuning.AUTO_KERNELS]
+    assert kinds["none"] in {"ray", "lanes", "spans"} and kinds["shadow"] in {"ray", "lanes", "spans"}
+    assert kinds["phong"] in {"ray", "spans"}
+    for mode in ("none", "shadow", "phong"):
+        assert f"render.kernel = auto, {mode}: ray " in out
     dev = open_device()
     k = dev.kernel("render.cl", name, {"SHADING": 1, "TF_TABLE": 1})   # builds every render kernel
     assert dev.local_size(k, name, 2) == tuple(entry[name])[:2]

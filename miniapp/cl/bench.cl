@@ -87,8 +87,8 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam,
         }
         d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
     }
-    intL a = vloadL(0, k0), b = vloadL(0, k1);
-    floatL dx = vloadL(0, d[0]), dy = vloadL(0, d[1]), dz = vloadL(0, d[2]);
+    intL a = lanes_loadi(k0), b = lanes_loadi(k1);
+    floatL dx = lanes_loadf(d[0]), dy = lanes_loadf(d[1]), dz = lanes_loadf(d[2]);
     floatL sum = 0.0f;
     intL n = 0;
     int kmin = k0[0], kmax = k1[0];
@@ -102,8 +102,8 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam,
         n -= on;                                 /* a true lane is -1 */
     }
     float sl[LANES_W], nl[LANES_W];
-    vstoreL(sum, 0, sl);
-    vstoreL(convert_floatL(n), 0, nl);
+    lanes_store(sum, sl);
+    lanes_store(convert_floatL(n), nl);
     for (int r = 0; r < LANES_W; ++r)
         if (qx * LANES_W + r < cam.rect.z)
             out[py * cam.rect.z + qx * LANES_W + r] = (float2)(sl[r], nl[r]);

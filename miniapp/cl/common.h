@@ -918,6 +918,31 @@ inline int skip_sample(skip_state_t *s, const skip_t *sk, const volume_t *v, flo
 #define convert_intL LCAT(convert_int, LANES_W)
 #define convert_floatL LCAT(convert_float, LANES_W)
 
+/* A private array's LANES_W values as a vector, and back: vloadL and
+ * vstoreL inlined where the compiler is clang (the wheel's PoCL calls its
+ * vloadn and vstoren out of line, which keeps every such array in memory:
+ * fetch_lanes took 2.1x as long at width 8). */
+#if defined(__clang__)
+inline floatL lanes_loadf(const float *p)
+{
+    floatL v;
+    __builtin_memcpy(&v, p, sizeof v);
+    return v;
+}
+inline intL lanes_loadi(const int *p)
+{
+    intL v;
+    __builtin_memcpy(&v, p, sizeof v);
+    return v;
+}
+#define lanes_store(V_, P_) \
+    do { __typeof__(V_) lv_ = (V_); __builtin_memcpy((P_), &lv_, sizeof lv_); } while (0)
+#else
+#define lanes_loadf(P_) vloadL(0, (P_))
+#define lanes_loadi(P_) vloadL(0, (P_))
+#define lanes_store(V_, P_) vstoreL((V_), 0, (P_))
+#endif
+
 typedef struct { floatL x, y, z; } lanes3_t;
 
 /* 1 if any lane of the mask m (-1 or 0 per lane) is set: OpenCL's any()
@@ -926,7 +951,7 @@ typedef struct { floatL x, y, z; } lanes3_t;
 inline int lanes_any(intL m)
 {
     int t[LANES_W], r = 0;
-    vstoreL(m, 0, t);
+    lanes_store(m, t);
 #pragma unroll
     for (int i = 0; i < LANES_W; ++i) r |= t[i];
     return r < 0;
@@ -948,8 +973,8 @@ typedef struct { __global const float *b[LANES_W]; } cells_lanes_t;
 inline cells_lanes_t cells_lanes(__global const float *grid, intL row, intL iz, int sz)
 {
     int r_[LANES_W], z_[LANES_W];
-    vstoreL(row, 0, r_);
-    vstoreL(iz, 0, z_);
+    lanes_store(row, r_);
+    lanes_store(iz, z_);
     cells_lanes_t c;
 #pragma unroll
     for (int r = 0; r < LANES_W; ++r)
@@ -962,7 +987,7 @@ inline floatL cells_corner(const cells_lanes_t *c, int o)
     float t[LANES_W];
 #pragma unroll
     for (int r = 0; r < LANES_W; ++r) t[r] = c->b[r][o];
-    return vloadL(0, t);
+    return lanes_loadf(t);
 }
 
 /* sample_volume, in lanes: the seven lerps per lane from the lanes' 64-bit
@@ -989,14 +1014,14 @@ inline floatL sample_volume_lanes(__global const float *vol, const volume_t *v, 
     floatL val = mad(fz, c1 - c0, c0);
     if (lanes_any(isnan(val))) {             /* rare: the lanes' exact rule */
         float gv[3][LANES_W], out[LANES_W];
-        vstoreL(g.x, 0, gv[0]); vstoreL(g.y, 0, gv[1]); vstoreL(g.z, 0, gv[2]);
-        vstoreL(val, 0, out);
+        lanes_store(g.x, gv[0]); lanes_store(g.y, gv[1]); lanes_store(g.z, gv[2]);
+        lanes_store(val, out);
         for (int r = 0; r < LANES_W; ++r)
             if (isnan(out[r])) {
                 cell_t cl = cell_at(v, (float3)(gv[0][r], gv[1][r], gv[2][r]));
                 out[r] = sample_cell_exact(vol, &cl);
             }
-        val = vloadL(0, out);
+        val = lanes_loadf(out);
     }
     return val;
 }
@@ -1034,10 +1059,10 @@ inline intL empty_macrocell_lanes(const skip_t *sk, const volume_t *v, lanes3_t 
     *mz = clamp(convert_intL(floor((g.z - (float)v->off.z) / (float)MACRO)), 0, sk->mdim.z - 1);
     *f = *mx + sk->mdim.x * (*my + sk->mdim.y * *mz);
     int fi[LANES_W], oc[LANES_W];
-    vstoreL(*f, 0, fi);
+    lanes_store(*f, fi);
 #pragma unroll
     for (int r = 0; r < LANES_W; ++r) oc[r] = sk->occ[fi[r]];
-    return vloadL(0, oc) == 0;
+    return lanes_loadi(oc) == 0;
 }
 
 /* One axis of box_exit_axis, in lanes: the far plane's t, inf where parallel. */
@@ -1078,7 +1103,7 @@ inline void tf_table_at_lanes(__constant const float *tab, const tf_t *tf, float
     __constant const float4 *e = (__constant const float4 *)tab;   /* 16-byte entries */
     int ii[LANES_W];
     float a[4][LANES_W], c[4][LANES_W];
-    vstoreL(i, 0, ii);
+    lanes_store(i, ii);
 #pragma unroll
     for (int r = 0; r < LANES_W; ++r) {
         float4 lo = e[ii[r]], hi = e[ii[r] + 1];
@@ -1086,10 +1111,10 @@ inline void tf_table_at_lanes(__constant const float *tab, const tf_t *tf, float
         c[0][r] = hi.x; c[1][r] = hi.y; c[2][r] = hi.z; c[3][r] = hi.w;
     }
     floatL zero = (floatL)(0.0f);
-    rgb->x = select(LERP(vloadL(0, a[0]), vloadL(0, c[0]), f), zero, bad);
-    rgb->y = select(LERP(vloadL(0, a[1]), vloadL(0, c[1]), f), zero, bad);
-    rgb->z = select(LERP(vloadL(0, a[2]), vloadL(0, c[2]), f), zero, bad);
-    floatL aw = vloadL(0, a[3]), cw = vloadL(0, c[3]);
+    rgb->x = select(LERP(lanes_loadf(a[0]), lanes_loadf(c[0]), f), zero, bad);
+    rgb->y = select(LERP(lanes_loadf(a[1]), lanes_loadf(c[1]), f), zero, bad);
+    rgb->z = select(LERP(lanes_loadf(a[2]), lanes_loadf(c[2]), f), zero, bad);
+    floatL aw = lanes_loadf(a[3]), cw = lanes_loadf(c[3]);
     floatL mid = (1.0f - f) * aw + f * cw;
     *w = select(select(select(mid, cw, f == 1.0f), aw, f == 0.0f), zero, bad);
 }

@@ -231,9 +231,9 @@ __kernel void render_lanes(RENDER_PARAMS)
         d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
         id[0][r] = s.inv_d.x; id[1][r] = s.inv_d.y; id[2][r] = s.inv_d.z;
     }
-    lanes3_t dir = {vloadL(0, d[0]), vloadL(0, d[1]), vloadL(0, d[2])};
-    lanes3_t inv_d = {vloadL(0, id[0]), vloadL(0, id[1]), vloadL(0, id[2])};
-    intL k = vloadL(0, k0), kend = vloadL(0, k1);
+    lanes3_t dir = {lanes_loadf(d[0]), lanes_loadf(d[1]), lanes_loadf(d[2])};
+    lanes3_t inv_d = {lanes_loadf(id[0]), lanes_loadf(id[1]), lanes_loadf(id[2])};
+    intL k = lanes_loadi(k0), kend = lanes_loadi(k1);
     intL live = k <= kend;                       /* -1: the lane's ray goes on */
     intL skip_on = occ != 0 ? -1 : 0, skip_last = -1, skip_full = -1;   /* skip_state_t, per lane */
     lanes3_t C = {(floatL)(0.0f), (floatL)(0.0f), (floatL)(0.0f)};
@@ -287,12 +287,12 @@ __kernel void render_lanes(RENDER_PARAMS)
 #else
             {                                    /* tf_lookup per lane (span_tf_lookup) */
                 float vq[LANES_W], rq[LANES_W], gq[LANES_W], bq[LANES_W], aq[LANES_W];
-                vstoreL(sample_volume_lanes(vol, &v, g), 0, vq);
+                lanes_store(sample_volume_lanes(vol, &v, g), vq);
 #pragma clang loop unroll(disable) vectorize(enable)
                 for (int q = 0; q < LANES_W; ++q)    /* vectorised */
                     span_tf_lookup(P, &tf, vq[q], &rq[q], &gq[q], &bq[q], &aq[q]);
-                rgb.x = vloadL(0, rq); rgb.y = vloadL(0, gq); rgb.z = vloadL(0, bq);
-                a = vloadL(0, aq);
+                rgb.x = lanes_loadf(rq); rgb.y = lanes_loadf(gq); rgb.z = lanes_loadf(bq);
+                a = lanes_loadf(aq);
             }
 #endif
             intL clear = act & !(a > 0.0f);      /* transparent: look for empty space */
@@ -321,8 +321,8 @@ __kernel void render_lanes(RENDER_PARAMS)
              * where every lane's sample is transparent. */
             if (lanes_any(act)) {
             float aq[LANES_W], tq[LANES_W], kq[LANES_W], wq[LANES_W];
-            vstoreL(a, 0, aq);
-            vstoreL(tau, 0, tq);
+            lanes_store(a, aq);
+            lanes_store(tau, tq);
 #pragma clang loop unroll(disable) vectorize(enable)
             for (int q = 0; q < LANES_W; ++q) {      /* vectorised, as render_spans' */
                 kq[q] = view_step(aq[q], cam.r_view);    /* optical depth, MODEL.md 2 */
@@ -331,7 +331,7 @@ __kernel void render_lanes(RENDER_PARAMS)
 #pragma clang loop unroll(disable) vectorize(enable)
             for (int q = 0; q < LANES_W; ++q)        /* vectorised */
                 wq[q] = exp(-tq[q]) * wq[q];
-            floatL w = vloadL(0, wq), tk = vloadL(0, kq);
+            floatL w = lanes_loadf(wq), tk = lanes_loadf(kq);
             C.x = select(C.x, C.x + w * rgb.x, act);
             C.y = select(C.y, C.y + w * rgb.y, act);
             C.z = select(C.z, C.z + w * rgb.z, act);
@@ -348,13 +348,13 @@ __kernel void render_lanes(RENDER_PARAMS)
         live &= k <= kend;
     }
     float res[4][LANES_W];
-    vstoreL(C.x, 0, res[0]); vstoreL(C.y, 0, res[1]); vstoreL(C.z, 0, res[2]);
+    lanes_store(C.x, res[0]); lanes_store(C.y, res[1]); lanes_store(C.z, res[2]);
 #ifdef COUNT_SAMPLES
-    vstoreL(convert_floatL(nsamp), 0, res[3]);   /* a counting build only */
+    lanes_store(convert_floatL(nsamp), res[3]);   /* a counting build only */
 #elif defined(TF_TABLE)
-    vstoreL(1.0f - T, 0, res[3]);
+    lanes_store(1.0f - T, res[3]);
 #else
-    vstoreL(tau, 0, res[3]);
+    lanes_store(tau, res[3]);
     for (int r = 0; r < LANES_W; ++r) res[3][r] = -expm1(-res[3][r]);   /* ray_acc_result */
 #endif
     for (int r = 0; r < LANES_W; ++r)

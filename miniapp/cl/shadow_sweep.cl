@@ -74,13 +74,13 @@ inline float segment_depth(__global const float *vol, const volume_t *v,
     for (; m + LANES_W <= n; m += LANES_W) {
         float tq[LANES_W], aq[LANES_W], dq[LANES_W];
         for (int q = 0; q < LANES_W; ++q) tq[q] = ((float)(m + q) + 0.5f) * h;
-        floatL t = vloadL(0, tq);
+        floatL t = lanes_loadf(tq);
         lanes3_t p = {x.x - t * dir.x, x.y - t * dir.y, x.z - t * dir.z};
         lanes3_t rgb;
         floatL a;
         tf_table_at_lanes(pts, tf, sample_volume_lanes(vol, v, lanes_index(v, p)), &rgb, &a);
-        vstoreL(a, 0, aq);
-        vstoreL(a * r, 0, dq);                   /* sample_depth */
+        lanes_store(a, aq);
+        lanes_store(a * r, dq);                   /* sample_depth */
         for (int q = 0; q < LANES_W; ++q)
             if (aq[q] > 0.0f) kahan_add(&tau, &comp, dq[q]);
     }

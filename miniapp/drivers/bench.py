@@ -4,7 +4,7 @@
     mpiexec -n 4 miniapp-bench inputs/default.toml --modes shadow --csv bench.csv
     miniapp-bench inputs/default.toml --devices 0:0 1:0      # two devices, alternating
     miniapp-bench inputs/default.toml --modes shadow --vs shadow.method=sweep   # two variants
-    miniapp-bench inputs/default.toml --tune                 # pick and remember group shapes
+    miniapp-bench inputs/default.toml --tune                 # pick and remember kernels, shapes
     miniapp-bench inputs/default.toml --warm-up 0.2          # each run after 0.2 s of arithmetic
 
 Each mode is run --runs times in one process, side by side (kernels built
@@ -63,8 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "has just been idle; default 0: none")
     p.add_argument("--no-ceilings", action="store_true", help="skip the ceilings and rates")
     p.add_argument("--tune", action="store_true",
-                   help="time the candidate work-group shapes of render and shadow_local "
-                        "on this scene and remember the fastest (tuning.py)")
+                   help="time the render kernels built for none, shadow and phong (auto's "
+                        "choice), then the candidate work-group shapes of render, "
+                        "shadow_local and the sweep, on this scene, and remember the "
+                        "fastest for this device (tuning.py)")
     p.add_argument("--csv", help="append every run's timing rows (miniapp-render's columns)")
     return p
 
@@ -358,9 +360,11 @@ def _print_light_rates(light) -> None:
 
 
 def _tune(comm, scene, select) -> int:
-    """Time each candidate group shape of render, shadow_local and the
-    sweep's kernel on this scene (alternating, medians of 3) and remember
-    the fastest."""
+    """Time each render kernel built for none, shadow and phong (ray, lanes,
+    spans: render.kernel = auto's choice per mode), then each candidate
+    group shape of the render kernel auto now takes for shadow, of
+    shadow_local and of the sweep's kernel, on this scene (alternating,
+    medians of 3), and remember the fastest of each."""
     import time
     from miniapp import tuning
     from miniapp.device import open_device
@@ -373,6 +377,10 @@ def _tune(comm, scene, select) -> int:
                  shadow=replace(scene.shadow, method="march"))
     sh = ShadowVolume(dev, db, sc, d, comm)
     sh.compute(PhaseTimer(comm.rank))        # render reads the real grid, not the allocation
+    kernels = _tune_kernels(comm, dev, db, sc, sh)
+    if comm.rank == 0:
+        tuning.remember(dev, {}, kernels)
+    comm.Barrier()                           # every rank reads the choice back below
     r = make_renderer(dev, db, sc, shadow=sh, lights=sh.lights)
     sw = ShadowVolume(dev, db, replace(sc, shadow=replace(sc.shadow, method="sweep")), d, comm)
     sweep = sw.local                         # sweep_lanes on a CPU, else sweep_level
@@ -401,6 +409,42 @@ def _tune(comm, scene, select) -> int:
         path = tuning.remember(dev, best)
         print(f"remembered in {path}")
     return 0
+
+
+def _tune_kernels(comm, dev, db, sc, sh) -> dict[str, str]:
+    """{shading: the fastest render kernel built for it} for none, shadow
+    and phong on this block: each built kind rendered in turn, 3 rounds,
+    medians of the slowest rank's seconds."""
+    import time
+    import numpy as np
+    from miniapp.registry import LANES_SHADING, SPANS_SHADING
+    from miniapp.render import SPANS_MAX_VERTICES, make_renderer
+    spans_ok = int(np.prod(db.block.held)) < SPANS_MAX_VERTICES
+    kernels = {}
+    for mode in ("none", "shadow", "phong"):
+        kinds = ["ray"] + (["lanes"] if mode in LANES_SHADING else []) \
+            + (["spans"] if mode in SPANS_SHADING and spans_ok else [])
+        rs = {k: make_renderer(dev, db, replace(sc, render=replace(sc.render, shading=mode,
+                                                                    kernel=k)),
+                               shadow=sh, lights=sh.lights) for k in kinds}
+        times: dict[str, list[float]] = {k: [] for k in kinds}
+        for _ in range(3):
+            for k, r in rs.items():
+                t = time.perf_counter()
+                r.render()
+                times[k].append(comm.allreduce(time.perf_counter() - t, op=_max()))
+        med = {k: statistics.median(v) for k, v in times.items()}
+        kernels[mode] = min(med, key=med.get)
+        if comm.rank == 0:
+            print(f"render.kernel = auto, {mode}: "
+                  + ", ".join(f"{k} {m:.4f} s" for k, m in med.items())
+                  + f"  -> {kernels[mode]}")
+    return kernels
+
+
+def _max():
+    from mpi4py import MPI
+    return MPI.MAX
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from ..device_block import DeviceBlock, tf_table
 from ..errors import DeviceError
 from ..kernels import LANES_W, camera_struct, phong_struct, scene_defines, tf_points_define
 from ..registry import LANES_SHADING, SPANS_SHADING
+from ..tuning import remembered_kernel
 from ..scene import Camera, Scene
 from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
 
@@ -30,7 +31,8 @@ LANES = LANES_W             # rays per work item of render_lanes (floatL lanes)
 SPANS_MAX_VERTICES = 1 << 31   # render_spans' 32-bit cell indices (cl/common.h "one span")
 
 
-def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0) -> str:
+def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0,
+                  remembered: str | None = None) -> str:
     """render.kernel, resolved: `ray` (render, one ray per work item),
     `lanes` (render_lanes, LANES_W rays a work item in lanes: shading none
     or shadow), `spans` (render_spans, one ray per work item
@@ -39,8 +41,9 @@ def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0) -> st
     spans on a CPU device where it is built, where PoCL vectorises those
     loops with gathers (1.8-2.0x the one-ray rate here with the exact
     function, docs/performance.md 2), else ray (a GPU runs one ray per work
-    item).  All give the same
-    image, to the bit on one device."""
+    item); but `remembered`, the kernel miniapp-bench --tune measured fastest
+    for this shading on this device (tuning.remembered_kernel), where it is
+    built for the scene.  All give the same image, to the bit on one device."""
     s = scene.render
     lanes_built = s.shading in LANES_SHADING
     spans_built = s.shading in SPANS_SHADING and held_vertices < SPANS_MAX_VERTICES
@@ -52,6 +55,9 @@ def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0) -> st
                           f"{', '.join(SPANS_SHADING)} and blocks of fewer than 2^31 "
                           f"held vertices (have {s.shading}, {held_vertices} vertices)")
     if s.kernel == "auto":
+        built = {"ray": True, "lanes": lanes_built, "spans": spans_built}
+        if built.get(remembered):
+            return remembered
         return "spans" if spans_built and device.type & cl.device_type.CPU else "ray"
     return s.kernel
 
@@ -70,7 +76,8 @@ class Renderer:
         # on a CPU the light marches in spans (kernels.span_defines).
         self.defines = {"SHADING": SHADING_CODES[self.shading],
                         **scene_defines(scene, dev.device)}
-        self.kind = render_kernel(scene, dev.device, int(np.prod(db.block.held)))
+        self.kind = render_kernel(scene, dev.device, int(np.prod(db.block.held)),
+                                  remembered_kernel(dev, self.shading))
         self.lanes = self.kind == "lanes"
         self.kernel_name = KERNEL_NAMES[self.kind]
         if self.kind in ("spans", "lanes"):   # on any device, not only where span_defines applies
