@@ -105,6 +105,20 @@ def test_lanes_equal_one_ray_to_the_bit(device, kind, shading, skip_empty):
     assert img[..., 3].max() > 0.3
 
 
+@pytest.mark.parametrize("kind", [k for k in KINDS if k[0].startswith("lanes")],
+                         ids=[i for k, i in zip(KINDS, KIND_IDS) if k[0].startswith("lanes")])
+def test_lanes_in_one_shadow_cell_equal_one_ray(device, kind):
+    """A 4 x 4 x 4 shadow grid: a work item's rays mostly sample one grid
+    cell at a time, where shadow_lookup_lanes reads its corners once for all
+    lanes (and elsewhere lane by lane); the one-ray kernel's bits."""
+    vol = blob_volume((34, 30, 36), seed=5)
+    c = [0.5 * (n - 1) for n in vol.shape[::-1]]
+    sc = scene_for("shadow", look_at=c, width=45, height=31,
+                   position=(c[0] + 60, c[1] + 40, c[2] + 70), light=(c[0] - 40, c[1] + 50, c[2]),
+                   resolution=(4, 4, 4))
+    _assert_same(_both(device, sc, whole_block(vol), kind))
+
+
 @pytest.mark.parametrize("kind,shading", MODES)
 def test_lanes_equal_one_ray_cut_to_the_occupied_box(device, kind, shading):
     """Rays cut to the occupied box (cl/common.h occupied_run), which lies

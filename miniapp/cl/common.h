@@ -1040,6 +1040,18 @@ inline floatL shadow_lookup_lanes(__global const float *grid, int4 res, float3 l
     floatL fy = clamp(qy - convert_floatL(iy), 0.0f, 1.0f);
     floatL fz = clamp(qz - convert_floatL(iz), 0.0f, 1.0f);
     int L = res.x, LW = res.x * res.y;
+    int ix0 = ix.s0, iy0 = iy.s0, iz0 = iz.s0;
+    if (!lanes_any((ix != ix0) | (iy != iy0) | (iz != iz0))) {
+        /* Every lane in one cell (neighbouring rays, a coarse grid): its
+         * eight corners read once and broadcast, the same values and
+         * arithmetic per lane. */
+        __global const float *b = grid + ((size_t)iz0 * (size_t)LW + (size_t)(ix0 + L * iy0));
+        floatL c00 = LERP((floatL)(b[0]), (floatL)(b[1]), fx);
+        floatL c10 = LERP((floatL)(b[L]), (floatL)(b[L + 1]), fx);
+        floatL c01 = LERP((floatL)(b[LW]), (floatL)(b[LW + 1]), fx);
+        floatL c11 = LERP((floatL)(b[LW + L]), (floatL)(b[LW + L + 1]), fx);
+        return LERP(LERP(c00, c10, fy), LERP(c01, c11, fy), fz);
+    }
     cells_lanes_t c = cells_lanes(grid, ix + L * iy, iz, LW);
     floatL c00 = LERP(cells_corner(&c, 0), cells_corner(&c, 1), fx);
     floatL c10 = LERP(cells_corner(&c, L), cells_corner(&c, L + 1), fx);
