@@ -34,7 +34,7 @@ from .render import make_renderer, orbit_cameras, render_kernel
 from .scene import Camera, Scene
 from .shadow import ShadowVolume
 from .timing import PhaseTimer
-from .tuning import remembered_kernel
+from .tuning import device_key, kernel_for_key
 from .volume import VolumeInfo, load_block, open_source
 from .volume.ghosts import gather_whole
 
@@ -116,7 +116,9 @@ def run_columns(s: Scene, ranks: int, d: Decomposition, cl_device, dataset: str)
             "termination": s.render.termination,
             "render_kernel": render_kernel(s, cl_device,
                                            max(int(np.prod(b.held)) for b in d.blocks),
-                                           remembered_kernel(cl_device, s.render.shading))}
+                                           kernel_for_key(device_key(describe(cl_device),
+                                                                     cl_device.driver_version),
+                                                          s.render.shading))}
 
 
 def agree(comm, fn, *args, **kwargs):

@@ -63,11 +63,13 @@ def tuning_path() -> Path:
     return Path.home() / ".cache" / "miniapp" / "workgroups.json"
 
 
+def device_key(description: str, driver_version: str) -> str:
+    """A device's key in the file: device.describe() and its driver."""
+    return f"{description} | driver {driver_version.strip()}"
+
+
 def _device_key(dev) -> str:
-    """A Device's or a cl.Device's key in the file: its description and driver."""
-    from .device import describe
-    cl_device = getattr(dev, "device", dev)
-    return f"{describe(cl_device)} | driver {cl_device.driver_version.strip()}"
+    return device_key(dev.description, dev.device.driver_version)
 
 
 # The entry's key for render.kernel = auto's choice per shading mode, as
@@ -82,7 +84,7 @@ _LOADED: dict[str, dict] = {}
 
 def remembered(dev) -> dict[str, tuple[int, int, int]]:
     """The shapes measured on this device, or {} (no file, unreadable, other device)."""
-    entry = _entry(dev)
+    entry = _entry(_device_key(dev))
     out = {}
     for name, shape in entry.items():
         if (isinstance(shape, list) and len(shape) == 3
@@ -91,8 +93,8 @@ def remembered(dev) -> dict[str, tuple[int, int, int]]:
     return out
 
 
-def _entry(dev) -> dict:
-    """This device's entry in the file, or {}."""
+def _entry(device: str) -> dict:
+    """The entry of the device of key `device` in the file, or {}."""
     path = tuning_path()
     key = str(path)
     if key not in _LOADED:
@@ -100,14 +102,19 @@ def _entry(dev) -> dict:
             _LOADED[key] = json.loads(path.read_text())
         except (OSError, ValueError):
             _LOADED[key] = {}
-    entry = _LOADED[key].get(_device_key(dev), {}) if isinstance(_LOADED[key], dict) else {}
+    entry = _LOADED[key].get(device, {}) if isinstance(_LOADED[key], dict) else {}
     return entry if isinstance(entry, dict) else {}
 
 
 def remembered_kernel(dev, shading: str) -> str | None:
     """The render kernel --tune measured fastest for `shading` on this
-    device (Device or cl.Device), or None."""
-    kinds = _entry(dev).get(AUTO_KERNELS)
+    Device, or None."""
+    return kernel_for_key(_device_key(dev), shading)
+
+
+def kernel_for_key(device: str, shading: str) -> str | None:
+    """remembered_kernel for the device of key `device` (device_key)."""
+    kinds = _entry(device).get(AUTO_KERNELS)
     kind = kinds.get(shading) if isinstance(kinds, dict) else None
     return kind if kind in KERNEL_KINDS else None
 

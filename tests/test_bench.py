@@ -303,7 +303,6 @@ def test_remembered_kernel_choice_is_taken_by_auto_and_changes_nothing(device, t
             monkeypatch.setenv("MINIAPP_TUNING", str(tmp_path / "wg.json"))
             tuning.remember(device, {}, {"none": "lanes", "phong": "lanes"})
             assert tuning.remembered_kernel(device, "none") == "lanes"
-            assert tuning.remembered_kernel(device.device, "none") == "lanes"
             assert tuning.remembered_kernel(device, "shadow") is None
         for mode in ("none", "phong"):
             sc = scene_for(mode)

@@ -299,7 +299,7 @@ __kernel void render_lanes(RENDER_PARAMS)
             if (sk.occ != 0) skip_on |= clear;
             act &= a > 0.0f;
 #if SHADING == 1
-            if (lanes_any(act)) {                      /* MODEL.md 4-6, as render */
+            if (lanes_any(act)) {                /* MODEL.md 4-6, as render */
                 floatL S = 0.0f;
                 for (int l = 0; l < nlights; ++l)
                     S += lights[l].intensity
@@ -320,27 +320,27 @@ __kernel void render_lanes(RENDER_PARAMS)
              * C += exp(-tau) a'_k rgb, the compensated sum of tau_k; none
              * where every lane's sample is transparent. */
             if (lanes_any(act)) {
-            float aq[LANES_W], tq[LANES_W], kq[LANES_W], wq[LANES_W];
-            lanes_store(a, aq);
-            lanes_store(tau, tq);
+                float aq[LANES_W], tq[LANES_W], kq[LANES_W], wq[LANES_W];
+                lanes_store(a, aq);
+                lanes_store(tau, tq);
 #pragma clang loop unroll(disable) vectorize(enable)
-            for (int q = 0; q < LANES_W; ++q) {      /* vectorised, as render_spans' */
-                kq[q] = view_step(aq[q], cam.r_view);    /* optical depth, MODEL.md 2 */
-                wq[q] = -expm1(-kq[q]);                  /* a'_k */
-            }
+                for (int q = 0; q < LANES_W; ++q) {      /* vectorised, as render_spans' */
+                    kq[q] = view_step(aq[q], cam.r_view);    /* optical depth, MODEL.md 2 */
+                    wq[q] = -expm1(-kq[q]);                  /* a'_k */
+                }
 #pragma clang loop unroll(disable) vectorize(enable)
-            for (int q = 0; q < LANES_W; ++q)        /* vectorised */
-                wq[q] = exp(-tq[q]) * wq[q];
-            floatL w = lanes_loadf(wq), tk = lanes_loadf(kq);
-            C.x = select(C.x, C.x + w * rgb.x, act);
-            C.y = select(C.y, C.y + w * rgb.y, act);
-            C.z = select(C.z, C.z + w * rgb.z, act);
-            /* kahan_add per lane, its infinite case by select */
-            floatL y = tk - comp, t = tau + y, c = (t - tau) - y;
-            intL absorbed = isinf(tk) | isinf(tau);
-            tau = select(tau, select(t, (floatL)(INFINITY), absorbed), act);
-            comp = select(comp, select(c, (floatL)(0.0f), absorbed), act);
-            live &= ~(act & (tau > ERT_TAU));
+                for (int q = 0; q < LANES_W; ++q)        /* vectorised */
+                    wq[q] = exp(-tq[q]) * wq[q];
+                floatL w = lanes_loadf(wq), tk = lanes_loadf(kq);
+                C.x = select(C.x, C.x + w * rgb.x, act);
+                C.y = select(C.y, C.y + w * rgb.y, act);
+                C.z = select(C.z, C.z + w * rgb.z, act);
+                /* kahan_add per lane, its infinite case by select */
+                floatL y = tk - comp, t = tau + y, c = (t - tau) - y;
+                intL absorbed = isinf(tk) | isinf(tau);
+                tau = select(tau, select(t, (floatL)(INFINITY), absorbed), act);
+                comp = select(comp, select(c, (floatL)(0.0f), absorbed), act);
+                live &= ~(act & (tau > ERT_TAU));
             }
 #endif
         }
