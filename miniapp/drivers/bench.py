@@ -417,22 +417,20 @@ def _tune_kernels(comm, dev, db, sc, sh) -> dict[str, str]:
     medians of the slowest rank's seconds."""
     import time
     import numpy as np
-    from miniapp.registry import LANES_SHADING, SPANS_SHADING
-    from miniapp.render import SPANS_MAX_VERTICES, make_renderer
-    spans_ok = int(np.prod(db.block.held)) < SPANS_MAX_VERTICES
+    from mpi4py import MPI
+    from miniapp.render import built_kernels, make_renderer
     kernels = {}
     for mode in ("none", "shadow", "phong"):
-        kinds = ["ray"] + (["lanes"] if mode in LANES_SHADING else []) \
-            + (["spans"] if mode in SPANS_SHADING and spans_ok else [])
-        rs = {k: make_renderer(dev, db, replace(sc, render=replace(sc.render, shading=mode,
-                                                                    kernel=k)),
+        sm = replace(sc, render=replace(sc.render, shading=mode))
+        kinds = [k for k, ok in built_kernels(sm, int(np.prod(db.block.held))).items() if ok]
+        rs = {k: make_renderer(dev, db, replace(sm, render=replace(sm.render, kernel=k)),
                                shadow=sh, lights=sh.lights) for k in kinds}
         times: dict[str, list[float]] = {k: [] for k in kinds}
         for _ in range(3):
             for k, r in rs.items():
                 t = time.perf_counter()
                 r.render()
-                times[k].append(comm.allreduce(time.perf_counter() - t, op=_max()))
+                times[k].append(comm.allreduce(time.perf_counter() - t, op=MPI.MAX))
         med = {k: statistics.median(v) for k, v in times.items()}
         kernels[mode] = min(med, key=med.get)
         if comm.rank == 0:
@@ -440,11 +438,6 @@ def _tune_kernels(comm, dev, db, sc, sh) -> dict[str, str]:
                   + ", ".join(f"{k} {m:.4f} s" for k, m in med.items())
                   + f"  -> {kernels[mode]}")
     return kernels
-
-
-def _max():
-    from mpi4py import MPI
-    return MPI.MAX
 
 
 if __name__ == "__main__":

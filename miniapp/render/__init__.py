@@ -22,13 +22,22 @@ from ..scene import Camera, Scene
 from .camera import CameraFrame, camera_frame, orbit_cameras, screen_rect
 
 __all__ = ["RENDERERS", "make_renderer", "Renderer", "CameraFrame", "camera_frame",
-           "orbit_cameras", "screen_rect", "render_kernel"]
+           "orbit_cameras", "screen_rect", "render_kernel", "built_kernels"]
 
 SHADING_CODES = {"none": 0, "shadow": 1, "exact": 2, "phong": 3}   # cl/render.cl SHADING
 LANES = LANES_W             # rays per work item of render_lanes (floatL lanes)
 
 
 SPANS_MAX_VERTICES = 1 << 31   # render_spans' 32-bit cell indices (cl/common.h "one span")
+
+
+def built_kernels(scene: Scene, held_vertices: int = 0) -> dict[str, bool]:
+    """Which render kernels cl/render.cl builds for the scene's shading
+    (and a block of `held_vertices`): ray always; lanes for none and shadow;
+    spans for none, shadow and phong below 2^31 held vertices."""
+    s = scene.render
+    return {"ray": True, "lanes": s.shading in LANES_SHADING,
+            "spans": s.shading in SPANS_SHADING and held_vertices < SPANS_MAX_VERTICES}
 
 
 def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0,
@@ -45,20 +54,18 @@ def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0,
     for this shading on this device (tuning.remembered_kernel), where it is
     built for the scene.  All give the same image, to the bit on one device."""
     s = scene.render
-    lanes_built = s.shading in LANES_SHADING
-    spans_built = s.shading in SPANS_SHADING and held_vertices < SPANS_MAX_VERTICES
-    if s.kernel == "lanes" and not lanes_built:
+    built = built_kernels(scene, held_vertices)
+    if s.kernel == "lanes" and not built["lanes"]:
         raise DeviceError(f"render.kernel = lanes is built for shading "
                           f"{' or '.join(LANES_SHADING)} (have {s.shading})")
-    if s.kernel == "spans" and not spans_built:
+    if s.kernel == "spans" and not built["spans"]:
         raise DeviceError(f"render.kernel = spans is built for shading "
                           f"{', '.join(SPANS_SHADING)} and blocks of fewer than 2^31 "
                           f"held vertices (have {s.shading}, {held_vertices} vertices)")
     if s.kernel == "auto":
-        built = {"ray": True, "lanes": lanes_built, "spans": spans_built}
         if built.get(remembered):
             return remembered
-        return "spans" if spans_built and device.type & cl.device_type.CPU else "ray"
+        return "spans" if built["spans"] and device.type & cl.device_type.CPU else "ray"
     return s.kernel
 
 
