@@ -562,6 +562,19 @@ inline void kahan_add(float *sum, float *comp, float x)
     *sum = t;
 }
 
+/* kahan_add where `on`, else nothing: the same operations on the same
+ * values, as selects (no branch in a vectorised loop: sweep_lanes,
+ * render_lanes). */
+inline void kahan_lane(float *sum, float *comp, float x, int on)
+{
+    int inf = isinf(x) || isinf(*sum);
+    float y = x - *comp;
+    float t = *sum + y;
+    float c = (t - *sum) - y;
+    *comp = on ? (inf ? 0.0f : c) : *comp;
+    *sum = on ? (inf ? INFINITY : t) : *sum;
+}
+
 /* Front-to-back compositing along a view ray (MODEL.md 3), premultiplied:
  * C += (1 - A) a'_k c_k with 1 - A = exp(-tau), tau the compensated optical
  * depth in front of the sample.  Every kernel and probe accumulates through
@@ -923,18 +936,10 @@ inline int skip_sample(skip_state_t *s, const skip_t *sk, const volume_t *v, flo
  * vloadn and vstoren out of line, which keeps every such array in memory:
  * fetch_lanes took 2.1x as long at width 8). */
 #if defined(__clang__)
-inline floatL lanes_loadf(const float *p)
-{
-    floatL v;
-    __builtin_memcpy(&v, p, sizeof v);
-    return v;
-}
-inline intL lanes_loadi(const int *p)
-{
-    intL v;
-    __builtin_memcpy(&v, p, sizeof v);
-    return v;
-}
+#define LANES_LOAD(NAME_, V_, S_) \
+    inline V_ NAME_(const S_ *p) { V_ v; __builtin_memcpy(&v, p, sizeof v); return v; }
+LANES_LOAD(lanes_loadf, floatL, float)
+LANES_LOAD(lanes_loadi, intL, int)
 #define lanes_store(V_, P_) \
     do { __typeof__(V_) lv_ = (V_); __builtin_memcpy((P_), &lv_, sizeof lv_); } while (0)
 #else

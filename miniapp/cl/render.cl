@@ -320,26 +320,22 @@ __kernel void render_lanes(RENDER_PARAMS)
              * C += exp(-tau) a'_k rgb, the compensated sum of tau_k; none
              * where every lane's sample is transparent. */
             if (lanes_any(act)) {
-                float aq[LANES_W], tq[LANES_W], kq[LANES_W], wq[LANES_W];
-                lanes_store(a, aq);
-                lanes_store(tau, tq);
+                float aq[LANES_W], tq[LANES_W], cq[LANES_W], wq[LANES_W];
+                int on[LANES_W];
+                lanes_store(a, aq); lanes_store(tau, tq); lanes_store(comp, cq);
+                lanes_store(act, on);
 #pragma clang loop unroll(disable) vectorize(enable)
                 for (int q = 0; q < LANES_W; ++q) {      /* vectorised, as render_spans' */
-                    kq[q] = view_step(aq[q], cam.r_view);    /* optical depth, MODEL.md 2 */
-                    wq[q] = -expm1(-kq[q]);                  /* a'_k */
+                    float tk = view_step(aq[q], cam.r_view);    /* optical depth, MODEL.md 2 */
+                    wq[q] = exp(-tq[q]) * -expm1(-tk);         /* exp(-tau) a'_k */
+                    kahan_lane(&tq[q], &cq[q], tk, on[q]);
                 }
-#pragma clang loop unroll(disable) vectorize(enable)
-                for (int q = 0; q < LANES_W; ++q)        /* vectorised */
-                    wq[q] = exp(-tq[q]) * wq[q];
-                floatL w = lanes_loadf(wq), tk = lanes_loadf(kq);
+                floatL w = lanes_loadf(wq);
                 C.x = select(C.x, C.x + w * rgb.x, act);
                 C.y = select(C.y, C.y + w * rgb.y, act);
                 C.z = select(C.z, C.z + w * rgb.z, act);
-                /* kahan_add per lane, its infinite case by select */
-                floatL y = tk - comp, t = tau + y, c = (t - tau) - y;
-                intL absorbed = isinf(tk) | isinf(tau);
-                tau = select(tau, select(t, (floatL)(INFINITY), absorbed), act);
-                comp = select(comp, select(c, (floatL)(0.0f), absorbed), act);
+                tau = lanes_loadf(tq);
+                comp = lanes_loadf(cq);
                 live &= ~(act & (tau > ERT_TAU));
             }
 #endif

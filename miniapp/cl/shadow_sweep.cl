@@ -299,18 +299,6 @@ __kernel void sweep_level(SWEEP_PARAMS)
 #define SWEEP_LANES 16
 #endif
 
-/* kahan_add where `on`, else nothing: the same operations on the same
- * values, as selects (no branch in a vectorised loop). */
-inline void kahan_lane(float *sum, float *comp, float x, int on)
-{
-    int inf = isinf(x) || isinf(*sum);
-    float y = x - *comp;
-    float t = *sum + y;
-    float c = (t - *sum) - y;
-    *comp = on ? (inf ? 0.0f : c) : *comp;
-    *sum = on ? (inf ? INFINITY : t) : *sum;
-}
-
 
 /* sweep_setup's common case for one lane, without a branch, so that a loop
  * over the lanes vectorises: a point or directional light whose ray to x
