@@ -1288,11 +1288,18 @@ inline void span_tf_lookup(const float *P, const tf_t *tf, float s, float *r, fl
     }
     float t = (u - ulo) / (uhi - ulo);
     int below = u < P[0], end = P[5 * PLAST] <= u;
-#define SPAN_TF(L0_, L1_, C_) \
-    (bad ? 0.0f : (below ? P[C_] : (end ? P[5 * PLAST + C_] : LERP(L0_, L1_, t))))
-    *r = SPAN_TF(r0, r1, 1); *g = SPAN_TF(g0, g1, 2);
-    *b = SPAN_TF(b0, b1, 3); *a = SPAN_TF(a0, a1, 4);
+    /* Each channel's value in a local, then one store: written as nested
+     * ?: on the points and stored, the compiler splits the store by case
+     * and the vectorised loop stores each case masked (vmaskmovps). */
+#define SPAN_TF(L0_, L1_, C_) ({ \
+        float first_ = P[C_], last_ = P[5 * PLAST + C_], mid_ = LERP(L0_, L1_, t); \
+        float c_ = end ? last_ : mid_; \
+        c_ = below ? first_ : c_; \
+        bad ? 0.0f : c_; })
+    float cr = SPAN_TF(r0, r1, 1), cg = SPAN_TF(g0, g1, 2);
+    float cb = SPAN_TF(b0, b1, 3), ca = SPAN_TF(a0, a1, 4);
 #undef SPAN_TF
+    *r = cr; *g = cg; *b = cb; *a = ca;
 }
 
 /* The opacity alone (the light rays'). */
