@@ -401,10 +401,7 @@ __kernel void render_spans(RENDER_PARAMS)
         skip_state_t skip = skip_start(&v, o, dir, cam.step, &sk);
         ray_acc_t acc = ray_acc_init();
         span_ray_t ray = span_ray(&v, o, dir, cam.step);
-#ifndef TF_TABLE
-        float P[5 * TF_POINTS];                  /* the points, private: registers */
-        span_tf_points(tf_pts, P);
-#endif
+        SPAN_TF_POINTS(P, tf_pts);               /* the points, private: registers */
 #if SHADING == 1
         size_t n = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;
 #endif
@@ -442,23 +439,22 @@ __kernel void render_spans(RENDER_PARAMS)
                 span_point(&ray, min(k + q, kend), &sx[q], &sy[q], &sz[q]);
 #endif
             }
-#ifdef TF_TABLE
-            /* The table's lookups in a loop of their own, after the span's
-             * fetches: a lookup waits for its value, and in one loop with the
-             * fetches that wait held back the next samples' fetches (measured
-             * 1.2x faster apart, docs/performance.md 2). */
-            for (int q = 0; q < SPAN; ++q)       /* vectorised */
-                span_view_sample(VIEW_TABLE, &tf, val[q], &cr[q], &cg[q], &cb[q], &ca[q]);
-#else
-            /* tf_lookup (MODEL.md 2) for the span's values (span_tf_lookup) */
+#ifndef TF_TABLE
             float tk[SPAN], ak[SPAN];
-            for (int q = 0; q < SPAN; ++q)       /* vectorised */
-                span_tf_lookup(P, &tf, val[q], &cr[q], &cg[q], &cb[q], &ca[q]);
 #endif
+            /* The span's opacities first, each with the operations that give
+             * it in the full lookup (span_light_w, span_tf_alpha): a span
+             * whose samples are all transparent reads no colour.  The
+             * lookups in loops of their own, after the span's fetches: a
+             * lookup waits for its value, and in one loop with the fetches
+             * that wait held back the next samples' fetches (measured 1.2x
+             * faster apart, docs/performance.md 2). */
+            for (int q = 0; q < SPAN; ++q)       /* vectorised */
+                ca[q] = span_light_w(VIEW_TABLE, P, &tf, val[q]);
             /* A span whose samples are all transparent adds +0 to C and
-             * leaves T (tau) as it is: the same bits without its shadow
-             * lookups, gradients, shading and composite (compute only what
-             * the scene needs; docs/performance.md 2).  Part of
+             * leaves T (tau) as it is: the same bits without its colours,
+             * shadow lookups, gradients, shading and composite (compute only
+             * what the scene needs; docs/performance.md 2).  Part of
              * render.skip_empty (sk.occ != 0), as the macrocells are: off,
              * every span does all its work.  A NaN value may be opaque by
              * the exact rule below, so such a span goes on. */
@@ -469,6 +465,15 @@ __kernel void render_spans(RENDER_PARAMS)
                 nsamp += m;                      /* fetched and classified: taken */
 #endif
                 continue;
+            }
+            /* the colours (tf_lookup, MODEL.md 2); the opacity again, unused */
+            for (int q = 0; q < SPAN; ++q) {     /* vectorised */
+                float unused;
+#ifdef TF_TABLE
+                span_view_sample(VIEW_TABLE, &tf, val[q], &cr[q], &cg[q], &cb[q], &unused);
+#else
+                span_tf_lookup(P, &tf, val[q], &cr[q], &cg[q], &cb[q], &unused);
+#endif
             }
 #ifndef TF_TABLE
             for (int q = 0; q < SPAN; ++q) {     /* vectorised */
