@@ -15,7 +15,7 @@ import pyopencl as cl
 
 from .device import Device
 from .device_block import DeviceBlock
-from .kernels import LANES_W, camera_struct
+from .kernels import LANES_W, camera_struct, lanes_defines, lanes_items
 from .render.camera import camera_frame, screen_rect
 
 
@@ -71,7 +71,7 @@ def fetch_march(dev: Device, db: DeviceBlock, scene, runs: int = 3,
     fetch_lanes), or one with its samples in spans vectorised along the ray
     (`spans`, fetch_spans), as the render kernels of those names."""
     name, lanes = FETCH_KERNELS[kind]
-    k = dev.kernel("bench.cl", name, {"LANES_W": lanes} if kind == "lanes" else None)
+    k = dev.kernel("bench.cl", name, lanes_defines(lanes) if kind == "lanes" else None)
     return _view_ceiling(dev, db, scene, k, name, lanes, [], runs)
 
 
@@ -91,7 +91,7 @@ def _view_ceiling(dev: Device, db: DeviceBlock, scene, k, name: str, lanes: int,
     out = dev.empty(8 * w * h)
     dev.warm(k, loc, db.vol, db.volume, camera_struct(frame, (0, 0, 0, 0), step, ratio, amb),
              *mode_args, out)
-    return _timed(dev, k, (-(-w // lanes), h), loc, [db.vol, db.volume, cam, *mode_args, out],
+    return _timed(dev, k, lanes_items(w, h, lanes), loc, [db.vol, db.volume, cam, *mode_args, out],
                   out, w * h, runs)
 
 

@@ -145,6 +145,20 @@ def scene_defines(scene, device=None) -> dict:
 LANES_W = 8         # rays per work item of render_lanes and fetch_lanes (cl/common.h "rays in
                     # lanes"; 4 -> 8 on an AMD EPYC: render_lanes 1.3x, fetch_lanes 1.27x,
                     # docs/performance.md 2)
+LANES_X = 2         # ... in a block of LANES_X columns by width / LANES_X rows of pixels (2 x 4
+                    # against a row of 8 on an AMD EPYC: render_lanes 1.1-1.2x)
+
+
+def lanes_defines(width: int) -> dict:
+    """The build defines of render_lanes and fetch_lanes at `width` lanes."""
+    return {"LANES_W": width, "LANES_X": min(LANES_X, width)}
+
+
+def lanes_items(w: int, h: int, width: int) -> tuple[int, int]:
+    """render_lanes' and fetch_lanes' work items over a w x h rectangle:
+    one per block of `width` pixels (lanes_defines, cl/common.h lanes_pixel)."""
+    cols = min(LANES_X, width)
+    return -(-w // cols), -(-h // (width // cols))
 
 SPAN_DEPTH = 32     # light-ray samples per span (cl/common.h ray_depth; 16 -> 32: march 1.06x)
 

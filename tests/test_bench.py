@@ -234,10 +234,11 @@ def _reads_sum(device, db, sc, mode, args, spans) -> tuple[float, int]:
 @pytest.mark.parametrize("lanes", [4, 8])
 def test_fetch_lanes_and_spans_fetch_what_the_one_ray_march_fetches(device, lanes):
     """fetch_lanes' (at both widths) and fetch_spans' per-pixel sums and
-    counts against fetch_march's, on an image whose width is not a multiple
-    of 4 or 8 (the last lanes repeat a pixel and write nothing)."""
+    counts against fetch_march's, on an image whose width and height are
+    odd (the blocks of lanes at its right and bottom edges repeat a pixel
+    and write nothing)."""
     import pyopencl as cl
-    from miniapp.kernels import camera_struct
+    from miniapp.kernels import camera_struct, lanes_defines, lanes_items
     from miniapp.render.camera import camera_frame, screen_rect
     vol = blob_volume()
     sc = scene_for("none", width=37, height=23)
@@ -247,12 +248,12 @@ def test_fetch_lanes_and_spans_fetch_what_the_one_ray_march_fetches(device, lane
     x, y, w, h = rect
     cam = camera_struct(frame, rect, sc.render.step, r.db.ratio(sc.render.step), 0.2)
     got = {}
-    for name, cols, defines in (("fetch_march", w, None),
-                                ("fetch_lanes", -(-w // lanes), {"LANES_W": lanes}),
-                                ("fetch_spans", w, None)):
+    for name, items, defines in (("fetch_march", (w, h), None),
+                                 ("fetch_lanes", lanes_items(w, h, lanes), lanes_defines(lanes)),
+                                 ("fetch_spans", (w, h), None)):
         k = device.kernel("bench.cl", name, defines)
         out = device.empty(8 * w * h)
-        device.launch(k, (cols, h), device.local_size(k, name, 2), r.db.vol, r.db.volume, cam, out)
+        device.launch(k, items, device.local_size(k, name, 2), r.db.vol, r.db.volume, cam, out)
         a = np.empty((h, w, 2), np.float32)
         cl.enqueue_copy(device.queue, a, out)
         device.queue.finish()

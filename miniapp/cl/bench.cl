@@ -66,8 +66,8 @@ __kernel void fetch_march(__global const float *vol, volume_t v, camera_t cam,
     out[py * cam.rect.z + px] = (float2)(sum, (float)n);
 }
 
-/* fetch_lanes: the same march, LANES_W rays per work item (pixels
- * LANES_W i .. LANES_W i + LANES_W - 1 of a row) in floatL lanes, one lane
+/* fetch_lanes: the same march, LANES_W rays per work item (render_lanes'
+ * block of pixels, lanes_pixel) in floatL lanes, one lane
  * per ray: SIMD across rays, which PoCL does not find in the one-ray loop.
  * The same samples (the same k range per ray), fetched by render_lanes' own
  * sample_volume_lanes; out as fetch_march.  It says how far the render
@@ -75,14 +75,15 @@ __kernel void fetch_march(__global const float *vol, volume_t v, camera_t cam,
 __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam,
                           __global float2 *out)
 {
-    int qx = get_global_id(0), py = get_global_id(1);
-    if (qx >= (cam.rect.z + LANES_W - 1) / LANES_W || py >= cam.rect.w) return;
+    int qx = get_global_id(0), qy = get_global_id(1);
+    if (lanes_pixel(qx, qy, 0).x >= cam.rect.z || lanes_pixel(qx, qy, 0).y >= cam.rect.w) return;
     float d[3][LANES_W];
     int k0[LANES_W], k1[LANES_W];
     for (int r = 0; r < LANES_W; ++r) {          /* each lane's ray, as fetch_march */
         float3 dir;
-        if (!fetch_run(&v, &cam, min(qx * LANES_W + r, cam.rect.z - 1), py, &dir, &k0[r],
-                       &k1[r])) {
+        int2 q = lanes_pixel(qx, qy, r);
+        if (!fetch_run(&v, &cam, min(q.x, cam.rect.z - 1), min(q.y, cam.rect.w - 1), &dir,
+                       &k0[r], &k1[r]) || q.x >= cam.rect.z || q.y >= cam.rect.w) {
             k0[r] = 1; k1[r] = 0;                /* no samples */
         }
         d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
@@ -104,9 +105,11 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam,
     float sl[LANES_W], nl[LANES_W];
     lanes_store(sum, sl);
     lanes_store(convert_floatL(n), nl);
-    for (int r = 0; r < LANES_W; ++r)
-        if (qx * LANES_W + r < cam.rect.z)
-            out[py * cam.rect.z + qx * LANES_W + r] = (float2)(sl[r], nl[r]);
+    for (int r = 0; r < LANES_W; ++r) {
+        int2 q = lanes_pixel(qx, qy, r);
+        if (q.x < cam.rect.z && q.y < cam.rect.w)
+            out[q.y * cam.rect.z + q.x] = (float2)(sl[r], nl[r]);
+    }
 }
 
 /* The values of samples k0 .. k1 of `ray`, summed span by span, `span`

@@ -948,6 +948,23 @@ LANES_LOAD(lanes_loadi, intL, int)
 #define lanes_store(V_, P_) vstoreL((V_), 0, (P_))
 #endif
 
+/* The pixels of a work item: a block of LANES_X columns by LANES_Y rows,
+ * lane r at column r % LANES_X (kernels.py lanes_items): rays close in both
+ * directions share cache lines, macrocells and shadow cells more often than
+ * a row of LANES_W (2 x 4 against 8 x 1: render_lanes 1.1-1.2x on an AMD
+ * EPYC, docs/performance.md 2). */
+#ifndef LANES_X
+#define LANES_X LANES_W
+#endif
+#if LANES_W % LANES_X != 0
+#error "LANES_X divides LANES_W"
+#endif
+#define LANES_Y (LANES_W / LANES_X)
+inline int2 lanes_pixel(int qx, int qy, int r)
+{
+    return (int2)(qx * LANES_X + r % LANES_X, qy * LANES_Y + r / LANES_X);
+}
+
 typedef struct { floatL x, y, z; } lanes3_t;
 
 /* 1 if any lane of the mask m (-1 or 0 per lane) is set: OpenCL's any()

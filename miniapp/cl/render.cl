@@ -192,8 +192,7 @@ __kernel void render(RENDER_PARAMS)
 
 #if (defined(TF_TABLE) || defined(TF_POINTS)) && (SHADING == 0 || SHADING == 1)
 /* render_lanes: the render kernel with LANES_W rays per work item (4 or 8,
- * render/__init__.py), pixels LANES_W qx .. LANES_W qx + LANES_W - 1 of a
- * row, in floatL lanes (common.h "rays in lanes"): on a
+ * render/__init__.py), a block of pixels (lanes_pixel), in floatL lanes (common.h "rays in lanes"): on a
  * CPU device, where PoCL runs one ray per work item in scalar code, this is
  * SIMD across rays (docs/performance.md 2).  The same arguments as render
  * and, lane by lane, the same samples, skips and arithmetic: each lane keeps
@@ -207,8 +206,8 @@ __kernel void render(RENDER_PARAMS)
  * lane). */
 __kernel void render_lanes(RENDER_PARAMS)
 {
-    int qx = get_global_id(0), py = get_global_id(1);
-    if (qx >= (cam.rect.z + LANES_W - 1) / LANES_W || py >= cam.rect.w) return;
+    int qx = get_global_id(0), qy = get_global_id(1);
+    if (lanes_pixel(qx, qy, 0).x >= cam.rect.z || lanes_pixel(qx, qy, 0).y >= cam.rect.w) return;
     float3 o = cam.eye.xyz;
     float3 lo, hi, sp = 1.0f / v.inv_spacing.xyz;
     owned_box(&v, &lo, &hi);
@@ -216,11 +215,12 @@ __kernel void render_lanes(RENDER_PARAMS)
     float d[3][LANES_W], id[3][LANES_W];
     int k0[LANES_W], k1[LANES_W];
     for (int r = 0; r < LANES_W; ++r) {          /* each lane's ray, as render */
-        int px = qx * LANES_W + r;
-        float3 dir = pixel_ray(&cam, cam.rect.x + min(px, cam.rect.z - 1), cam.rect.y + py);
+        int2 q = lanes_pixel(qx, qy, r);
+        float3 dir = pixel_ray(&cam, cam.rect.x + min(q.x, cam.rect.z - 1),
+                               cam.rect.y + min(q.y, cam.rect.w - 1));
         float t0, t1;
         k0[r] = 1; k1[r] = 0;                    /* no samples */
-        if (px < cam.rect.z && clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)
+        if (q.x < cam.rect.z && q.y < cam.rect.w && clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)
             && t1 >= 0.0f) {
             k0[r] = max(0, (int)floor(t0 / cam.step) - 1);
             k1[r] = (int)ceil(t1 / cam.step) + 1;
@@ -353,9 +353,11 @@ __kernel void render_lanes(RENDER_PARAMS)
     lanes_store(tau, res[3]);
     for (int r = 0; r < LANES_W; ++r) res[3][r] = -expm1(-res[3][r]);   /* ray_acc_result */
 #endif
-    for (int r = 0; r < LANES_W; ++r)
-        if (qx * LANES_W + r < cam.rect.z)
-            out[py * cam.rect.z + qx * LANES_W + r] = (float4)(res[0][r], res[1][r], res[2][r], res[3][r]);
+    for (int r = 0; r < LANES_W; ++r) {
+        int2 q = lanes_pixel(qx, qy, r);
+        if (q.x < cam.rect.z && q.y < cam.rect.w)
+            out[q.y * cam.rect.z + q.x] = (float4)(res[0][r], res[1][r], res[2][r], res[3][r]);
+    }
 }
 #endif
 

@@ -15,7 +15,8 @@ import pyopencl as cl
 from ..device import Device
 from ..device_block import DeviceBlock, tf_table
 from ..errors import DeviceError
-from ..kernels import LANES_W, camera_struct, phong_struct, scene_defines, tf_points_define
+from ..kernels import (LANES_W, camera_struct, lanes_defines, lanes_items, phong_struct,
+                       scene_defines, tf_points_define)
 from ..registry import LANES_SHADING, SPANS_SHADING
 from ..tuning import remembered_kernel
 from ..scene import Camera, Scene
@@ -90,7 +91,7 @@ class Renderer:
         if self.kind in ("spans", "lanes"):   # on any device, not only where span_defines applies
             self.defines.update(tf_points_define(scene))
         if self.lanes:                  # the kernel's width is the launch's
-            self.defines["LANES_W"] = LANES
+            self.defines.update(lanes_defines(LANES))
         self.kernel = dev.kernel("render.cl", self.kernel_name, self.defines)
         self.local = dev.local_size(self.kernel, self.kernel_name, 2)
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
@@ -123,8 +124,8 @@ class Renderer:
 
     def _launch(self, kernel, w: int, h: int, camera, out) -> None:
         """One work item per pixel of the w x h rectangle (render), or per
-        LANES pixels of a row (render_lanes)."""
-        items = (-(-w // LANES), h) if self.lanes else (w, h)
+        block of LANES pixels (render_lanes, kernels.lanes_items)."""
+        items = lanes_items(w, h, LANES) if self.lanes else (w, h)
         self.dev.launch(kernel, items, self.local, *self._args(camera, out))
 
     def render(self, cam: Camera | None = None) -> tuple[tuple[int, int, int, int], np.ndarray]:
