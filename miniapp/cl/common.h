@@ -1106,9 +1106,9 @@ inline floatL box_exit_axis_lanes(float o, floatL d, floatL inv_d, floatL lo, fl
     return select(t, (floatL)(INFINITY), inv_d == 0.0f);
 }
 
-/* macrocell_exit, in lanes (macrocell m per lane). */
+/* macrocell_exit, in lanes (macrocell m per lane), with box_exit_axis' *ie. */
 inline floatL macrocell_exit_lanes(const volume_t *v, intL mx, intL my, intL mz, lanes3_t inv_d,
-                                   float3 o, lanes3_t d)
+                                   float3 o, lanes3_t d, floatL *ie)
 {
     float3 sp = 1.0f / v->inv_spacing.xyz;
     floatL lx = convert_floatL(v->off.x + mx * MACRO);
@@ -1120,7 +1120,18 @@ inline floatL macrocell_exit_lanes(const volume_t *v, intL mx, intL my, intL mz,
     floatL tx = box_exit_axis_lanes(o.x, d.x, inv_d.x, v->origin.x + lx * sp.x, v->origin.x + hx * sp.x);
     floatL ty = box_exit_axis_lanes(o.y, d.y, inv_d.y, v->origin.y + ly * sp.y, v->origin.y + hy * sp.y);
     floatL tz = box_exit_axis_lanes(o.z, d.z, inv_d.z, v->origin.z + lz * sp.z, v->origin.z + hz * sp.z);
-    return fmin(tx, fmin(ty, tz));
+    floatL te = fmin(tx, fmin(ty, tz));
+    *ie = fabs(select(select(inv_d.z, inv_d.y, te == ty), inv_d.x, te == tx));
+    return te;
+}
+
+/* jump_past, in lanes (err: the rays' skip_state_t err, one eye and one
+ * block for all lanes). */
+inline intL jump_past_lanes(floatL te, floatL ie, float err, float step, float inv_step, intL k)
+{
+    intL n = convert_intL(floor(te * inv_step));
+    floatL margin = fabs(te) * 0x1p-20f + err * ie;
+    return max(k + 1, select(n, n + 1, convert_floatL(n) * step < te - margin));
 }
 
 #ifdef TF_TABLE

@@ -212,7 +212,7 @@ __kernel void render_lanes(RENDER_PARAMS)
     float3 lo, hi, sp = 1.0f / v.inv_spacing.xyz;
     owned_box(&v, &lo, &hi);
     skip_t sk = {occ, mdim};
-    float d[3][LANES_W], id[3][LANES_W];
+    float d[3][LANES_W], id[3][LANES_W], jump_err = 0.0f, inv_step = 1.0f;
     int k0[LANES_W], k1[LANES_W];
     for (int r = 0; r < LANES_W; ++r) {          /* each lane's ray, as render */
         int2 q = lanes_pixel(qx, qy, r);
@@ -228,6 +228,8 @@ __kernel void render_lanes(RENDER_PARAMS)
             occupied_run(&sk, &v, o, dir, cam.step, &k0[r], &k1[r]);
         }
         skip_state_t s = skip_start(&v, o, dir, cam.step, &sk);
+        jump_err = s.err;                        /* the same for every lane: one eye, one block */
+        inv_step = s.inv_step;
         d[0][r] = dir.x; d[1][r] = dir.y; d[2][r] = dir.z;
         id[0][r] = s.inv_d.x; id[1][r] = s.inv_d.y; id[2][r] = s.inv_d.z;
     }
@@ -268,10 +270,9 @@ __kernel void render_lanes(RENDER_PARAMS)
             skip_on &= ~full;
             intL jump = empty & (f != skip_last);
             if (lanes_any(full | jump)) {
-                intL last = convert_intL(floor(macrocell_exit_lanes(&v, mx, my, mz, inv_d, o, dir)
-                                               / cam.step));
-                skip_full = select(skip_full, last, full);
-                next = select(next, max(k + 1, last), jump);
+                floatL ie, te = macrocell_exit_lanes(&v, mx, my, mz, inv_d, o, dir, &ie);
+                skip_full = select(skip_full, convert_intL(floor(te / cam.step)), full);
+                next = select(next, jump_past_lanes(te, ie, jump_err, cam.step, inv_step, k), jump);
             }
             skip_last = select(skip_last, f, empty);
             act &= ~empty;
