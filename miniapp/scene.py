@@ -86,8 +86,9 @@ class RenderSpec:
     termination: float = 1e-6      # a ray stops once its transmittance is below this
                                    # (0: never; docs/numerics.md 2 gives the error bound)
     kernel: str = "auto"           # ray | lanes (eight rays per work item, float8) | spans
-                                   # (samples vectorised along the ray) | auto: spans on a CPU
-                                   # device where it is built, else ray (render/__init__.py)
+                                   # (samples vectorised along the ray) | auto: on a CPU the
+                                   # lanes, else the spans, where built; else ray
+                                   # (render/__init__.py render_kernel)
 
 
 @dataclass(frozen=True)

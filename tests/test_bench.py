@@ -64,7 +64,8 @@ def test_count_samples_counts_clear_spans(device, shading):
     vol[4::8, 4::8, 4::8] = 1.0                  # vertices 4, 12, 20: one per 8^3 macrocell
     sc = scene_for(shading, points=CLEAR_LOW)
     _, pts = _model_samples(sc, vol)
-    full = dataclasses.replace(sc, render=dataclasses.replace(sc.render, termination=0.0))
+    full = dataclasses.replace(sc, render=dataclasses.replace(sc.render, termination=0.0,
+                                                              kernel="spans"))
     r = OneBlock(device, full, whole_block(vol), (0.0, 1.0)).renderer
     assert r.kernel_name == "render_spans"
     n = r.count_samples()
@@ -275,7 +276,7 @@ def test_remembered_group_shape_is_used_and_changes_nothing(device, tmp_path, mo
     r0 = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
     r0.shadow_local()
     want = r0.render()[1]
-    name = r0.renderer.kernel_name          # render, or render_spans (render.kernel = auto)
+    name = r0.renderer.kernel_name          # render, or render_lanes (render.kernel = auto)
     assert r0.renderer.local == tuning.DEFAULTS[name][:2]
     monkeypatch.setenv("MINIAPP_TUNING", str(tmp_path / "wg.json"))
     tuning.remember(device, {name: (16, 2, 1), "shadow_local": (2, 2, 2)})
@@ -289,7 +290,7 @@ def test_remembered_group_shape_is_used_and_changes_nothing(device, tmp_path, mo
 def test_remembered_kernel_choice_is_taken_by_auto_and_changes_nothing(device, tmp_path,
                                                                        monkeypatch):
     """tuning.remember's kernel choice per shading mode: render.kernel =
-    auto then takes it where it is built (lanes for none), and not where it
+    auto then takes it where it is built (spans for none), and not where it
     is not (lanes for phong: the CPU's spans, or one ray), the timings'
     render_kernel column says the same, and the image is the one-ray
     kernel's to the bit either way."""
@@ -302,14 +303,15 @@ def test_remembered_kernel_choice_is_taken_by_auto_and_changes_nothing(device, t
     for tuned in (False, True):
         if tuned:
             monkeypatch.setenv("MINIAPP_TUNING", str(tmp_path / "wg.json"))
-            tuning.remember(device, {}, {"none": "lanes", "phong": "lanes"})
-            assert tuning.remembered_kernel(device, "none") == "lanes"
+            tuning.remember(device, {}, {"none": "spans", "phong": "lanes"})
+            assert tuning.remembered_kernel(device, "none") == "spans"
             assert tuning.remembered_kernel(device, "shadow") is None
         for mode in ("none", "phong"):
             sc = scene_for(mode)
             r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
-            default = "render_spans" if device.device.type & 2 else "render"
-            want = "render_lanes" if tuned and mode == "none" else default
+            cpu = device.device.type & 2            # CL_DEVICE_TYPE_CPU: lanes, spans for phong
+            default = ("render_lanes" if mode == "none" else "render_spans") if cpu else "render"
+            want = "render_spans" if tuned and mode == "none" else default
             assert r.renderer.kernel_name == want, (tuned, mode)
             d = decompose(vol.shape[::-1], 1, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), None, ghost=1)
             kind = run_columns(sc, 1, d, device.device, "blob")["render_kernel"]
@@ -342,7 +344,7 @@ def test_tune_remembers_one_candidate_per_kernel(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     saved = json.loads(path.read_text())
     (entry,) = saved.values()
-    # the render kernel render.kernel = auto picks: render, or render_spans on a CPU
+    # the render kernel render.kernel = auto picks: render, or the lanes or spans on a CPU
     (name,) = [k for k in entry if k.startswith("render")]
     assert f"{name}:" in out and "shadow_local:" in out
     assert tuple(entry[name])[:2] in {c[:2] for c in tuning.CANDIDATES[name]}

@@ -196,18 +196,15 @@ def test_lanes_on_blocks_with_rays_in_block_planes(device, kind, shading):
 
 
 @pytest.mark.parametrize("kernel,table,bound", [("lanes", 1024, 1e-4), ("lanes", 0, 2e-6),
-                                                ("auto", 1024, 1e-4), ("auto", 0, 2e-6)])
+                                                ("spans", 1024, 1e-4), ("spans", 0, 2e-6)])
 def test_lanes_image_matches_the_model(device, kernel, table, bound):
-    """The lanes, and the spans through the auto choice (a CPU device picks
-    them), on one block: within the 1024-entry table's error of the float64
-    model, and without the table within the exact path's."""
+    """The lanes and the spans on one block: within the 1024-entry table's
+    error of the float64 model, and without the table within the exact
+    path's."""
     vol = blob_volume((20, 18, 22), seed=3)
     sc = _variant(scene_for("none", points=POINTS, width=39), kernel, table=table)
     r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
-    if kernel == "lanes":
-        assert r.renderer.kernel_name == "render_lanes"
-    elif device.device.type & 2:         # CL_DEVICE_TYPE_CPU: auto takes the spans
-        assert r.renderer.kernel_name == "render_spans"
+    assert r.renderer.kernel_name == "render_" + kernel
     (x, y, w, h), part = r.render()
     img = np.zeros((sc.camera.height, sc.camera.width, 4), np.float32)
     img[y:y + h, x:x + w] = part
@@ -345,10 +342,11 @@ def test_sweep_lanes_equal_sweep_level(device, lights, blocks):
 
 def test_render_kernel_choice_and_span_defines():
     """render.kernel resolved (render/__init__.py render_kernel) for a CPU
-    and a GPU device type: auto takes the spans on a CPU for none, shadow
-    and phong and one ray otherwise; a block of 2^31 held vertices or more
-    (past the spans' 32-bit cell indices) falls back to one ray, or is
-    refused when spans are asked for by name; the light marches' span
+    and a GPU device type: auto takes the lanes on a CPU for none and
+    shadow, the spans for phong and one ray otherwise; a block of 2^31 held
+    vertices or more (past the spans' 32-bit cell indices) keeps the lanes
+    (64-bit cell offsets) and falls back to one ray for phong, or is refused
+    when spans are asked for by name; the light marches' span
     defines are a CPU's only, TF_POINTS without the table."""
     import types
     import pyopencl as cl
@@ -360,10 +358,10 @@ def test_render_kernel_choice_and_span_defines():
     big = 1 << 31
     for shading in ("none", "shadow", "exact", "phong"):
         sc = _variant(scene_for(shading), "auto", table=0)
-        want = "ray" if shading == "exact" else "spans"
+        want = {"exact": "ray", "phong": "spans"}.get(shading, "lanes")
         assert render_kernel(sc, cpu, 1000) == want, shading
         assert render_kernel(sc, gpu, 1000) == "ray"
-        assert render_kernel(sc, cpu, big) == "ray"
+        assert render_kernel(sc, cpu, big) == ("lanes" if want == "lanes" else "ray")
     sc = _variant(scene_for("none"), "spans", table=0)
     assert render_kernel(sc, gpu, 1000) == "spans"          # asked for by name
     with pytest.raises(DeviceError, match="2\\^31"):

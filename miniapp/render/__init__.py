@@ -48,10 +48,10 @@ def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0,
     or shadow), `spans` (render_spans, one ray per work item
     whose samples are computed in spans vectorised along the ray: shading
     none, shadow or phong, blocks of fewer than 2^31 held vertices), or `auto`:
-    spans on a CPU device where it is built, where PoCL vectorises those
-    loops with gathers (1.8-2.0x the one-ray rate here with the exact
-    function, docs/performance.md 2), else ray (a GPU runs one ray per work
-    item); but `remembered`, the kernel miniapp-bench --tune measured fastest
+    on a CPU device the lanes where they are built (none, shadow: on the AMD
+    EPYC 1.2x the spans, which are 1.2-1.5x the one-ray kernel), else the
+    spans where they are built (phong), else ray; on other devices ray (a
+    GPU runs one ray per work item; docs/performance.md 2); but `remembered`, the kernel miniapp-bench --tune measured fastest
     for this shading on this device (tuning.remembered_kernel), where it is
     built for the scene.  All give the same image, to the bit on one device."""
     s = scene.render
@@ -66,7 +66,9 @@ def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0,
     if s.kernel == "auto":
         if built.get(remembered):
             return remembered
-        return "spans" if built["spans"] and device.type & cl.device_type.CPU else "ray"
+        if device.type & cl.device_type.CPU:
+            return next((k for k in ("lanes", "spans") if built[k]), "ray")
+        return "ray"
     return s.kernel
 
 
