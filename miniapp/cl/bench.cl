@@ -90,6 +90,8 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam,
     }
     intL a = lanes_loadi(k0), b = lanes_loadi(k1);
     floatL dx = lanes_loadf(d[0]), dy = lanes_loadf(d[1]), dz = lanes_loadf(d[2]);
+    lanes3_t dg = {cam.step * v.inv_spacing.x * dx, cam.step * v.inv_spacing.y * dy,
+                   cam.step * v.inv_spacing.z * dz};        /* a step, in index space */
     floatL sum = 0.0f;
     intL n = 0;
     int kmin = k0[0], kmax = k1[0];
@@ -98,7 +100,9 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam,
         intL on = (intL)(k) >= a & (intL)(k) <= b;
         floatL t = (float)k * cam.step;
         lanes3_t p = {cam.eye.x + t * dx, cam.eye.y + t * dy, cam.eye.z + t * dz};
-        floatL val = sample_volume_lanes(vol, &v, lanes_index(&v, p));   /* render_lanes' fetch */
+        lanes3_t g = lanes_index(&v, p);
+        prefetch_cells_lanes(vol, &v, g, dg);   /* as render_lanes */
+        floatL val = sample_volume_lanes(vol, &v, g);   /* render_lanes' fetch */
         sum += select((floatL)(0.0f), val, on);
         n -= on;                                 /* a true lane is -1 */
     }

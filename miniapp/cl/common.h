@@ -1048,6 +1048,35 @@ inline floatL sample_volume_lanes(__global const float *vol, const volume_t *v, 
     return val;
 }
 
+/* Software prefetch of the cells the lanes sample PREFETCH_STEPS steps
+ * ahead (dg: a step in index space per lane), their four cache lines (the
+ * cell's two rows in each of its two slices): eight rays' strided walks
+ * through the volume are more than the hardware prefetcher follows
+ * (render_lanes 1.04-1.07x on the AMD EPYC, docs/performance.md 2).  Only
+ * clang's CPU targets (x86-64, AArch64); nothing elsewhere. */
+#ifndef PREFETCH_STEPS
+#define PREFETCH_STEPS 4
+#endif
+inline void prefetch_cells_lanes(__global const float *vol, const volume_t *v, lanes3_t g,
+                                 lanes3_t dg)
+{
+#if defined(__clang__) && (defined(__x86_64__) || defined(__aarch64__)) && PREFETCH_STEPS > 0
+    const float ahead = (float)PREFETCH_STEPS;
+    intL ix = clamp(convert_intL(g.x + ahead * dg.x - (float)v->off.x), 0, max(v->dim.x - 2, 0));
+    intL iy = clamp(convert_intL(g.y + ahead * dg.y - (float)v->off.y), 0, max(v->dim.y - 2, 0));
+    intL iz = clamp(convert_intL(g.z + ahead * dg.z - (float)v->off.z), 0, max(v->dim.z - 2, 0));
+    int sy = v->dim.x, sz = v->dim.x * v->dim.y;
+    cells_lanes_t c = cells_lanes(vol, ix + sy * iy, iz, sz);
+#pragma unroll
+    for (int r = 0; r < LANES_W; ++r) {
+        __builtin_prefetch(c.b[r]);
+        __builtin_prefetch(c.b[r] + sy);
+        __builtin_prefetch(c.b[r] + sz);
+        __builtin_prefetch(c.b[r] + sz + sy);
+    }
+#endif
+}
+
 /* Trilinear shadow-grid lookup (shadow_lookup), in lanes. */
 inline floatL shadow_lookup_lanes(__global const float *grid, int4 res, float3 lo, float3 hi,
                                   lanes3_t p)

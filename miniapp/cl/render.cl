@@ -235,6 +235,8 @@ __kernel void render_lanes(RENDER_PARAMS)
     }
     lanes3_t dir = {lanes_loadf(d[0]), lanes_loadf(d[1]), lanes_loadf(d[2])};
     lanes3_t inv_d = {lanes_loadf(id[0]), lanes_loadf(id[1]), lanes_loadf(id[2])};
+    lanes3_t dg = {cam.step * v.inv_spacing.x * dir.x, cam.step * v.inv_spacing.y * dir.y,
+                   cam.step * v.inv_spacing.z * dir.z};      /* a step, in index space */
     intL k = lanes_loadi(k0), kend = lanes_loadi(k1);
     intL live = k <= kend;                       /* -1: the lane's ray goes on */
     intL skip_on = occ != 0 ? -1 : 0, skip_last = -1, skip_full = -1;   /* skip_state_t, per lane */
@@ -258,6 +260,7 @@ __kernel void render_lanes(RENDER_PARAMS)
         floatL t = convert_floatL(k) * cam.step;  /* ray_point, per lane */
         lanes3_t p = {o.x + t * dir.x, o.y + t * dir.y, o.z + t * dir.z};
         lanes3_t g = lanes_index(&v, p);
+        prefetch_cells_lanes(vol, &v, g, dg);   /* the cells PREFETCH_STEPS ahead */
         intL act = live;                         /* owned: k0 .. k1 is the owned run */
         intL check = act & skip_on;
         intL known = check & (k <= skip_full);   /* skip_sample, per lane */
