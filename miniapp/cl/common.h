@@ -1077,9 +1077,11 @@ inline void prefetch_cells_lanes(__global const float *vol, const volume_t *v, l
 #endif
 }
 
-/* Trilinear shadow-grid lookup (shadow_lookup), in lanes. */
+/* Trilinear shadow-grid lookup (shadow_lookup), in lanes; the lanes of
+ * mask `on` (at least one) are the ones whose values are used: the others'
+ * may be anything finite or not. */
 inline floatL shadow_lookup_lanes(__global const float *grid, int4 res, float3 lo, float3 hi,
-                                  lanes3_t p)
+                                  lanes3_t p, intL on)
 {
     floatL qx = (p.x - lo.x) * ((float)(res.x - 1) / (hi.x - lo.x));
     floatL qy = (p.y - lo.y) * ((float)(res.y - 1) / (hi.y - lo.y));
@@ -1091,11 +1093,17 @@ inline floatL shadow_lookup_lanes(__global const float *grid, int4 res, float3 l
     floatL fy = clamp(qy - convert_floatL(iy), 0.0f, 1.0f);
     floatL fz = clamp(qz - convert_floatL(iz), 0.0f, 1.0f);
     int L = res.x, LW = res.x * res.y;
-    int ix0 = ix.s0, iy0 = iy.s0, iz0 = iz.s0;
-    if (!lanes_any((ix != ix0) | (iy != iy0) | (iz != iz0))) {
-        /* Every lane in one cell (neighbouring rays, a coarse grid): its
-         * eight corners read once and broadcast, the same values and
-         * arithmetic per lane. */
+    /* the cell of the first lane of `on` */
+    int on_[LANES_W], ix_[LANES_W], iy_[LANES_W], iz_[LANES_W], r0 = 0;
+    lanes_store(on, on_); lanes_store(ix, ix_); lanes_store(iy, iy_); lanes_store(iz, iz_);
+#pragma unroll
+    for (int r = LANES_W - 1; r >= 0; --r) r0 = on_[r] ? r : r0;
+    int ix0 = ix_[r0], iy0 = iy_[r0], iz0 = iz_[r0];
+    if (!lanes_any(on & ((ix != ix0) | (iy != iy0) | (iz != iz0)))) {
+        /* Every lane of `on` in one cell (neighbouring rays, a coarse
+         * grid): its eight corners read once and broadcast, the same values
+         * and arithmetic per lane of `on` (the others, in other cells, get
+         * these corners at their own fractions: values unused). */
         __global const float *b = grid + ((size_t)iz0 * (size_t)LW + (size_t)(ix0 + L * iy0));
         floatL c00 = LERP((floatL)(b[0]), (floatL)(b[1]), fx);
         floatL c10 = LERP((floatL)(b[L]), (floatL)(b[L + 1]), fx);

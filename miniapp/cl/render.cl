@@ -307,7 +307,8 @@ __kernel void render_lanes(RENDER_PARAMS)
                 floatL S = 0.0f;
                 for (int l = 0; l < nlights; ++l)
                     S += lights[l].intensity
-                       * shadow_lookup_lanes(shadow + l * n, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p);
+                       * shadow_lookup_lanes(shadow + l * n, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p,
+                                             act);
                 floatL lit = cam.ambient + (1.0f - cam.ambient) * S;
                 rgb.x *= lit; rgb.y *= lit; rgb.z *= lit;
             }
