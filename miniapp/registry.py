@@ -12,9 +12,9 @@ SHADING_MODES = ("none", "shadow", "exact", "phong")
 # render.kernel: one ray per work item, eight in float8 lanes, or one in spans
 # of samples vectorised along the ray (cl/render.cl)
 RENDER_KERNELS = ("auto", "ray", "lanes", "spans")
-# the modes render_lanes (with transfer_function.table) and render_spans
-# (with or without it) are built for
-LANES_SHADING = ("none", "shadow")
+# the modes render_lanes and render_spans are built for (with the view
+# table or the exact transfer function)
+LANES_SHADING = ("none", "shadow", "phong")
 SPANS_SHADING = ("none", "shadow", "phong")
 # shadow.exchange (paper 3.2.2): the paper's, its reviewer's, and ours
 EXCHANGE_MODES = ("allreduce", "allgather", "exit-faces")

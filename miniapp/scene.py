@@ -345,13 +345,13 @@ def _render(c: _Checker, v: dict) -> RenderSpec:
     """render.kernel = "lanes" or "spans" only where cl/render.cl builds
     render_lanes or render_spans."""
     r = RenderSpec(**v)
-    if r.kernel == "lanes" and r.shading not in LANES_SHADING:
-        raise c.fail("render.kernel", "lanes is built for render.shading "
-                     f"{' or '.join(LANES_SHADING)} (have {r.shading}); use ray, spans or auto")
-    if r.kernel == "spans" and r.shading not in SPANS_SHADING:
-        raise c.fail("render.kernel", f"spans is built for render.shading "
-                     f"{', '.join(SPANS_SHADING[:-1])} or {SPANS_SHADING[-1]} (have {r.shading}); "
-                     "use ray or auto")
+    for kernel, built, other in (("lanes", LANES_SHADING, "spans"), ("spans", SPANS_SHADING, "lanes")):
+        if r.kernel == kernel and r.shading not in built:
+            alternatives = "ray or auto" if r.shading not in (LANES_SHADING + SPANS_SHADING) \
+                else f"ray, {other} or auto"
+            raise c.fail("render.kernel", f"{kernel} is built for render.shading "
+                         f"{', '.join(built[:-1])} or {built[-1]} (have {r.shading}); "
+                         f"use {alternatives}")
     return r
 
 

@@ -291,9 +291,9 @@ def test_remembered_kernel_choice_is_taken_by_auto_and_changes_nothing(device, t
                                                                        monkeypatch):
     """tuning.remember's kernel choice per shading mode: render.kernel =
     auto then takes it where it is built (spans for none), and not where it
-    is not (lanes for phong: the CPU's spans, or one ray), the timings'
-    render_kernel column says the same, and the image is the one-ray
-    kernel's to the bit either way."""
+    is not (lanes for exact: one ray), the timings' render_kernel column
+    says the same, and the image is the one-ray kernel's to the bit either
+    way."""
     import dataclasses
     from miniapp import tuning
     from miniapp.pipeline import run_columns
@@ -303,14 +303,14 @@ def test_remembered_kernel_choice_is_taken_by_auto_and_changes_nothing(device, t
     for tuned in (False, True):
         if tuned:
             monkeypatch.setenv("MINIAPP_TUNING", str(tmp_path / "wg.json"))
-            tuning.remember(device, {}, {"none": "spans", "phong": "lanes"})
+            tuning.remember(device, {}, {"none": "spans", "exact": "lanes"})
             assert tuning.remembered_kernel(device, "none") == "spans"
             assert tuning.remembered_kernel(device, "shadow") is None
-        for mode in ("none", "phong"):
+        for mode in ("none", "exact"):
             sc = scene_for(mode)
             r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0))
-            cpu = device.device.type & 2            # CL_DEVICE_TYPE_CPU: lanes, spans for phong
-            default = ("render_lanes" if mode == "none" else "render_spans") if cpu else "render"
+            cpu = device.device.type & 2            # CL_DEVICE_TYPE_CPU: the lanes
+            default = "render_lanes" if cpu and mode == "none" else "render"
             want = "render_spans" if tuned and mode == "none" else default
             assert r.renderer.kernel_name == want, (tuned, mode)
             d = decompose(vol.shape[::-1], 1, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), None, ghost=1)
@@ -320,7 +320,7 @@ def test_remembered_kernel_choice_is_taken_by_auto_and_changes_nothing(device, t
     ray = OneBlock(device, dataclasses.replace(
         scene_for("none"), render=dataclasses.replace(scene_for("none").render, kernel="ray")),
         whole_block(vol), (0.0, 1.0)).render()[1]
-    for mode in ("none", "phong"):
+    for mode in ("none", "exact"):
         assert np.array_equal(images[(True, mode)].view(np.uint32),
                               images[(False, mode)].view(np.uint32))
     assert np.array_equal(images[(True, "none")].view(np.uint32), ray.view(np.uint32))
@@ -356,7 +356,7 @@ def test_tune_remembers_one_candidate_per_kernel(tmp_path, monkeypatch, capsys):
     # render.kernel = auto's choice per mode, among the kernels built for it
     kinds = entry[tuning.AUTO_KERNELS]
     assert kinds["none"] in {"ray", "lanes", "spans"} and kinds["shadow"] in {"ray", "lanes", "spans"}
-    assert kinds["phong"] in {"ray", "spans"}
+    assert kinds["phong"] in {"ray", "lanes", "spans"}
     for mode in ("none", "shadow", "phong"):
         assert f"render.kernel = auto, {mode}: ray " in out
     dev = open_device()

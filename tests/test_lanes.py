@@ -38,9 +38,9 @@ KINDS = [("lanes", 256), ("lanes", 0), ("lanes4", 256), ("lanes4", 0), ("spans",
          ("spans", 0)]
 KIND_IDS = ["lanes-table", "lanes-exact", "lanes4-table", "lanes4-exact", "spans-table",
             "spans-exact"]
-# (kind, shading): the lanes are built for none and shadow, the spans for phong too
+# (kind, shading): the lanes and the spans are built for none, shadow and phong
 MODES = [pytest.param(k, m, id=f"{i}-{m}") for k, i in zip(KINDS, KIND_IDS)
-         for m in ("none", "shadow", "phong") if not (k[0].startswith("lanes") and m == "phong")]
+         for m in ("none", "shadow", "phong")]
 NAMES = {"ray": "render", "lanes": "render_lanes", "lanes4": "render_lanes", "spans": "render_spans"}
 
 
@@ -342,11 +342,10 @@ def test_sweep_lanes_equal_sweep_level(device, lights, blocks):
 
 def test_render_kernel_choice_and_span_defines():
     """render.kernel resolved (render/__init__.py render_kernel) for a CPU
-    and a GPU device type: auto takes the lanes on a CPU for none and
-    shadow, the spans for phong and one ray otherwise; a block of 2^31 held
+    and a GPU device type: auto takes the lanes on a CPU for none, shadow
+    and phong and one ray otherwise (exact; a GPU); a block of 2^31 held
     vertices or more (past the spans' 32-bit cell indices) keeps the lanes
-    (64-bit cell offsets) and falls back to one ray for phong, or is refused
-    when spans are asked for by name; the light marches' span
+    (64-bit cell offsets), and is refused when spans are asked for by name; the light marches' span
     defines are a CPU's only, TF_POINTS without the table."""
     import types
     import pyopencl as cl
@@ -358,10 +357,10 @@ def test_render_kernel_choice_and_span_defines():
     big = 1 << 31
     for shading in ("none", "shadow", "exact", "phong"):
         sc = _variant(scene_for(shading), "auto", table=0)
-        want = {"exact": "ray", "phong": "spans"}.get(shading, "lanes")
+        want = "ray" if shading == "exact" else "lanes"
         assert render_kernel(sc, cpu, 1000) == want, shading
         assert render_kernel(sc, gpu, 1000) == "ray"
-        assert render_kernel(sc, cpu, big) == ("lanes" if want == "lanes" else "ray")
+        assert render_kernel(sc, cpu, big) == want
     sc = _variant(scene_for("none"), "spans", table=0)
     assert render_kernel(sc, gpu, 1000) == "spans"          # asked for by name
     with pytest.raises(DeviceError, match="2\\^31"):

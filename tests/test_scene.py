@@ -433,8 +433,8 @@ BAD = [
     ("sweep-step-zero", [("shadow.sweep_step", 0)], "shadow.sweep_step"),
     ("tf-table-one", [("transfer_function.table", 1)], "transfer_function.table"),
     ("render-kernel-unknown", [("render.kernel", "simd")], "render.kernel"),
-    ("render-kernel-lanes-phong", [("render.kernel", "lanes"), ("render.shading", "phong"),
-                                   ("transfer_function.table", 256)], "render.kernel"),
+    ("render-kernel-lanes-exact", [("render.kernel", "lanes"), ("render.shading", "exact")],
+     "render.kernel"),
     ("render-kernel-spans-exact", [("render.kernel", "spans"), ("render.shading", "exact")],
      "render.kernel"),
 ]
@@ -551,8 +551,8 @@ BAD_MESSAGES = {
     'sweep-step-zero': 'shadow.sweep_step: must be > 0, got 0.0',
     'tf-table-one': 'transfer_function.table: must be 0 or >= 2, got 1',
     'render-kernel-unknown': "render.kernel: must be one of auto, ray, lanes, spans, got 'simd'",
-    'render-kernel-lanes-phong': 'render.kernel: lanes is built for render.shading none or '
-                                 'shadow (have phong); use ray, spans or auto',
+    'render-kernel-lanes-exact': 'render.kernel: lanes is built for render.shading none, '
+                                 'shadow or phong (have exact); use ray or auto',
     'render-kernel-spans-exact': 'render.kernel: spans is built for render.shading none, '
                                  'shadow or phong (have exact); use ray or auto',
 }

@@ -190,7 +190,69 @@ __kernel void render(RENDER_PARAMS)
     out[py * cam.rect.z + px] = result;
 }
 
-#if (defined(TF_TABLE) || defined(TF_POINTS)) && (SHADING == 0 || SHADING == 1)
+#if (defined(TF_TABLE) || defined(TF_POINTS)) && (SHADING == 0 || SHADING == 1 || SHADING == 3)
+#if SHADING == 3
+/* Phong's colours of the lanes of `on` (MODEL.md 5, as render and
+ * render_spans: the trilinear gradient, its NaN rule, VTK's two-sided
+ * Blinn-Phong over the lights in order), each lane's numbers in loops over
+ * the lanes that the compiler vectorises; the other lanes' colours are
+ * left as they are. */
+inline void phong_lanes(__global const float *vol, const volume_t *v, __constant const light_t *lights,
+                        int nlights, const phong_t *ph, float ambient, lanes3_t g, lanes3_t p,
+                        lanes3_t dir, intL on, lanes3_t *rgb)
+{
+    float gq[3][LANES_W], pq[3][LANES_W], vq[3][LANES_W], cq[3][LANES_W];
+    float nx[LANES_W], ny[LANES_W], nz[LANES_W], dif[LANES_W], spc[LANES_W];
+    int onq[LANES_W], lit[LANES_W], nan_any = 0;
+    lanes_store(g.x, gq[0]); lanes_store(g.y, gq[1]); lanes_store(g.z, gq[2]);
+    lanes_store(p.x, pq[0]); lanes_store(p.y, pq[1]); lanes_store(p.z, pq[2]);
+    lanes_store(-dir.x, vq[0]); lanes_store(-dir.y, vq[1]); lanes_store(-dir.z, vq[2]);
+    lanes_store(rgb->x, cq[0]); lanes_store(rgb->y, cq[1]); lanes_store(rgb->z, cq[2]);
+    lanes_store(on, onq);
+#pragma clang loop unroll(disable) vectorize(enable)
+    for (int q = 0; q < LANES_W; ++q) {         /* the gradients: vectorised */
+        span_gradient(vol, v, ph->spacing.xyz, gq[0][q], gq[1][q], gq[2][q], &nx[q], &ny[q], &nz[q]);
+        nan_any |= onq[q] & (isnan(nx[q]) | isnan(ny[q]) | isnan(nz[q]));
+    }
+    if (nan_any)                                 /* rare: gradient_at's rule */
+        for (int q = 0; q < LANES_W; ++q)
+            if (onq[q] && (isnan(nx[q]) || isnan(ny[q]) || isnan(nz[q]))) {
+                cell_t cell = cell_at(v, (float3)(gq[0][q], gq[1][q], gq[2][q]));
+                float3 n3 = gradient_at(vol, v, ph->spacing.xyz, &cell);
+                nx[q] = n3.x; ny[q] = n3.y; nz[q] = n3.z;
+            }
+#pragma clang loop unroll(disable) vectorize(enable)
+    for (int q = 0; q < LANES_W; ++q) {         /* the unit normals: vectorised */
+        float nl = len3(nx[q], ny[q], nz[q]);
+        lit[q] = nl > 0.0f && nl < INFINITY;     /* finite, not NaN */
+        nx[q] /= nl; ny[q] /= nl; nz[q] /= nl;
+        dif[q] = 0.0f; spc[q] = 0.0f;
+    }
+    for (int l = 0; l < nlights; ++l) {
+        light_t light = lights[l];
+#pragma clang loop unroll(disable) vectorize(enable)
+        for (int q = 0; q < LANES_W; ++q)       /* vectorised */
+            phong_terms(&light, pq[0][q], pq[1][q], pq[2][q], nx[q], ny[q], nz[q], vq[0][q],
+                        vq[1][q], vq[2][q], ph->shininess, &dif[q], &spc[q]);
+    }
+    /* Each channel's value chosen in a local and stored once: written as
+     * one nested ?: and stored, the compiler splits the store by case and
+     * the vectorised loop stores each case masked (vmaskmovps, slow on Zen
+     * 3; span_tf_lookup). */
+#pragma clang loop unroll(disable) vectorize(enable)
+    for (int q = 0; q < LANES_W; ++q) {         /* vectorised */
+        float shade = ambient + ph->diffuse * dif[q], add = ph->specular * spc[q];
+#define PHONG_LANE(C_) { \
+            float lit_ = cq[C_][q] * shade + add, unlit_ = cq[C_][q] * ambient; \
+            float s_ = lit[q] ? lit_ : unlit_; \
+            cq[C_][q] = onq[q] ? s_ : cq[C_][q]; }
+        PHONG_LANE(0) PHONG_LANE(1) PHONG_LANE(2)
+#undef PHONG_LANE
+    }
+    rgb->x = lanes_loadf(cq[0]); rgb->y = lanes_loadf(cq[1]); rgb->z = lanes_loadf(cq[2]);
+}
+#endif
+
 /* render_lanes: the render kernel with LANES_W rays per work item (4 or 8,
  * render/__init__.py), a block of pixels (lanes_pixel), in floatL lanes (common.h "rays in lanes"): on a
  * CPU device, where PoCL runs one ray per work item in scalar code, this is
@@ -198,7 +260,7 @@ __kernel void render(RENDER_PARAMS)
  * and, lane by lane, the same samples, skips and arithmetic: each lane keeps
  * its own sample index k, its own owned run (owned_run) and its own masks
  * (empty space, termination), so a lane takes the steps its ray takes in
- * render.  Built for the modes none and shadow, with the view table
+ * render.  Built for the modes none, shadow and phong, with the view table
  * (TF_TABLE) or the exact function (its TF_POINTS points unrolled, as
  * render_spans: a loop over the lanes of span_tf_lookup, the optical depth,
  * a'_k, exp(-tau) and each lane's compensated sum, which the compiler
@@ -312,6 +374,9 @@ __kernel void render_lanes(RENDER_PARAMS)
                 floatL lit = cam.ambient + (1.0f - cam.ambient) * S;
                 rgb.x *= lit; rgb.y *= lit; rgb.z *= lit;
             }
+#elif SHADING == 3
+            if (lanes_any(act))                  /* MODEL.md 5, as render */
+                phong_lanes(vol, &v, lights, nlights, &ph, cam.ambient, g, p, dir, act, &rgb);
 #endif
 #ifdef TF_TABLE
             floatL Ta = T * a;                   /* ray_acc_add, the active lanes */

@@ -34,8 +34,8 @@ SPANS_MAX_VERTICES = 1 << 31   # render_spans' 32-bit cell indices (cl/common.h 
 
 def built_kernels(scene: Scene, held_vertices: int = 0) -> dict[str, bool]:
     """Which render kernels cl/render.cl builds for the scene's shading
-    (and a block of `held_vertices`): ray always; lanes for none and shadow;
-    spans for none, shadow and phong below 2^31 held vertices."""
+    (and a block of `held_vertices`): ray always; lanes for none, shadow and
+    phong; spans for those below 2^31 held vertices."""
     s = scene.render
     return {"ray": True, "lanes": s.shading in LANES_SHADING,
             "spans": s.shading in SPANS_SHADING and held_vertices < SPANS_MAX_VERTICES}
@@ -44,16 +44,17 @@ def built_kernels(scene: Scene, held_vertices: int = 0) -> dict[str, bool]:
 def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0,
                   remembered: str | None = None) -> str:
     """render.kernel, resolved: `ray` (render, one ray per work item),
-    `lanes` (render_lanes, LANES_W rays a work item in lanes: shading none
-    or shadow), `spans` (render_spans, one ray per work item
-    whose samples are computed in spans vectorised along the ray: shading
-    none, shadow or phong, blocks of fewer than 2^31 held vertices), or `auto`:
-    on a CPU device the lanes where they are built (none, shadow: on the AMD
-    EPYC 1.2x the spans, which are 1.2-1.5x the one-ray kernel), else the
-    spans where they are built (phong), else ray; on other devices ray (a
-    GPU runs one ray per work item; docs/performance.md 2); but `remembered`, the kernel miniapp-bench --tune measured fastest
-    for this shading on this device (tuning.remembered_kernel), where it is
-    built for the scene.  All give the same image, to the bit on one device."""
+    `lanes` (render_lanes, LANES_W rays a work item in lanes), `spans`
+    (render_spans, one ray per work item whose samples are computed in spans
+    vectorised along the ray: blocks of fewer than 2^31 held vertices), both
+    for shading none, shadow and phong, or `auto`: on a CPU device the lanes
+    where they are built (on the AMD EPYC 1.1-1.2x the spans, which are
+    1.2-2x the one-ray kernel), else the spans where they are built, else
+    ray; on other devices ray (a GPU runs one ray per work item;
+    docs/performance.md 2); but `remembered`, the kernel miniapp-bench
+    --tune measured fastest for this shading on this device
+    (tuning.remembered_kernel), where it is built for the scene.  All give
+    the same image, to the bit on one device."""
     s = scene.render
     built = built_kernels(scene, held_vertices)
     if s.kernel == "lanes" and not built["lanes"]:
