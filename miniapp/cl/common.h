@@ -1334,6 +1334,16 @@ inline float span_tf_u(const tf_t *tf, float s)
     return isnan(s) ? 0.0f : clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f);
 }
 
+/* One channel of span_tf_lookup from its candidates, already loaded: the
+ * first point's value below the points, the last's at or past the last,
+ * else the segment's lerp; 0 for NaN. */
+inline float span_tf_channel(int bad, int below, int end, float first, float last, float mid)
+{
+    float c = end ? last : mid;
+    c = below ? first : c;
+    return bad ? 0.0f : c;
+}
+
 inline void span_tf_lookup(const float *P, const tf_t *tf, float s, float *r, float *g,
                            float *b, float *a)
 {
@@ -1353,14 +1363,12 @@ inline void span_tf_lookup(const float *P, const tf_t *tf, float s, float *r, fl
     }
     float t = (u - ulo) / (uhi - ulo);
     int below = u < P[0], end = P[5 * PLAST] <= u;
-    /* Each channel's value in a local, then one store: written as nested
-     * ?: on the points and stored, the compiler splits the store by case
-     * and the vectorised loop stores each case masked (vmaskmovps). */
-#define SPAN_TF(L0_, L1_, C_) ({ \
-        float first_ = P[C_], last_ = P[5 * PLAST + C_], mid_ = LERP(L0_, L1_, t); \
-        float c_ = end ? last_ : mid_; \
-        c_ = below ? first_ : c_; \
-        bad ? 0.0f : c_; })
+    /* Each channel chosen from values already loaded (span_tf_channel),
+     * then stored once: written as nested ?: on the points and stored, the
+     * compiler splits the store by case and the vectorised loop stores each
+     * case masked (vmaskmovps: slow on AMD's Zen 3, docs/performance.md 2). */
+#define SPAN_TF(L0_, L1_, C_) \
+    span_tf_channel(bad, below, end, P[C_], P[5 * PLAST + C_], LERP(L0_, L1_, t))
     float cr = SPAN_TF(r0, r1, 1), cg = SPAN_TF(g0, g1, 2);
     float cb = SPAN_TF(b0, b1, 3), ca = SPAN_TF(a0, a1, 4);
 #undef SPAN_TF
