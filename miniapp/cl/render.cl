@@ -88,6 +88,21 @@ inline void phong_terms(const light_t *l, float px, float py, float pz, float nx
     *diffuse += l->intensity * fabs(dot3(nx, ny, nz, lx, ly, lz));
     *spec += l->intensity * specular_power(fabs(dot3(nx, ny, nz, hx, hy, hz)), shininess);
 }
+
+/* The unit normals of n gradients (render_spans' span, render_lanes'
+ * lanes), in place, each lit where its length is finite and not 0 (as
+ * render), and their terms' sums set to 0: a loop the compiler vectorises
+ * (n a constant where this is inlined). */
+inline void phong_normals(int n, float *nx, float *ny, float *nz, int *lit, float *dif, float *spc)
+{
+#pragma clang loop unroll(disable) vectorize(enable)
+    for (int q = 0; q < n; ++q) {
+        float nl = len3(nx[q], ny[q], nz[q]);
+        lit[q] = nl > 0.0f && nl < INFINITY;     /* finite, not NaN */
+        nx[q] /= nl; ny[q] /= nl; nz[q] /= nl;
+        dif[q] = 0.0f; spc[q] = 0.0f;
+    }
+}
 #endif
 
 /* The arguments of render and render_lanes: the block's (DeviceBlock.args),
@@ -221,13 +236,7 @@ inline void phong_lanes(__global const float *vol, const volume_t *v, __constant
                 float3 n3 = gradient_at(vol, v, ph->spacing.xyz, &cell);
                 nx[q] = n3.x; ny[q] = n3.y; nz[q] = n3.z;
             }
-#pragma clang loop unroll(disable) vectorize(enable)
-    for (int q = 0; q < LANES_W; ++q) {         /* the unit normals: vectorised */
-        float nl = len3(nx[q], ny[q], nz[q]);
-        lit[q] = nl > 0.0f && nl < INFINITY;     /* finite, not NaN */
-        nx[q] /= nl; ny[q] /= nl; nz[q] /= nl;
-        dif[q] = 0.0f; spc[q] = 0.0f;
-    }
+    phong_normals(LANES_W, nx, ny, nz, lit, dif, spc);
     for (int l = 0; l < nlights; ++l) {
         light_t light = lights[l];
 #pragma clang loop unroll(disable) vectorize(enable)
@@ -601,12 +610,7 @@ __kernel void render_spans(RENDER_PARAMS)
              * which render does not shade (its terms may not be finite). */
             float dif[SPAN], spc[SPAN], sr[SPAN], sg[SPAN], sb[SPAN];
             int lit[SPAN];
-            for (int q = 0; q < SPAN; ++q) {     /* vectorised */
-                float nl = len3(nx[q], ny[q], nz[q]);
-                lit[q] = nl > 0.0f && nl < INFINITY;   /* finite, not NaN */
-                nx[q] /= nl; ny[q] /= nl; nz[q] /= nl;
-                dif[q] = 0.0f; spc[q] = 0.0f;
-            }
+            phong_normals(SPAN, nx, ny, nz, lit, dif, spc);
             for (int l = 0; l < nlights; ++l) {
                 light_t light = lights[l];
                 for (int q = 0; q < SPAN; ++q)   /* vectorised */
