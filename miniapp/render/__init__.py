@@ -48,8 +48,8 @@ def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0,
     (render_spans, one ray per work item whose samples are computed in spans
     vectorised along the ray: blocks of fewer than 2^31 held vertices), both
     for shading none, shadow and phong, or `auto`: on a CPU device the lanes
-    where they are built (on the AMD EPYC 1.1-1.2x the spans, which are
-    1.2-2x the one-ray kernel), else the spans where they are built, else
+    where they are built (on the AMD EPYC 1.05-1.3x the spans, which are
+    about 2x the one-ray kernel), else the spans where they are built, else
     ray; on other devices ray (a GPU runs one ray per work item;
     docs/performance.md 2); but `remembered`, the kernel miniapp-bench
     --tune measured fastest for this shading on this device
