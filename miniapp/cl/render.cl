@@ -212,9 +212,10 @@ __kernel void render(RENDER_PARAMS)
  * Blinn-Phong over the lights in order), each lane's numbers in loops over
  * the lanes that the compiler vectorises; the other lanes' colours are
  * left as they are. */
-inline void phong_lanes(__global const float *vol, const volume_t *v, __constant const light_t *lights,
-                        int nlights, const phong_t *ph, float ambient, lanes3_t g, lanes3_t p,
-                        lanes3_t dir, intL on, lanes3_t *rgb)
+inline void phong_lanes(__global const float *vol, const volume_t *v,
+                        __constant const light_t *lights, int nlights, const phong_t *ph,
+                        float ambient, lanes3_t g, lanes3_t p, lanes3_t dir, intL on,
+                        lanes3_t *rgb)
 {
     float gq[3][LANES_W], pq[3][LANES_W], vq[3][LANES_W], cq[3][LANES_W];
     float nx[LANES_W], ny[LANES_W], nz[LANES_W], dif[LANES_W], spc[LANES_W];
@@ -226,7 +227,8 @@ inline void phong_lanes(__global const float *vol, const volume_t *v, __constant
     lanes_store(on, onq);
 #pragma clang loop unroll(disable) vectorize(enable)
     for (int q = 0; q < LANES_W; ++q) {         /* the gradients: vectorised */
-        span_gradient(vol, v, ph->spacing.xyz, gq[0][q], gq[1][q], gq[2][q], &nx[q], &ny[q], &nz[q]);
+        span_gradient(vol, v, ph->spacing.xyz, gq[0][q], gq[1][q], gq[2][q], &nx[q], &ny[q],
+                      &nz[q]);
         nan_any |= onq[q] & (isnan(nx[q]) | isnan(ny[q]) | isnan(nz[q]));
     }
     if (nan_any)                                 /* rare: gradient_at's rule */
@@ -263,10 +265,11 @@ inline void phong_lanes(__global const float *vol, const volume_t *v, __constant
 #endif
 
 /* render_lanes: the render kernel with LANES_W rays per work item (4 or 8,
- * render/__init__.py), a block of pixels (lanes_pixel), in floatL lanes (common.h "rays in lanes"): on a
- * CPU device, where PoCL runs one ray per work item in scalar code, this is
- * SIMD across rays (docs/performance.md 2).  The same arguments as render
- * and, lane by lane, the same samples, skips and arithmetic: each lane keeps
+ * render/__init__.py), a block of pixels (lanes_pixel), in floatL lanes
+ * (common.h "rays in lanes"): on a CPU device, where PoCL runs one ray per
+ * work item in scalar code, this is SIMD across rays (docs/performance.md
+ * 2).  The same arguments as render and, lane by lane, the same samples,
+ * skips and arithmetic: each lane keeps
  * its own sample index k, its own owned run (owned_run) and its own masks
  * (empty space, termination), so a lane takes the steps its ray takes in
  * render.  Built for the modes none, shadow and phong, with the view table
@@ -274,7 +277,8 @@ inline void phong_lanes(__global const float *vol, const volume_t *v, __constant
  * render_spans: a loop over the lanes of span_tf_lookup, the optical depth,
  * a'_k, exp(-tau) and each lane's compensated sum, which the compiler
  * vectorises across the lanes; the same operations as render's on each
- * lane). */
+ * lane; phong's in phong_lanes).  Each step prefetches the cells the lanes
+ * sample PREFETCH_STEPS later (prefetch_cells_lanes). */
 __kernel void render_lanes(RENDER_PARAMS)
 {
     int qx = get_global_id(0), qy = get_global_id(1);
@@ -291,8 +295,8 @@ __kernel void render_lanes(RENDER_PARAMS)
                                cam.rect.y + min(q.y, cam.rect.w - 1));
         float t0, t1;
         k0[r] = 1; k1[r] = 0;                    /* no samples */
-        if (q.x < cam.rect.z && q.y < cam.rect.w && clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)
-            && t1 >= 0.0f) {
+        if (q.x < cam.rect.z && q.y < cam.rect.w
+            && clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1) && t1 >= 0.0f) {
             k0[r] = max(0, (int)floor(t0 / cam.step) - 1);
             k1[r] = (int)ceil(t1 / cam.step) + 1;
             owned_run(&v, o, dir, cam.step, k0[r], k1[r], &k0[r], &k1[r]);
