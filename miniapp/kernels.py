@@ -157,7 +157,7 @@ def lanes_defines(width: int) -> dict:
 def lanes_items(w: int, h: int, width: int) -> tuple[int, int]:
     """render_lanes' and fetch_lanes' work items over a w x h rectangle:
     one per block of `width` pixels (lanes_defines, cl/common.h lanes_pixel)."""
-    cols = min(LANES_X, width)
+    cols = lanes_defines(width)["LANES_X"]
     return -(-w // cols), -(-h // (width // cols))
 
 SPAN_DEPTH = 32     # light-ray samples per span (cl/common.h ray_depth; 16 -> 32: march 1.06x)

@@ -345,13 +345,11 @@ def _render(c: _Checker, v: dict) -> RenderSpec:
     """render.kernel = "lanes" or "spans" only where cl/render.cl builds
     render_lanes or render_spans."""
     r = RenderSpec(**v)
-    for kernel, built, other in (("lanes", LANES_SHADING, "spans"), ("spans", SPANS_SHADING, "lanes")):
+    for kernel, built in (("lanes", LANES_SHADING), ("spans", SPANS_SHADING)):
         if r.kernel == kernel and r.shading not in built:
-            alternatives = "ray or auto" if r.shading not in (LANES_SHADING + SPANS_SHADING) \
-                else f"ray, {other} or auto"
             raise c.fail("render.kernel", f"{kernel} is built for render.shading "
                          f"{', '.join(built[:-1])} or {built[-1]} (have {r.shading}); "
-                         f"use {alternatives}")
+                         "use ray or auto")
     return r
 
 

@@ -90,8 +90,7 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam,
     }
     intL a = lanes_loadi(k0), b = lanes_loadi(k1);
     floatL dx = lanes_loadf(d[0]), dy = lanes_loadf(d[1]), dz = lanes_loadf(d[2]);
-    lanes3_t dg = {cam.step * v.inv_spacing.x * dx, cam.step * v.inv_spacing.y * dy,
-                   cam.step * v.inv_spacing.z * dz};        /* a step, in index space */
+    lanes3_t dir = {dx, dy, dz}, dg = lanes_index_step(&v, dir, cam.step);
     floatL sum = 0.0f;
     intL n = 0;
     int kmin = k0[0], kmax = k1[0];

@@ -986,6 +986,15 @@ inline lanes3_t lanes_index(const volume_t *v, lanes3_t p)
     return g;
 }
 
+/* A step of `step` along the lanes' directions d, in index space
+ * (prefetch_cells_lanes' dg). */
+inline lanes3_t lanes_index_step(const volume_t *v, lanes3_t d, float step)
+{
+    lanes3_t dg = {step * v->inv_spacing.x * d.x, step * v->inv_spacing.y * d.y,
+                   step * v->inv_spacing.z * d.z};
+    return dg;
+}
+
 /* The lanes' cells in a grid of rows and slices of sz values: each lane's
  * first vertex, from a 64-bit slice offset and a 32-bit one within (a
  * block of < 2^31 vertices per slice); cells_corner reads corner o of each

@@ -310,8 +310,7 @@ __kernel void render_lanes(RENDER_PARAMS)
     }
     lanes3_t dir = {lanes_loadf(d[0]), lanes_loadf(d[1]), lanes_loadf(d[2])};
     lanes3_t inv_d = {lanes_loadf(id[0]), lanes_loadf(id[1]), lanes_loadf(id[2])};
-    lanes3_t dg = {cam.step * v.inv_spacing.x * dir.x, cam.step * v.inv_spacing.y * dir.y,
-                   cam.step * v.inv_spacing.z * dir.z};      /* a step, in index space */
+    lanes3_t dg = lanes_index_step(&v, dir, cam.step);
     intL k = lanes_loadi(k0), kend = lanes_loadi(k1);
     intL live = k <= kend;                       /* -1: the lane's ray goes on */
     intL skip_on = occ != 0 ? -1 : 0, skip_last = -1, skip_full = -1;   /* skip_state_t, per lane */
