@@ -969,14 +969,23 @@ typedef struct { floatL x, y, z; } lanes3_t;
 
 /* 1 if any lane of the mask m (-1 or 0 per lane) is set: OpenCL's any()
  * inlined at either width (PoCL's any() is a library call; the lanes'
- * loops test their masks every sample). */
+ * loops test their masks every sample).  On x86 the lanes' sign bits in
+ * one instruction (movmskps): clang reduces the loop below with shuffles
+ * and ors instead, and render_lanes tests several masks a sample
+ * (1.03-1.06x on the AMD EPYC, docs/performance.md 2). */
 inline int lanes_any(intL m)
 {
+#if defined(__AVX__) && LANES_W == 8
+    return __builtin_ia32_movmskps256(as_float8(m)) != 0;
+#elif defined(__SSE__) && LANES_W == 4
+    return __builtin_ia32_movmskps(as_float4(m)) != 0;
+#else
     int t[LANES_W], r = 0;
     lanes_store(m, t);
 #pragma unroll
     for (int i = 0; i < LANES_W; ++i) r |= t[i];
     return r < 0;
+#endif
 }
 
 inline lanes3_t lanes_index(const volume_t *v, lanes3_t p)
