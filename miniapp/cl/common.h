@@ -1032,8 +1032,10 @@ inline floatL cells_corner(const cells_lanes_t *c, int o)
 
 /* sample_volume, in lanes: the seven lerps per lane from the lanes' 64-bit
  * cell bases; a lane whose value is NaN takes the exact rule, as
- * sample_volume. */
-inline floatL sample_volume_lanes(__global const float *vol, const volume_t *v, lanes3_t g)
+ * sample_volume.  The cell's eight corners, as loaded, in c[0 .. 7] (x
+ * fastest: phong's gradient reads them too, phong_lanes). */
+inline floatL sample_volume_lanes_at(__global const float *vol, const volume_t *v, lanes3_t g,
+                                     floatL *c8)
 {
     floatL lx = g.x - (float)v->off.x, ly = g.y - (float)v->off.y, lz = g.z - (float)v->off.z;
     intL ix = clamp(convert_intL(floor(lx)), 0, max(v->dim.x - 2, 0));
@@ -1048,6 +1050,8 @@ inline floatL sample_volume_lanes(__global const float *vol, const volume_t *v, 
     floatL v2 = cells_corner(&c, sy), v3 = cells_corner(&c, sy + 1);
     floatL v4 = cells_corner(&c, sz), v5 = cells_corner(&c, sz + 1);
     floatL v6 = cells_corner(&c, sz + sy), v7 = cells_corner(&c, sz + sy + 1);
+    c8[0] = v0; c8[1] = v1; c8[2] = v2; c8[3] = v3;
+    c8[4] = v4; c8[5] = v5; c8[6] = v6; c8[7] = v7;
     floatL c00 = mad(fx, v1 - v0, v0), c10 = mad(fx, v3 - v2, v2);
     floatL c01 = mad(fx, v5 - v4, v4), c11 = mad(fx, v7 - v6, v6);
     floatL c0 = mad(fy, c10 - c00, c00), c1 = mad(fy, c11 - c01, c01);
@@ -1064,6 +1068,12 @@ inline floatL sample_volume_lanes(__global const float *vol, const volume_t *v, 
         val = lanes_loadf(out);
     }
     return val;
+}
+
+inline floatL sample_volume_lanes(__global const float *vol, const volume_t *v, lanes3_t g)
+{
+    floatL c8[8];
+    return sample_volume_lanes_at(vol, v, g, c8);
 }
 
 /* Software prefetch of the cells the lanes sample PREFETCH_STEPS steps
@@ -1729,9 +1739,12 @@ inline float3 gradient_at(__global const float *vol, const volume_t *v, float3 s
 /* gradient_at's sum for a span's sample at global index (gx, gy, gz), over
  * scalars: the same cell (span_cell's), vertices and arithmetic with 32-bit
  * indices; NaN where that sum is NaN (the caller then takes gradient_at
- * itself). */
-inline void span_gradient(__global const float *vol, const volume_t *v, float3 sp, float gx,
-                          float gy, float gz, float *nx, float *ny, float *nz)
+ * itself).  `corners`: the cell's eight values already loaded (corner cc
+ * at corners[cc * cstride], the sample's own fetch: render_lanes), or 0 to
+ * load them here with the rest. */
+inline void span_gradient_with(__global const float *vol, const volume_t *v, float3 sp,
+                               float gx, float gy, float gz, const float *corners, int cstride,
+                               float *nx, float *ny, float *nz)
 {
     float lx = gx - (float)v->off.x, ly = gy - (float)v->off.y, lz = gz - (float)v->off.z;
     int ix = clamp((int)floor(lx), 0, max(v->dim.x - 2, 0));
@@ -1746,13 +1759,19 @@ inline void span_gradient(__global const float *vol, const volume_t *v, float3 s
 #pragma unroll
     for (int cc = 0; cc < 8; ++cc) {
         int o = b + (cc & 1) + ((cc >> 1) & 1) * sy + (cc >> 2) * sz;
-        cv.c[cc] = vol[o];
+        cv.c[cc] = corners ? corners[cc * cstride] : vol[o];
         cv.ox[cc] = vol[o + OUTER_X(cv, cc)];
         cv.oy[cc] = vol[o + OUTER_Y(cv, cc, sy)];
         cv.oz[cc] = vol[o + OUTER_Z(cv, cc, sz)];
     }
     float3 n = cell_gradient(&cv, fx, fy, fz, sp);
     *nx = n.x; *ny = n.y; *nz = n.z;
+}
+
+inline void span_gradient(__global const float *vol, const volume_t *v, float3 sp, float gx,
+                          float gy, float gz, float *nx, float *ny, float *nz)
+{
+    span_gradient_with(vol, v, sp, gx, gy, gz, 0, 0, nx, ny, nz);
 }
 
 #endif

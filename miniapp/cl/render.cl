@@ -214,10 +214,12 @@ __kernel void render(RENDER_PARAMS)
  * left as they are. */
 inline void phong_lanes(__global const float *vol, const volume_t *v,
                         __constant const light_t *lights, int nlights, const phong_t *ph,
-                        float ambient, lanes3_t g, lanes3_t p, lanes3_t dir, intL on,
-                        lanes3_t *rgb)
+                        float ambient, lanes3_t g, const floatL *corners, lanes3_t p,
+                        lanes3_t dir, intL on, lanes3_t *rgb)
 {
-    float gq[3][LANES_W], pq[3][LANES_W], vq[3][LANES_W], cq[3][LANES_W];
+    float gq[3][LANES_W], pq[3][LANES_W], vq[3][LANES_W], cq[3][LANES_W], c8[8][LANES_W];
+#pragma unroll
+    for (int cc = 0; cc < 8; ++cc) lanes_store(corners[cc], c8[cc]);
     float nx[LANES_W], ny[LANES_W], nz[LANES_W], dif[LANES_W], spc[LANES_W];
     int onq[LANES_W], lit[LANES_W], nan_any = 0;
     lanes_store(g.x, gq[0]); lanes_store(g.y, gq[1]); lanes_store(g.z, gq[2]);
@@ -227,8 +229,8 @@ inline void phong_lanes(__global const float *vol, const volume_t *v,
     lanes_store(on, onq);
 #pragma clang loop unroll(disable) vectorize(enable)
     for (int q = 0; q < LANES_W; ++q) {         /* the gradients: vectorised */
-        span_gradient(vol, v, ph->spacing.xyz, gq[0][q], gq[1][q], gq[2][q], &nx[q], &ny[q],
-                      &nz[q]);
+        span_gradient_with(vol, v, ph->spacing.xyz, gq[0][q], gq[1][q], gq[2][q], &c8[0][q],
+                           LANES_W, &nx[q], &ny[q], &nz[q]);
         nan_any |= onq[q] & (isnan(nx[q]) | isnan(ny[q]) | isnan(nz[q]));
     }
     if (nan_any)                                 /* rare: gradient_at's rule */
@@ -360,12 +362,14 @@ __kernel void render_lanes(RENDER_PARAMS)
 #endif
             lanes3_t rgb;
             floatL a;
+            floatL corners[8];                   /* the cell's, for phong's gradient */
+            floatL val = sample_volume_lanes_at(vol, &v, g, corners);
 #ifdef TF_TABLE
-            tf_table_at_lanes(VIEW_TABLE, &tf, sample_volume_lanes(vol, &v, g), &rgb, &a);
+            tf_table_at_lanes(VIEW_TABLE, &tf, val, &rgb, &a);
 #else
             {                                    /* tf_lookup per lane (span_tf_lookup) */
                 float vq[LANES_W], rq[LANES_W], gq[LANES_W], bq[LANES_W], aq[LANES_W];
-                lanes_store(sample_volume_lanes(vol, &v, g), vq);
+                lanes_store(val, vq);
 #pragma clang loop unroll(disable) vectorize(enable)
                 for (int q = 0; q < LANES_W; ++q)    /* vectorised */
                     span_tf_lookup(P, &tf, vq[q], &rq[q], &gq[q], &bq[q], &aq[q]);
@@ -388,7 +392,8 @@ __kernel void render_lanes(RENDER_PARAMS)
             }
 #elif SHADING == 3
             if (lanes_any(act))                  /* MODEL.md 5, as render */
-                phong_lanes(vol, &v, lights, nlights, &ph, cam.ambient, g, p, dir, act, &rgb);
+                phong_lanes(vol, &v, lights, nlights, &ph, cam.ambient, g, corners, p, dir, act,
+                            &rgb);
 #endif
 #ifdef TF_TABLE
             floatL Ta = T * a;                   /* ray_acc_add, the active lanes */
