@@ -110,15 +110,24 @@ def _timed(dev: Device, k, size, loc, args, out, items: int, runs: int) -> tuple
     return int(res[:, 1].astype(np.int64).sum()), statistics.median(times)
 
 
+READS_CODES = {"shadow": 1, "phong": 2}   # cl/bench.cl fetch_lanes' READS
+
+
 def fetch_reads(dev: Device, db: DeviceBlock, scene, mode: str, mode_args: list,
-                spans: bool, runs: int = 3) -> tuple[int, float]:
+                shape: str = "ray", runs: int = 3) -> tuple[int, float]:
     """(samples, seconds): fetch_march's rays and samples, each sample's
     value and what `mode`'s render must read besides (cl/bench.cl
     fetch_reads_shadow: each light's grid lookup, mode_args = [grid,
     grid_t, nlights]; fetch_reads_phong: the gradient, mode_args =
-    [spacing]), in render_spans' shape (`spans`) or one sample at a time."""
+    [spacing]), in the shape of the render kernel `shape`: one sample at a
+    time (`ray`), render_spans' spans (`spans`) or render_lanes' LANES_W
+    rays in lanes (`lanes`: fetch_lanes built with READS)."""
+    if shape == "lanes":
+        k = dev.kernel("bench.cl", "fetch_lanes",
+                       {**lanes_defines(LANES_W), "READS": READS_CODES[mode]})
+        return _view_ceiling(dev, db, scene, k, "fetch_lanes", LANES_W, mode_args, runs)
     name = f"fetch_reads_{mode}"
-    k = dev.kernel("bench.cl", name, {"READ_SPANS": int(spans)})
+    k = dev.kernel("bench.cl", name, {"READ_SPANS": int(shape == "spans")})
     return _view_ceiling(dev, db, scene, k, name, 1, mode_args, runs)
 
 

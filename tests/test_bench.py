@@ -188,12 +188,13 @@ def test_reads_ceilings_read_what_the_mode_reads(device, mode):
     grid interpolated at the sample; the gradient's three components),
     against the float64 model's sum over the same points (the grids as the
     kernels computed them, interpolated by reference.interp_grid; the
-    gradient by reference.Field.gradient), one sample at a time and in
-    spans alike."""
+    gradient by reference.Field.gradient), one sample at a time, in spans
+    and in lanes (fetch_lanes built with READS) alike, on an image whose
+    width and height are odd (the lanes' edge blocks)."""
     from miniapp.ceilings import fetch_march, fetch_reads
     from miniapp.kernels import f4
     vol = blob_volume()
-    sc = scene_for(mode, lights=TWO_LIGHTS, resolution=(9, 8, 10))
+    sc = scene_for(mode, lights=TWO_LIGHTS, resolution=(9, 8, 10), width=37, height=23)
     r = OneBlock(device, sc, whole_block(vol), (0.0, 1.0), skip_empty=False)
     field, pts = _model_samples(sc, vol)
     want = field.value(pts)[0]
@@ -206,26 +207,32 @@ def test_reads_ceilings_read_what_the_mode_reads(device, mode):
         args = [f4(r.db.block.spacing)]
         want = want + field.gradient(pts).sum(axis=-1)
     n, _ = fetch_march(device, r.db, sc, runs=1)
-    for spans in (False, True):
-        got = _reads_sum(device, r.db, sc, mode, args, spans)
-        assert got[1] == n, (spans, got[1], n)
-        np.testing.assert_allclose(got[0], want.sum(), rtol=2e-4)
-        samples, secs = fetch_reads(device, r.db, sc, mode, args, spans, runs=1)
+    for shape in ("ray", "spans", "lanes"):
+        got = _reads_sum(device, r.db, sc, mode, args, shape)
+        assert got[1] == n, (shape, got[1], n)
+        np.testing.assert_allclose(got[0], want.sum(), rtol=2e-4, err_msg=shape)
+        samples, secs = fetch_reads(device, r.db, sc, mode, args, shape, runs=1)
         assert samples == n and secs > 0
 
 
-def _reads_sum(device, db, sc, mode, args, spans) -> tuple[float, int]:
-    """fetch_reads_<mode>'s sum over every pixel (float64) and its samples."""
+def _reads_sum(device, db, sc, mode, args, shape) -> tuple[float, int]:
+    """A reads ceiling's sum over every pixel (float64) and its samples:
+    fetch_reads_<mode> (shape ray or spans) or fetch_lanes with READS."""
     import pyopencl as cl
-    from miniapp.kernels import camera_struct
+    from miniapp.ceilings import READS_CODES
+    from miniapp.kernels import LANES_W, camera_struct, lanes_defines, lanes_items
     from miniapp.render.camera import camera_frame, screen_rect
     frame = camera_frame(sc.camera)
     x, y, w, h = rect = screen_rect(frame, *db.block.bounds())
     cam = camera_struct(frame, rect, sc.render.step, db.ratio(sc.render.step), 0.2)
-    name = f"fetch_reads_{mode}"
-    k = device.kernel("bench.cl", name, {"READ_SPANS": int(spans)})
+    if shape == "lanes":
+        name, items = "fetch_lanes", lanes_items(w, h, LANES_W)
+        defines = {**lanes_defines(LANES_W), "READS": READS_CODES[mode]}
+    else:
+        name, items, defines = f"fetch_reads_{mode}", (w, h), {"READ_SPANS": int(shape == "spans")}
+    k = device.kernel("bench.cl", name, defines)
     out = device.empty(8 * w * h)
-    device.launch(k, (w, h), device.local_size(k, name, 2), db.vol, db.volume, cam, *args, out)
+    device.launch(k, items, device.local_size(k, name, 2), db.vol, db.volume, cam, *args, out)
     a = np.empty((h * w, 2), np.float32)
     cl.enqueue_copy(device.queue, a, out)
     device.queue.finish()

@@ -71,8 +71,23 @@ __kernel void fetch_march(__global const float *vol, volume_t v, camera_t cam,
  * per ray: SIMD across rays, which PoCL does not find in the one-ray loop.
  * The same samples (the same k range per ray), fetched by render_lanes' own
  * sample_volume_lanes; out as fetch_march.  It says how far the render
- * loops are from this device's limit (docs/performance.md 2). */
-__kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam,
+ * loops are from this device's limit (docs/performance.md 2).  Built with
+ * READS, the ceiling of what a mode's render_lanes reads besides, in its
+ * shape (fetch_reads_shadow's and fetch_reads_phong's lanes form): READS 1
+ * each light's shadow-grid lookup (shadow_lookup_lanes), READS 2 the
+ * gradient (phong_lanes' span_gradient_with on the sample's corners), every
+ * sample's; the sum holds them too. */
+#ifndef READS
+#define READS 0
+#endif
+#if READS == 1
+#define READS_ARGS __global const float *shadow, grid_t sgrid, int nlights,
+#elif READS == 2
+#define READS_ARGS float4 spacing,
+#else
+#define READS_ARGS
+#endif
+__kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam, READS_ARGS
                           __global float2 *out)
 {
     int qx = get_global_id(0), qy = get_global_id(1);
@@ -101,7 +116,29 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam,
         lanes3_t p = {cam.eye.x + t * dx, cam.eye.y + t * dy, cam.eye.z + t * dz};
         lanes3_t g = lanes_index(&v, p);
         prefetch_cells_lanes(vol, &v, g, dg);   /* as render_lanes */
-        floatL val = sample_volume_lanes(vol, &v, g);   /* render_lanes' fetch */
+        floatL corners[8];
+        floatL val = sample_volume_lanes_at(vol, &v, g, corners);   /* render_lanes' fetch */
+#if READS == 1
+        size_t ng = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;
+        for (int l = 0; l < nlights; ++l)
+            val += shadow_lookup_lanes(shadow + l * ng, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p,
+                                       (intL)(-1));
+#elif READS == 2
+        {
+            float gq[3][LANES_W], c8[8][LANES_W], nq[LANES_W];
+            lanes_store(g.x, gq[0]); lanes_store(g.y, gq[1]); lanes_store(g.z, gq[2]);
+#pragma unroll
+            for (int cc = 0; cc < 8; ++cc) lanes_store(corners[cc], c8[cc]);
+#pragma clang loop unroll(disable) vectorize(enable)
+            for (int q = 0; q < LANES_W; ++q) {  /* vectorised, as phong_lanes */
+                float nx, ny, nz;
+                span_gradient_with(vol, &v, spacing.xyz, gq[0][q], gq[1][q], gq[2][q], &c8[0][q],
+                                   LANES_W, &nx, &ny, &nz);
+                nq[q] = nx + ny + nz;
+            }
+            val += lanes_loadf(nq);
+        }
+#endif
         sum += select((floatL)(0.0f), val, on);
         n -= on;                                 /* a true lane is -1 */
     }

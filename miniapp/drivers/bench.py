@@ -22,7 +22,8 @@ ceilings, and the ratio of a ceiling's rate to it (fetch/render: 1.25 means
 the kernel's samples cost 1.25x a bare one-ray fetch; best/render against
 the fastest of the three), and against a ceiling of what the mode reads
 (reads/render: the value and, for shadow, each light's grid lookup, for
-phong the gradient, in spans for render_spans, else one sample at a time); shadow local and global
+phong the gradient, in the render kernel's shape: lanes, spans or one
+sample at a time); shadow local and global
 in vertices per second;
 and, with the march, the local phase's light samples (after skipping) per
 second against a fetch-only march along the same light rays, one sample at
@@ -268,7 +269,7 @@ def _reads_ceiling(mode, dev, db, scene, sh, r):
         args = [f4(db.block.spacing)]
     else:
         return None
-    return lambda: fetch_reads(dev, db, scene, mode, args, r.kind == "spans", runs=1)
+    return lambda: fetch_reads(dev, db, scene, mode, args, r.kind, runs=1)
 
 
 def _light_rates(comm, dev, db, sh) -> tuple:
