@@ -1032,7 +1032,7 @@ inline floatL cells_corner(const cells_lanes_t *c, int o)
 
 /* sample_volume, in lanes: the seven lerps per lane from the lanes' 64-bit
  * cell bases; a lane whose value is NaN takes the exact rule, as
- * sample_volume.  The cell's eight corners, as loaded, in c[0 .. 7] (x
+ * sample_volume.  The cell's eight corners, as loaded, in c8[0 .. 7] (x
  * fastest: phong's gradient reads them too, phong_lanes). */
 inline floatL sample_volume_lanes_at(__global const float *vol, const volume_t *v, lanes3_t g,
                                      floatL *c8)
