@@ -110,6 +110,9 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam, R
     intL n = 0;
     int kmin = k0[0], kmax = k1[0];
     for (int r = 1; r < LANES_W; ++r) { kmin = min(kmin, k0[r]); kmax = max(kmax, k1[r]); }
+#if READS == 1
+    size_t ng = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;   /* a light's grid */
+#endif
     for (int k = kmin; k <= kmax; ++k) {
         intL on = (intL)(k) >= a & (intL)(k) <= b;
         floatL t = (float)k * cam.step;
@@ -119,7 +122,6 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam, R
         floatL corners[8];
         floatL val = sample_volume_lanes_at(vol, &v, g, corners);   /* render_lanes' fetch */
 #if READS == 1
-        size_t ng = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;
         for (int l = 0; l < nlights; ++l)
             val += shadow_lookup_lanes(shadow + l * ng, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p,
                                        (intL)(-1));
