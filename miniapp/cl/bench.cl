@@ -126,19 +126,10 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam, R
             val += shadow_lookup_lanes(shadow + l * ng, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p,
                                        (intL)(-1));
 #elif READS == 2
-        {
-            float gq[3][LANES_W], c8[8][LANES_W], nq[LANES_W];
-            lanes_store(g.x, gq[0]); lanes_store(g.y, gq[1]); lanes_store(g.z, gq[2]);
-#pragma unroll
-            for (int cc = 0; cc < 8; ++cc) lanes_store(corners[cc], c8[cc]);
-#pragma clang loop unroll(disable) vectorize(enable)
-            for (int q = 0; q < LANES_W; ++q) {  /* vectorised, as phong_lanes */
-                float nx, ny, nz;
-                span_gradient_with(vol, &v, spacing.xyz, gq[0][q], gq[1][q], gq[2][q], &c8[0][q],
-                                   LANES_W, &nx, &ny, &nz);
-                nq[q] = nx + ny + nz;
-            }
-            val += lanes_loadf(nq);
+        {                                        /* phong_lanes' gradients */
+            float nx[LANES_W], ny[LANES_W], nz[LANES_W];
+            gradient_lanes(vol, &v, spacing.xyz, g, corners, nx, ny, nz);
+            val += lanes_loadf(nx) + lanes_loadf(ny) + lanes_loadf(nz);
         }
 #endif
         sum += select((floatL)(0.0f), val, on);

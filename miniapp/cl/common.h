@@ -1774,4 +1774,22 @@ inline void span_gradient(__global const float *vol, const volume_t *v, float3 s
     span_gradient_with(vol, v, sp, gx, gy, gz, 0, 0, nx, ny, nz);
 }
 
+/* span_gradient_with for the lanes' samples at index g, on the cell corners
+ * their fetch loaded (sample_volume_lanes_at), in a loop over the lanes
+ * that the compiler vectorises: lane q's sum in nx[q], ny[q], nz[q] (NaN
+ * where gradient_at's rule is needed).  render.cl phong_lanes, and its
+ * reads ceiling (bench.cl fetch_lanes, READS 2). */
+inline void gradient_lanes(__global const float *vol, const volume_t *v, float3 sp, lanes3_t g,
+                           const floatL *corners, float *nx, float *ny, float *nz)
+{
+    float gq[3][LANES_W], c8[8][LANES_W];
+    lanes_store(g.x, gq[0]); lanes_store(g.y, gq[1]); lanes_store(g.z, gq[2]);
+#pragma unroll
+    for (int cc = 0; cc < 8; ++cc) lanes_store(corners[cc], c8[cc]);
+#pragma clang loop unroll(disable) vectorize(enable)
+    for (int q = 0; q < LANES_W; ++q)            /* vectorised */
+        span_gradient_with(vol, v, sp, gq[0][q], gq[1][q], gq[2][q], &c8[0][q], LANES_W, &nx[q],
+                           &ny[q], &nz[q]);
+}
+
 #endif

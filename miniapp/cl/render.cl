@@ -217,29 +217,27 @@ inline void phong_lanes(__global const float *vol, const volume_t *v,
                         float ambient, lanes3_t g, const floatL *corners, lanes3_t p,
                         lanes3_t dir, intL on, lanes3_t *rgb)
 {
-    float gq[3][LANES_W], pq[3][LANES_W], vq[3][LANES_W], cq[3][LANES_W], c8[8][LANES_W];
-#pragma unroll
-    for (int cc = 0; cc < 8; ++cc) lanes_store(corners[cc], c8[cc]);
+    float pq[3][LANES_W], vq[3][LANES_W], cq[3][LANES_W];
     float nx[LANES_W], ny[LANES_W], nz[LANES_W], dif[LANES_W], spc[LANES_W];
     int onq[LANES_W], lit[LANES_W], nan_any = 0;
-    lanes_store(g.x, gq[0]); lanes_store(g.y, gq[1]); lanes_store(g.z, gq[2]);
     lanes_store(p.x, pq[0]); lanes_store(p.y, pq[1]); lanes_store(p.z, pq[2]);
     lanes_store(-dir.x, vq[0]); lanes_store(-dir.y, vq[1]); lanes_store(-dir.z, vq[2]);
     lanes_store(rgb->x, cq[0]); lanes_store(rgb->y, cq[1]); lanes_store(rgb->z, cq[2]);
     lanes_store(on, onq);
+    gradient_lanes(vol, v, ph->spacing.xyz, g, corners, nx, ny, nz);
 #pragma clang loop unroll(disable) vectorize(enable)
-    for (int q = 0; q < LANES_W; ++q) {         /* the gradients: vectorised */
-        span_gradient_with(vol, v, ph->spacing.xyz, gq[0][q], gq[1][q], gq[2][q], &c8[0][q],
-                           LANES_W, &nx[q], &ny[q], &nz[q]);
+    for (int q = 0; q < LANES_W; ++q)            /* vectorised */
         nan_any |= onq[q] & (isnan(nx[q]) | isnan(ny[q]) | isnan(nz[q]));
-    }
-    if (nan_any)                                 /* rare: gradient_at's rule */
+    if (nan_any) {                               /* rare: gradient_at's rule */
+        float gq[3][LANES_W];
+        lanes_store(g.x, gq[0]); lanes_store(g.y, gq[1]); lanes_store(g.z, gq[2]);
         for (int q = 0; q < LANES_W; ++q)
             if (onq[q] && (isnan(nx[q]) || isnan(ny[q]) || isnan(nz[q]))) {
                 cell_t cell = cell_at(v, (float3)(gq[0][q], gq[1][q], gq[2][q]));
                 float3 n3 = gradient_at(vol, v, ph->spacing.xyz, &cell);
                 nx[q] = n3.x; ny[q] = n3.y; nz[q] = n3.z;
             }
+    }
     phong_normals(LANES_W, nx, ny, nz, lit, dif, spc);
     for (int l = 0; l < nlights; ++l) {
         light_t light = lights[l];
