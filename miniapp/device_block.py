@@ -267,6 +267,8 @@ class DeviceLights:
 
     @classmethod
     def upload(cls, dev: Device, lights, db: DeviceBlock) -> "DeviceLights":
+        if not lights:     # the kernels read light 0 unconditionally (render_lanes)
+            raise ValueError("a scene has at least one light (MODEL.md 4)")
         arr = lights_array(lights, db.unit_distance, db.block.volume_bounds())
         return cls(dev.buffer(arr), arr, tuple(lights))
 

@@ -123,8 +123,7 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam, R
         floatL val = sample_volume_lanes_at(vol, &v, g, corners);   /* render_lanes' fetch */
 #if READS == 1
         for (int l = 0; l < nlights; ++l)
-            val += shadow_lookup_lanes(shadow + l * ng, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p,
-                                       (intL)(-1));
+            val += shadow_lookup_lanes(shadow + l * ng, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p);
 #elif READS == 2
         {                                        /* phong_lanes' gradients */
             float nx[LANES_W], ny[LANES_W], nz[LANES_W];

@@ -1105,11 +1105,13 @@ inline void prefetch_cells_lanes(__global const float *vol, const volume_t *v, l
 #endif
 }
 
-/* Trilinear shadow-grid lookup (shadow_lookup), in lanes; the lanes of
- * mask `on` (at least one) are the ones whose values are used: the others'
- * may be anything finite or not. */
+/* Trilinear shadow-grid lookup (shadow_lookup), in lanes: each lane's
+ * eight corners gathered.  No path for lanes in one cell: reading a cell's
+ * corners once and broadcasting them when every lane fell in it (before)
+ * cost more in its test than it saved (render_lanes shadow 1.06-1.08x
+ * faster without it, docs/performance.md 2). */
 inline floatL shadow_lookup_lanes(__global const float *grid, int4 res, float3 lo, float3 hi,
-                                  lanes3_t p, intL on)
+                                  lanes3_t p)
 {
     floatL qx = (p.x - lo.x) * ((float)(res.x - 1) / (hi.x - lo.x));
     floatL qy = (p.y - lo.y) * ((float)(res.y - 1) / (hi.y - lo.y));
@@ -1121,24 +1123,6 @@ inline floatL shadow_lookup_lanes(__global const float *grid, int4 res, float3 l
     floatL fy = clamp(qy - convert_floatL(iy), 0.0f, 1.0f);
     floatL fz = clamp(qz - convert_floatL(iz), 0.0f, 1.0f);
     int L = res.x, LW = res.x * res.y;
-    /* the cell of the first lane of `on` */
-    int on_[LANES_W], ix_[LANES_W], iy_[LANES_W], iz_[LANES_W], r0 = 0;
-    lanes_store(on, on_); lanes_store(ix, ix_); lanes_store(iy, iy_); lanes_store(iz, iz_);
-#pragma unroll
-    for (int r = LANES_W - 1; r >= 0; --r) r0 = on_[r] ? r : r0;
-    int ix0 = ix_[r0], iy0 = iy_[r0], iz0 = iz_[r0];
-    if (!lanes_any(on & ((ix != ix0) | (iy != iy0) | (iz != iz0)))) {
-        /* Every lane of `on` in one cell (neighbouring rays, a coarse
-         * grid): its eight corners read once and broadcast, the same values
-         * and arithmetic per lane of `on` (the others, in other cells, get
-         * these corners at their own fractions: values unused). */
-        __global const float *b = grid + ((size_t)iz0 * (size_t)LW + (size_t)(ix0 + L * iy0));
-        floatL c00 = LERP((floatL)(b[0]), (floatL)(b[1]), fx);
-        floatL c10 = LERP((floatL)(b[L]), (floatL)(b[L + 1]), fx);
-        floatL c01 = LERP((floatL)(b[LW]), (floatL)(b[LW + 1]), fx);
-        floatL c11 = LERP((floatL)(b[LW + L]), (floatL)(b[LW + L + 1]), fx);
-        return LERP(LERP(c00, c10, fy), LERP(c01, c11, fy), fz);
-    }
     cells_lanes_t c = cells_lanes(grid, ix + L * iy, iz, LW);
     floatL c00 = LERP(cells_corner(&c, 0), cells_corner(&c, 1), fx);
     floatL c10 = LERP(cells_corner(&c, L), cells_corner(&c, L + 1), fx);

@@ -380,11 +380,14 @@ __kernel void render_lanes(RENDER_PARAMS)
             act &= a > 0.0f;
 #if SHADING == 1
             if (lanes_any(act)) {                /* MODEL.md 4-6, as render */
-                floatL S = 0.0f;
-                for (int l = 0; l < nlights; ++l)
+                /* the first light outside the loop (0 + x = x: render's
+                 * sum): with the loop alone 1.05-1.07x slower, a scene of
+                 * one light (docs/performance.md 2) */
+                floatL S = lights[0].intensity
+                         * shadow_lookup_lanes(shadow, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p);
+                for (int l = 1; l < nlights; ++l)
                     S += lights[l].intensity
-                       * shadow_lookup_lanes(shadow + l * n, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p,
-                                             act);
+                       * shadow_lookup_lanes(shadow + l * n, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p);
                 floatL lit = cam.ambient + (1.0f - cam.ambient) * S;
                 rgb.x *= lit; rgb.y *= lit; rgb.z *= lit;
             }
