@@ -122,7 +122,10 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam, R
         floatL corners[8];
         floatL val = sample_volume_lanes_at(vol, &v, g, corners);   /* render_lanes' fetch */
 #if READS == 1
-        for (int l = 0; l < nlights; ++l)
+        /* the first light outside the loop, as render_lanes (with the loop
+         * alone this ceiling was 1.25x slower) */
+        val += shadow_lookup_lanes(shadow, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p);
+        for (int l = 1; l < nlights; ++l)
             val += shadow_lookup_lanes(shadow + l * ng, sgrid.res, sgrid.lo.xyz, sgrid.hi.xyz, p);
 #elif READS == 2
         {                                        /* phong_lanes' gradients */
