@@ -164,3 +164,20 @@ def test_super_occupancy_is_any_over_each_block_of_macrocells(shape):
                             i * SUPER:(i + 1) * SUPER].max()
     np.testing.assert_array_equal(got, want)
     assert got.dtype == np.uint8
+
+
+def test_lights_upload_refuses_a_scene_without_lights(device):
+    """The kernels read light 0 unconditionally (render_lanes peels it out
+    of the lights' loop), so an empty light list is refused up front, with
+    the reason, rather than read out of bounds."""
+    from miniapp import pipeline
+    from miniapp.device_block import DeviceBlock, DeviceLights
+    from miniapp.scene import load_scene
+    from blocks import whole_block
+    default = pipeline.__file__.replace("miniapp/pipeline.py", "inputs/default.toml")
+    sc = load_scene(default, ["camera.width=8", "camera.height=8"])
+    vol = np.linspace(0.0, 1.0, 5 * 6 * 7, dtype=np.float32).reshape(7, 6, 5)
+    db = DeviceBlock.upload(device, whole_block(vol), sc.transfer_function, (0.0, 1.0), True)
+    with pytest.raises(ValueError, match="at least one light"):
+        DeviceLights.upload(device, (), db)
+    assert DeviceLights.upload(device, sc.lights, db).count == len(sc.lights) >= 1
