@@ -1185,7 +1185,32 @@ inline intL jump_past_lanes(floatL te, floatL ie, float err, float step, float i
 
 #ifdef TF_TABLE
 /* tf_table_at, in lanes, as (r, g, b) and w; NaN values give 0.  Each
- * lane's two 16-byte entries, then the channels lane by lane. */
+ * lane's two 16-byte entries, then the channels lane by lane.  With clang
+ * the two entries are one unaligned 32-byte load a lane (entries i and
+ * i + 1 lie side by side) and the channels come out of a transpose by
+ * shuffles, as AVX's 8 x 8 one (unpack, shuffle, 128-bit permute): what
+ * clang made of the lane-by-lane code was about 150 shuffles, blends and
+ * broadcasts a step (render_lanes none and shadow 1.07x with the table,
+ * docs/performance.md 2).  The same values, so the same bits. */
+#if defined(__clang__)
+typedef float tf_row_t __attribute__((ext_vector_type(8), aligned(4)));
+#define TF_UNPLO(A_, B_) __builtin_shufflevector(A_, B_, 0, 8, 1, 9, 4, 12, 5, 13)
+#define TF_UNPHI(A_, B_) __builtin_shufflevector(A_, B_, 2, 10, 3, 11, 6, 14, 7, 15)
+#define TF_SHLO(A_, B_) __builtin_shufflevector(A_, B_, 0, 1, 8, 9, 4, 5, 12, 13)
+#define TF_SHHI(A_, B_) __builtin_shufflevector(A_, B_, 2, 3, 10, 11, 6, 7, 14, 15)
+#define TF_ROW(I_) (*(__constant const tf_row_t *)(tab + 4 * (I_)))
+
+/* Lanes r0 .. r3's rows (lo.rgba, hi.rgba) as four vectors, channel c of
+ * the four lanes in elements 0-3 of s[c] and channel c + 4 in 4-7. */
+inline void tf_rows4(float8 r0, float8 r1, float8 r2, float8 r3, float8 *s)
+{
+    float8 t0 = TF_UNPLO(r0, r1), t1 = TF_UNPHI(r0, r1);
+    float8 t2 = TF_UNPLO(r2, r3), t3 = TF_UNPHI(r2, r3);
+    s[0] = TF_SHLO(t0, t2); s[1] = TF_SHHI(t0, t2);
+    s[2] = TF_SHLO(t1, t3); s[3] = TF_SHHI(t1, t3);
+}
+#endif
+
 inline void tf_table_at_lanes(__constant const float *tab, const tf_t *tf, floatL s,
                               lanes3_t *rgb, floatL *w)
 {
@@ -1194,21 +1219,41 @@ inline void tf_table_at_lanes(__constant const float *tab, const tf_t *tf, float
     floatL x = u * (float)(tf->n - 1);
     intL i = clamp(convert_intL(x), 0, tf->n - 2);
     floatL f = x - convert_floatL(i);
-    __constant const float4 *e = (__constant const float4 *)tab;   /* 16-byte entries */
     int ii[LANES_W];
-    float a[4][LANES_W], c[4][LANES_W];
     lanes_store(i, ii);
+    floatL lo[4], hi[4];                         /* (r, g, b, a) of entries i and i + 1 */
+#if defined(__clang__)
+    float8 a[4];
+    tf_rows4(TF_ROW(ii[0]), TF_ROW(ii[1]), TF_ROW(ii[2]), TF_ROW(ii[3]), a);
+#if LANES_W == 8
+    float8 b[4];
+    tf_rows4(TF_ROW(ii[4]), TF_ROW(ii[5]), TF_ROW(ii[6]), TF_ROW(ii[7]), b);
+#pragma unroll
+    for (int c = 0; c < 4; ++c) {                /* the 128-bit halves joined */
+        lo[c] = __builtin_shufflevector(a[c], b[c], 0, 1, 2, 3, 8, 9, 10, 11);
+        hi[c] = __builtin_shufflevector(a[c], b[c], 4, 5, 6, 7, 12, 13, 14, 15);
+    }
+#else
+#pragma unroll
+    for (int c = 0; c < 4; ++c) { lo[c] = a[c].lo; hi[c] = a[c].hi; }
+#endif
+#else
+    __constant const float4 *e = (__constant const float4 *)tab;   /* 16-byte entries */
+    float a[4][LANES_W], c[4][LANES_W];
 #pragma unroll
     for (int r = 0; r < LANES_W; ++r) {
-        float4 lo = e[ii[r]], hi = e[ii[r] + 1];
-        a[0][r] = lo.x; a[1][r] = lo.y; a[2][r] = lo.z; a[3][r] = lo.w;
-        c[0][r] = hi.x; c[1][r] = hi.y; c[2][r] = hi.z; c[3][r] = hi.w;
+        float4 l = e[ii[r]], h = e[ii[r] + 1];
+        a[0][r] = l.x; a[1][r] = l.y; a[2][r] = l.z; a[3][r] = l.w;
+        c[0][r] = h.x; c[1][r] = h.y; c[2][r] = h.z; c[3][r] = h.w;
     }
+#pragma unroll
+    for (int k = 0; k < 4; ++k) { lo[k] = lanes_loadf(a[k]); hi[k] = lanes_loadf(c[k]); }
+#endif
     floatL zero = (floatL)(0.0f);
-    rgb->x = select(LERP(lanes_loadf(a[0]), lanes_loadf(c[0]), f), zero, bad);
-    rgb->y = select(LERP(lanes_loadf(a[1]), lanes_loadf(c[1]), f), zero, bad);
-    rgb->z = select(LERP(lanes_loadf(a[2]), lanes_loadf(c[2]), f), zero, bad);
-    floatL aw = lanes_loadf(a[3]), cw = lanes_loadf(c[3]);
+    rgb->x = select(LERP(lo[0], hi[0], f), zero, bad);
+    rgb->y = select(LERP(lo[1], hi[1], f), zero, bad);
+    rgb->z = select(LERP(lo[2], hi[2], f), zero, bad);
+    floatL aw = lo[3], cw = hi[3];
     floatL mid = (1.0f - f) * aw + f * cw;
     *w = select(select(select(mid, cw, f == 1.0f), aw, f == 0.0f), zero, bad);
 }
