@@ -130,7 +130,7 @@ __kernel void fetch_lanes(__global const float *vol, volume_t v, camera_t cam, R
 #elif READS == 2
         {                                        /* phong_lanes' gradients */
             float nx[LANES_W], ny[LANES_W], nz[LANES_W];
-            gradient_lanes(vol, &v, spacing.xyz, g, corners, nx, ny, nz);
+            gradient_lanes(vol, &v, spacing.xyz, g, corners, on, nx, ny, nz);
             val += lanes_loadf(nx) + lanes_loadf(ny) + lanes_loadf(nz);
         }
 #endif

@@ -973,19 +973,30 @@ typedef struct { floatL x, y, z; } lanes3_t;
  * one instruction (movmskps): clang reduces the loop below with shuffles
  * and ors instead, and render_lanes tests several masks a sample
  * (1.03-1.06x on the AMD EPYC, docs/performance.md 2). */
-inline int lanes_any(intL m)
+inline int lanes_mask(intL m)
 {
 #if defined(__AVX__) && LANES_W == 8
-    return __builtin_ia32_movmskps256(as_float8(m)) != 0;
+    return __builtin_ia32_movmskps256(as_float8(m));
 #elif defined(__SSE__) && LANES_W == 4
-    return __builtin_ia32_movmskps(as_float4(m)) != 0;
+    return __builtin_ia32_movmskps(as_float4(m));
 #else
     int t[LANES_W], r = 0;
     lanes_store(m, t);
 #pragma unroll
-    for (int i = 0; i < LANES_W; ++i) r |= t[i];
-    return r < 0;
+    for (int i = 0; i < LANES_W; ++i) r |= (t[i] < 0) << i;
+    return r;
 #endif
+}
+
+inline int lanes_any(intL m)
+{
+    return lanes_mask(m) != 0;
+}
+
+/* 1 if every lane of m is set. */
+inline int lanes_all(intL m)
+{
+    return lanes_mask(m) == (1 << LANES_W) - 1;
 }
 
 inline lanes3_t lanes_index(const volume_t *v, lanes3_t p)
@@ -1804,13 +1815,56 @@ inline void span_gradient(__global const float *vol, const volume_t *v, float3 s
 }
 
 /* span_gradient_with for the lanes' samples at index g, on the cell corners
- * their fetch loaded (sample_volume_lanes_at), in a loop over the lanes
- * that the compiler vectorises: lane q's sum in nx[q], ny[q], nz[q] (NaN
- * where gradient_at's rule is needed).  render.cl phong_lanes, and its
- * reads ceiling (bench.cl fetch_lanes, READS 2). */
+ * their fetch loaded (sample_volume_lanes_at): lane q's sum in nx[q],
+ * ny[q], nz[q] (NaN where gradient_at's rule is needed); the lanes of `on`
+ * are the ones whose sums are used.  Where every lane's cell is inside the
+ * block (every vertex difference central: the lanes not in `on` moved to
+ * cell (1, 1, 1)), the 24 outer neighbours are read at fixed offsets from
+ * the lanes' cell bases and the sums made in lanes, the arithmetic of
+ * cell_gradient with its flags all set (the same bits); elsewhere
+ * span_gradient_with in a loop over the lanes that the compiler
+ * vectorises, whose per-lane offsets it turned into an address extraction
+ * for every load (phong 1.13-1.23x with the fast path, docs/performance.md
+ * 2).  render.cl phong_lanes, and its reads ceiling (bench.cl fetch_lanes,
+ * READS 2). */
 inline void gradient_lanes(__global const float *vol, const volume_t *v, float3 sp, lanes3_t g,
-                           const floatL *corners, float *nx, float *ny, float *nz)
+                           const floatL *corners, intL on, float *nx, float *ny, float *nz)
 {
+    floatL lx = g.x - (float)v->off.x, ly = g.y - (float)v->off.y, lz = g.z - (float)v->off.z;
+    intL ix = clamp(convert_intL(floor(lx)), 0, max(v->dim.x - 2, 0));   /* sample_volume_lanes_at's */
+    intL iy = clamp(convert_intL(floor(ly)), 0, max(v->dim.y - 2, 0));
+    intL iz = clamp(convert_intL(floor(lz)), 0, max(v->dim.z - 2, 0));
+    intL one = (intL)(1);
+    ix = select(ix, one, ~on); iy = select(iy, one, ~on); iz = select(iz, one, ~on);
+    if (lanes_all((ix > 0) & (ix + 1 < v->dim.x - 1) & (iy > 0) & (iy + 1 < v->dim.y - 1)
+                  & (iz > 0) & (iz + 1 < v->dim.z - 1))) {   /* cell_flags all set */
+        floatL fx = clamp(lx - convert_floatL(ix), 0.0f, 1.0f);
+        floatL fy = clamp(ly - convert_floatL(iy), 0.0f, 1.0f);
+        floatL fz = clamp(lz - convert_floatL(iz), 0.0f, 1.0f);
+        int sy = v->dim.x, sz = v->dim.x * v->dim.y;
+        cells_lanes_t c = cells_lanes(vol, ix + sy * iy, iz, sz);
+        floatL x = 0.0f, y = 0.0f, z = 0.0f;
+#pragma unroll
+        for (int cc = 0; cc < 8; ++cc) {         /* cell_gradient, vertex_diff central */
+            int dx = cc & 1, dy = (cc >> 1) & 1, dz = cc >> 2;
+            int o = dx + dy * sy + dz * sz;
+            floatL w = (dx ? fx : 1.0f - fx) * (dy ? fy : 1.0f - fy) * (dz ? fz : 1.0f - fz);
+            floatL ox = cells_corner(&c, o + (dx ? 1 : -1));
+            floatL oy = cells_corner(&c, o + (dy ? sy : -sy));
+            floatL oz = cells_corner(&c, o + (dz ? sz : -sz));
+            floatL gxc = dx ? (ox - corners[cc - 1]) / (2.0f * sp.x)
+                            : (corners[cc + 1] - ox) / (2.0f * sp.x);
+            floatL gyc = dy ? (oy - corners[cc - 2]) / (2.0f * sp.y)
+                            : (corners[cc + 2] - oy) / (2.0f * sp.y);
+            floatL gzc = dz ? (oz - corners[cc - 4]) / (2.0f * sp.z)
+                            : (corners[cc + 4] - oz) / (2.0f * sp.z);
+            x += w * gxc;
+            y += w * gyc;
+            z += w * gzc;
+        }
+        lanes_store(x, nx); lanes_store(y, ny); lanes_store(z, nz);
+        return;
+    }
     float gq[3][LANES_W], c8[8][LANES_W];
     lanes_store(g.x, gq[0]); lanes_store(g.y, gq[1]); lanes_store(g.z, gq[2]);
 #pragma unroll

@@ -224,7 +224,7 @@ inline void phong_lanes(__global const float *vol, const volume_t *v,
     lanes_store(-dir.x, vq[0]); lanes_store(-dir.y, vq[1]); lanes_store(-dir.z, vq[2]);
     lanes_store(rgb->x, cq[0]); lanes_store(rgb->y, cq[1]); lanes_store(rgb->z, cq[2]);
     lanes_store(on, onq);
-    gradient_lanes(vol, v, ph->spacing.xyz, g, corners, nx, ny, nz);
+    gradient_lanes(vol, v, ph->spacing.xyz, g, corners, on, nx, ny, nz);
 #pragma clang loop unroll(disable) vectorize(enable)
     for (int q = 0; q < LANES_W; ++q)            /* vectorised */
         nan_any |= onq[q] & (isnan(nx[q]) | isnan(ny[q]) | isnan(nz[q]));
