@@ -1201,7 +1201,7 @@ inline intL jump_past_lanes(floatL te, floatL ie, float err, float step, float i
  * i + 1 lie side by side) and the channels come out of a transpose by
  * shuffles, as AVX's 8 x 8 one (unpack, shuffle, 128-bit permute): what
  * clang made of the lane-by-lane code was about 150 shuffles, blends and
- * broadcasts a step (render_lanes none and shadow 1.07x with the table,
+ * broadcasts a step (render_lanes none and shadow 1.05-1.12x with the table,
  * docs/performance.md 2).  The same values, so the same bits. */
 #if defined(__clang__)
 typedef float tf_row_t __attribute__((ext_vector_type(8), aligned(4)));
