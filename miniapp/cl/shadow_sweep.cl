@@ -312,7 +312,13 @@ __kernel void sweep_level(SWEEP_PARAMS)
  * then differ from sweep_level's by that rounding),
  * and fmin as a select (the same value but for the sign of a zero, which
  * only meets comparisons here; the vectoriser left fmin's loop scalar).
- * Returns 0 where the lane is not that case (sweep_setup then takes it). */
+ * Returns SWEEP_FACE in that case; SWEEP_EXIT where the ray leaves the
+ * grid before the plane and the light is not at that exit (no light's own
+ * sample to add: sweep_setup's EXIT without *extra), *len then its
+ * fmax(texit, 0) as a select (the vertices next to the faces that the light
+ * sees, a tenth or more of the grid, which sweep_setup took one lane at a
+ * time: the sweep 1.2x, docs/performance.md 3); else 0 (sweep_setup then
+ * takes the lane). */
 inline float lane_sumsq(float x, float y, float z, float a, float b, float c)
 {
 #pragma OPENCL FP_CONTRACT OFF
@@ -379,7 +385,9 @@ inline int sweep_setup_fast(const light_t *light, const grid_t *grid,
     int n = id_ax - SWEEP_SPAN * sa;
     float tq = (x_ax - grid_coord(lo_ax, hi_ax, n, rr_ax)) / d_ax;
     float tp = ((n < 0) | (n >= rr_ax)) ? INFINITY : tq;
-    ok = ok & (((tp < texit) ? tp : texit) < dist) & (tp < texit);
+    float tnear = (tp < texit) ? tp : texit;
+    int exits = ok & (tnear < dist) & !(tp < texit) & (texit < dist * (1.0f - 1e-5f));
+    ok = ok & (tnear < dist) & (tp < texit);
     /* q, and the cell of the plane around it */
     float q0 = x - tp * d0, q1 = y - tp * d1, q2 = z - tp * d2;
     float g0 = (q0 - grid->lo.x) / (grid->hi.x - grid->lo.x) * (float)(res.x - 1);
@@ -422,8 +430,8 @@ inline int sweep_setup_fast(const light_t *light, const grid_t *grid,
         cm[s] = v0 + res.x * (v1 + res.y * v2);
         cw[s] = used ? wgt : 0.0f;
     }
-    *len = tp;
-    return ok;
+    *len = exits ? (texit > 0.0f ? texit : 0.0f) : tp;
+    return ok ? SWEEP_FACE : (exits ? SWEEP_EXIT : 0);
 }
 
 __kernel void sweep_lanes(SWEEP_PARAMS)
@@ -449,16 +457,17 @@ __kernel void sweep_lanes(SWEEP_PARAMS)
     for (int q = 0; q < SWEEP_LANES; ++q) {   /* vectorised: the common case, all lanes */
         int at = w * SWEEP_LANES + q;
         vid[q] = at < count ? order[start + min(at, count - 1)] : -1;
-        fast[q] = sweep_setup_fast(&light, &grid, level_axes, first, max(vid[q], 0), &px[q], &py[q],
-                                   &pz[q], &dx[q], &dy[q], &dz[q], &lens[q], cm[q], cw[q])
-                  && vid[q] >= 0;
+        int kf = sweep_setup_fast(&light, &grid, level_axes, first, max(vid[q], 0), &px[q], &py[q],
+                                  &pz[q], &dx[q], &dy[q], &dz[q], &lens[q], cm[q], cw[q]);
+        fast[q] = vid[q] >= 0 ? kf : 0;
     }
 #pragma clang loop vectorize(disable)
     for (int q = 0; q < SWEEP_LANES; ++q) {   /* the other lanes alone: sweep_setup */
         float len = lens[q];
         extra[q] = 0.0f; has_extra[q] = 0; nc[q] = 4;
         if (fast[q]) {
-            kind[q] = SWEEP_FACE;
+            kind[q] = fast[q];
+            nc[q] = fast[q] == SWEEP_FACE ? 4 : 0;
         } else {
             float3 x = (float3)(0.0f), dir = (float3)(0.0f, 0.0f, 1.0f);
             nc[q] = 0;
