@@ -1045,16 +1045,26 @@ inline floatL cells_corner(const cells_lanes_t *c, int o)
  * cell bases; a lane whose value is NaN takes the exact rule, as
  * sample_volume.  The cell's eight corners, as loaded, in c8[0 .. 7] (x
  * fastest: phong's gradient reads them too, phong_lanes). */
+/* cell_at for the lanes' index g: each lane's cell (held indices, clamped)
+ * and its fractions. */
+inline void cell_lanes(const volume_t *v, lanes3_t g, intL *ix, intL *iy, intL *iz, floatL *fx,
+                       floatL *fy, floatL *fz)
+{
+    floatL lx = g.x - (float)v->off.x, ly = g.y - (float)v->off.y, lz = g.z - (float)v->off.z;
+    *ix = clamp(convert_intL(floor(lx)), 0, max(v->dim.x - 2, 0));
+    *iy = clamp(convert_intL(floor(ly)), 0, max(v->dim.y - 2, 0));
+    *iz = clamp(convert_intL(floor(lz)), 0, max(v->dim.z - 2, 0));
+    *fx = clamp(lx - convert_floatL(*ix), 0.0f, 1.0f);
+    *fy = clamp(ly - convert_floatL(*iy), 0.0f, 1.0f);
+    *fz = clamp(lz - convert_floatL(*iz), 0.0f, 1.0f);
+}
+
 inline floatL sample_volume_lanes_at(__global const float *vol, const volume_t *v, lanes3_t g,
                                      floatL *c8)
 {
-    floatL lx = g.x - (float)v->off.x, ly = g.y - (float)v->off.y, lz = g.z - (float)v->off.z;
-    intL ix = clamp(convert_intL(floor(lx)), 0, max(v->dim.x - 2, 0));
-    intL iy = clamp(convert_intL(floor(ly)), 0, max(v->dim.y - 2, 0));
-    intL iz = clamp(convert_intL(floor(lz)), 0, max(v->dim.z - 2, 0));
-    floatL fx = clamp(lx - convert_floatL(ix), 0.0f, 1.0f);
-    floatL fy = clamp(ly - convert_floatL(iy), 0.0f, 1.0f);
-    floatL fz = clamp(lz - convert_floatL(iz), 0.0f, 1.0f);
+    intL ix, iy, iz;
+    floatL fx, fy, fz;
+    cell_lanes(v, g, &ix, &iy, &iz, &fx, &fy, &fz);
     int sy = v->dim.x, sz = v->dim.x * v->dim.y;
     cells_lanes_t c = cells_lanes(vol, ix + sy * iy, iz, sz);
     floatL v0 = cells_corner(&c, 0), v1 = cells_corner(&c, 1);
@@ -1830,17 +1840,13 @@ inline void span_gradient(__global const float *vol, const volume_t *v, float3 s
 inline void gradient_lanes(__global const float *vol, const volume_t *v, float3 sp, lanes3_t g,
                            const floatL *corners, intL on, float *nx, float *ny, float *nz)
 {
-    floatL lx = g.x - (float)v->off.x, ly = g.y - (float)v->off.y, lz = g.z - (float)v->off.z;
-    intL ix = clamp(convert_intL(floor(lx)), 0, max(v->dim.x - 2, 0));   /* sample_volume_lanes_at's */
-    intL iy = clamp(convert_intL(floor(ly)), 0, max(v->dim.y - 2, 0));
-    intL iz = clamp(convert_intL(floor(lz)), 0, max(v->dim.z - 2, 0));
+    intL ix, iy, iz;
+    floatL fx, fy, fz;
+    cell_lanes(v, g, &ix, &iy, &iz, &fx, &fy, &fz);   /* the fetch's cells */
     intL one = (intL)(1);
     ix = select(ix, one, ~on); iy = select(iy, one, ~on); iz = select(iz, one, ~on);
     if (lanes_all((ix > 0) & (ix + 1 < v->dim.x - 1) & (iy > 0) & (iy + 1 < v->dim.y - 1)
                   & (iz > 0) & (iz + 1 < v->dim.z - 1))) {   /* cell_flags all set */
-        floatL fx = clamp(lx - convert_floatL(ix), 0.0f, 1.0f);
-        floatL fy = clamp(ly - convert_floatL(iy), 0.0f, 1.0f);
-        floatL fz = clamp(lz - convert_floatL(iz), 0.0f, 1.0f);
         int sy = v->dim.x, sz = v->dim.x * v->dim.y;
         cells_lanes_t c = cells_lanes(vol, ix + sy * iy, iz, sz);
         floatL x = 0.0f, y = 0.0f, z = 0.0f;

@@ -317,7 +317,7 @@ __kernel void sweep_level(SWEEP_PARAMS)
  * sample to add: sweep_setup's EXIT without *extra), *len then its
  * fmax(texit, 0) as a select (the vertices next to the faces that the light
  * sees, a tenth or more of the grid, which sweep_setup took one lane at a
- * time: the sweep 1.2x, docs/performance.md 3); else 0 (sweep_setup then
+ * time: the sweep 1.10x, docs/performance.md 3); else 0 (sweep_setup then
  * takes the lane). */
 inline float lane_sumsq(float x, float y, float z, float a, float b, float c)
 {
@@ -464,7 +464,7 @@ __kernel void sweep_lanes(SWEEP_PARAMS)
 #pragma clang loop vectorize(disable)
     for (int q = 0; q < SWEEP_LANES; ++q) {   /* the other lanes alone: sweep_setup */
         float len = lens[q];
-        extra[q] = 0.0f; has_extra[q] = 0; nc[q] = 4;
+        extra[q] = 0.0f; has_extra[q] = 0;
         if (fast[q]) {
             kind[q] = fast[q];
             nc[q] = fast[q] == SWEEP_FACE ? 4 : 0;
