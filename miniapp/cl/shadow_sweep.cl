@@ -415,9 +415,13 @@ inline int sweep_setup_fast(const light_t *light, const grid_t *grid,
         float wgt = (1.0f * wb) * wc;
         int v0 = c0 + o0, v1 = c1 + o1, v2 = c2 + o2;
         int used = wgt != 0.0f;
-        int lev = used ? level_axes[clamp(v0, 0, res.x - 1)]
-                         + level_axes[res.x + clamp(v1, 0, res.y - 1)]
-                         + level_axes[res.x + res.y + clamp(v2, 0, res.z - 1)] : 0;
+        /* read whether used or not (the index is clamped): a load under a
+         * condition is control flow the vectoriser cannot make a select,
+         * and it left this whole loop scalar (below) */
+        int lev_all = level_axes[clamp(v0, 0, res.x - 1)]
+                    + level_axes[res.x + clamp(v1, 0, res.y - 1)]
+                    + level_axes[res.x + res.y + clamp(v2, 0, res.z - 1)];
+        int lev = used ? lev_all : 0;
         int bad = used & (lev >= first);
         int face0 = ((v0 == 0) | (v0 == res.x - 1))
                   & (dl ? fabs(d0) < FLT_MIN : grid_coord(grid->lo.x, grid->hi.x, v0, res.x) == lp0);
@@ -456,7 +460,12 @@ __kernel void sweep_lanes(SWEEP_PARAMS)
 #pragma clang loop unroll(disable)
     for (int q = 0; q < SWEEP_LANES; ++q) {   /* vectorised: the common case, all lanes */
         int at = w * SWEEP_LANES + q;
-        vid[q] = at < count ? order[start + min(at, count - 1)] : -1;
+        /* order read unconditionally (its index clamped), as level_axes in
+         * sweep_setup_fast: with the read under `at < count` the loop
+         * stayed scalar, a vertex's set-up two fifths of the sweep; in
+         * vectors the sweep is 1.5x faster (docs/performance.md 3) */
+        int ord = order[start + min(at, count - 1)];
+        vid[q] = at < count ? ord : -1;
         int kf = sweep_setup_fast(&light, &grid, level_axes, first, max(vid[q], 0), &px[q], &py[q],
                                   &pz[q], &dx[q], &dy[q], &dz[q], &lens[q], cm[q], cw[q]);
         fast[q] = vid[q] >= 0 ? kf : 0;
