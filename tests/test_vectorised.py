@@ -1,0 +1,83 @@
+"""Issue 8: the CPU kernels' loops written to run in vectors do run in
+vectors.  A loop over the lanes that LLVM's vectoriser leaves scalar keeps
+every bit of the result, so no other test sees it; the fourteenth session
+found the sweep's set-up loop scalar that way (a load under a condition),
+1.5x of the sweep (docs/performance.md 2).  What is observed is not a time
+but LLVM's own remarks: PoCL prints them with POCL_VECTORIZER_REMARKS=1 as
+it compiles each kernel, so a job (tests/vectorised_job.py) builds the
+kernels a CPU device runs, one configuration after another on an empty
+kernel cache, and the "vectorized loop" remarks of each compilation are
+counted against what this code gives on the wheel's PoCL 3.0 (LLVM 14).
+Fewer means a loop fell back to scalar code: find it with perf annotate
+or objdump of the kernel in POCL_CACHE_DIR (packed instructions missing).
+The render's table builds are written in vector types (floatL) and have no
+such loop; phong's loops are vectorised before this compilation (by the
+program's build) and are not counted here."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# configuration -> the loops LLVM vectorises at its kernel's compilation
+# (render_lanes: span_tf_lookup's loop and the composite's; shadow_local:
+# ray_depth's span loops; sweep_lanes: the set-up's, the segments' and
+# their sums' loops, and the inlined helpers'), with the wheel's PoCL 3.0
+# (LLVM 14) on the CPU these were counted on (AMD Zen 3, PoCL's target
+# znver3).  Another LLVM or target has its own cost model: there each of
+# these configurations must still vectorise some loop.
+RECORDED_ON = ("LLVM 14.", "znver3")
+EXPECTED = {
+    "none-exact": 2, "phong-exact": 2, "shadow-exact": 2,
+    "march-exact": 4, "march-table": 3,
+    "sweep-exact": 9, "sweep-table": 7,
+}
+MARKER = re.compile(r"'_pocl_kernel_(\w+)' inlined into '_pocl_kernel_\w+_workgroup'")
+
+
+def vectorised_per_compile(remarks: str) -> list[tuple[str, int]]:
+    """(kernel, vectorised loops) per kernel compilation, in order: a
+    compilation's remarks end with its kernel inlined into PoCL's
+    work-group function."""
+    out, count = [], 0
+    for r in remarks.split("<unknown>:0:0: "):
+        m = MARKER.match(r)
+        if m:
+            out.append((m.group(1), count))
+            count = 0
+        elif r.startswith("vectorized loop"):
+            count += 1
+    return out
+
+
+def test_cpu_kernels_loops_vectorise(tmp_path, device):
+    if "portable computing language" not in device.device.platform.name.lower():
+        pytest.skip("the remarks are PoCL's (POCL_VECTORIZER_REMARKS); this device is "
+                    f"{device.device.platform.name}")
+    cache = tmp_path / "pocl-cache"
+    cache.mkdir()
+    out = tmp_path / "built.json"
+    env = {**os.environ, "POCL_CACHE_DIR": str(cache), "POCL_VECTORIZER_REMARKS": "1"}
+    run = subprocess.run([sys.executable, str(ROOT / "tests" / "vectorised_job.py"),
+                          str(ROOT / "inputs" / "default.toml"), str(out)],
+                         check=True, timeout=600, env=env, capture_output=True, text=True)
+    built = json.loads(out.read_text())
+    names = {name for _, name in built}
+    compiles = [c for c in vectorised_per_compile(run.stdout) if c[0] in names]
+    assert compiles, "PoCL printed no remarks with POCL_VECTORIZER_REMARKS=1"
+    assert [k for k, _ in compiles] == [name for _, name in built], (compiles, built)
+    counts = {label: n for (label, _), (_, n) in zip(built, compiles)}
+    recorded = (RECORDED_ON[0] in device.device.platform.version
+                and RECORDED_ON[1] in device.device.version)
+    low = {label: (counts[label], want if recorded else 1) for label, want in EXPECTED.items()
+           if counts[label] < (want if recorded else 1)}
+    assert not low, (f"loops fell back to scalar code, (vectorised, expected) per "
+                     f"configuration: {low}; all: {counts}")
