@@ -417,7 +417,7 @@ inline int sweep_setup_fast(const light_t *light, const grid_t *grid,
         int used = wgt != 0.0f;
         /* read whether used or not (the index is clamped): a load under a
          * condition is control flow the vectoriser cannot make a select,
-         * and it left this whole loop scalar (below) */
+         * and it left sweep_lanes' set-up loop scalar */
         int lev_all = level_axes[clamp(v0, 0, res.x - 1)]
                     + level_axes[res.x + clamp(v1, 0, res.y - 1)]
                     + level_axes[res.x + res.y + clamp(v2, 0, res.z - 1)];
@@ -463,7 +463,8 @@ __kernel void sweep_lanes(SWEEP_PARAMS)
         /* order read unconditionally (its index clamped), as level_axes in
          * sweep_setup_fast: with the read under `at < count` the loop
          * stayed scalar, a vertex's set-up two fifths of the sweep; in
-         * vectors the sweep is 1.5x faster (docs/performance.md 3) */
+         * vectors the sweep is 1.5x faster (docs/performance.md 2;
+         * tests/test_vectorised.py counts the loops vectorised) */
         int ord = order[start + min(at, count - 1)];
         vid[q] = at < count ? ord : -1;
         int kf = sweep_setup_fast(&light, &grid, level_axes, first, max(vid[q], 0), &px[q], &py[q],
