@@ -18,6 +18,8 @@ import sys
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     scene_path, out = argv[0], argv[1]
+    from dataclasses import replace
+
     from mpi4py import MPI
     from miniapp.decomposition import decompose
     from miniapp.device import open_device
@@ -29,6 +31,10 @@ def main(argv=None) -> int:
 
     comm = MPI.COMM_WORLD
     dev = open_device()
+    src = open_source(load_scene(scene_path).volume)
+    info = src.info
+    d = decompose(info.dims, 1, info.origin, info.spacing, None, ghost=1)
+    block = load_block(src, d.blocks[0])                  # one block, every configuration's
     built = []
     for table in (0, 256):
         for mode in ("none", "phong", "shadow"):
@@ -36,17 +42,12 @@ def main(argv=None) -> int:
                                             f"transfer_function.table={table}",
                                             "camera.width=32", "camera.height=24",
                                             "shadow.resolution=[8,8,8]"])
-            src = open_source(scene.volume)
-            info = src.info
-            d = decompose(info.dims, 1, info.origin, info.spacing, None, ghost=1)
-            block = load_block(src, d.blocks[0])
             db = DeviceBlock.upload(dev, block, scene.transfer_function,
                                     scene.transfer_function.range)
             lights = DeviceLights.upload(dev, scene.lights, db)
             tf = "table" if table else "exact"
             shadow = None
             if mode == "shadow":
-                from dataclasses import replace
                 for method in ("march", "sweep"):
                     sc = replace(scene, shadow=replace(scene.shadow, method=method))
                     sv = ShadowVolume(dev, db, sc, d, comm, lights)   # warms its kernels
