@@ -69,14 +69,14 @@ def test_cpu_kernels_loops_vectorise(tmp_path, device):
     run = subprocess.run([sys.executable, str(ROOT / "tests" / "vectorised_job.py"),
                           str(ROOT / "inputs" / "default.toml"), str(out)],
                          check=True, timeout=600, env=env, capture_output=True, text=True)
-    built = json.loads(out.read_text())
+    job = json.loads(out.read_text())
+    built = job["built"]
     names = {name for _, name in built}
     compiles = [c for c in vectorised_per_compile(run.stdout) if c[0] in names]
     assert compiles, "PoCL printed no remarks with POCL_VECTORIZER_REMARKS=1"
     assert [k for k, _ in compiles] == [name for _, name in built], (compiles, built)
     counts = {label: n for (label, _), (_, n) in zip(built, compiles)}
-    recorded = (RECORDED_ON[0] in device.device.platform.version
-                and RECORDED_ON[1] in device.device.version)
+    recorded = RECORDED_ON[0] in job["platform"] and RECORDED_ON[1] in job["device"]
     low = {label: (counts[label], want if recorded else 1) for label, want in EXPECTED.items()
            if counts[label] < (want if recorded else 1)}
     assert not low, (f"loops fell back to scalar code, (vectorised, expected) per "

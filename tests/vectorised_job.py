@@ -4,7 +4,8 @@ configuration (render_lanes in every mode, the march in spans and the sweep
 in lanes, with the exact transfer function and with the table), so that
 PoCL compiles each once, in this order, and prints LLVM's optimisation
 remarks.  Writes the configurations' labels and kernel names in build order
-as JSON (tests/test_vectorised.py reads the remarks beside them).
+as JSON, with the device's platform and device versions (its LLVM and
+target); tests/test_vectorised.py reads the remarks beside them.
 
     python tests/vectorised_job.py SCENE.toml OUT.json
 """
@@ -56,8 +57,9 @@ def main(argv=None) -> int:
                         shadow = sv
             r = make_renderer(dev, db, scene, shadow=shadow, lights=lights)   # warms
             built.append([f"{mode}-{tf}", r.kernel_name])
-    with open(out, "w") as f:
-        json.dump(built, f)
+    with open(out, "w") as f:   # and the device that compiled them (its LLVM, its target)
+        json.dump({"platform": dev.device.platform.version, "device": dev.device.version,
+                   "built": built}, f)
     return 0
 
 
