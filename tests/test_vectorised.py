@@ -7,12 +7,13 @@ but LLVM's own remarks: PoCL prints them with POCL_VECTORIZER_REMARKS=1 as
 it compiles each kernel, so a job (tests/vectorised_job.py) builds the
 kernels a CPU device runs, one configuration after another on an empty
 kernel cache, and the "vectorized loop" remarks of each compilation are
-counted against what this code gives on the wheel's PoCL 3.0 (LLVM 14).
+counted against what this code gives on the wheel's PoCL 3.0 (LLVM 14):
+render_lanes and render_spans in every mode, the march and the sweep.
 Fewer means a loop fell back to scalar code: find it with perf annotate
 or objdump of the kernel in POCL_CACHE_DIR (packed instructions missing).
-The render's table builds are written in vector types (floatL) and have no
-such loop; phong's loops are vectorised before this compilation (by the
-program's build) and are not counted here."""
+render_lanes' table builds are written in vector types (floatL) and have
+no such loop; its phong loops are vectorised before this compilation (by
+the program's build) and are not counted here."""
 
 from __future__ import annotations
 
@@ -28,7 +29,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 # configuration -> the loops LLVM vectorises at its kernel's compilation
-# (render_lanes: span_tf_lookup's loop and the composite's; shadow_local:
+# (render_lanes: span_tf_lookup's loop and the composite's; render_spans,
+# which --tune may choose: the span's loops; shadow_local:
 # ray_depth's span loops; sweep_lanes: the set-up's, the segments' and
 # their sums' loops, and the inlined helpers'), with the wheel's PoCL 3.0
 # (LLVM 14) on the CPU these were counted on (AMD Zen 3, PoCL's target
@@ -36,7 +38,9 @@ ROOT = Path(__file__).resolve().parents[1]
 # these configurations must still vectorise some loop.
 RECORDED_ON = ("LLVM 14.", "znver3")
 EXPECTED = {
-    "none-exact": 2, "phong-exact": 2, "shadow-exact": 2,
+    "lanes-none-exact": 2, "lanes-phong-exact": 2, "lanes-shadow-exact": 2,
+    "spans-none-exact": 8, "spans-phong-exact": 11, "spans-shadow-exact": 10,
+    "spans-none-table": 3, "spans-phong-table": 6, "spans-shadow-table": 5,
     "march-exact": 4, "march-table": 3,
     "sweep-exact": 9, "sweep-table": 7,
 }

@@ -1,7 +1,8 @@
 """With POCL_VECTORIZER_REMARKS=1 and POCL_CACHE_DIR an empty folder: build
 and warm, one after the other, the kernels a CPU device runs for each
-configuration (render_lanes in every mode, the march in spans and the sweep
-in lanes, with the exact transfer function and with the table), so that
+configuration (render_lanes and render_spans in every mode, the march in
+spans and the sweep in lanes, with the exact transfer function and with the
+table), so that
 PoCL compiles each once, in this order, and prints LLVM's optimisation
 remarks.  Writes the configurations' labels and kernel names in build order
 as JSON, with the device's platform and device versions (its LLVM and
@@ -55,8 +56,10 @@ def main(argv=None) -> int:
                     built.append([f"{method}-{tf}", sv.local.kernel.function_name])
                     if method == "march":
                         shadow = sv
-            r = make_renderer(dev, db, scene, shadow=shadow, lights=lights)   # warms
-            built.append([f"{mode}-{tf}", r.kernel_name])
+            for kernel in ("lanes", "spans"):    # the CPU's default, and --tune's other
+                sc = replace(scene, render=replace(scene.render, kernel=kernel))
+                r = make_renderer(dev, db, sc, shadow=shadow, lights=lights)   # warms
+                built.append([f"{kernel}-{mode}-{tf}", r.kernel_name])
     with open(out, "w") as f:   # and the device that compiled them (its LLVM, its target)
         json.dump({"platform": dev.device.platform.version, "device": dev.device.version,
                    "built": built}, f)
