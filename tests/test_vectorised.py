@@ -81,7 +81,7 @@ def test_cpu_kernels_loops_vectorise(tmp_path, device):
     assert [k for k, _ in compiles] == [name for _, name in built], (compiles, built)
     counts = {label: n for (label, _), (_, n) in zip(built, compiles)}
     recorded = RECORDED_ON[0] in job["platform"] and RECORDED_ON[1] in job["device"]
-    low = {label: (counts[label], want if recorded else 1) for label, want in EXPECTED.items()
-           if counts[label] < (want if recorded else 1)}
+    floor = {label: want if recorded else 1 for label, want in EXPECTED.items()}
+    low = {label: (counts[label], want) for label, want in floor.items() if counts[label] < want}
     assert not low, (f"loops fell back to scalar code, (vectorised, expected) per "
                      f"configuration: {low}; all: {counts}")

@@ -39,15 +39,17 @@ def main(argv=None) -> int:
     block = load_block(src, d.blocks[0])                  # one block, every configuration's
     built = []
     for table in (0, 256):
+        tf = "table" if table else "exact"
+        db = lights = None                                # one upload per transfer function
         for mode in ("none", "phong", "shadow"):
             scene = load_scene(scene_path, [f"render.shading={mode}",
                                             f"transfer_function.table={table}",
                                             "camera.width=32", "camera.height=24",
                                             "shadow.resolution=[8,8,8]"])
-            db = DeviceBlock.upload(dev, block, scene.transfer_function,
-                                    scene.transfer_function.range)
-            lights = DeviceLights.upload(dev, scene.lights, db)
-            tf = "table" if table else "exact"
+            if db is None:
+                db = DeviceBlock.upload(dev, block, scene.transfer_function,
+                                        scene.transfer_function.range)
+                lights = DeviceLights.upload(dev, scene.lights, db)
             shadow = None
             if mode == "shadow":
                 for method in ("march", "sweep"):
