@@ -1041,6 +1041,73 @@ inline floatL cells_corner(const cells_lanes_t *c, int o)
     return lanes_loadf(t);
 }
 
+/* Corners o and o + 1 of each lane's cell (two values side by side), as
+ * two vectors.  With clang: one 8-byte load a lane and the pairs put in
+ * lanes by shuffles (at eight lanes: two lanes' pairs in 128 bits, two of
+ * those in 256, then the even and the odd elements), where cells_corner
+ * takes a load and an insert per value (PAIRS 0: as before, for A/B). */
+#ifndef PAIRS
+#define PAIRS 1
+#endif
+#if defined(__clang__) && PAIRS
+typedef float cell_pair_t __attribute__((ext_vector_type(2), aligned(4)));
+#define CELL_PAIR(C_, R_, O_) (*(__global const cell_pair_t *)((C_)->b[R_] + (O_)))
+#endif
+inline void cells_pair(const cells_lanes_t *c, int o, floatL *v0, floatL *v1)
+{
+#if defined(__clang__) && PAIRS && LANES_W == 8
+    float4 ab = __builtin_shufflevector(CELL_PAIR(c, 0, o), CELL_PAIR(c, 1, o), 0, 1, 2, 3);
+    float4 cd = __builtin_shufflevector(CELL_PAIR(c, 2, o), CELL_PAIR(c, 3, o), 0, 1, 2, 3);
+    float4 ef = __builtin_shufflevector(CELL_PAIR(c, 4, o), CELL_PAIR(c, 5, o), 0, 1, 2, 3);
+    float4 gh = __builtin_shufflevector(CELL_PAIR(c, 6, o), CELL_PAIR(c, 7, o), 0, 1, 2, 3);
+    float8 y1 = __builtin_shufflevector(ab, ef, 0, 1, 2, 3, 4, 5, 6, 7);
+    float8 y2 = __builtin_shufflevector(cd, gh, 0, 1, 2, 3, 4, 5, 6, 7);
+    *v0 = __builtin_shufflevector(y1, y2, 0, 2, 8, 10, 4, 6, 12, 14);
+    *v1 = __builtin_shufflevector(y1, y2, 1, 3, 9, 11, 5, 7, 13, 15);
+#elif defined(__clang__) && PAIRS && LANES_W == 4
+    float4 ab = __builtin_shufflevector(CELL_PAIR(c, 0, o), CELL_PAIR(c, 1, o), 0, 1, 2, 3);
+    float4 cd = __builtin_shufflevector(CELL_PAIR(c, 2, o), CELL_PAIR(c, 3, o), 0, 1, 2, 3);
+    *v0 = __builtin_shufflevector(ab, cd, 0, 2, 4, 6);
+    *v1 = __builtin_shufflevector(ab, cd, 1, 3, 5, 7);
+#else
+    *v0 = cells_corner(c, o);
+    *v1 = cells_corner(c, o + 1);
+#endif
+}
+
+/* Values o and o + 3 of each lane's row of four (o = a cell row's x - 1,
+ * at the block's inside): one 16-byte load a lane and a 4 x 4 transpose
+ * by shuffles, where cells_corner takes a load and an insert per value. */
+#if defined(__clang__) && PAIRS
+typedef float cell_quad_t __attribute__((ext_vector_type(4), aligned(4)));
+#define CELL_QUAD(C_, R_, O_) (*(__global const cell_quad_t *)((C_)->b[R_] + (O_)))
+#endif
+inline void cells_row_ends(const cells_lanes_t *c, int o, floatL *v0, floatL *v3)
+{
+#if defined(__clang__) && PAIRS && LANES_W == 8
+    float8 ae = __builtin_shufflevector(CELL_QUAD(c, 0, o), CELL_QUAD(c, 4, o), 0, 1, 2, 3, 4, 5, 6, 7);
+    float8 bf = __builtin_shufflevector(CELL_QUAD(c, 1, o), CELL_QUAD(c, 5, o), 0, 1, 2, 3, 4, 5, 6, 7);
+    float8 cg = __builtin_shufflevector(CELL_QUAD(c, 2, o), CELL_QUAD(c, 6, o), 0, 1, 2, 3, 4, 5, 6, 7);
+    float8 dh = __builtin_shufflevector(CELL_QUAD(c, 3, o), CELL_QUAD(c, 7, o), 0, 1, 2, 3, 4, 5, 6, 7);
+    float8 t0 = __builtin_shufflevector(ae, bf, 0, 8, 1, 9, 4, 12, 5, 13);
+    float8 t1 = __builtin_shufflevector(ae, bf, 2, 10, 3, 11, 6, 14, 7, 15);
+    float8 t2 = __builtin_shufflevector(cg, dh, 0, 8, 1, 9, 4, 12, 5, 13);
+    float8 t3 = __builtin_shufflevector(cg, dh, 2, 10, 3, 11, 6, 14, 7, 15);
+    *v0 = __builtin_shufflevector(t0, t2, 0, 1, 8, 9, 4, 5, 12, 13);
+    *v3 = __builtin_shufflevector(t1, t3, 2, 3, 10, 11, 6, 7, 14, 15);
+#elif defined(__clang__) && PAIRS && LANES_W == 4
+    float4 t0 = __builtin_shufflevector(CELL_QUAD(c, 0, o), CELL_QUAD(c, 1, o), 0, 4, 1, 5);
+    float4 t1 = __builtin_shufflevector(CELL_QUAD(c, 0, o), CELL_QUAD(c, 1, o), 2, 6, 3, 7);
+    float4 t2 = __builtin_shufflevector(CELL_QUAD(c, 2, o), CELL_QUAD(c, 3, o), 0, 4, 1, 5);
+    float4 t3 = __builtin_shufflevector(CELL_QUAD(c, 2, o), CELL_QUAD(c, 3, o), 2, 6, 3, 7);
+    *v0 = __builtin_shufflevector(t0, t2, 0, 1, 4, 5);
+    *v3 = __builtin_shufflevector(t1, t3, 2, 3, 6, 7);
+#else
+    *v0 = cells_corner(c, o);
+    *v3 = cells_corner(c, o + 3);
+#endif
+}
+
 /* sample_volume, in lanes: the seven lerps per lane from the lanes' 64-bit
  * cell bases; a lane whose value is NaN takes the exact rule, as
  * sample_volume.  The cell's eight corners, as loaded, in c8[0 .. 7] (x
@@ -1067,10 +1134,11 @@ inline floatL sample_volume_lanes_at(__global const float *vol, const volume_t *
     cell_lanes(v, g, &ix, &iy, &iz, &fx, &fy, &fz);
     int sy = v->dim.x, sz = v->dim.x * v->dim.y;
     cells_lanes_t c = cells_lanes(vol, ix + sy * iy, iz, sz);
-    floatL v0 = cells_corner(&c, 0), v1 = cells_corner(&c, 1);
-    floatL v2 = cells_corner(&c, sy), v3 = cells_corner(&c, sy + 1);
-    floatL v4 = cells_corner(&c, sz), v5 = cells_corner(&c, sz + 1);
-    floatL v6 = cells_corner(&c, sz + sy), v7 = cells_corner(&c, sz + sy + 1);
+    floatL v0, v1, v2, v3, v4, v5, v6, v7;
+    cells_pair(&c, 0, &v0, &v1);
+    cells_pair(&c, sy, &v2, &v3);
+    cells_pair(&c, sz, &v4, &v5);
+    cells_pair(&c, sz + sy, &v6, &v7);
     c8[0] = v0; c8[1] = v1; c8[2] = v2; c8[3] = v3;
     c8[4] = v4; c8[5] = v5; c8[6] = v6; c8[7] = v7;
     floatL c00 = mad(fx, v1 - v0, v0), c10 = mad(fx, v3 - v2, v2);
@@ -1145,10 +1213,13 @@ inline floatL shadow_lookup_lanes(__global const float *grid, int4 res, float3 l
     floatL fz = clamp(qz - convert_floatL(iz), 0.0f, 1.0f);
     int L = res.x, LW = res.x * res.y;
     cells_lanes_t c = cells_lanes(grid, ix + L * iy, iz, LW);
-    floatL c00 = LERP(cells_corner(&c, 0), cells_corner(&c, 1), fx);
-    floatL c10 = LERP(cells_corner(&c, L), cells_corner(&c, L + 1), fx);
-    floatL c01 = LERP(cells_corner(&c, LW), cells_corner(&c, LW + 1), fx);
-    floatL c11 = LERP(cells_corner(&c, LW + L), cells_corner(&c, LW + L + 1), fx);
+    floatL s0, s1, s2, s3, s4, s5, s6, s7;
+    cells_pair(&c, 0, &s0, &s1);
+    cells_pair(&c, L, &s2, &s3);
+    cells_pair(&c, LW, &s4, &s5);
+    cells_pair(&c, LW + L, &s6, &s7);
+    floatL c00 = LERP(s0, s1, fx), c10 = LERP(s2, s3, fx);
+    floatL c01 = LERP(s4, s5, fx), c11 = LERP(s6, s7, fx);
     return LERP(LERP(c00, c10, fy), LERP(c01, c11, fy), fz);
 }
 
@@ -1849,15 +1920,23 @@ inline void gradient_lanes(__global const float *vol, const volume_t *v, float3 
                   & (iz > 0) & (iz + 1 < v->dim.z - 1))) {   /* cell_flags all set */
         int sy = v->dim.x, sz = v->dim.x * v->dim.y;
         cells_lanes_t c = cells_lanes(vol, ix + sy * iy, iz, sz);
+        /* The 24 outer neighbours: per row of the cell (dy, dz) its x - 1
+         * and x + 2 (cells_row_ends), and the rows beyond in y and in z
+         * by pairs (cells_pair). */
+        floatL OX[8], OY[8], OZ[8];
+#pragma unroll
+        for (int r = 0; r < 4; ++r) {
+            int dy = r & 1, dz = r >> 1, o = dy * sy + dz * sz;
+            cells_row_ends(&c, o - 1, &OX[2 * r], &OX[2 * r + 1]);
+            cells_pair(&c, dz * sz + (dy ? 2 * sy : -sy), &OY[2 * r], &OY[2 * r + 1]);
+            cells_pair(&c, dy * sy + (dz ? 2 * sz : -sz), &OZ[2 * r], &OZ[2 * r + 1]);
+        }
         floatL x = 0.0f, y = 0.0f, z = 0.0f;
 #pragma unroll
         for (int cc = 0; cc < 8; ++cc) {         /* cell_gradient, vertex_diff central */
             int dx = cc & 1, dy = (cc >> 1) & 1, dz = cc >> 2;
-            int o = dx + dy * sy + dz * sz;
             floatL w = (dx ? fx : 1.0f - fx) * (dy ? fy : 1.0f - fy) * (dz ? fz : 1.0f - fz);
-            floatL ox = cells_corner(&c, o + (dx ? 1 : -1));
-            floatL oy = cells_corner(&c, o + (dy ? sy : -sy));
-            floatL oz = cells_corner(&c, o + (dz ? sz : -sz));
+            floatL ox = OX[cc], oy = OY[cc], oz = OZ[cc];
             floatL gxc = dx ? (ox - corners[cc - 1]) / (2.0f * sp.x)
                             : (corners[cc + 1] - ox) / (2.0f * sp.x);
             floatL gyc = dy ? (oy - corners[cc - 2]) / (2.0f * sp.y)
