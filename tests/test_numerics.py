@@ -65,7 +65,8 @@ def _report():
 
 class Probe:
     NAMES = ("p_opacity", "p_accumulate", "p_accumulate_seq", "p_clip", "p_owns",
-             "p_view_samples", "p_shadow_vertex", "p_sample", "p_tf", "p_light", "p_math")
+             "p_view_samples", "p_shadow_vertex", "p_sample", "p_tf", "p_light", "p_math",
+             "p_math_neg")
 
     def __init__(self, dev):
         src = PROBE.read_text()
@@ -93,6 +94,11 @@ class Probe:
         x = np.ascontiguousarray(x, F32).ravel()
         n = x.size
         return self.call("p_math", (n,), [self.inp(x)], [(n, F32)] * 3)
+
+    def math_neg(self, x):
+        x = np.ascontiguousarray(x, F32).ravel()
+        n = x.size
+        return self.call("p_math_neg", (n,), [self.inp(x)], [(n, F32)] * 2)
 
     def opacity(self, a, r):
         a, r = np.broadcast_arrays(np.asarray(a, F32), np.asarray(r, F32))
@@ -942,3 +948,26 @@ def test_exp_expm1_log1p_edge_cases(probe):
             else:
                 assert abs(float(gi) - float(wi)) <= 2.0 * float(np.spacing(np.abs(wi))), \
                     (name, xi, gi, wi)
+
+
+def test_exp_and_expm1_for_x_at_most_zero(probe):
+    """exp_neg and expm1_neg, which the composite calls with -tau (tau >= 0 or
+    inf), give exp's and expm1's bits for every x <= 0 (their sign of zero
+    too), and so are within 2 ulps of float64 there."""
+    rng = np.random.default_rng(11)
+    tiny = np.finfo(F32).smallest_subnormal
+    x = np.unique(np.concatenate([
+        -np.geomspace(1e-30, 120.0, 20000), -rng.uniform(0.0, 120.0, 20000),
+        np.arange(-120, 0, 0.125), [0.0, -0.0, -np.inf, -tiny, -1e-40, -17.3286800,
+                                    -17.33, -103.972084, -104.0, -87.0, -3e38]]).astype(F32))
+    x = np.concatenate([x, np.array([-0.0], F32)])
+    e, em1, _ = probe.math(x)
+    en, em1n = probe.math_neg(x)
+    assert np.array_equal(en.view(np.uint32), e.view(np.uint32))
+    assert np.array_equal(em1n.view(np.uint32), em1.view(np.uint32))
+    xd = x.astype(np.float64)
+    fin = np.isfinite(xd)                    # subnormal results too (_ulps' spacing)
+    assert _ulps(en[fin], np.exp(xd[fin])).max() <= 2.0
+    assert _ulps(em1n[fin], np.expm1(xd[fin])).max() <= 2.0
+    assert en[x == -np.inf][0] == 0.0 and em1n[x == -np.inf][0] == -1.0
+

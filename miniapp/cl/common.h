@@ -106,25 +106,43 @@ inline float exp_reduce(float x, float *r)
     return n;
 }
 
-inline float m_exp(float x)
+/* m_exp and m_expm1 without their cases above 0 (NaN, overflow, and
+ * m_expm1's e^x above 2^24 through m_exp): the same operations and values
+ * for x <= 0 or -inf, where the kernels call them (a ray's transmittance
+ * exp(-tau), a sample's opacity -expm1(-tau_k), tau >= 0), since a
+ * vectorised loop evaluates every case each sample, m_expm1's through
+ * m_exp a second polynomial (render_lanes' exact path 1.05-1.06x,
+ * docs/performance.md 2). */
+inline float m_exp_neg(float x)
 {
-    if (!(x == x)) return x;                     /* NaN */
-    if (x > 88.7228390f) return INFINITY;
     if (x < -103.972084f) return 0.0f;
     float r, n = exp_reduce(x, &r);
     return exp2i_mul(expm1_reduced(r) + 1.0f, (int)n);
 }
 
-inline float m_expm1(float x)
+inline float m_expm1_neg(float x)
 {
-    if (!(x == x) || x == 0.0f) return x;        /* NaN, +-0 */
-    if (x > 16.6355324f) return m_exp(x);        /* e^x >= 2^24: the 1 is below an ulp */
+    if (x == 0.0f) return x;                     /* +-0 */
     if (x < -17.3286800f) return -1.0f;          /* e^x < 2^-25: -1 to the float */
     float r, n = exp_reduce(x, &r);
     float q = expm1_reduced(r);
     if (n == 0.0f) return q;
     float t = exp2i_mul(1.0f, (int)n);           /* 2^n, exact */
     return t * q + (t - 1.0f);                   /* 2^n (e^r - 1) + (2^n - 1) */
+}
+
+inline float m_exp(float x)
+{
+    if (!(x == x)) return x;                     /* NaN */
+    if (x > 88.7228390f) return INFINITY;
+    return m_exp_neg(x);
+}
+
+inline float m_expm1(float x)
+{
+    if (!(x == x)) return x;                     /* NaN */
+    if (x > 16.6355324f) return m_exp(x);        /* e^x >= 2^24: the 1 is below an ulp */
+    return m_expm1_neg(x);
 }
 
 /* log(1 + f) + e ln2 for f = m - 1, m in [sqrt(1/2), sqrt(2)) (Cephes logf's
@@ -174,6 +192,11 @@ inline float m_log1p(float x)
 #define exp(X_) m_exp(X_)
 #define expm1(X_) m_expm1(X_)
 #define log1p(X_) m_log1p(X_)
+#define exp_neg(X_) m_exp_neg(X_)
+#define expm1_neg(X_) m_expm1_neg(X_)
+#else
+#define exp_neg(X_) exp(X_)
+#define expm1_neg(X_) expm1(X_)
 #endif
 
 /* Eight consecutive floats from a float-aligned address: an unaligned
@@ -622,15 +645,15 @@ inline float4 ray_acc_result(const ray_acc_t *a)
  * once the ray may stop (early termination, ERT_TAU). */
 inline int ray_acc_add(ray_acc_t *a, float tk, float3 rgb)
 {
-    float ak = -expm1(-tk);                  /* a'_k, MODEL.md 2 */
-    a->C += exp(-a->tau) * ak * rgb;         /* (1 - A) a'_k c_k, MODEL.md 3 */
+    float ak = -expm1_neg(-tk);              /* a'_k, MODEL.md 2 */
+    a->C += exp_neg(-a->tau) * ak * rgb;     /* (1 - A) a'_k c_k, MODEL.md 3 */
     kahan_add(&a->tau, &a->comp, tk);
     return a->tau > ERT_TAU;
 }
 
 inline float4 ray_acc_result(const ray_acc_t *a)
 {
-    return (float4)(a->C, -expm1(-a->tau));
+    return (float4)(a->C, -expm1_neg(-a->tau));
 }
 #endif
 

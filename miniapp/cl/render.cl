@@ -172,8 +172,8 @@ __kernel void render(RENDER_PARAMS)
             float S = 0.0f;
             for (int l = 0; l < nlights; ++l) {
                 light_t light = lights[l];
-                S += light.intensity * exp(-light_depth_skip(whole, &w, &wsk, tf_pts, &tf,
-                                                             &light, p));
+                S += light.intensity * exp_neg(-light_depth_skip(whole, &w, &wsk, tf_pts, &tf,
+                                                                 &light, p));
             }
             rgb *= cam.ambient + (1.0f - cam.ambient) * S;
 #elif SHADING == 3
@@ -415,7 +415,7 @@ __kernel void render_lanes(RENDER_PARAMS)
 #pragma clang loop unroll(disable) vectorize(enable)
                 for (int q = 0; q < LANES_W; ++q) {      /* vectorised, as render_spans' */
                     float tk = view_step(aq[q], cam.r_view);    /* optical depth, MODEL.md 2 */
-                    wq[q] = exp(-tq[q]) * -expm1(-tk);         /* exp(-tau) a'_k */
+                    wq[q] = exp_neg(-tq[q]) * -expm1_neg(-tk); /* exp(-tau) a'_k */
                     kahan_lane(&tq[q], &cq[q], tk, on[q]);
                 }
                 floatL w = lanes_loadf(wq);
@@ -439,7 +439,7 @@ __kernel void render_lanes(RENDER_PARAMS)
     lanes_store(1.0f - T, res[3]);
 #else
     lanes_store(tau, res[3]);
-    for (int r = 0; r < LANES_W; ++r) res[3][r] = -expm1(-res[3][r]);   /* ray_acc_result */
+    for (int r = 0; r < LANES_W; ++r) res[3][r] = -expm1_neg(-res[3][r]);   /* ray_acc_result */
 #endif
     for (int r = 0; r < LANES_W; ++r) {
         int2 q = lanes_pixel(qx, qy, r);
@@ -568,7 +568,7 @@ __kernel void render_spans(RENDER_PARAMS)
 #ifndef TF_TABLE
             for (int q = 0; q < SPAN; ++q) {     /* vectorised */
                 tk[q] = view_step(ca[q], cam.r_view);   /* optical depth, MODEL.md 2 */
-                ak[q] = -expm1(-tk[q]);                  /* a'_k */
+                ak[q] = -expm1_neg(-tk[q]);              /* a'_k */
             }
 #endif
 #if SHADING == 3
@@ -595,7 +595,7 @@ __kernel void render_spans(RENDER_PARAMS)
                         cr[q] = c.x; cg[q] = c.y; cb[q] = c.z; ca[q] = c.w;
 #ifndef TF_TABLE
                         tk[q] = view_step(c.w, cam.r_view);
-                        ak[q] = -expm1(-tk[q]);
+                        ak[q] = -expm1_neg(-tk[q]);
 #endif
                     }
                 }
@@ -678,7 +678,7 @@ __kernel void render_spans(RENDER_PARAMS)
             }
             float w[SPAN];
             for (int q = 0; q < SPAN; ++q)       /* vectorised */
-                w[q] = exp(-front[q]) * ak[q];
+                w[q] = exp_neg(-front[q]) * ak[q];
             for (int q = 0; q < stop; ++q) acc.C += w[q] * span_rgb(q);
 #ifdef COUNT_SAMPLES
             nsamp += stop;

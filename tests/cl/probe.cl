@@ -138,3 +138,12 @@ __kernel void p_math(__global const float *x, __global float *e, __global float 
     em1[i] = expm1(x[i]);
     l1p[i] = log1p(x[i]);
 }
+
+/* exp_neg and expm1_neg (common.h: exp and expm1 for x <= 0, as the
+ * composite calls them). */
+__kernel void p_math_neg(__global const float *x, __global float *e, __global float *em1)
+{
+    int i = get_global_id(0);
+    e[i] = exp_neg(x[i]);
+    em1[i] = expm1_neg(x[i]);
+}
