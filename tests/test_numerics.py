@@ -970,4 +970,3 @@ def test_exp_and_expm1_for_x_at_most_zero(probe):
     assert _ulps(en[fin], np.exp(xd[fin])).max() <= 2.0
     assert _ulps(em1n[fin], np.expm1(xd[fin])).max() <= 2.0
     assert en[x == -np.inf][0] == 0.0 and em1n[x == -np.inf][0] == -1.0
-

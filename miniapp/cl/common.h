@@ -111,7 +111,7 @@ inline float exp_reduce(float x, float *r)
  * for x <= 0 or -inf, where the kernels call them (a ray's transmittance
  * exp(-tau), a sample's opacity -expm1(-tau_k), tau >= 0), since a
  * vectorised loop evaluates every case each sample, m_expm1's through
- * m_exp a second polynomial (render_lanes' exact path 1.05-1.06x,
+ * m_exp a second polynomial (render_lanes' exact path 1.04-1.06x,
  * docs/performance.md 2). */
 inline float m_exp_neg(float x)
 {
