@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 import reference as ref
+from miniapp.kernels import lanes_defines
 from blocks import OneBlock, blocks_of, whole_block
 from test_render import POINTS, SPARSE_POINTS, blob_volume, scene_for
 
@@ -103,6 +104,25 @@ def test_lanes_equal_one_ray_to_the_bit(device, kind, shading, skip_empty):
     _assert_same(out, same_samples=True if not skip_empty else None)
     img = out[kind[0]][0]
     assert img[..., 3].max() > 0.3
+
+
+@pytest.mark.parametrize("width", ["lanes", "lanes4"])
+@pytest.mark.parametrize("shading", ["none", "shadow", "phong"])
+def test_lanes_loads_by_value_equal_one_ray(device, monkeypatch, width, shading):
+    """render_lanes built with PAIRS=0 (each cell corner by its own load and
+    insert, as before cells_pair and cells_row_ends; the A/B build of
+    docs/performance.md 2 and the path of a compiler other than clang): the
+    one-ray kernel's bits, as the default build's."""
+    import miniapp.render as render
+    monkeypatch.setattr(render, "lanes_defines", lambda w: {**lanes_defines(w), "PAIRS": 0})
+    vol = blob_volume((34, 30, 36), seed=7)
+    c = [0.5 * (n - 1) for n in vol.shape[::-1]]
+    sc = scene_for(shading, look_at=c, width=39, height=33,
+                   position=(c[0] + 60, c[1] + 40, c[2] + 70), light=(c[0] - 40, c[1] + 50, c[2]),
+                   resolution=(10, 10, 10))
+    out = _both(device, sc, whole_block(vol), (width, 0))
+    _assert_same(out)
+    assert out[width][0][..., 3].max() > 0.3
 
 
 @pytest.mark.parametrize("kind", [k for k in KINDS if k[0].startswith("lanes")],
