@@ -60,6 +60,29 @@ PSNR_MIN = 100.0
 MAX_ABS = 2e-5
 
 
+@pytest.mark.parametrize("kernel", ["ray", "auto"])
+@pytest.mark.parametrize("shading", ["none", "exact", "shadow", "phong"])
+def test_library_math_build_matches_reference(device, monkeypatch, shading, kernel):
+    """Every kernel built with LIBRARY_MATH=1: OpenCL's own exp, expm1 and
+    log1p, as on a GPU, where cl/common.h's exp_neg and expm1_neg are the
+    library's exp and expm1 (the one-ray kernel is a GPU's; auto is the
+    lanes here).  The float64 model's image, as the default build's."""
+    build = device.kernel
+    monkeypatch.setattr(device, "kernel", lambda source, name, defines=None:
+                        build(source, name, {**(defines or {}), "LIBRARY_MATH": 1}))
+    vol = blob_volume()
+    sc = scene_for(shading)
+    sc = dataclasses.replace(sc, render=dataclasses.replace(sc.render, kernel=kernel))
+    img, r = kernel_render(device, sc, vol)
+    assert any(("LIBRARY_MATH", 1) in opts and src == "render.cl"
+               for src, opts in device._programs)         # the library's build rendered
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    m = ref.metrics(img, want)
+    assert want[..., 3].max() > 0.3, "the scene must show something"
+    assert m["psnr"] >= PSNR_MIN, m
+    assert np.abs(img - want).max() <= MAX_ABS, m
+
+
 @pytest.mark.parametrize("shading", ["none", "exact", "shadow", "phong"])
 def test_modes_match_reference(device, shading):
     vol = blob_volume()

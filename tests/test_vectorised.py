@@ -13,7 +13,11 @@ Fewer means a loop fell back to scalar code: find it with perf annotate
 or objdump of the kernel in POCL_CACHE_DIR (packed instructions missing).
 render_lanes' table builds are written in vector types (floatL) and have
 no such loop; its phong loops are vectorised before this compilation (by
-the program's build) and are not counted here."""
+the program's build) and are not counted there: every loop marked
+`#pragma clang loop vectorize(enable)`, those among them, is held instead
+to clang's build log, where it warns "loop not vectorized" for each such
+loop that it could not vectorise (as it does for all of them in a
+LIBRARY_MATH=1 build, whose library calls stop the vectoriser)."""
 
 from __future__ import annotations
 
@@ -62,21 +66,29 @@ def vectorised_per_compile(remarks: str) -> list[tuple[str, int]]:
     return out
 
 
-def test_cpu_kernels_loops_vectorise(tmp_path, device):
+@pytest.fixture(scope="module")
+def job(tmp_path_factory, device):
+    """vectorised_job.py's JSON and PoCL's remarks (its stdout), one run for
+    the module's tests."""
     if "portable computing language" not in device.device.platform.name.lower():
         pytest.skip("the remarks are PoCL's (POCL_VECTORIZER_REMARKS); this device is "
                     f"{device.device.platform.name}")
-    cache = tmp_path / "pocl-cache"
+    tmp = tmp_path_factory.mktemp("vectorised")
+    cache = tmp / "pocl-cache"
     cache.mkdir()
-    out = tmp_path / "built.json"
+    out = tmp / "built.json"
     env = {**os.environ, "POCL_CACHE_DIR": str(cache), "POCL_VECTORIZER_REMARKS": "1"}
     run = subprocess.run([sys.executable, str(ROOT / "tests" / "vectorised_job.py"),
                           str(ROOT / "inputs" / "default.toml"), str(out)],
                          check=True, timeout=600, env=env, capture_output=True, text=True)
-    job = json.loads(out.read_text())
+    return json.loads(out.read_text()), run.stdout
+
+
+def test_cpu_kernels_loops_vectorise(job):
+    job, remarks = job
     built = job["built"]
     names = {name for _, name in built}
-    compiles = [c for c in vectorised_per_compile(run.stdout) if c[0] in names]
+    compiles = [c for c in vectorised_per_compile(remarks) if c[0] in names]
     assert compiles, "PoCL printed no remarks with POCL_VECTORIZER_REMARKS=1"
     assert [k for k, _ in compiles] == [name for _, name in built], (compiles, built)
     counts = {label: n for (label, _), (_, n) in zip(built, compiles)}
@@ -85,3 +97,18 @@ def test_cpu_kernels_loops_vectorise(tmp_path, device):
     low = {label: (counts[label], want) for label, want in floor.items() if counts[label] < want}
     assert not low, (f"loops fell back to scalar code, (vectorised, expected) per "
                      f"configuration: {low}; all: {counts}")
+
+
+def test_loops_marked_vectorize_enable_vectorise_at_the_build(job):
+    """No program that a CPU device builds (every configuration of the job:
+    render_lanes' phong loops among them) has a loop marked vectorize(enable)
+    left scalar: clang's build log has no "loop not vectorized" warning."""
+    job, _ = job
+    logs = job["logs"]
+    sources = {source for source, _, _ in logs}
+    assert {"render.cl", "shadow_local.cl", "shadow_sweep.cl"} <= sources, sources
+    scalar = [(source, " ".join(f"{k}={v}" for k, v in opts),
+               sorted(set(re.findall(r"warning: [^:\s]+:(\d+):\d+: loop not vectorized", log))))
+              for source, opts, log in logs if "loop not vectorized" in log]
+    assert not scalar, (f"loops left scalar (program, defines, lines of the program's text, "
+                        f"common.h inlined): {scalar}")

@@ -6,7 +6,8 @@ table), so that
 PoCL compiles each once, in this order, and prints LLVM's optimisation
 remarks.  Writes the configurations' labels and kernel names in build order
 as JSON, with the device's platform and device versions (its LLVM and
-target); tests/test_vectorised.py reads the remarks beside them.
+target) and every program's build log; tests/test_vectorised.py reads the
+remarks beside them.
 
     python tests/vectorised_job.py SCENE.toml OUT.json
 """
@@ -62,9 +63,15 @@ def main(argv=None) -> int:
                 sc = replace(scene, render=replace(scene.render, kernel=kernel))
                 r = make_renderer(dev, db, sc, shadow=shadow, lights=lights)   # warms
                 built.append([f"{kernel}-{mode}-{tf}", r.kernel_name])
+    # each program's build log: clang's warnings there name every loop marked
+    # vectorize(enable) that it could not vectorise when the program was built
+    import pyopencl as cl
+    logs = [[source, [list(o) for o in opts],
+             prg.get_build_info(dev.device, cl.program_build_info.LOG)]
+            for (source, opts), prg in dev._programs.items()]
     with open(out, "w") as f:   # and the device that compiled them (its LLVM, its target)
         json.dump({"platform": dev.device.platform.version, "device": dev.device.version,
-                   "built": built}, f)
+                   "built": built, "logs": logs}, f)
     return 0
 
 
