@@ -60,6 +60,8 @@ PSNR_MIN = 100.0
 MAX_ABS = 2e-5
 
 
+# the library's calls stop the vectoriser: clang warns of it in the build log
+@pytest.mark.filterwarnings("ignore::pyopencl.CompilerWarning")
 @pytest.mark.parametrize("kernel", ["ray", "auto"])
 @pytest.mark.parametrize("shading", ["none", "exact", "shadow", "phong"])
 def test_library_math_build_matches_reference(device, monkeypatch, shading, kernel):
