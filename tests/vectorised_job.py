@@ -23,6 +23,7 @@ def main(argv=None) -> int:
     scene_path, out = argv[0], argv[1]
     from dataclasses import replace
 
+    import pyopencl as cl
     from mpi4py import MPI
     from miniapp.decomposition import decompose
     from miniapp.device import open_device
@@ -65,7 +66,6 @@ def main(argv=None) -> int:
                 built.append([f"{kernel}-{mode}-{tf}", r.kernel_name])
     # each program's build log: clang's warnings there name every loop marked
     # vectorize(enable) that it could not vectorise when the program was built
-    import pyopencl as cl
     logs = [[source, [list(o) for o in opts],
              prg.get_build_info(dev.device, cl.program_build_info.LOG)]
             for (source, opts), prg in dev._programs.items()]
