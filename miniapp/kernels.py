@@ -99,6 +99,20 @@ def grid_struct(res, lo, hi) -> np.ndarray:
     return pack(GRID_T, res=i4(res), lo=f4(lo), hi=f4(hi))
 
 
+SPECULAR_POWER_MAX = 128    # cl/common.h's: the largest shininess taken by repeated squaring
+
+
+def phong_defines(shininess: float) -> dict:
+    """The build define of `phong`'s specular power: SPECULAR_POWER = s for
+    an integer shininess 0 <= s <= SPECULAR_POWER_MAX (x^s by repeated
+    squaring, cl/common.h pown_squaring: more accurate than exp(s log x) and
+    cheaper); none otherwise (a shininess that is not an integer, or above
+    it, where exp(s log x) is the more accurate)."""
+    if float(shininess).is_integer() and 0 <= shininess <= SPECULAR_POWER_MAX:
+        return {"SPECULAR_POWER": int(shininess)}
+    return {}
+
+
 def phong_struct(diffuse: float, specular: float, shininess: float, spacing) -> np.ndarray:
     """phong_t: the coefficients, and the volume's spacing (x, y, z), which
     the gradient's central differences divide by (cl/common.h vertex_diff)."""

@@ -19,7 +19,11 @@ common.h's own exp(s log x) on a CPU): the phong images only, at most
 shadow lookup's grid index as one multiply per axis by (res - 1) / (hi -
 lo) instead of a division (cl/common.h shadow_lookup, 5 % of the shadow
 render): the shadow images only, at most 4.8e-7 (1 and 4 ranks), the grids
-to the bit.
+to the bit; and for phong's specular power by repeated squaring where the
+shininess is an integer (cl/common.h pown_squaring, the default 20): the
+phong images only, at most 6.0e-8 (1 and 4 ranks), every other image and
+grid to the bit.  The files before that were made on an Intel Xeon
+(rocketlake), these on an AMD EPYC (znver3).
 
 Bit identity is a property of one device's arithmetic: on the device that made
 the files (recorded in them) the test asks for equality to the bit; on another

@@ -66,7 +66,7 @@ def _report():
 class Probe:
     NAMES = ("p_opacity", "p_accumulate", "p_accumulate_seq", "p_clip", "p_owns",
              "p_view_samples", "p_shadow_vertex", "p_sample", "p_tf", "p_light", "p_math",
-             "p_math_neg")
+             "p_math_neg", "p_pown")
 
     def __init__(self, dev):
         src = PROBE.read_text()
@@ -99,6 +99,10 @@ class Probe:
         x = np.ascontiguousarray(x, F32).ravel()
         n = x.size
         return self.call("p_math_neg", (n,), [self.inp(x)], [(n, F32)] * 2)
+
+    def pown(self, x, n):
+        x = np.ascontiguousarray(x, F32).ravel()
+        return self.call("p_pown", (x.size,), [self.inp(x), np.int32(n)], [(x.size, F32)])[0]
 
     def opacity(self, a, r):
         a, r = np.broadcast_arrays(np.asarray(a, F32), np.asarray(r, F32))
@@ -970,3 +974,29 @@ def test_exp_and_expm1_for_x_at_most_zero(probe):
     assert _ulps(en[fin], np.exp(xd[fin])).max() <= 2.0
     assert _ulps(em1n[fin], np.expm1(xd[fin])).max() <= 2.0
     assert en[x == -np.inf][0] == 0.0 and em1n[x == -np.inf][0] == -1.0
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 3, 5, 20, 37, 100, 128, 255])
+def test_specular_power_by_squaring_within_its_bound(probe, n):
+    """pown_squaring, phong's x^s for an integer shininess s (render.cl
+    specular_power): within (n - 1) u of float64 x^n over [0, 1] (its
+    bound: each squaring doubles the error before it), at most 1 u for
+    n <= 2; exact at 0 and 1; 0^0 = 1; NaN stays NaN for n > 0 (NaN^0 = 1,
+    as pow).  Results below the
+    smallest normal float are allowed that float's spacing (a device may
+    flush subnormals)."""
+    rng = np.random.default_rng(n)
+    x = np.concatenate([rng.uniform(0.0, 1.0, 50000), 1.0 - np.geomspace(1e-7, 0.5, 5000),
+                        np.geomspace(1e-30, 1.0, 5000), [0.0, 1.0, 0.5, np.nan]]).astype(F32)
+    got = probe.pown(x, n).astype(np.float64)
+    xd = x.astype(np.float64)
+    want = xd ** n
+    fin = np.isfinite(xd)
+    tiny = np.finfo(F32).tiny
+    err = np.abs(got[fin] - want[fin])
+    bound = max(n - 1, 1) * U * want[fin] + np.where(want[fin] < tiny, tiny, 0.0)
+    measured(f"pown_squaring_rel_err_n{n}", (err / np.maximum(want[fin], tiny) / U).max())
+    assert (err <= bound).all(), (n, float((err / np.maximum(want[fin], tiny) / U).max()))
+    assert (got[~fin] == 1.0).all() if n == 0 else np.isnan(got[~fin]).all()
+    assert got[x == 1.0][0] == 1.0
+    assert got[x == 0.0][0] == (1.0 if n == 0 else 0.0)

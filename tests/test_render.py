@@ -98,6 +98,28 @@ def test_modes_match_reference(device, shading):
     assert np.isfinite(img).all()
 
 
+@pytest.mark.parametrize("kernel", ["ray", "auto"])
+@pytest.mark.parametrize("shininess", [0.0, 1.0, 7.0, 20.0, 128.0, 129.0, 12.5])
+def test_phong_specular_power_matches_reference(device, kernel, shininess):
+    """phong.shininess an integer of at most 128: the specular power by
+    repeated squaring (kernels.phong_defines, built with SPECULAR_POWER);
+    above 128 or not an integer: by exp and log.  Each the float64 model's
+    image, with a strong specular term so that the power shows."""
+    from miniapp.kernels import phong_defines
+    vol = blob_volume()
+    sc = scene_for("phong", shininess=shininess, specular=0.9, diffuse=0.3)
+    sc = dataclasses.replace(sc, render=dataclasses.replace(sc.render, kernel=kernel))
+    img, r = kernel_render(device, sc, vol)
+    squaring = float(shininess).is_integer() and shininess <= 128
+    assert phong_defines(shininess) == ({"SPECULAR_POWER": int(shininess)} if squaring else {})
+    assert (r.renderer.defines.get("SPECULAR_POWER") == int(shininess)) == squaring
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    m = ref.metrics(img, want)
+    assert want[..., 3].max() > 0.3, "the scene must show something"
+    assert m["psnr"] >= PSNR_MIN, m
+    assert np.abs(img - want).max() <= MAX_ABS, m
+
+
 @pytest.mark.parametrize("shading", ["none", "shadow", "phong"])
 def test_modes_match_reference_anisotropic_spacing(device, shading):
     """Non-unit origin and spacing, unit distance defaulting to min(spacing)."""

@@ -199,6 +199,27 @@ inline float m_log1p(float x)
 #define expm1_neg(X_) expm1(X_)
 #endif
 
+/* x^n for an integer 0 <= n < 256 by repeated squaring, n's bits from the
+ * lowest: MODEL.md 5's specular power where the shininess is an integer of
+ * at most 128 (kernels.phong_defines, render.cl specular_power).  A loop of
+ * fixed length, so that with n a build constant (there) it unrolls into
+ * floor(log2 n) squarings and popcount(n) - 1 multiplies, five for 20, and
+ * the loop around it still vectorises (a loop while n > 0 has no trip count
+ * the compiler can see: phong 1.6x slower).  Relative error at most (n - 1) u
+ * (each squaring doubles the error before it), below float exp(n log x)'s
+ * for n <= 100 (docs/numerics.md 6); 0^0 = 1, 0^n = 0, NaN^n NaN for n > 0
+ * and 1 for n = 0 (as pow). */
+inline float pown_squaring(float x, int n)
+{
+    float r = 1.0f, b = x;
+#pragma unroll
+    for (int i = 0; i < 8; ++i) {
+        r = (n >> i) & 1 ? r * b : r;
+        b = b * b;
+    }
+    return r;
+}
+
 /* Eight consecutive floats from a float-aligned address: an unaligned
  * vector load with clang (vload8 may be a call), else vload8. */
 #if defined(__clang__)

@@ -26,14 +26,20 @@
 #endif
 
 #if SHADING == 3
-/* x^s for x >= 0 (MODEL.md 5's specular term) as exp2(s log2 x), or on a
- * CPU target as common.h's own exp(s log x) (inlined, so render_spans
+/* x^s for x >= 0 (MODEL.md 5's specular term).  Built with SPECULAR_POWER
+ * (the scene's shininess s, an integer of at most 128:
+ * kernels.phong_defines) by repeated squaring, common.h pown_squaring:
+ * within (s - 1) u of x^s, and phong's render 1.1x faster than by exp and
+ * log (docs/performance.md 2).  Otherwise as exp2(s log2 x), or on a CPU
+ * target as common.h's own exp(s log x) (inlined, so render_spans
  * vectorises it): within an ulp or two of pow (measured 1.2e-7 on the
  * images), half its cost on PoCL, where pow was half of phong's render
- * time; 0^s = 0 for s > 0, 0^0 = 1. */
+ * time.  0^s = 0 for s > 0, 0^0 = 1. */
 inline float specular_power(float x, float s)
 {
-#ifdef OWN_MATH
+#if defined(SPECULAR_POWER)
+    return pown_squaring(x, SPECULAR_POWER);
+#elif defined(OWN_MATH)
     return x > 0.0f ? m_exp(s * m_log_pos(x)) : (s == 0.0f ? 1.0f : 0.0f);
 #else
     return x > 0.0f ? exp2(s * log2(x)) : (s == 0.0f ? 1.0f : 0.0f);

@@ -15,8 +15,8 @@ import pyopencl as cl
 from ..device import Device
 from ..device_block import DeviceBlock, tf_table
 from ..errors import DeviceError
-from ..kernels import (LANES_W, camera_struct, lanes_defines, lanes_items, phong_struct,
-                       scene_defines, tf_points_define)
+from ..kernels import (LANES_W, camera_struct, lanes_defines, lanes_items, phong_defines,
+                       phong_struct, scene_defines, tf_points_define)
 from ..registry import LANES_SHADING, SPANS_SHADING
 from ..tuning import remembered_kernel
 from ..scene import Camera, Scene
@@ -86,7 +86,7 @@ class Renderer:
         # render.termination (ERT_TAU), transfer_function.table (TF_TABLE),
         # on a CPU the light marches in spans (kernels.span_defines).
         self.defines = {"SHADING": SHADING_CODES[self.shading],
-                        **scene_defines(scene, dev.device)}
+                        **scene_defines(scene, dev.device), **self.mode_defines(scene)}
         self.kind = render_kernel(scene, dev.device, int(np.prod(db.block.held)),
                                   remembered_kernel(dev, self.shading))
         self.lanes = self.kind == "lanes"
@@ -104,6 +104,10 @@ class Renderer:
         self.view_table = (dev.buffer(tf_table(scene.transfer_function.points, n_table,
                                                float(db.ratio(scene.render.step))))
                            if n_table else None)
+
+    def mode_defines(self, scene: Scene) -> dict:
+        """The build defines of this mode's own options (none here)."""
+        return {}
 
     def _args(self, camera, out) -> list:
         """The kernel's arguments: the block's, the camera, the view table
@@ -211,6 +215,10 @@ class PhongRenderer(Renderer):
         # (cl/common.h gradient_at): no gradient volume to build or hold.
         ph = scene.phong
         self.phong_t = phong_struct(ph.diffuse, ph.specular, ph.shininess, db.block.spacing)
+
+    def mode_defines(self, scene: Scene) -> dict:
+        """phong.shininess, an integer: SPECULAR_POWER (kernels.phong_defines)."""
+        return phong_defines(scene.phong.shininess)
 
     def mode_args(self) -> list:
         return [*self.lights.args, self.phong_t]

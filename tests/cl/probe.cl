@@ -147,3 +147,11 @@ __kernel void p_math_neg(__global const float *x, __global float *e, __global fl
     e[i] = exp_neg(x[i]);
     em1[i] = expm1_neg(x[i]);
 }
+
+/* pown_squaring (common.h: the specular power for an integer shininess,
+ * n a build constant in the kernels, the same operations). */
+__kernel void p_pown(__global const float *x, int n, __global float *y)
+{
+    int i = get_global_id(0);
+    y[i] = pown_squaring(x[i], n);
+}

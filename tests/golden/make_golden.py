@@ -11,7 +11,9 @@ common.h's own exp, expm1 and log1p on a CPU (<= 1.2e-7), and for phong's
 vector arithmetic over scalars with the specular power as common.h's own
 exp(s log x) on a CPU (render_spans; phong images only, <= 5.4e-7;
 tests/test_golden.py), and for the shadow lookup's grid index as a multiply
-by (res - 1) / (hi - lo) (shadow images only, <= 4.8e-7).  Rerun this only for a change
+by (res - 1) / (hi - lo) (shadow images only, <= 4.8e-7), and for the
+specular power by repeated squaring for an integer shininess (phong images
+only, <= 6.0e-8).  Rerun this only for a change
 that is meant to change images, and say so in the commit.
 """
 
