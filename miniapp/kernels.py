@@ -99,7 +99,8 @@ def grid_struct(res, lo, hi) -> np.ndarray:
     return pack(GRID_T, res=i4(res), lo=f4(lo), hi=f4(hi))
 
 
-SPECULAR_POWER_MAX = 128    # cl/common.h's: the largest shininess taken by repeated squaring
+SPECULAR_POWER_MAX = 128    # the largest shininess taken by repeated squaring (cl/common.h
+                            # pown_squaring takes n < 256; above ~100 exp(s log x) is the more accurate)
 
 
 def phong_defines(shininess: float) -> dict:

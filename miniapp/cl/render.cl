@@ -29,8 +29,8 @@
 /* x^s for x >= 0 (MODEL.md 5's specular term).  Built with SPECULAR_POWER
  * (the scene's shininess s, an integer of at most 128:
  * kernels.phong_defines) by repeated squaring, common.h pown_squaring:
- * within (s - 1) u of x^s, and phong's render 1.1x faster than by exp and
- * log (docs/performance.md 2).  Otherwise as exp2(s log2 x), or on a CPU
+ * within (s - 1) u of x^s, and render_lanes' phong 1.13x faster than by
+ * exp and log (docs/performance.md 2).  Otherwise as exp2(s log2 x), or on a CPU
  * target as common.h's own exp(s log x) (inlined, so render_spans
  * vectorises it): within an ulp or two of pow (measured 1.2e-7 on the
  * images), half its cost on PoCL, where pow was half of phong's render
