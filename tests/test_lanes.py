@@ -107,6 +107,28 @@ def test_lanes_equal_one_ray_to_the_bit(device, kind, shading, skip_empty):
 
 
 @pytest.mark.parametrize("width", ["lanes", "lanes4"])
+@pytest.mark.parametrize("shading", ["none", "phong"])
+def test_lanes_exact_function_step_at_its_transparent_start(device, width, shading):
+    """The lanes skip the exact function's lookup where every active lane's
+    u is below its transparent start (cl/common.h span_tf_clear_below); here
+    the function steps from opacity 0 to 0.6 at that very u, and plateaus of
+    the volume hold exactly that value, so a skip at u equal to the start
+    would drop them: the lanes give the one-ray kernel's bits (with
+    span_tf_clear_below's `<` as `<=`, or its start one point too far, they
+    do not)."""
+    vol = blob_volume((34, 30, 36), seed=7)
+    vol = np.where(vol > 0.3, 0.5, vol)               # plateaus at 0.5 (exact in float32)
+    points = ((0.0, 0.0, 0.0, 0.0, 0.0), (0.5, 0.9, 0.5, 0.1, 0.0),
+              (0.5, 0.2, 0.8, 0.4, 0.6), (1.0, 1.0, 1.0, 1.0, 0.9))
+    c = [0.5 * (n - 1) for n in vol.shape[::-1]]
+    sc = scene_for(shading, points=points, look_at=c, width=39, height=33,
+                   position=(c[0] + 60, c[1] + 40, c[2] + 70), light=(c[0] - 40, c[1] + 50, c[2]))
+    out = _both(device, sc, whole_block(vol), (width, 0))
+    _assert_same(out)
+    assert out[width][0][..., 3].max() > 0.3, "the plateaus must show"
+
+
+@pytest.mark.parametrize("width", ["lanes", "lanes4"])
 @pytest.mark.parametrize("shading", ["none", "shadow", "phong"])
 def test_lanes_loads_by_value_equal_one_ray(device, monkeypatch, width, shading):
     """render_lanes built with PAIRS=0 (each cell corner by its own load and

@@ -1319,6 +1319,13 @@ inline intL jump_past_lanes(floatL te, floatL ie, float err, float step, float i
     return max(k + 1, select(n, n + 1, convert_floatL(n) * step < te - margin));
 }
 
+/* span_tf_u in lanes: each lane's u, by the same operations (so the same
+ * bits); 0 for NaN. */
+inline floatL lanes_tf_u(const tf_t *tf, floatL s)
+{
+    return select(clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f), (floatL)(0.0f), isnan(s));
+}
+
 #ifdef TF_TABLE
 /* tf_table_at, in lanes, as (r, g, b) and w; NaN values give 0.  Each
  * lane's two 16-byte entries, then the channels lane by lane.  With clang
@@ -1351,7 +1358,7 @@ inline void tf_table_at_lanes(__constant const float *tab, const tf_t *tf, float
                               lanes3_t *rgb, floatL *w)
 {
     intL bad = isnan(s);
-    floatL u = select(clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f), (floatL)(0.0f), bad);
+    floatL u = lanes_tf_u(tf, s);
     floatL x = u * (float)(tf->n - 1);
     intL i = clamp(convert_intL(x), 0, tf->n - 2);
     floatL f = x - convert_floatL(i);
@@ -1582,6 +1589,20 @@ inline float span_tf_alpha(const float *P, const tf_t *tf, float s)
     float t = (u - ulo) / (uhi - ulo);
     return isnan(s) ? 0.0f : (u < P[0] ? P[4] : (P[5 * PLAST] <= u ? P[5 * PLAST + 4]
                                                                    : LERP(a0, a1, t)));
+}
+
+/* The exact function's transparent start: below the returned u, every
+ * point before it has opacity 0, so span_tf_lookup gives opacity 0 there
+ * (below the first point, its opacity; else a segment between two such
+ * points, which the lookup picks with ulo <= u < uhi).  It is the point
+ * before the first of non-zero opacity (strictly below it: a step there
+ * may start at the same u), -1 where the first point's opacity is not 0.
+ * render_lanes skips the lookup where every active lane's u is below it. */
+inline float span_tf_clear_below(const float *P)
+{
+    int j = 0;
+    while (j < TF_POINTS && !(P[5 * j + 4] > 0.0f)) ++j;
+    return j > 0 ? P[5 * (j - 1)] : -1.0f;
 }
 #endif
 

@@ -328,6 +328,7 @@ __kernel void render_lanes(RENDER_PARAMS)
     floatL tau = 0.0f, comp = 0.0f;              /* ray_acc_t's, per lane */
     float P[5 * TF_POINTS];                      /* the points, private: registers */
     span_tf_points(tf_pts, P);
+    float u_clear = span_tf_clear_below(P);      /* below it: opacity 0 */
 #endif
 #if SHADING == 1
     size_t n = (size_t)sgrid.res.x * sgrid.res.y * sgrid.res.z;
@@ -371,7 +372,14 @@ __kernel void render_lanes(RENDER_PARAMS)
 #ifdef TF_TABLE
             tf_table_at_lanes(VIEW_TABLE, &tf, val, &rgb, &a);
 #else
-            {                                    /* tf_lookup per lane (span_tf_lookup) */
+            /* Every active lane below the function's transparent start:
+             * opacity 0 there, so no lookup (the same samples cleared;
+             * none, shadow 1.025x on the 256^3 scene, docs/performance.md
+             * 2). */
+            if (lanes_all(~act | (lanes_tf_u(&tf, val) < u_clear))) {
+                rgb.x = 0.0f; rgb.y = 0.0f; rgb.z = 0.0f;
+                a = 0.0f;
+            } else {                             /* tf_lookup per lane (span_tf_lookup) */
                 float vq[LANES_W], rq[LANES_W], gq[LANES_W], bq[LANES_W], aq[LANES_W];
                 lanes_store(val, vq);
 #pragma clang loop unroll(disable) vectorize(enable)
