@@ -113,9 +113,9 @@ def test_lanes_exact_function_step_at_its_transparent_start(device, width, shadi
     u is below its transparent start (cl/common.h span_tf_clear_below); here
     the function steps from opacity 0 to 0.6 at that very u, and plateaus of
     the volume hold exactly that value, so a skip at u equal to the start
-    would drop them: the lanes give the one-ray kernel's bits (with
-    span_tf_clear_below's `<` as `<=`, or its start one point too far, they
-    do not)."""
+    would drop them: the lanes give the one-ray kernel's bits (with the
+    lanes' test `<` as `<=` they do not; with the start one point too far,
+    test_lanes_equal_one_ray_to_the_bit's exact cases fail)."""
     vol = blob_volume((34, 30, 36), seed=7)
     vol = np.where(vol > 0.3, 0.5, vol)               # plateaus at 0.5 (exact in float32)
     points = ((0.0, 0.0, 0.0, 0.0, 0.0), (0.5, 0.9, 0.5, 0.1, 0.0),

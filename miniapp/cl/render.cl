@@ -374,7 +374,7 @@ __kernel void render_lanes(RENDER_PARAMS)
 #else
             /* Every active lane below the function's transparent start:
              * opacity 0 there, so no lookup (the same samples cleared;
-             * none, shadow 1.025x on the 256^3 scene, docs/performance.md
+             * none, shadow 1.02x on the 256^3 scene, docs/performance.md
              * 2). */
             if (lanes_all(~act | (lanes_tf_u(&tf, val) < u_clear))) {
                 rgb.x = 0.0f; rgb.y = 0.0f; rgb.z = 0.0f;
