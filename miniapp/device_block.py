@@ -242,7 +242,8 @@ class DeviceBlock:
             mdim["w"] = OCC_SUPER | (OCC_BOX if cuts else 0)
             empty = 1.0 - float(occ.mean())
         return cls(block, vol, _volume_t(block), pts,
-                   tf_struct(n_table or len(tf.points), tf_range), levels,
+                   tf_struct(n_table or len(tf.points), tf_range, host if n_table else None),
+                   levels,
                    mdim, empty, unit, transparent,
                    tuple(map(tuple, tf.points)), tuple(tf_range), ranges)
 

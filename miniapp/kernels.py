@@ -15,7 +15,7 @@ VOLUME_T = np.dtype([("dim", ct.int4), ("off", ct.int4), ("own_lo", ct.int4),
                      ("own_hi", ct.int4), ("closed", ct.int4), ("origin", ct.float4),
                      ("inv_spacing", ct.float4)])
 TF_T = np.dtype([("smin", np.float32), ("inv_srange", np.float32), ("n", np.int32),
-                 ("pad", np.float32)])
+                 ("table_clear", np.float32)])
 CAMERA_T = np.dtype([("eye", ct.float4), ("forward", ct.float4), ("right", ct.float4),
                      ("up", ct.float4), ("tan_x", np.float32), ("tan_y", np.float32),
                      ("width", np.int32), ("height", np.int32), ("rect", ct.int4),
@@ -61,11 +61,28 @@ def volume_struct(held, off, own_lo, own_hi, closed, origin, spacing) -> np.ndar
                 inv_spacing=f4(1.0 / np.asarray(spacing, dtype=np.float64)))
 
 
-def tf_struct(n_points: int, tf_range) -> np.ndarray:
-    """tf_t: u = (s - smin) * inv_srange (MODEL.md 2)."""
+def tf_struct(n_points: int, tf_range, table: np.ndarray | None = None) -> np.ndarray:
+    """tf_t: u = (s - smin) * inv_srange (MODEL.md 2); n the points, or the
+    entries of `table` (tf_table's, flattened), and then its transparent
+    start (table_clear)."""
     smin, smax = tf_range
     inv = np.float32(1.0 / (smax - smin)) if smax > smin else np.float32(0.0)
-    return pack(TF_T, smin=np.float32(smin), inv_srange=inv, n=n_points)
+    return pack(TF_T, smin=np.float32(smin), inv_srange=inv, n=n_points,
+                table_clear=table_clear(table) if table is not None else np.float32(-1.0))
+
+
+def table_clear(table: np.ndarray) -> np.float32:
+    """A table's transparent start (cl/common.h lanes_tf_clear): m - 1, m
+    its first entry of opacity (w) above 0, so that a lookup at x = u (n -
+    1) < m - 1 reads two entries of opacity 0 (nothing to skip for m <= 1:
+    -1 where entry 0 is not transparent).  The light table's depths and
+    the view table's opacities are 0 at the same entries (where the opacity
+    is), or the view's also where a' underflows: the light table's start
+    serves both."""
+    w = np.asarray(table, dtype=np.float32).reshape(-1, 4)[:, 3]
+    opaque = np.flatnonzero(~(w <= 0.0))          # a NaN entry counts as opaque
+    m = int(opaque[0]) if opaque.size else len(w)
+    return np.float32(m - 1 if m >= 1 else -1.0)
 
 
 def first_corner(direction, lo, hi) -> np.ndarray:

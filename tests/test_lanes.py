@@ -106,16 +106,18 @@ def test_lanes_equal_one_ray_to_the_bit(device, kind, shading, skip_empty):
     assert img[..., 3].max() > 0.3
 
 
+@pytest.mark.parametrize("table", [0, 256], ids=["exact", "table"])
 @pytest.mark.parametrize("width", ["lanes", "lanes4"])
 @pytest.mark.parametrize("shading", ["none", "phong"])
-def test_lanes_exact_function_step_at_its_transparent_start(device, width, shading):
-    """The lanes skip the exact function's lookup where every active lane's
-    u is below its transparent start (cl/common.h span_tf_clear_below); here
-    the function steps from opacity 0 to 0.6 at that very u, and plateaus of
-    the volume hold exactly that value, so a skip at u equal to the start
-    would drop them: the lanes give the one-ray kernel's bits (with the
-    lanes' test `<` as `<=` they do not; with the start one point too far,
-    test_lanes_equal_one_ray_to_the_bit's exact cases fail)."""
+def test_lanes_step_at_the_transparent_start(device, width, shading, table):
+    """The lanes skip the transfer function's lookup where every active
+    lane's u is below its transparent start (cl/common.h lanes_tf_clear);
+    here the function steps from opacity 0 to 0.6 at that very u, and
+    plateaus of the volume hold exactly that value, so a skip at u equal to
+    the start would drop them: the lanes give the one-ray kernel's bits
+    (with the exact function's test `<` as `<=`, or the table's start one
+    entry too far, they do not; with the exact function's start one point
+    too far, test_lanes_equal_one_ray_to_the_bit's exact cases fail)."""
     vol = blob_volume((34, 30, 36), seed=7)
     vol = np.where(vol > 0.3, 0.5, vol)               # plateaus at 0.5 (exact in float32)
     points = ((0.0, 0.0, 0.0, 0.0, 0.0), (0.5, 0.9, 0.5, 0.1, 0.0),
@@ -123,9 +125,30 @@ def test_lanes_exact_function_step_at_its_transparent_start(device, width, shadi
     c = [0.5 * (n - 1) for n in vol.shape[::-1]]
     sc = scene_for(shading, points=points, look_at=c, width=39, height=33,
                    position=(c[0] + 60, c[1] + 40, c[2] + 70), light=(c[0] - 40, c[1] + 50, c[2]))
-    out = _both(device, sc, whole_block(vol), (width, 0))
+    out = _both(device, sc, whole_block(vol), (width, table))
     _assert_same(out)
     assert out[width][0][..., 3].max() > 0.3, "the plateaus must show"
+
+
+@pytest.mark.parametrize("points,n,want", [
+    (SPARSE_POINTS, 256, 114),           # opacity 0 up to u = 0.45: entry 115 (0.451) the first
+    (((0.0, 0, 0, 0, 0.0), (0.5, 0, 0, 0, 0.0), (0.5, 0, 0, 0, 0.6), (1.0, 0, 0, 0, 0.9)),
+     256, 127),                          # a jump at 0.5: entry 128 (0.502) the first
+    (((0.0, 0, 0, 0, 0.1), (1.0, 0, 0, 0, 0.9)), 64, -1),    # opaque from the start
+    (((0.0, 0, 0, 0, 0.0), (1.0, 0, 0, 0, 0.9)), 64, 0),     # opaque from entry 1: x < 0, none
+    (((0.0, 0, 0, 0, 0.0), (0.2, 0, 0, 0, 0.0), (1.0, 0, 0, 0, 0.9)), 11, 2),   # entry 3 (0.3)
+], ids=["sparse", "jump", "opaque", "ramp", "coarse"])
+def test_table_transparent_start(points, n, want):
+    """kernels.table_clear: m - 1 for the first entry m of opacity above 0
+    (a lookup at x < m - 1 reads two transparent entries), -1 where there is
+    nothing to skip; for the view table's opacities and the light table's
+    depths alike (both 0 exactly where the opacity is)."""
+    from miniapp.device_block import tf_table
+    from miniapp.kernels import table_clear, tf_struct
+    assert table_clear(tf_table(points, n)) == want
+    assert table_clear(tf_table(points, n, 0.5)) == want
+    assert tf_struct(n, (0.0, 1.0), tf_table(points, n))["table_clear"] == want
+    assert tf_struct(len(points), (0.0, 1.0))["table_clear"] == -1.0
 
 
 @pytest.mark.parametrize("width", ["lanes", "lanes4"])

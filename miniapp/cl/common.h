@@ -255,8 +255,9 @@ typedef struct {
 typedef struct {
     float smin;
     float inv_srange;   /* 1 / (smax - smin) */
-    int n;
-    float pad;
+    int n;              /* points, or TF_TABLE's entries */
+    float table_clear;  /* TF_TABLE: a lookup at x = u (n - 1) below it reads two
+                           entries of opacity 0 (kernels.table_clear; -1: none) */
 } tf_t;
 
 /* The kernels' other arguments, each a struct filled once on the host
@@ -1324,6 +1325,22 @@ inline intL jump_past_lanes(floatL te, floatL ie, float err, float step, float i
 inline floatL lanes_tf_u(const tf_t *tf, floatL s)
 {
     return select(clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f), (floatL)(0.0f), isnan(s));
+}
+
+/* 1 where every lane of `act` samples the transfer function below its
+ * transparent start, so that its lookup would give opacity 0 there: with
+ * the table, at x = u (n - 1) below tf->table_clear (tf_table_at_lanes' x:
+ * both entries it reads are of opacity 0); with the exact function, at u
+ * below u_clear (span_tf_clear_below).  render_lanes then skips the lookup
+ * (docs/performance.md 2). */
+inline int lanes_tf_clear(const tf_t *tf, floatL s, intL act, float u_clear)
+{
+    floatL u = lanes_tf_u(tf, s);
+#ifdef TF_TABLE
+    return lanes_all(~act | (u * (float)(tf->n - 1) < tf->table_clear));
+#else
+    return lanes_all(~act | (u < u_clear));
+#endif
 }
 
 #ifdef TF_TABLE

@@ -324,6 +324,7 @@ __kernel void render_lanes(RENDER_PARAMS)
 #ifdef TF_TABLE
     floatL T = 1.0f;
     float T_stop = exp(-ERT_TAU);
+    float u_clear = -1.0f;                       /* the table's is tf.table_clear */
 #else
     floatL tau = 0.0f, comp = 0.0f;              /* ray_acc_t's, per lane */
     float P[5 * TF_POINTS];                      /* the points, private: registers */
@@ -369,26 +370,26 @@ __kernel void render_lanes(RENDER_PARAMS)
             floatL a;
             floatL corners[8];                   /* the cell's, for phong's gradient */
             floatL val = sample_volume_lanes_at(vol, &v, g, corners);
-#ifdef TF_TABLE
-            tf_table_at_lanes(VIEW_TABLE, &tf, val, &rgb, &a);
-#else
             /* Every active lane below the function's transparent start:
              * opacity 0 there, so no lookup (the same samples cleared;
-             * none, shadow 1.02x on the 256^3 scene, docs/performance.md
-             * 2). */
-            if (lanes_all(~act | (lanes_tf_u(&tf, val) < u_clear))) {
+             * with the table none 1.09x, with the exact function 1.02x on
+             * the 256^3 scene, docs/performance.md 2). */
+            if (lanes_tf_clear(&tf, val, act, u_clear)) {
                 rgb.x = 0.0f; rgb.y = 0.0f; rgb.z = 0.0f;
                 a = 0.0f;
-            } else {                             /* tf_lookup per lane (span_tf_lookup) */
+            } else {
+#ifdef TF_TABLE
+                tf_table_at_lanes(VIEW_TABLE, &tf, val, &rgb, &a);
+#else
                 float vq[LANES_W], rq[LANES_W], gq[LANES_W], bq[LANES_W], aq[LANES_W];
-                lanes_store(val, vq);
+                lanes_store(val, vq);            /* tf_lookup per lane (span_tf_lookup) */
 #pragma clang loop unroll(disable) vectorize(enable)
                 for (int q = 0; q < LANES_W; ++q)    /* vectorised */
                     span_tf_lookup(P, &tf, vq[q], &rq[q], &gq[q], &bq[q], &aq[q]);
                 rgb.x = lanes_loadf(rq); rgb.y = lanes_loadf(gq); rgb.z = lanes_loadf(bq);
                 a = lanes_loadf(aq);
-            }
 #endif
+            }
             intL clear = act & !(a > 0.0f);      /* transparent: look for empty space */
             if (sk.occ != 0) skip_on |= clear;
             act &= a > 0.0f;
