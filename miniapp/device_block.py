@@ -241,10 +241,8 @@ class DeviceBlock:
             cuts = bool((box[:3] > 0).any() or (box[3:] < whole).any())
             mdim["w"] = OCC_SUPER | (OCC_BOX if cuts else 0)
             empty = 1.0 - float(occ.mean())
-        return cls(block, vol, _volume_t(block), pts,
-                   tf_struct(n_table or len(tf.points), tf_range, host if n_table else None),
-                   levels,
-                   mdim, empty, unit, transparent,
+        tf_t = tf_struct(n_table or len(tf.points), tf_range, host if n_table else None)
+        return cls(block, vol, _volume_t(block), pts, tf_t, levels, mdim, empty, unit, transparent,
                    tuple(map(tuple, tf.points)), tuple(tf_range), ranges)
 
     @property

@@ -372,7 +372,7 @@ __kernel void render_lanes(RENDER_PARAMS)
             floatL val = sample_volume_lanes_at(vol, &v, g, corners);
             /* Every active lane below the function's transparent start:
              * opacity 0 there, so no lookup (the same samples cleared;
-             * with the table none 1.09x, with the exact function 1.02x on
+             * with the table 1.06-1.10x, with the exact function 1.02x on
              * the 256^3 scene, docs/performance.md 2). */
             if (lanes_tf_clear(&tf, val, act, u_clear)) {
                 rgb.x = 0.0f; rgb.y = 0.0f; rgb.z = 0.0f;
