@@ -116,8 +116,9 @@ def grid_struct(res, lo, hi) -> np.ndarray:
     return pack(GRID_T, res=i4(res), lo=f4(lo), hi=f4(hi))
 
 
-SPECULAR_POWER_MAX = 128    # the largest shininess taken by repeated squaring (cl/common.h
-                            # pown_squaring takes n < 256; above ~100 exp(s log x) is the more accurate)
+# The largest shininess taken by repeated squaring (cl/common.h pown_squaring
+# takes n < 256; above about 100, exp(s log x) is the more accurate).
+SPECULAR_POWER_MAX = 128
 
 
 def phong_defines(shininess: float) -> dict:
