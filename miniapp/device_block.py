@@ -52,15 +52,19 @@ def skip_levels(occ: np.ndarray, box: np.ndarray) -> np.ndarray:
     return np.concatenate([levels, pad, box.astype(np.int32).view(np.uint8)])
 
 
-def fold_ranges(values: np.ndarray, axis: int, first: np.ndarray, last: np.ndarray, fn):
-    """fn (np.fmin or np.fmax, NaN-ignoring) along `axis` over the index
-    ranges first[c] .. last[c] (inclusive, possibly overlapping), one output
-    slice per c: strided takes folded together (5x faster than
-    ufunc.reduceat across the slow axes)."""
-    acc = np.take(values, first, axis=axis)
+def fold_ranges(values: np.ndarray, axis: int, first: np.ndarray, last: np.ndarray, *fns):
+    """Each fn of `fns` (np.fmin, np.fmax: NaN-ignoring) along `axis` over
+    the index ranges first[c] .. last[c] (inclusive, possibly overlapping),
+    one output slice per c, one array per fn: strided takes folded together
+    in place (5x faster than ufunc.reduceat across the slow axes), each
+    take shared by the fns."""
+    taken = np.take(values, first, axis=axis)
+    accs = [taken] + [taken.copy() for _ in fns[1:]]
     for j in range(1, int((last - first).max()) + 1):
-        acc = fn(acc, np.take(values, np.minimum(first + j, last), axis=axis))
-    return acc
+        t = np.take(values, np.minimum(first + j, last), axis=axis)
+        for fn, acc in zip(fns, accs):
+            fn(acc, t, out=acc)
+    return accs
 
 
 def _macro_reduce(values: np.ndarray, fn) -> np.ndarray:
@@ -71,7 +75,7 @@ def _macro_reduce(values: np.ndarray, fn) -> np.ndarray:
     for axis in range(3):
         n = out.shape[axis]
         first = np.arange(max(1, -(-(n - 1) // MACRO))) * MACRO
-        out = fold_ranges(out, axis, first, np.minimum(first + MACRO, n - 1), fn)
+        out, = fold_ranges(out, axis, first, np.minimum(first + MACRO, n - 1), fn)
     return out
 
 

@@ -10,8 +10,8 @@ import itertools
 import numpy as np
 import pytest
 
-from miniapp.device_block import (MACRO, _macro_reduce, macrocell_ranges, opacity_points,
-                                  opaque_between, tf_table, u_bounds)
+from miniapp.device_block import (MACRO, _macro_reduce, fold_ranges, macrocell_ranges,
+                                  opacity_points, opaque_between, tf_table, u_bounds)
 
 
 def brute(values, fn):
@@ -41,6 +41,30 @@ def test_macrocell_ranges_match_a_loop_over_every_macrocell(shape, fn):
     np.testing.assert_array_equal(got, want)
     if v.size > 300:
         assert np.isnan(got[0, 0, 0])
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_fold_ranges_shares_its_takes_between_min_and_max(axis):
+    """fold_ranges with fmin and fmax at once (visible_vertices' first
+    pass): each output slice is the NaN-ignoring least and greatest over
+    its inclusive range, ranges overlapping and of several widths, the
+    same as a loop over each range's slices."""
+    rng = np.random.default_rng(11 + axis)
+    v = rng.normal(size=(13, 11, 12)).astype(np.float32)
+    v.flat[rng.choice(v.size, size=v.size // 5, replace=False)] = np.nan
+    v[(slice(None),) * axis + (slice(4, 6),)] = np.nan    # a range of NaN only: NaN stays
+    n = v.shape[axis]
+    first = np.array([0, 0, 2, 4, 3, n - 1, 5])
+    last = np.array([0, 3, 7, 5, n - 1, n - 1, 5])
+    lo, hi = fold_ranges(v, axis, first, last, np.fmin, np.fmax)
+    only_lo, = fold_ranges(v, axis, first, last, np.fmin)
+    with np.errstate(invalid="ignore"):
+        for fn, got in ((np.fmin, lo), (np.fmax, hi), (np.fmin, only_lo)):
+            want = np.stack([fn.reduce(np.take(v, np.arange(f, l + 1), axis=axis), axis=axis)
+                             for f, l in zip(first, last)], axis=axis)
+            np.testing.assert_array_equal(got, want)
+    assert np.isnan(np.take(lo, 3, axis=axis)).all()
+    assert not np.isnan(np.take(hi, 2, axis=axis)).all()
 
 
 @pytest.mark.parametrize("shape", [(1, 1, 1), (2, 9, 1), (9, 17, 16), (20, 8, 33), (17, 18, 25)])
