@@ -194,12 +194,13 @@ __kernel void fetch_spans(__global const float *vol, volume_t v, camera_t cam,
 }
 
 /* Light l's ray to vertex x (the march's: light_ray, then light_run's owned
- * samples k0 .. k1 with k step < dist); 0 if it has none. */
+ * samples, no occupied box: k0 .. k1 with k step < dist); 0 if it has none. */
 inline int fetch_light_run(const volume_t *v, const light_t *l, float3 x, float3 *o,
                            float3 *dir, float *dist, int *k0, int *k1)
 {
+    skip_t none = {0, (int4)(1)};
     if (!light_ray(l, x, o, dir, dist)) return 0;
-    if (!light_run(v, *o, *dir, *dist, l->step, k0, k1)) return 0;
+    if (!light_run(v, &none, *o, *dir, *dist, l->step, k0, k1)) return 0;
     while (*k1 >= *k0 && !((float)*k1 * l->step < *dist)) --*k1;
     return *k1 >= *k0;
 }

@@ -1738,11 +1738,15 @@ inline float span_tf_clear_below(const float *P)
 #endif
 
 /* The owned samples *k0 .. *k1 of the light ray o + s dir, 0 <= s < dist,
- * s_k = k step (ray_depth's): the clip widened by half a cell, so that float
- * rounding in it never drops an owned sample, then ownership decided
- * exactly at the run's ends (owned_run); 0 if there are none. */
-inline int light_run(const volume_t *v, float3 o, float3 dir, float dist, float step,
-                     int *k0, int *k1)
+ * s_k = k step (ray_depth's), within a step of the occupied box (sk's:
+ * occupied_run; sk->occ 0: no cut): the clip widened by half a cell, so
+ * that float rounding in it never drops an owned sample, cut to the box,
+ * then ownership decided exactly at the run's ends (owned_run); 0 if there
+ * are none.  The box first: a ray that misses it makes no ownership tests
+ * (sparse hydrogen's march 1.15x), and the run is the same, as the owned
+ * samples are one run (owned_run) and the cut keeps a run of the clip's. */
+inline int light_run(const volume_t *v, const skip_t *sk, float3 o, float3 dir, float dist,
+                     float step, int *k0, int *k1)
 {
     float3 lo, hi, sp = 1.0f / v->inv_spacing.xyz;
     owned_box(v, &lo, &hi);
@@ -1750,8 +1754,10 @@ inline int light_run(const volume_t *v, float3 o, float3 dir, float dist, float 
     if (!clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)) return 0;
     t1 = fmin(t1, dist);
     if (t1 < 0.0f) return 0;
-    return owned_run(v, o, dir, step, max(0, (int)floor(t0 / step) - 1),
-                     (int)ceil(t1 / step) + 1, k0, k1);
+    *k0 = max(0, (int)floor(t0 / step) - 1);
+    *k1 = (int)ceil(t1 / step) + 1;
+    return occupied_run(sk, v, o, dir, step, k0, k1)
+        && owned_run(v, o, dir, step, *k0, *k1, k0, k1);
 }
 
 /* A light sample's opacity for ray_depth and the sweep's segments in
@@ -1802,8 +1808,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
                        float3 o, float3 dir, float dist, float step, float r)
 {
     int k0, k1;
-    if (!light_run(v, o, dir, dist, step, &k0, &k1)
-        || !occupied_run(sk, v, o, dir, step, &k0, &k1)) return 0.0f;
+    if (!light_run(v, sk, o, dir, dist, step, &k0, &k1)) return 0.0f;
     float tau = 0.0f, comp = 0.0f;
     LIGHT_TAKEN_INIT;
     skip_state_t skip = skip_start(v, o, dir, step, sk);
@@ -1879,8 +1884,7 @@ inline float ray_depth(__global const float *vol, const volume_t *v, const skip_
                        float3 o, float3 dir, float dist, float step, float r)
 {
     int k0, k1;
-    if (!light_run(v, o, dir, dist, step, &k0, &k1)
-        || !occupied_run(sk, v, o, dir, step, &k0, &k1)) return 0.0f;
+    if (!light_run(v, sk, o, dir, dist, step, &k0, &k1)) return 0.0f;
     float tau = 0.0f, comp = 0.0f;
     LIGHT_TAKEN_INIT;
     skip_state_t skip = skip_start(v, o, dir, step, sk);

@@ -114,20 +114,22 @@ inline void phong_normals(int n, float *nx, float *ny, float *nz, int *lit, floa
     camera_t cam, VIEW_TABLE_ARG SHADING_ARGS __global float4 *out
 
 /* Pixel (px, py) of the partial image (render, render_spans): its view
- * ray's unit direction (MODEL.md 3) and its owned samples k0 .. k1 (k0 > k1:
- * none), from the clip widened by half a cell, so that float rounding in it
- * never drops an owned sample, and owned_run; 0 if the ray misses. */
-inline int view_run(const volume_t *v, const camera_t *cam, int px, int py, float3 *dir,
-                    int *k0, int *k1)
+ * ray's unit direction (MODEL.md 3) and its owned samples k0 .. k1 within a
+ * step of the occupied box (sk's), as light_run: the clip widened by half a
+ * cell, so that float rounding in it never drops an owned sample, cut to
+ * the box (occupied_run), then owned_run; 0 if there are none. */
+inline int view_run(const volume_t *v, const skip_t *sk, const camera_t *cam, int px, int py,
+                    float3 *dir, int *k0, int *k1)
 {
     *dir = pixel_ray(cam, cam->rect.x + px, cam->rect.y + py);
     float3 o = cam->eye.xyz, lo, hi, sp = 1.0f / v->inv_spacing.xyz;
     owned_box(v, &lo, &hi);
     float t0, t1;
     if (!(clip_ray(o, *dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1) && t1 >= 0.0f)) return 0;
-    owned_run(v, o, *dir, cam->step, max(0, (int)floor(t0 / cam->step) - 1),
-              (int)ceil(t1 / cam->step) + 1, k0, k1);
-    return 1;
+    *k0 = max(0, (int)floor(t0 / cam->step) - 1);
+    *k1 = (int)ceil(t1 / cam->step) + 1;
+    return occupied_run(sk, v, o, *dir, cam->step, k0, k1)
+        && owned_run(v, o, *dir, cam->step, *k0, *k1, k0, k1);
 }
 
 __kernel void render(RENDER_PARAMS)
@@ -138,7 +140,7 @@ __kernel void render(RENDER_PARAMS)
     int k0, k1;
     float4 result = (float4)(0.0f);
     skip_t sk = {occ, mdim};
-    if (view_run(&v, &cam, px, py, &dir, &k0, &k1) && occupied_run(&sk, &v, o, dir, cam.step, &k0, &k1)) {
+    if (view_run(&v, &sk, &cam, px, py, &dir, &k0, &k1)) {
 #if SHADING == 2
         skip_t wsk = {wocc, wmdim};
 #endif
@@ -311,16 +313,16 @@ __kernel void render_lanes(RENDER_PARAMS)
     skip_state_t s0 = skip_start(&v, o, (float3)(1.0f, 0.0f, 0.0f), cam.step, &sk);
     float jump_err = s0.err, inv_step = s0.inv_step;   /* the same for every lane */
     lanes3_t dg = lanes_index_step(&v, dir, cam.step);
-    owned_run_lanes(&v, o, dir, cam.step, &k, &kend);   /* render's owned_run, in lanes */
     int k0[LANES_W], k1[LANES_W], hits[LANES_W];
     float d[3][LANES_W];
     lanes_store(k, k0); lanes_store(kend, k1); lanes_store(hit, hits);
     lanes_store(dir.x, d[0]); lanes_store(dir.y, d[1]); lanes_store(dir.z, d[2]);
-    for (int r = 0; r < LANES_W; ++r)            /* then the occupied box, as render */
+    for (int r = 0; r < LANES_W; ++r)            /* the occupied box first, as view_run */
         if (hits[r])
             occupied_run(&sk, &v, o, (float3)(d[0][r], d[1][r], d[2][r]), cam.step, &k0[r], &k1[r]);
     k = lanes_loadi(k0);
     kend = lanes_loadi(k1);
+    owned_run_lanes(&v, o, dir, cam.step, &k, &kend);   /* then view_run's owned_run, in lanes */
     intL live = k <= kend;                       /* -1: the lane's ray goes on */
     intL skip_on = occ != 0 ? -1 : 0, skip_last = -1, skip_full = -1;   /* skip_state_t, per lane */
     lanes3_t C = {(floatL)(0.0f), (floatL)(0.0f), (floatL)(0.0f)};
@@ -504,7 +506,7 @@ __kernel void render_spans(RENDER_PARAMS)
     int k0, k1;
     float4 result = (float4)(0.0f);
     skip_t sk = {occ, mdim};
-    if (view_run(&v, &cam, px, py, &dir, &k0, &k1) && occupied_run(&sk, &v, o, dir, cam.step, &k0, &k1)) {
+    if (view_run(&v, &sk, &cam, px, py, &dir, &k0, &k1)) {
         skip_state_t skip = skip_start(&v, o, dir, cam.step, &sk);
         ray_acc_t acc = ray_acc_init();
         span_ray_t ray = span_ray(&v, o, dir, cam.step);
