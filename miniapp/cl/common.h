@@ -1115,6 +1115,22 @@ inline intL clip_ray_lanes(float3 o, lanes3_t d, float3 lo, float3 hi, floatL *t
 }
 #undef CLIP_AXIS_LANES
 
+/* occupied_run for the lanes of `hit` at once (the others' runs are left
+ * as they are): clip_ray_lanes' bounds, clip_ray's arithmetic lane by lane,
+ * so the same runs. */
+inline void occupied_run_lanes(const skip_t *sk, const volume_t *v, float3 o, lanes3_t d,
+                               float step, intL hit, intL *k0, intL *k1)
+{
+    float3 lo, hi;
+    if (!occupied_world_box(sk, v, &lo, &hi)) return;
+    floatL t0, t1;
+    intL in = (lo.x <= hi.x ? (intL)(-1) : (intL)(0)) & clip_ray_lanes(o, d, lo, hi, &t0, &t1);
+    intL a = max(*k0, convert_intL(floor(t0 / step)) - 1);
+    intL b = min(*k1, convert_intL(ceil(t1 / step)) + 1);
+    *k1 = select(*k1, select(*k0 - 1, b, in), hit);   /* missed: none (k1 = k0 - 1) */
+    *k0 = select(*k0, select(*k0, a, in), hit);
+}
+
 /* The lanes' samples k, ray_point per lane: the same operations, so the
  * same positions (render_lanes' main loop, owned_run_lanes). */
 inline lanes3_t lanes_ray_point(float3 o, lanes3_t d, intL k, float step)

@@ -313,15 +313,7 @@ __kernel void render_lanes(RENDER_PARAMS)
     skip_state_t s0 = skip_start(&v, o, (float3)(1.0f, 0.0f, 0.0f), cam.step, &sk);
     float jump_err = s0.err, inv_step = s0.inv_step;   /* the same for every lane */
     lanes3_t dg = lanes_index_step(&v, dir, cam.step);
-    int k0[LANES_W], k1[LANES_W], hits[LANES_W];
-    float d[3][LANES_W];
-    lanes_store(k, k0); lanes_store(kend, k1); lanes_store(hit, hits);
-    lanes_store(dir.x, d[0]); lanes_store(dir.y, d[1]); lanes_store(dir.z, d[2]);
-    for (int r = 0; r < LANES_W; ++r)            /* the occupied box first, as view_run */
-        if (hits[r])
-            occupied_run(&sk, &v, o, (float3)(d[0][r], d[1][r], d[2][r]), cam.step, &k0[r], &k1[r]);
-    k = lanes_loadi(k0);
-    kend = lanes_loadi(k1);
+    occupied_run_lanes(&sk, &v, o, dir, cam.step, hit, &k, &kend);   /* the box first, as view_run */
     owned_run_lanes(&v, o, dir, cam.step, &k, &kend);   /* then view_run's owned_run, in lanes */
     intL live = k <= kend;                       /* -1: the lane's ray goes on */
     intL skip_on = occ != 0 ? -1 : 0, skip_last = -1, skip_full = -1;   /* skip_state_t, per lane */
