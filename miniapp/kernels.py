@@ -193,7 +193,7 @@ def lanes_items(w: int, h: int, width: int) -> tuple[int, int]:
     cols = lanes_defines(width)["LANES_X"]
     return -(-w // cols), -(-h // (width // cols))
 
-SPAN_DEPTH = 32     # light-ray samples per span (cl/common.h ray_depth; 16 -> 32: march 1.06x)
+SPAN_DEPTH = 8      # light-ray samples per span (cl/common.h ray_depth; 32 -> 8: march 1.04-1.09x, docs/performance.md 2)
 
 
 def span_defines(scene, device) -> dict:
