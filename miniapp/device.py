@@ -9,9 +9,11 @@ or a case-insensitive substring of the platform or device name.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass, field
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pyopencl as cl
@@ -188,8 +190,67 @@ class Device:
 BUILD_TRIES = 3      # a build that fails is tried again, twice (see _build)
 
 
+def binary_cache() -> Path | None:
+    """The folder of built programs' binaries (_build): ``$MINIAPP_CL_CACHE``
+    if set ("off" or "0": none), else ``~/.cache/miniapp/cl-binaries``
+    (``$XDG_CACHE_HOME`` for ``~/.cache``)."""
+    env = os.environ.get("MINIAPP_CL_CACHE")
+    if env is not None and env.strip().lower() in ("off", "0", "no", "false"):
+        return None
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "miniapp" / "cl-binaries"
+
+
+def _binary_key(device: cl.Device, text: str, options: list) -> str:
+    """What a program's binary depends on: the device, its driver and
+    platform, pyopencl, the options and the whole source (the header
+    inlined, so an edited .cl file is a new key)."""
+    parts = [device.platform.name, device.platform.version, device.name, device.version,
+             device.driver_version, cl.VERSION_TEXT, " ".join(options), text]
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()
+
+
 def _build(context, text: str, options: list, source: str, name: str) -> cl.Program:
-    """Build a program; a failure is retried.  Several processes on one node
+    """Build a program, from the binary a build of the same key left in
+    binary_cache() where there is one.  PoCL's own cache of source builds
+    preprocesses the source (with its OpenCL headers) to find its entry, 70-90
+    ms a program; from the binary a build takes 3-20 ms (docs/performance.md
+    6), the same program, so the same bits (test_device).  A binary that
+    does not build (another driver wrote it) is built from source and
+    replaced; a folder that cannot be written leaves the source build."""
+    folder = binary_cache()
+    device = context.devices[0]
+    path = folder / f"{_binary_key(device, text, options)}.bin" if folder else None
+    if path is not None:
+        try:
+            binary = path.read_bytes()
+        except OSError:
+            binary = b""
+        if binary:
+            try:
+                return cl.Program(context, [device], [binary]).build(options=options)
+            except cl.Error:
+                pass
+    prg = _build_source(context, text, options, source, name)
+    if path is not None:
+        try:
+            binary = prg.get_info(cl.program_info.BINARIES)[0]
+            if binary:
+                folder.mkdir(parents=True, exist_ok=True)
+                # Written aside, then renamed: ranks that build the same
+                # program at once each leave a whole file.
+                tmp = path.with_suffix(f".{os.getpid()}.tmp")
+                tmp.write_bytes(binary)
+                os.replace(tmp, path)
+        except (OSError, cl.Error):
+            pass
+    return prg
+
+
+def _build_source(context, text: str, options: list, source: str, name: str) -> cl.Program:
+    """Build a program from its source; a failure is retried.  Several processes on one node
     (MPI ranks) that build the same program at once race on PoCL's shared
     kernel cache, and one of them can get BUILD_PROGRAM_FAILURE with an empty
     log (pocl/pocl#1480; seen here once in a CI-like run of 8 ranks): a

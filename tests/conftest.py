@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -17,7 +19,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))   # tests/reference.py
 # kernel choice), not on what miniapp-bench --tune remembered on this
 # machine: a tuning file that does not exist, for this process and the
 # ranks it starts.  Tests that need one set their own.
-os.environ["MINIAPP_TUNING"] = str(Path(tempfile.mkdtemp(prefix="miniapp-tests-")) / "none.json")
+_TMP = Path(tempfile.mkdtemp(prefix="miniapp-tests-"))
+os.environ["MINIAPP_TUNING"] = str(_TMP / "none.json")
+# Programs' binaries (miniapp/device.py binary_cache) in a folder of the
+# session's, shared with the ranks it starts: the suite neither reads nor
+# fills the user's cache.
+os.environ.setdefault("MINIAPP_CL_CACHE", str(_TMP / "cl-binaries"))
+atexit.register(shutil.rmtree, _TMP, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

@@ -1,6 +1,7 @@
 """Device.kernel's build: a failing build is tried again (ranks racing on
 PoCL's shared kernel cache, pocl/pocl#1480), and a real compile error is
-raised, with the compiler's words, after the last try."""
+raised, with the compiler's words, after the last try; programs come from
+the binary cache (MINIAPP_CL_CACHE) with the same bits as from source."""
 
 from __future__ import annotations
 
@@ -39,6 +40,85 @@ def test_a_real_compile_error_is_raised_after_the_last_try(device, monkeypatch):
 
 
 INPUTS = Path(__file__).resolve().parents[1] / "inputs"
+
+TINY = "__kernel void f(__global int *x) { x[0] = 7; }"
+
+
+def _run_tiny(device, prg) -> int:
+    import numpy as np
+    out = np.zeros(1, np.int32)
+    buf = cl.Buffer(device.context, cl.mem_flags.WRITE_ONLY, 4)
+    prg.f(device.queue, (1,), None, buf)
+    cl.enqueue_copy(device.queue, out, buf)
+    return int(out[0])
+
+
+def _counting_source_builds(monkeypatch) -> list:
+    calls = []
+    real = D._build_source
+
+    def counted(*a, **kw):
+        calls.append(a[3])
+        return real(*a, **kw)
+
+    monkeypatch.setattr(D, "_build_source", counted)
+    return calls
+
+
+@pytest.mark.parametrize("shading", ["shadow", "phong"])
+def test_programs_from_the_binary_cache_render_the_same_bits(tmp_path, monkeypatch, shading):
+    """A first run builds every program from source and leaves its binary;
+    a second run, on a new context, builds none from source and renders the
+    same image to the bit; so does a run with the cache off."""
+    import numpy as np
+    from miniapp import pipeline
+    from miniapp.scene import load_scene
+    scene = load_scene(INPUTS / "default.toml", [f'render.shading="{shading}"', "camera.width=40",
+                                                 "camera.height=32", "shadow.resolution=[9,9,9]"])
+    monkeypatch.setenv("MINIAPP_CL_CACHE", str(tmp_path / "bin"))
+    built = _counting_source_builds(monkeypatch)
+    first = pipeline.run(scene).image
+    files = sorted((tmp_path / "bin").glob("*.bin"))
+    assert len(files) == len(built) >= 2, (built, files)   # render, macrocells (, shadow_local)
+    del built[:]
+    second = pipeline.run(scene).image
+    assert built == [], f"built from source again: {built}"
+    monkeypatch.setenv("MINIAPP_CL_CACHE", "off")
+    third = pipeline.run(scene).image
+    assert len(built) == len(files)
+    assert np.asarray(first).tobytes() == np.asarray(second).tobytes() == np.asarray(third).tobytes()
+    assert float(np.asarray(first)[..., 3].max()) > 0.1      # the image shows the volume
+
+
+def test_a_binary_that_does_not_build_is_built_from_source_and_replaced(device, tmp_path,
+                                                                         monkeypatch):
+    monkeypatch.setenv("MINIAPP_CL_CACHE", str(tmp_path))
+    built = _counting_source_builds(monkeypatch)
+    path = tmp_path / f"{D._binary_key(device.device, TINY, ['-DX=1'])}.bin"
+    path.write_bytes(b"not a program binary")
+    prg = D._build(device.context, TINY, ["-DX=1"], "t.cl", device.name)
+    assert _run_tiny(device, prg) == 7 and built == ["t.cl"]
+    assert path.read_bytes() != b"not a program binary"
+    prg = D._build(device.context, TINY, ["-DX=1"], "t.cl", device.name)   # now from it
+    assert _run_tiny(device, prg) == 7 and built == ["t.cl"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]   # no .tmp left
+
+
+def test_the_binary_cache_off_or_unwritable_leaves_the_source_build(device, tmp_path,
+                                                                    monkeypatch):
+    built = _counting_source_builds(monkeypatch)
+    for off in ("off", "0"):
+        monkeypatch.setenv("MINIAPP_CL_CACHE", off)
+        assert D.binary_cache() is None
+        assert _run_tiny(device, D._build(device.context, TINY, [], "t.cl", device.name)) == 7
+    (tmp_path / "a-file").write_text("")
+    monkeypatch.setenv("MINIAPP_CL_CACHE", str(tmp_path / "a-file" / "below"))
+    assert _run_tiny(device, D._build(device.context, TINY, [], "t.cl", device.name)) == 7
+    assert built == ["t.cl"] * 3
+    monkeypatch.delenv("MINIAPP_CL_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert D.binary_cache() == tmp_path / "xdg" / "miniapp" / "cl-binaries"
+
 
 
 def test_a_constant_argument_over_the_device_limit_is_refused(monkeypatch, capsys, tmp_path):

@@ -77,7 +77,10 @@ def job(tmp_path_factory, device):
     cache = tmp / "pocl-cache"
     cache.mkdir()
     out = tmp / "built.json"
-    env = {**os.environ, "POCL_CACHE_DIR": str(cache), "POCL_VECTORIZER_REMARKS": "1"}
+    # No program from a binary (device.binary_cache): LLVM's remarks come
+    # from compiling the source.
+    env = {**os.environ, "POCL_CACHE_DIR": str(cache), "POCL_VECTORIZER_REMARKS": "1",
+           "MINIAPP_CL_CACHE": "off"}
     run = subprocess.run([sys.executable, str(ROOT / "tests" / "vectorised_job.py"),
                           str(ROOT / "inputs" / "default.toml"), str(out)],
                          check=True, timeout=600, env=env, capture_output=True, text=True)
