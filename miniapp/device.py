@@ -191,16 +191,16 @@ BUILD_TRIES = 3      # a build that fails is tried again, twice (see _build)
 
 
 def binary_cache() -> Path | None:
-    """The folder of built programs' binaries (_build): ``$MINIAPP_CL_CACHE``
-    if set ("off" or "0": none), else ``~/.cache/miniapp/cl-binaries``
-    (``$XDG_CACHE_HOME`` for ``~/.cache``)."""
-    env = os.environ.get("MINIAPP_CL_CACHE")
-    if env is not None and env.strip().lower() in ("off", "0", "no", "false"):
+    """The folder of built programs' binaries (_build), ``$MINIAPP_CL_CACHE``;
+    none when it is unset, empty, "off" or "0".  Opt-in: a binary costs
+    its first build 0.5-2.6 s more a program (PoCL compiles every kernel of
+    the program to give it), which a fresh machine's first run pays (the
+    default scene 4.6 -> 8.7 s), and saves 60-80 ms a program in every later
+    process (docs/performance.md 6): for studies of many runs and ranks."""
+    env = (os.environ.get("MINIAPP_CL_CACHE") or "").strip()
+    if env.lower() in ("", "off", "0", "no", "false"):
         return None
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "miniapp" / "cl-binaries"
+    return Path(env)
 
 
 def _binary_key(device: cl.Device, text: str, options: list) -> str:

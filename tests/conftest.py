@@ -21,10 +21,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))   # tests/reference.py
 # ranks it starts.  Tests that need one set their own.
 _TMP = Path(tempfile.mkdtemp(prefix="miniapp-tests-"))
 os.environ["MINIAPP_TUNING"] = str(_TMP / "none.json")
-# Programs' binaries (miniapp/device.py binary_cache) in a folder of the
-# session's, shared with the ranks it starts: the suite neither reads nor
-# fills the user's cache.
-os.environ.setdefault("MINIAPP_CL_CACHE", str(_TMP / "cl-binaries"))
+# No programs from binaries (miniapp/device.py binary_cache, opt-in) unless
+# a test asks: the suite never reads a folder a user named.
+os.environ["MINIAPP_CL_CACHE"] = "off"
 atexit.register(shutil.rmtree, _TMP, ignore_errors=True)
 
 

@@ -24,9 +24,7 @@ def test_cold_cache_compiles_in_build_only(tmp_path):
     cache = tmp_path / "pocl-cache"
     cache.mkdir()
     out = tmp_path / "listing.json"
-    # A fresh machine: PoCL's cache and the programs' binaries both empty.
-    env = {**os.environ, "POCL_CACHE_DIR": str(cache),
-           "MINIAPP_CL_CACHE": str(tmp_path / "cl-binaries")}
+    env = {**os.environ, "POCL_CACHE_DIR": str(cache)}
     bin_ = Path(sys.executable).parent
     subprocess.run([str(bin_ / "mpiexec"), "-n", "2", sys.executable,
                     str(ROOT / "tests" / "cold_cache_job.py"), str(ROOT / "inputs" / "default.toml"),

@@ -106,18 +106,22 @@ def test_a_binary_that_does_not_build_is_built_from_source_and_replaced(device, 
 
 def test_the_binary_cache_off_or_unwritable_leaves_the_source_build(device, tmp_path,
                                                                     monkeypatch):
+    """Opt-in: unset, empty, "off" or "0" is no cache, and a folder that
+    cannot be made leaves the source build, every time."""
     built = _counting_source_builds(monkeypatch)
-    for off in ("off", "0"):
-        monkeypatch.setenv("MINIAPP_CL_CACHE", off)
+    monkeypatch.delenv("MINIAPP_CL_CACHE")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    for off in (None, "", "off", "0"):
+        if off is not None:
+            monkeypatch.setenv("MINIAPP_CL_CACHE", off)
         assert D.binary_cache() is None
         assert _run_tiny(device, D._build(device.context, TINY, [], "t.cl", device.name)) == 7
     (tmp_path / "a-file").write_text("")
     monkeypatch.setenv("MINIAPP_CL_CACHE", str(tmp_path / "a-file" / "below"))
-    assert _run_tiny(device, D._build(device.context, TINY, [], "t.cl", device.name)) == 7
-    assert built == ["t.cl"] * 3
-    monkeypatch.delenv("MINIAPP_CL_CACHE")
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert D.binary_cache() == tmp_path / "xdg" / "miniapp" / "cl-binaries"
+    for _ in range(2):
+        assert _run_tiny(device, D._build(device.context, TINY, [], "t.cl", device.name)) == 7
+    assert built == ["t.cl"] * 6
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]   # nothing written
 
 
 
