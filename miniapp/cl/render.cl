@@ -9,6 +9,13 @@
 #ifndef SHADING
 #define SHADING 0
 #endif
+/* RENDER_KERNEL (render/__init__.py): the one kernel the program holds, 1
+ * render, 2 render_lanes, 3 render_spans; 0 (undefined): all three.  A build
+ * compiles every kernel of the program, used or not: PoCL's first build of
+ * the three took 0.66-1.6 s, of render_lanes alone 0.43 s. */
+#ifndef RENDER_KERNEL
+#define RENDER_KERNEL 0
+#endif
 
 #if SHADING == 1
 /* shadow: the rank's shadow grids over its domain, one per light (MODEL.md 6) */
@@ -132,6 +139,7 @@ inline int view_run(const volume_t *v, const skip_t *sk, const camera_t *cam, in
         && owned_run(v, o, *dir, cam->step, *k0, *k1, k0, k1);
 }
 
+#if RENDER_KERNEL == 0 || RENDER_KERNEL == 1
 __kernel void render(RENDER_PARAMS)
 {
     int px = get_global_id(0), py = get_global_id(1);
@@ -208,6 +216,7 @@ __kernel void render(RENDER_PARAMS)
     }
     out[py * cam.rect.z + px] = result;
 }
+#endif
 
 #if (defined(TF_TABLE) || defined(TF_POINTS)) && (SHADING == 0 || SHADING == 1 || SHADING == 3)
 #if SHADING == 3
@@ -283,6 +292,7 @@ inline void phong_lanes(__global const float *vol, const volume_t *v,
  * vectorises across the lanes; the same operations as render's on each
  * lane; phong's in phong_lanes).  Each step prefetches the cells the lanes
  * sample PREFETCH_STEPS later (prefetch_cells_lanes). */
+#if RENDER_KERNEL == 0 || RENDER_KERNEL == 2
 __kernel void render_lanes(RENDER_PARAMS)
 {
     int qx = get_global_id(0), qy = get_global_id(1);
@@ -459,6 +469,7 @@ __kernel void render_lanes(RENDER_PARAMS)
     }
 }
 #endif
+#endif
 
 #if (SHADING == 0 || SHADING == 1 || SHADING == 3) && (defined(TF_TABLE) || defined(TF_POINTS))
 /* render_spans: one ray per work item, as render, its samples taken in
@@ -490,6 +501,7 @@ __kernel void render_lanes(RENDER_PARAMS)
 #else
 #define span_rgb(Q_) ((float3)(cr[Q_], cg[Q_], cb[Q_]))
 #endif
+#if RENDER_KERNEL == 0 || RENDER_KERNEL == 3
 __kernel void render_spans(RENDER_PARAMS)
 {
     int px = get_global_id(0), py = get_global_id(1);
@@ -703,4 +715,5 @@ __kernel void render_spans(RENDER_PARAMS)
     }
     out[py * cam.rect.z + px] = result;
 }
+#endif
 #endif

@@ -74,6 +74,7 @@ def render_kernel(scene: Scene, device: cl.Device, held_vertices: int = 0,
 
 
 KERNEL_NAMES = {"ray": "render", "lanes": "render_lanes", "spans": "render_spans"}
+RENDER_KERNEL = {"render": 1, "render_lanes": 2, "render_spans": 3}   # cl/render.cl RENDER_KERNEL
 
 
 class Renderer:
@@ -95,6 +96,8 @@ class Renderer:
             self.defines.update(tf_points_define(scene))
         if self.lanes:                  # the kernel's width is the launch's
             self.defines.update(lanes_defines(LANES))
+        # The program holds this kernel alone: a build compiles them all.
+        self.defines["RENDER_KERNEL"] = RENDER_KERNEL[self.kernel_name]
         self.kernel = dev.kernel("render.cl", self.kernel_name, self.defines)
         self.local = dev.local_size(self.kernel, self.kernel_name, 2)
         self._out: tuple[cl.Buffer, int] | None = None     # reused across frames
