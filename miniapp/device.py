@@ -195,7 +195,7 @@ def binary_cache() -> Path | None:
     none when it is unset, empty, "off" or "0".  Opt-in: a binary costs
     its first build 0.5-2.6 s more a program (PoCL compiles every kernel of
     the program to give it), which a fresh machine's first run pays (the
-    default scene 4.6 -> 8.7 s), and saves 60-80 ms a program in every later
+    default scene 3.8-4.5 -> 5.9-6.3 s), and saves 60-80 ms a program in every later
     process (docs/performance.md 6): for studies of many runs and ranks."""
     env = (os.environ.get("MINIAPP_CL_CACHE") or "").strip()
     if env.lower() in ("", "off", "0", "no", "false"):
