@@ -1753,6 +1753,18 @@ inline float span_tf_clear_below(const float *P)
 }
 #endif
 
+/* The owned samples *k0 .. *k1 of the ray o + (k step) d whose clip to the
+ * block (widened by half a cell) is t0 .. t1, within a step of the occupied
+ * box (light_run's and render.cl view_run's): the samples a step beyond
+ * the clip, cut to the box, then to the owned run; 0 if there are none. */
+inline int clipped_run(const volume_t *v, const skip_t *sk, float3 o, float3 d, float step,
+                       float t0, float t1, int *k0, int *k1)
+{
+    *k0 = max(0, (int)floor(t0 / step) - 1);
+    *k1 = (int)ceil(t1 / step) + 1;
+    return occupied_run(sk, v, o, d, step, k0, k1) && owned_run(v, o, d, step, *k0, *k1, k0, k1);
+}
+
 /* The owned samples *k0 .. *k1 of the light ray o + s dir, 0 <= s < dist,
  * s_k = k step (ray_depth's), within a step of the occupied box (sk's:
  * occupied_run; sk->occ 0: no cut): the clip widened by half a cell, so
@@ -1770,10 +1782,7 @@ inline int light_run(const volume_t *v, const skip_t *sk, float3 o, float3 dir, 
     if (!clip_ray(o, dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1)) return 0;
     t1 = fmin(t1, dist);
     if (t1 < 0.0f) return 0;
-    *k0 = max(0, (int)floor(t0 / step) - 1);
-    *k1 = (int)ceil(t1 / step) + 1;
-    return occupied_run(sk, v, o, dir, step, k0, k1)
-        && owned_run(v, o, dir, step, *k0, *k1, k0, k1);
+    return clipped_run(v, sk, o, dir, step, t0, t1, k0, k1);
 }
 
 /* A light sample's opacity for ray_depth and the sweep's segments in

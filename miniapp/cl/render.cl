@@ -133,10 +133,7 @@ inline int view_run(const volume_t *v, const skip_t *sk, const camera_t *cam, in
     owned_box(v, &lo, &hi);
     float t0, t1;
     if (!(clip_ray(o, *dir, lo - 0.5f * sp, hi + 0.5f * sp, &t0, &t1) && t1 >= 0.0f)) return 0;
-    *k0 = max(0, (int)floor(t0 / cam->step) - 1);
-    *k1 = (int)ceil(t1 / cam->step) + 1;
-    return occupied_run(sk, v, o, *dir, cam->step, k0, k1)
-        && owned_run(v, o, *dir, cam->step, *k0, *k1, k0, k1);
+    return clipped_run(v, sk, o, *dir, cam->step, t0, t1, k0, k1);
 }
 
 #if RENDER_KERNEL == 0 || RENDER_KERNEL == 1
