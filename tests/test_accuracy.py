@@ -274,6 +274,31 @@ def test_driver_bad_arguments(study, capsys):
     assert driver.main(["--help"]) == 0
 
 
+def luminance_model(img):
+    """MODEL.md 7's Y of premultiplied RGB, in float64."""
+    rgb = np.asarray(img, dtype=np.float64)[..., :3]
+    return 0.2125 * rgb[..., 0] + 0.7154 * rgb[..., 1] + 0.0721 * rgb[..., 2]
+
+
+def _ssim_numpy(x, y, win=7, k1=0.01, k2=0.03, data_range=1.0):
+    """Wang et al.'s mean SSIM as MODEL.md 7 names it (scikit-image's
+    structural_similarity, its defaults): 7 x 7 uniform windows, sample
+    (co)variances (N - 1), C1 = (k1 L)^2, C2 = (k2 L)^2, averaged over the
+    windows wholly inside the image (scikit-image crops the (win - 1) / 2
+    border its filter pads); written from the formula, not the library."""
+    wx = np.lib.stride_tricks.sliding_window_view(x, (win, win))
+    wy = np.lib.stride_tricks.sliding_window_view(y, (win, win))
+    n = win * win
+    mx, my = wx.mean(axis=(-2, -1)), wy.mean(axis=(-2, -1))
+    dx, dy = wx - mx[..., None, None], wy - my[..., None, None]
+    vx = (dx * dx).sum(axis=(-2, -1)) / (n - 1)
+    vy = (dy * dy).sum(axis=(-2, -1)) / (n - 1)
+    cxy = (dx * dy).sum(axis=(-2, -1)) / (n - 1)
+    c1, c2 = (k1 * data_range) ** 2, (k2 * data_range) ** 2
+    s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+    return float(s.mean())
+
+
 def test_metrics_match_numpy():
     rng = np.random.default_rng(3)
     ref = rng.random((32, 40, 4)).astype(np.float32)
@@ -286,6 +311,8 @@ def test_metrics_match_numpy():
     assert e["max_alpha_diff"] == pytest.approx(
         np.max(np.abs(img[..., 3].astype(np.float64) - ref[..., 3])), rel=1e-12)
     assert 0 < e["ssim"] < 1
+    assert e["ssim"] == pytest.approx(_ssim_numpy(luminance_model(img), luminance_model(ref)),
+                                      rel=1e-9)
     y, px = acc.luminance(ref), ref[5, 7].astype(np.float64)
     assert y[5, 7] == pytest.approx(0.2125 * px[0] + 0.7154 * px[1] + 0.0721 * px[2], rel=1e-12)
     same = acc.image_error(ref, ref)

@@ -3,6 +3,7 @@ exit from every rank, no rank left hanging, and nothing half-written."""
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -71,12 +72,21 @@ def make_case(tmp_path, case):
         return scene_with(tmp_path, vol), small + ["--device", "no-such-device"], "no-such-device"
     if case == "more ranks than cells":
         return scene_with(tmp_path, vol, "/tiny"), small, "block"
+    if case == "exact too large":
+        # 1 GiB and a slice over pipeline.EXACT_WHOLE_LIMIT, never written (a
+        # few KiB of file): MODEL.md 7, exact on P ranks holds the whole
+        # volume on every rank, so the plan refuses it before any read.
+        with h5py.File(tmp_path / "big.h5", "w") as f:
+            f.create_dataset("/data", shape=(257, 1024, 1024), dtype=np.float32,
+                             chunks=(1, 256, 256))
+        return (scene_with(tmp_path, 'file = "big.h5"'),
+                small + ["--set", 'render.shading="exact"'], "whole volume")
     raise AssertionError(case)
 
 
 CASES = ["missing file", "not hdf5", "no dataset", "wrong rank", "wrong dtype",
          "vtkhdf other type", "block gap", "constant auto range", "image too large",
-         "no such device", "more ranks than cells"]
+         "no such device", "more ranks than cells", "exact too large"]
 
 
 @pytest.mark.mpi
@@ -95,6 +105,22 @@ def test_bad_input_under_mpi(tmp_path, case):
     assert "error" in lines[0] and needle.lower() in lines[0].lower(), lines[0]
     assert "Traceback" not in p.stderr + p.stdout
     assert set(tmp_path.iterdir()) == before           # no output, no CSV, no temp file
+
+
+def test_exact_whole_volume_limit_is_for_exact_on_several_ranks():
+    """The refusal above is exact's on P > 1 ranks, above the limit only."""
+    from miniapp.errors import MiniappError
+    from miniapp.pipeline import EXACT_WHOLE_LIMIT, _check_exact_fits
+    from miniapp.scene import load_scene
+    sc = load_scene(DEFAULT)
+    exact = dataclasses.replace(sc, render=dataclasses.replace(sc.render, shading="exact"))
+    at = (EXACT_WHOLE_LIMIT // 4, 1, 1)                  # exactly the limit
+    over = (EXACT_WHOLE_LIMIT // 4 + 1, 1, 1)
+    _check_exact_fits(exact, 2, at)
+    _check_exact_fits(exact, 1, over)                    # one rank holds it anyway
+    _check_exact_fits(sc, 8, over)                       # shadow: blocks only
+    with pytest.raises(MiniappError, match="whole volume"):
+        _check_exact_fits(exact, 2, over)
 
 
 @pytest.mark.mpi

@@ -247,6 +247,48 @@ def test_table_path_on_eight_ranks(work, shading):
     assert max(float(img[..., 3].max()) for img in many) > 0.3
 
 
+@pytest.mark.parametrize("n", [1, 3])
+def test_auto_range_is_the_whole_fields_range(work, n):
+    """transfer_function.range = "auto" (MODEL.md 1): the whole field's finite
+    min and max, reduced over the ranks, on a field off [0, 1] whose extremes
+    lie in different blocks and one NaN: the image is the float64 model's
+    with range None (nanmin, nanmax), and not the one of any rank's own range
+    (each block's min and max taken alone)."""
+    path = work.root / "auto.h5"
+    if not path.exists():
+        v = blobs(CUBE, 13).astype(np.float64) * 7.0 + 3.0
+        v[0, 0, 0], v[-1, -1, -1], v[13, 11, 12] = 1.5, 12.0, np.nan   # (z, y, x)
+        with h5py.File(path, "w") as f:
+            f["/data"] = v.astype(np.float32)
+        write_scene(work.root / "auto.toml", "auto.h5", light=work.light, **work.cube_camera)
+    out = work.root / f"auto-{n}.npy"
+    p = mpirun(n, [RENDER, work.root / "auto.toml", "--set", "transfer_function.range=auto",
+                   "--output", out])
+    assert p.returncode == 0, p.stderr + p.stdout
+    img = np.load(out)
+    sc = load_scene(work.root / "auto.toml")
+    with h5py.File(path) as f:
+        vol = f["/data"][...]
+    assert (float(np.nanmin(vol)), float(np.nanmax(vol))) == (1.5, 12.0)
+
+    def model(rng):
+        s = dataclasses.replace(sc, transfer_function=dataclasses.replace(
+            sc.transfer_function, range=rng))
+        return R.render(s, vol, ORIGIN, SPACING, shading="none")
+    ref = model(None)
+    assert float(np.abs(img - ref).max()) <= 2e-5
+    assert float(ref[..., 3].max()) > 0.3
+    # Each rank's own range, its held values alone, gives another image: the
+    # reduction over the ranks is what the test sees.
+    d = decompose(CUBE, 3, ORIGIN, SPACING)
+    for b in d.blocks:
+        (x0, y0, z0), (x1, y1, z1) = b.ghost_lo, b.ghost_hi
+        blk = vol[z0:z1 + 1, y0:y1 + 1, x0:x1 + 1]
+        own = (float(np.nanmin(blk)), float(np.nanmax(blk)))
+        assert own != (1.5, 12.0)
+        assert float(np.abs(model(own) - ref).max()) > 1e-2
+
+
 # ---------------------------------------------------------------------------
 # 2. exchange modes x traversals: one shadow volume (P = 8)
 

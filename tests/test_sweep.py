@@ -394,10 +394,7 @@ def test_study_report_with_figure9_and_thicket_export(tmp_path):
     local = [c for c in doc["profiles"][1]["literal"][0]["children"] if c["frame"]["name"] == "shadow"][0]
     runs = Rp.load_timings(csvs)
     assert local["children"][0]["metrics"]["time"] == pytest.approx(runs[1].slowest("shadow.local"))
-    try:
-        import thicket  # noqa: F401
-    except ImportError:
-        return                       # the optional `thicket` extra: read back where installed
+    # read back by Thicket (the `thicket` extra, which the `test` extra installs)
     tk = Rp.read_thicket(out / "timings.hatchet.json")
     assert len(tk.profile) == 2
     assert sorted(tk.metadata["shadow_resolution"]) == ["16x16x16", "4x4x4"]
