@@ -1,9 +1,13 @@
 """Atomic file writes: every file the miniapp writes (images, timing CSVs,
 study results) goes to a temporary name beside its target and is renamed
-over it only when complete, so a failed run leaves no half-written file."""
+over it only when complete, so a failed run leaves no half-written file.
+A file that several processes update at once (a study's timings CSV,
+appended to by concurrent batch jobs) is read, rewritten and replaced under
+`locked`, so no process replaces it with a copy that lacks another's rows."""
 
 from __future__ import annotations
 
+import fcntl
 import os
 import tempfile
 from contextlib import contextmanager
@@ -36,3 +40,17 @@ def atomic_write(path: str | Path, write, mode: str = "wb") -> Path:
     with atomic_path(path) as tmp, open(tmp, mode) as f:
         write(f)
     return path
+
+
+@contextmanager
+def locked(path: str | Path):
+    """An exclusive lock for updating `path`: flock on `path`.lock beside it
+    (kept, not removed: a lock file removed while another process waits on
+    it would let a third lock a new one).  The target itself cannot be the
+    lock, since the update replaces it with a new file."""
+    with open(str(path) + ".lock", "a") as lk:
+        fcntl.flock(lk, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lk, fcntl.LOCK_UN)

@@ -19,3 +19,8 @@ class DeviceError(MiniappError):
 
 class DecompositionError(MiniappError):
     """The volume cannot be split into the requested blocks."""
+
+
+class OutputError(MiniappError, ValueError):
+    """An output or timings path that cannot be written as asked (checked
+    before the run, so that no render is lost to it)."""

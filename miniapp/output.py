@@ -9,16 +9,28 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_path
+from .errors import OutputError
 
 FORMATS = (".exr", ".png", ".npy")
 
 
 def check_output_path(path: str | Path) -> Path:
+    """An output's name, checked before the run: its format, its folder, and
+    (a name with "{frame") the pattern, as _write_frame formats it."""
     path = Path(path)
     if path.suffix.lower() not in FORMATS:
-        raise ValueError(f"{path}: output must end in {', '.join(FORMATS)}")
+        raise OutputError(f"{path}: output must end in {', '.join(FORMATS)}")
+    name = str(path)
+    if "{frame" in name:
+        try:
+            name = name.format(frame=0)
+        except (KeyError, IndexError, ValueError, AttributeError) as e:
+            raise OutputError(f"{path}: not a name pattern with {{frame}} (such as "
+                              f"out-{{frame:03d}}.png): {type(e).__name__} {e}") from None
     if not path.parent.exists():
-        raise ValueError(f"{path}: folder {path.parent} does not exist")
+        raise OutputError(f"{path}: folder {path.parent} does not exist")
+    if Path(name).is_dir():
+        raise OutputError(f"{name}: is a folder")
     return path
 
 

@@ -33,7 +33,7 @@ from .output import check_output_path, write_image
 from .render import make_renderer, orbit_cameras, render_kernel
 from .scene import Camera, Scene
 from .shadow import ShadowVolume
-from .timing import PhaseTimer
+from .timing import PhaseTimer, waited, waiting
 from .tuning import device_key, kernel_for_key
 from .volume import VolumeInfo, load_block, open_source
 from .volume.ghosts import gather_whole
@@ -81,6 +81,7 @@ class Plan:
     cl_device: object                  # the pyopencl Device this rank will use
     t_start: float
     seconds: float                     # reading the metadata: booked to `load`
+    wait_seconds: float = 0.0          # and its collectives' waits: `load`'s too
 
     @property
     def shading(self) -> str:
@@ -131,7 +132,8 @@ def agree(comm, fn, *args, **kwargs):
         err = str(e)
     except (OSError, ValueError, MemoryError) as e:
         err = f"{type(e).__name__}: {e}"
-    errs = comm.allgather(err)
+    with waiting():                              # for the slowest rank's fn
+        errs = comm.allgather(err)
     for e in errs:
         if e is not None:
             raise MiniappError(e)
@@ -147,7 +149,7 @@ def plan(scene: Scene, comm=None, options: RunOptions | None = None) -> Plan:
     from mpi4py import MPI
     comm = comm or MPI.COMM_WORLD
     opt = options or RunOptions()
-    t0 = time.perf_counter()
+    t0, w0 = time.perf_counter(), waited()
     agree(comm, lambda: [check_output_path(o) for o in opt.outputs] if comm.rank == 0 else None)
     source = agree(comm, open_source, scene.volume)
     info = source.info
@@ -156,17 +158,21 @@ def plan(scene: Scene, comm=None, options: RunOptions | None = None) -> Plan:
     decomp = agree(comm, decompose, info.dims, comm.size, origin, spacing, opt.blocks, ghost=1)
     agree(comm, _check_exact_fits, scene, comm.size, info.dims)
     cl_device = opt.opened.device if opt.opened else rank_device(comm, opt.device or scene.device)
-    return Plan(scene, comm, opt, source, info, decomp, cl_device, t0, time.perf_counter() - t0)
+    waits = waited() - w0
+    return Plan(scene, comm, opt, source, info, decomp, cl_device, t0,
+                time.perf_counter() - t0 - waits, waits)
 
 
 def execute(p: Plan) -> RunResult:
     """Load, build, shadow volume, frames: every phase timed on every rank."""
     comm, timer = p.comm, PhaseTimer(p.comm.rank)
-    t0 = time.perf_counter()
+    t0, w0 = time.perf_counter(), waited()
     block, whole = agree(comm, _load, p)
     state = RenderState(comm, p.scene, p.cl_device, p.options.opened)
     nonfinite = state.load(p.decomp, block, whole)
-    timer.add("load", p.seconds + time.perf_counter() - t0)
+    waits = waited() - w0
+    timer.add("load", p.seconds + time.perf_counter() - t0 - waits,
+              wait_seconds=p.wait_seconds + waits)
     state.prepare(timer)
     shadow = state.shadow
     grids = comm.gather(shadow.read(), root=0) if shadow and p.options.keep_shadow else None
@@ -356,8 +362,9 @@ def field_stats(comm, block: Block) -> tuple[int, tuple[float, float]]:
         nonfinite = int(own.size - np.count_nonzero(finite))
         lo = float(own[finite].min()) if finite.any() else math.inf
         hi = float(own[finite].max()) if finite.any() else -math.inf
-    nonfinite = comm.allreduce(nonfinite)
-    lo, hi = comm.allreduce(lo, op=MPI.MIN), comm.allreduce(hi, op=MPI.MAX)
+    with waiting():                              # for the other ranks' reads
+        nonfinite = comm.allreduce(nonfinite)
+        lo, hi = comm.allreduce(lo, op=MPI.MIN), comm.allreduce(hi, op=MPI.MAX)
     return nonfinite, (lo, hi)
 
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import copy
 import csv
-import fcntl
 import io
 import itertools
 import json
@@ -44,6 +43,7 @@ from pathlib import Path
 from typing import Callable
 
 from . import datasets as ds
+from .atomic import locked
 from .errors import MiniappError
 
 SCHEDULERS = ("slurm", "lsf", "pbs", "flux")
@@ -314,12 +314,8 @@ def config_columns(sw: Sweep, c: Config, launcher: str, peak_rss=None) -> dict:
 @contextmanager
 def _locked(path: Path):
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(str(path) + ".lock", "w") as lk:
-        fcntl.flock(lk, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(lk, fcntl.LOCK_UN)
+    with locked(path):
+        yield
 
 
 def done_configs(out, sw: Sweep | None = None) -> set[str]:

@@ -21,11 +21,12 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from .atomic import atomic_path
+from .atomic import atomic_path, locked
+from .errors import OutputError
 from .registry import PHASES
 
 __all__ = ["PHASES", "Column", "COLUMNS", "RUN_COLUMNS", "ROW_COLUMNS", "PhaseRecord",
-           "PhaseTimer", "append_csv", "columns_markdown"]
+           "PhaseTimer", "append_csv", "check_csv", "columns_markdown", "waiting", "waited"]
 
 
 @dataclass(frozen=True)
@@ -141,6 +142,29 @@ def host_peak_bytes() -> int:
     return int(rss) if sys.platform == "darwin" else int(rss) * 1024
 
 
+_WAITED = [0.0]        # this process's seconds in `waiting()`, so far
+
+
+@contextmanager
+def waiting():
+    """Time inside is waiting for the other ranks: a collective with a small
+    message that a rank reaches when its own work is done (pipeline.agree's
+    allgather, the field statistics' allreduces).  PhaseTimer.phase books
+    what its phase spends here as the record's wait_seconds, not its seconds,
+    so that a slow rank's load or build shows as its own and not as every
+    rank's."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        _WAITED[0] += time.perf_counter() - t0
+
+
+def waited() -> float:
+    """This process's seconds in `waiting()` so far (differences are a span's)."""
+    return _WAITED[0]
+
+
 class PhaseTimer:
     """Collects this rank's PhaseRecords."""
 
@@ -156,10 +180,11 @@ class PhaseTimer:
     @contextmanager
     def phase(self, name: str, frame: int = 0):
         rec = PhaseRecord(self.rank, frame, name)
-        t0 = time.perf_counter()
+        t0, w0 = time.perf_counter(), waited()
         try:
             yield rec
         finally:
+            rec.wait_seconds += waited() - w0
             rec.seconds = time.perf_counter() - t0 - rec.wait_seconds
             self.records.append(rec)
 
@@ -182,15 +207,52 @@ def _new_columns(run: dict, rows: list[dict]) -> list[str]:
     return cols
 
 
+# The columns without which a file is not a timings CSV to append to.
+_REQUIRED = ("rank", "frame", "phase", "seconds")
+
+
+def _csv_header(path: Path) -> list[str] | None:
+    """An existing file's header (None: no file, or an empty one), refused
+    unless it is a timings CSV's."""
+    if not path.exists() or path.stat().st_size == 0:
+        return None
+    with open(path, newline="") as f:
+        header = next(csv.reader(f), [])
+    if not header or len(set(header)) != len(header) or not set(_REQUIRED) <= set(header):
+        raise OutputError(f"{path}: not a timings CSV (its header is empty, repeats a column or "
+                          f"lacks one of {', '.join(_REQUIRED)}); not appending to it")
+    return header
+
+
+def check_csv(path: str | Path) -> Path:
+    """Before a run: `path` can take append_csv's rows (its folder exists, it
+    is not a folder, and a file there is a timings CSV), so that no run's
+    rows are lost at its end."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder, not a timings CSV")
+    if not path.parent.is_dir():
+        raise OutputError(f"{path}: folder {path.parent} does not exist")
+    _csv_header(path)
+    return path
+
+
 def append_csv(path: str | Path, run: dict, rows: list[dict]) -> None:
     """Append rows (with the run's parameters) to a CSV, atomically: the old
-    content plus the new rows go to a temporary file that replaces it.
+    content plus the new rows go to a temporary file that replaces it, under
+    an exclusive lock (atomic.locked), so runs appending to one CSV at once
+    (a study's batch jobs) each keep their rows.
 
     Where the existing header lacks some of the new columns, the file is
     rewritten with the union of the columns (the old ones in their order, the
     new ones after) and its old rows empty in the new columns; a new row that
     lacks an old column has it empty."""
-    path = Path(path)
+    path = check_csv(path)
+    with locked(path):
+        _append_csv(path, run, rows)
+
+
+def _append_csv(path: Path, run: dict, rows: list[dict]) -> None:
     new = _new_columns(run, rows)
     old = ""
     if path.exists():
@@ -199,9 +261,7 @@ def append_csv(path: str | Path, run: dict, rows: list[dict]) -> None:
     old_rows = None
     if old:
         reader = csv.DictReader(io.StringIO(old, newline=""))
-        header = list(reader.fieldnames or [])
-        if not header or len(set(header)) != len(header):
-            raise ValueError(f"{path}: not a timings CSV (its header is empty or repeats a column)")
+        header = _csv_header(path)
         added = [c for c in new if c not in header]
         cols = header + added
         if added:

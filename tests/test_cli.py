@@ -141,6 +141,35 @@ def test_bad_scene_one_line_no_output(tmp_path, override, field):
     assert list(tmp_path.iterdir()) == []
 
 
+BAD_PATHS = [
+    (["--output", "a{frame}{x}.png"], "a{frame}{x}.png: not a name pattern"),
+    (["--output", "a{frame:zz}.png"], "not a name pattern"),
+    (["--output", "a{frame.png"], "not a name pattern"),
+    (["--output", "x.jpg"], "must end in"),
+    (["--output", "dir.png"], "dir.png: is a folder"),
+    (["--timings", "nowhere/t.csv"], "folder nowhere does not exist"),
+    (["--timings", "dir.png"], "is a folder"),
+    (["--timings", "notes.txt"], "not a timings CSV"),
+]
+
+
+@pytest.mark.parametrize("args,needle", BAD_PATHS, ids=[a[1] for a, _ in BAD_PATHS])
+def test_bad_output_or_timings_path_refused_before_the_run(tmp_path, args, needle):
+    """An output pattern that cannot be formatted, or a timings path that
+    cannot take the rows, is one line before the run (no render is lost to
+    it at the end), with no traceback, and the files there are untouched."""
+    (tmp_path / "dir.png").mkdir()
+    (tmp_path / "notes.txt").write_text("hello\n")        # one line: no CSV header of ours
+    before = {p.name: (p.read_text() if p.is_file() else None) for p in tmp_path.iterdir()}
+    p = subprocess.run([str(RENDER), str(DEFAULT), *SMALL, *args], capture_output=True,
+                       text=True, timeout=120, cwd=tmp_path)
+    assert p.returncode == 1
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], p.stderr
+    assert "Traceback" not in p.stderr and "rendered (" not in p.stdout
+    assert {q.name: (q.read_text() if q.is_file() else None) for q in tmp_path.iterdir()} == before
+
+
 def test_bad_scene_file_via_console_script(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(DEFAULT.read_text().replace("fov = 35.0", "fov = 200.0"))

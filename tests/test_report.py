@@ -271,6 +271,85 @@ def test_append_new_column_to_old_csv_merges(tmp_path, monkeypatch):
     assert [r.params["spp"] for r in R.read_runs(path)] == [1, 3, 1]
 
 
+def _append_many(path, rank, n):
+    for k in range(n):
+        append_csv(path, run_params(8, 1, ""), [{"rank": rank, "frame": k, "phase": "render",
+                                                 "seconds": 0.001 * k}])
+
+
+def test_concurrent_appends_keep_every_row(tmp_path):
+    """Batch jobs appending to one CSV at once: each append rewrites the file
+    and replaces it, so without the lock most rows are lost (131 of 400 kept
+    in the review that found it; atomic.locked)."""
+    import multiprocessing as mp
+    path, n = tmp_path / "t.csv", 60
+    ctx = mp.get_context("fork")
+    procs = [ctx.Process(target=_append_many, args=(path, r, n)) for r in range(4)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=120)
+    assert all(p.exitcode == 0 for p in procs)
+    header, rows = _header_and_rows(path)
+    assert header == list(timing.COLUMNS)
+    assert sorted((int(r["rank"]), int(r["frame"])) for r in rows) == \
+        [(r, k) for r in range(4) for k in range(n)]
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_phase_books_collective_waits_apart(monkeypatch):
+    """A phase's time in timing.waiting() (pipeline.agree's allgather, the
+    field statistics' allreduces) is its wait_seconds, the rest its seconds;
+    a wait the phase sets itself (the composite's) is kept and added to."""
+    clock = [100.0]
+    monkeypatch.setattr(timing.time, "perf_counter", lambda: clock[0])
+    t = timing.PhaseTimer(1)
+    with t.phase("build") as rec:
+        clock[0] += 0.25                     # own work
+        with timing.waiting():
+            clock[0] += 1.5                  # the slowest rank's build
+        clock[0] += 0.125
+    with t.phase("composite") as rec2:
+        clock[0] += 0.5
+        rec2.wait_seconds = 0.0625           # the compositor's own measure
+        with timing.waiting():
+            clock[0] += 0.25
+    assert (rec.seconds, rec.wait_seconds) == (0.375, 1.5)
+    assert (rec2.seconds, rec2.wait_seconds) == (0.4375, 0.3125)
+
+
+def test_agree_and_field_stats_wait_in_their_collectives(monkeypatch):
+    """pipeline.agree's allgather and field_stats' allreduces are where a
+    rank waits for the others in `load`, `build` and `write`: booked as
+    wait_seconds (a stand-in communicator whose collectives take clock time)."""
+    import numpy as np
+    from miniapp.decomposition import Block
+    from miniapp.pipeline import agree, field_stats
+    clock = [0.0]
+    monkeypatch.setattr(timing.time, "perf_counter", lambda: clock[0])
+
+    class Comm:
+        def allgather(self, x):
+            clock[0] += 2.0
+            return [x]
+
+        def allreduce(self, x, op=None):
+            clock[0] += 0.5
+            return x
+
+    def work():
+        clock[0] += 0.25
+        return 7
+    t = timing.PhaseTimer(0)
+    with t.phase("build") as rec:
+        assert agree(Comm(), work) == 7
+    blk = Block.whole((3, 2, 2), (0, 0, 0), (1, 1, 1), np.arange(12, dtype=np.float32).reshape(2, 2, 3))
+    with t.phase("load") as rec2:
+        assert field_stats(Comm(), blk) == (0, (0.0, 11.0))
+    assert (rec.seconds, rec.wait_seconds) == (0.25, 2.0)
+    assert (rec2.seconds, rec2.wait_seconds) == (0.0, 1.5)
+
+
 def test_old_csv_without_new_column_is_read(synth, monkeypatch):
     before = R.summarize(R.load_timings([synth]))
     monkeypatch.setitem(timing.COLUMNS, "spp", SPP)

@@ -87,7 +87,13 @@ def main(argv=None) -> int:
     devices = args.devices or [args.device] * (2 if args.vs else 1)
     if not (args.warm_up >= 0.0 and math.isfinite(args.warm_up)):
         p.error("--warm-up: seconds >= 0")
+    if args.runs < 1:
+        p.error("--runs: at least 1")
     try:
+        if args.csv:                             # before the runs, not after them
+            from miniapp.pipeline import agree
+            from miniapp.timing import check_csv
+            agree(comm, lambda: check_csv(args.csv) if root else None)
         scene = load_scene(args.scene, args.overrides)
         scenes = [scene] + ([load_scene(args.scene, args.overrides + args.vs)] if args.vs else [])
         scenes += [scene] * (len(devices) - len(scenes))

@@ -113,8 +113,10 @@ def main(argv=None) -> int:
 
     from miniapp.pipeline import RunOptions, agree, execute, plan
     from miniapp.scene import load_scene
-    from miniapp.timing import append_csv
+    from miniapp.timing import append_csv, check_csv
     try:
+        if args.timings:                         # before the run, not after it
+            agree(comm, lambda: check_csv(args.timings) if root else None)
         scene = load_scene(args.scene, args.overrides)
         opts = RunOptions(device=args.device, blocks=tuple(args.blocks) if args.blocks else None,
                           repeat=args.repeat, frames=args.frames, outputs=tuple(args.output))
