@@ -187,3 +187,64 @@ def test_sweep_on_eight_ranks_with_every_light(job):
     m = R.metrics(img, want)
     worst = float(np.abs(img[..., :3] - want[..., :3]).max())
     assert m["rmse"] <= 1.5 * SWEEP_MEASURED[0] and worst <= 1.5 * SWEEP_MEASURED[1]
+
+
+# A directional light that grazes the plane between two blocks (1e-4 off
+# it): the upper block's vertices on that plane see the lower block only
+# through its face, and the ray's exit from it is ill-conditioned in t
+# (t moves by ulp / 1e-4 with the rounding of the ray's start).  The global
+# phase used to drop the lower block's attenuation there: 32 vertices lit
+# (T = 1) where the exact T is below 0.9, a vertex 0.985 off, the image
+# 0.142 off the 2-box model (cl/shadow_global.cl domain_factor now finds
+# that face in space).  Measured on 2 ranks (--blocks 1 2 1), both
+# exchanges, against the exact T at every vertex: max / mean 0.0448 /
+# 1.22e-4 (the exit faces' interpolation, steep at this angle); the image
+# against the reference's 2-box model 6.58e-3 (largest pixel); bounds 1.5x.
+GRAZING_MEASURED = (0.0448, 1.22e-4, 6.58e-3)
+
+
+@pytest.fixture(scope="module")
+def grazing(tmp_path_factory):
+    root = tmp_path_factory.mktemp("grazing")
+    with h5py.File(root / "cube.h5", "w") as f:
+        f["/data"] = blobs(CUBE, 11, dense_at=(12, 11, 13))
+    scene = write_scene(root / "grazing.toml", "cube.h5", position=(40.0, 30.0, 45.0),
+                        look_at=(9.0, 14.75, 12.4), light=(0.0, 0.0, 0.0), fov=40.0,
+                        width=40, height=40)
+    text = scene.read_text()
+    scene.write_text(text[:text.index("[light]")] + "[light]\ndirection = [1.0, 0.0001, 0.0]\n\n"
+                     + text[text.index("[shadow]"):])
+    cfg = [{"name": f"{ex}/{tr}", "blocks": [1, 2, 1],
+            "set": ['render.shading="shadow"', f'shadow.exchange="{ex}"', f'shadow.traversal="{tr}"']}
+           for ex, tr in (MODES[0], MODES[2])]
+    path = root / "job.npz"
+    p = mpirun(2, [sys.executable, JOB, scene, "--out", path, "--configs", json.dumps(cfg)])
+    assert p.returncode == 0, p.stderr + p.stdout
+    with h5py.File(root / "cube.h5") as f:
+        vol = f["/data"][...]
+    return load_scene(scene), vol, np.load(path)
+
+
+def test_grazing_directional_light_keeps_the_lower_blocks_attenuation(grazing):
+    sc, vol, z = grazing
+    field = R.Field(vol, ORIGIN, SPACING)
+    d = decompose(CUBE, 2, ORIGIN, SPACING, blocks=(1, 2, 1))
+    err, lit_wrong = [], 0
+    for r in range(2):
+        lo, hi = d.bounds(r)
+        V = R.grid_vertices(sc.shadow.resolution, lo, hi)
+        want = R.light_transmittance(field, sc.transfer_function, sc.lights[0], V)
+        for name in ("allreduce/all-domains", "exit-faces/block-walk"):
+            g = z[f"{name}/grid{r}"]
+            err.append(np.abs(g - want).ravel())
+            lit_wrong += int(((g > 0.999) & (want < 0.9)).sum())
+        assert float(want.min()) < 0.05             # the light casts deep shadows
+    err = np.concatenate(err)
+    assert lit_wrong == 0
+    assert float(err.max()) <= 1.5 * GRAZING_MEASURED[0], float(err.max())
+    assert float(err.mean()) <= 1.5 * GRAZING_MEASURED[1], float(err.mean())
+    ideal = R.render(sc, vol, ORIGIN, SPACING, shading="shadow",
+                     shadow_boxes=[d.bounds(r) for r in range(2)])
+    worst = float(np.abs(z["allreduce/all-domains/image"] - ideal)[..., :3].max())
+    assert ideal[..., 3].max() > 0.3
+    assert worst <= 1.5 * GRAZING_MEASURED[2], worst

@@ -84,6 +84,22 @@ inline float domain_factor(__global const float *bounds, __global const int *fac
         if (axis >= 0) return face_value(faces, off, sres, axis, lo, hi, light + t1 * dir);
         if (t1 < dist - tol) return 1.0f;
     }
+    /* The ray ends in d's closed box, so x (another block's vertex) is on
+     * a face of d that the ray leaves d through: d's samples before x are
+     * d's local T at x, on that face.  Tested in space, not by t: for a
+     * ray that grazes the face (dir[a] small), t1 moves by ulp(x) / dir[a]
+     * with the rounding of the light ray's start, far past tol (a
+     * directional light at 1e-3 to a block face had t1 1e-2 past dist, and
+     * a whole domain's attenuation was dropped: docs/numerics.md 5). */
+    float xx[3] = {x.x, x.y, x.z};
+    for (int a = 0; a < 3; ++a) {
+        if (fabs(dd[a]) < FLT_MIN) continue;
+        int s = dd[a] > 0.0f;
+        float plane = s ? hh[a] : ll[a];
+        if (!(fabs(xx[a] - plane) <= 1e-6f * (fabs(plane) + (hh[a] - ll[a])))) continue;
+        int o = face_off[6 * d + 2 * a + s];
+        if (o >= 0) return face_value(faces, o, sres, a, lo, hi, x);
+    }
     /* x on d's boundary: only a ray in d's own (lower) face plane has d's samples. */
     for (int a = 0; a < 3; ++a) {
         if (!(fabs(dd[a]) < FLT_MIN) || oo[a] != ll[a]) continue;
