@@ -45,6 +45,8 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from .errors import SceneError
+
+FLOAT32_MAX = 3.4028234663852886e38      # numpy.finfo(numpy.float32).max
 from .registry import (COMPOSITORS, EXCHANGE_MODES, LANES_SHADING, RENDER_KERNELS, SHADING_MODES,
                        SHADOW_METHODS, SPANS_SHADING, TRAVERSALS)
 
@@ -190,7 +192,9 @@ class _Checker:
     def fail(self, name: str, problem: str) -> SceneError:
         return SceneError(f"{self.where}: {name}: {problem}")
 
-    def number(self, name: str, v: Any) -> float:
+    def number(self, name: str, v: Any, float32: bool = True) -> float:
+        """A finite number; with float32, also one the kernels' float32 holds
+        (a direction, normalised here first, need not be)."""
         # bool is an int subclass in Python; TOML true is not a number.
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise self.fail(name, f"must be a number, got {_show(v)}")
@@ -200,6 +204,8 @@ class _Checker:
             raise self.fail(name, f"is out of range, got {_show(v)}") from None
         if not math.isfinite(f):
             raise self.fail(name, f"must be finite, got {v}")
+        if float32 and abs(f) > FLOAT32_MAX:       # the kernels' arithmetic: +-inf there
+            raise self.fail(name, f"is out of float32's range (the kernels'), got {v}")
         return f
 
     def integer(self, name: str, v: Any) -> int:
@@ -270,6 +276,8 @@ _KINDS: dict[str, Callable[[_Checker, str, Any, "Field"], Any]] = {
     "float": lambda c, name, v, f: c.number(name, v),        # finite
     "int": lambda c, name, v, f: c.integer(name, v),
     "vec3": lambda c, name, v, f: c.vec(name, v, 3, c.number),
+    # a direction: normalised in float64 before the kernels see it
+    "dir3": lambda c, name, v, f: c.vec(name, v, 3, lambda n, x: c.number(n, x, float32=False)),
     "ivec3": lambda c, name, v, f: c.vec(name, v, 3, c.integer),
     "range": _range,                                         # [min, max] or "auto" (None)
     "points": _points,                                       # [[u, r, g, b, a], ...]
@@ -404,7 +412,7 @@ _SECTIONS: dict[str, Section] = {
         "unit_distance": _opt("float", _positive), "points": Field("points"),
         "table": _opt("int", _limit(lambda v: v == 0 or v >= 2, "0 or >= 2"))}),
     "camera": Section(Camera, {
-        "position": Field("vec3"), "look_at": Field("vec3"), "up": Field("vec3"),
+        "position": Field("vec3"), "look_at": Field("vec3"), "up": Field("dir3"),
         "fov": Field("float", check=_fov),
         "width": Field("int", check=_pixels), "height": Field("int", check=_pixels)}, _camera),
     "render": Section(RenderSpec, {
@@ -414,7 +422,7 @@ _SECTIONS: dict[str, Section] = {
         "kernel": _opt("choice", choices=RENDER_KERNELS)}, _render),
     "light": Section(Light, {
         "position": _opt("vec3"), "step": _opt("float", _positive),   # step: default render.step
-        "direction": _opt("vec3"), "intensity": _opt("float", _non_negative)},
+        "direction": _opt("dir3"), "intensity": _opt("float", _non_negative)},
         _light, many="lights"),
     "shadow": Section(ShadowSpec, {
         "resolution": Field("ivec3", check=_each(_vertices)),

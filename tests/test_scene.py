@@ -295,7 +295,7 @@ def test_edge_values_accepted(tmp_path):
 
 
 @pytest.mark.parametrize("camera", [
-    {"position": [1e200, 0, 0], "look_at": [0, 0, 0]},     # far, but finite
+    {"position": [1e38, 0, 0], "look_at": [0, 0, 0]},      # far, but in float32
     {"position": [1e-200, 0, 0], "look_at": [0, 0, 0]},    # near, but distinct
     {"up": [0, 1e200, 0]},
     {"up": [0, 1e-300, 0]},
@@ -371,6 +371,8 @@ BAD = [
     ("unit-distance-nan", [("transfer_function.unit_distance", math.nan)],
      "transfer_function.unit_distance"),
     ("phong-inf", [("phong.shininess", math.inf)], "phong.shininess"),
+    ("light-position-beyond-float32", [("light.position", [1e39, 0.0, 0.0])], "light.position[0]"),
+    ("ambient-beyond-float32", [("render.ambient", -3.5e38)], "render.ambient"),
     # out of range
     ("step-negative", [("render.step", -0.5)], "render.step"),
     ("step-zero", [("render.step", 0)], "render.step"),
@@ -383,8 +385,8 @@ BAD = [
     ("up-antiparallel", [("camera.up", [-2 * x for x in _VIEW])], "camera.up"),
     ("up-zero", [("camera.up", [0, 0, 0])], "camera.up"),
     ("look-at-equals-position", [("camera.look_at", [300.0, 200.0, 260.0])], "camera.look_at"),
-    ("look-at-too-far", [("camera.position", [1e308, 0.0, 0.0]),
-                         ("camera.look_at", [-1e308, 0.0, 0.0])], "camera.look_at"),
+    ("position-beyond-float32", [("camera.position", [1e308, 0.0, 0.0]),
+                                 ("camera.look_at", [-1e308, 0.0, 0.0])], "camera.position[0]"),
     ("width-zero", [("camera.width", 0)], "camera.width"),
     ("height-negative", [("camera.height", -512)], "camera.height"),
     ("resolution-zero", [("shadow.resolution", [0, 64, 64])], "shadow.resolution[0]"),
@@ -500,6 +502,9 @@ BAD_MESSAGES = {
     'ambient-inf': 'render.ambient: must be finite, got -inf',
     'unit-distance-nan': 'transfer_function.unit_distance: must be finite, got nan',
     'phong-inf': 'phong.shininess: must be finite, got inf',
+    'light-position-beyond-float32':
+        "light.position[0]: is out of float32's range (the kernels'), got 1e+39",
+    'ambient-beyond-float32': "render.ambient: is out of float32's range (the kernels'), got -3.5e+38",
     'step-negative': 'render.step: must be > 0, got -0.5',
     'step-zero': 'render.step: must be > 0, got 0.0',
     'light-step-negative': 'light.step: must be > 0, got -1.0',
@@ -511,7 +516,7 @@ BAD_MESSAGES = {
     'up-antiparallel': 'camera.up: is parallel to the view direction (look_at - position)',
     'up-zero': 'camera.up: must not be zero',
     'look-at-equals-position': 'camera.look_at: must differ from camera.position',
-    'look-at-too-far': 'camera.look_at: is too far from camera.position',
+    'position-beyond-float32': "camera.position[0]: is out of float32's range (the kernels'), got 1e+308",
     'width-zero': 'camera.width: must be >= 1, got 0',
     'height-negative': 'camera.height: must be >= 1, got -512',
     'resolution-zero': 'shadow.resolution[0]: must be >= 2 vertices, got 0',
@@ -659,6 +664,7 @@ WRONG_TYPE = {
     "float": ("x", "must be a number, got 'x'"),
     "int": (1.5, "must be an integer, got 1.5"),
     "vec3": ("x", "must be a list of 3 numbers, got 'x'"),
+    "dir3": ("x", "must be a list of 3 numbers, got 'x'"),
     "ivec3": ("x", "must be a list of 3 numbers, got 'x'"),
     "range": (5, 'must be [min, max] or "auto", got 5'),
     "points": ("x", "must be a non-empty list of [u, r, g, b, a], got 'x'"),
