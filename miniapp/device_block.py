@@ -322,7 +322,7 @@ class DeviceLights:
     def upload(cls, dev: Device, lights, db: DeviceBlock) -> "DeviceLights":
         if not lights:     # the kernels read light 0 unconditionally (render_lanes)
             raise ValueError("a scene has at least one light (MODEL.md 4)")
-        arr = lights_array(lights, db.unit_distance, db.block.volume_bounds())
+        arr = lights_array(lights, db.unit_distance, db.block.volume_bounds(), db.block.spacing)
         return cls(dev.constant(arr, f"{len(lights)} lights"), arr, tuple(lights))
 
     @property

@@ -92,11 +92,46 @@ def first_corner(direction, lo, hi) -> np.ndarray:
     return np.where(d >= 0, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64))
 
 
-def light_struct(light, r, bounds) -> np.ndarray:
+def index_inward(p, lo, hi, spacing) -> np.ndarray:
+    """The point p (x, y, z) in float32, each coordinate moved inward by ulps
+    where the kernels' world_to_index ((p - origin) * inv_spacing in
+    float32, origin = lo, the volume's) would put it outside [0, n - 1]:
+    a point on the volume's face, in world space, is then on it in index
+    space too, where its samples are inside the bounds (MODEL.md 3, 4).
+    Without it a face whose float32 coordinate maps an ulp past n - 1 held
+    no sample: rays along it, or started on it, lost theirs (a constant
+    volume's T off by up to 1; docs/numerics.md 5).  Elsewhere p rounded to
+    float32."""
+    c = np.asarray(p, dtype=np.float64).astype(np.float32)
+    o = np.asarray(lo, dtype=np.float64).astype(np.float32)
+    inv = (1.0 / np.asarray(spacing, dtype=np.float64)).astype(np.float32)
+    top = np.rint((np.asarray(hi, float) - np.asarray(lo, float)) / np.asarray(spacing, float))
+    for a in range(3):
+        for _ in range(16):                  # an ulp or two in practice
+            g = (c[a] - o[a]) * inv[a]
+            if g > top[a]:
+                c[a] = np.nextafter(c[a], np.float32(-np.inf))
+            elif g < 0:
+                c[a] = np.nextafter(c[a], np.float32(np.inf))
+            else:
+                break
+    return c
+
+
+def start_corner(direction, lo, hi, spacing=None) -> np.ndarray:
+    """first_corner as the kernels take it (float4): with the volume's
+    spacing, on its faces in index space (index_inward), so that a light
+    along an axis starts every ray's s_0 inside the bounds."""
+    c = first_corner(direction, lo, hi)
+    return f4(c if spacing is None else index_inward(c, lo, hi, spacing))
+
+
+def light_struct(light, r, bounds, spacing=None) -> np.ndarray:
     """light_t for a scene Light; `bounds` (lo, hi) are the whole volume's
-    (a directional light's start plane), `r` is step / unit_distance."""
+    and `spacing` its grid's (a directional light's start plane,
+    start_corner), `r` is step / unit_distance."""
     if light.directional:
-        return pack(LIGHT_T, position=f4(first_corner(light.direction, *bounds)),
+        return pack(LIGHT_T, position=start_corner(light.direction, *bounds, spacing),
                     direction=f4(light.direction), step=np.float32(light.step),
                     r=np.float32(r), intensity=np.float32(light.intensity), directional=1)
     return pack(LIGHT_T, position=f4(light.position), direction=f4((0.0, 0.0, 0.0)),
@@ -104,15 +139,20 @@ def light_struct(light, r, bounds) -> np.ndarray:
                 intensity=np.float32(light.intensity), directional=0)
 
 
-def lights_array(lights, unit_distance: float, bounds) -> np.ndarray:
+def lights_array(lights, unit_distance: float, bounds, spacing=None) -> np.ndarray:
     """light_t[] of a scene's lights, for a __constant buffer."""
     out = np.zeros(len(lights), LIGHT_T)
     for i, light in enumerate(lights):
-        out[i] = light_struct(light, np.float32(light.step / unit_distance), bounds)
+        out[i] = light_struct(light, np.float32(light.step / unit_distance), bounds, spacing)
     return out
 
 
-def grid_struct(res, lo, hi) -> np.ndarray:
+def grid_struct(res, lo, hi, volume=None) -> np.ndarray:
+    """grid_t of res vertices over [lo, hi]; with the volume's (lo, hi,
+    spacing), its corners on the volume's faces in index space
+    (index_inward), so that the vertices there are inside the bounds."""
+    if volume is not None:
+        lo, hi = index_inward(lo, *volume), index_inward(hi, *volume)
     return pack(GRID_T, res=i4(res), lo=f4(lo), hi=f4(hi))
 
 

@@ -366,6 +366,19 @@ def first_corner(field: Field, direction) -> np.ndarray:
     return np.where(d >= 0, field.lo, field.hi)
 
 
+def _directional_origins(field: Field, d, P):
+    """q = x - D d and D = (x - c) . d for the first corner c (MODEL.md 4);
+    along an axis q is on the volume's face through c exactly (the plane's
+    coordinate, not x - D d, which float64 can round off the face)."""
+    c = first_corner(field, d)
+    D = (P - c) @ d
+    q = P - D[..., None] * d
+    axis = np.abs(d) == 1.0
+    if axis.any():
+        q[..., axis] = c[axis]
+    return q, D
+
+
 def transmittance_directional(field: Field, tf, direction, light_step, points):
     """Exact ``T(x)`` for a directional light of unit direction d (MODEL.md 4):
     with ``D = (x - c) . d`` for the first corner c, the ray starts at
@@ -375,8 +388,7 @@ def transmittance_directional(field: Field, tf, direction, light_step, points):
     d = d / np.linalg.norm(d)
     pts = np.asarray(points, dtype=np.float64)
     P = pts.reshape(-1, 3)
-    D = (P - first_corner(field, d)) @ d
-    origins = P - D[:, None] * d
+    origins, D = _directional_origins(field, d, P)
     dirs = np.broadcast_to(d, P.shape)
     return _march_light(field, tf, origins, dirs, np.maximum(D, 0.0),
                         float(light_step)).reshape(pts.shape[:-1])
@@ -394,9 +406,7 @@ def light_origins(field: Field, light, points):
     or q = x - D d on a directional light's start plane."""
     P = np.asarray(points, dtype=np.float64)
     if getattr(light, "direction", None) is not None:
-        d = np.asarray(light.direction, dtype=np.float64)
-        D = (P - first_corner(field, d)) @ d
-        return P - D[..., None] * d
+        return _directional_origins(field, np.asarray(light.direction, dtype=np.float64), P)[0]
     return np.broadcast_to(np.asarray(light.position, dtype=np.float64), P.shape)
 
 

@@ -460,6 +460,46 @@ def test_directional_light_is_the_far_point_light_limit(device):
     assert np.abs(img - want).max() <= MAX_ABS
 
 
+AXES = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
+
+
+@pytest.mark.parametrize("method", ["march", "exact"])
+@pytest.mark.parametrize("d", AXES, ids=["+x", "-x", "+y", "-y", "+z", "-z"])
+def test_light_along_an_axis_keeps_the_face_sample(device, d, method):
+    """MODEL.md 4: a light along an axis starts every ray on the volume's
+    face, where its s_0 lies: inside the bounds, so it counts.  On a
+    constant volume (opaque at the faces) whose origin and spacing are not
+    exact in float32, x - D d can round s_0 an ulp off that face (in world
+    or in index space), and the sample was lost: T off by up to 0.24 for
+    every vertex (the -z face here), 0.14 for a fifth of them (+x)
+    (common.h light_ray, kernels.start_corner).  The shadow grid's T at
+    every vertex and the exact image, against the float64 model (the
+    exact image's light step 0.37, not 0.5: with 0.5 one view sample's D
+    is a multiple of the step within float rounding, a tie of
+    docs/numerics.md 5)."""
+    vol = np.full((22, 20, 24), 0.6)
+    origin, spacing = (0.3, -1.7, 2.9), (1.0, 1.25, 0.8)
+    field = ref.Field(vol, origin, spacing)
+    look = tuple((field.lo + field.hi) / 2)
+    sc = scene_for("shadow" if method == "march" else "exact", look_at=look,
+                   position=tuple(np.array(look) + (30.0, 22.0, 35.0)),
+                   lights=[dict(direction=tuple(map(float, d)), step=0.5 if method == "march" else 0.37)],
+                   resolution=(10, 10, 10),
+                   origin=origin, spacing=spacing, points=[[0.0, 0.0, 0.0, 0.0, 0.0],
+                                                           [1.0, 0.8, 0.6, 0.4, 0.5]])
+    img, r = kernel_render(device, sc, vol, origin, spacing)
+    if method == "march":
+        V = ref.grid_vertices((10, 10, 10), field.lo, field.hi)
+        want = ref.light_transmittance(field, sc.transfer_function, sc.lights[0], V)
+        got = r.read_shadow()
+        assert float(want.min()) < 0.01                 # the face sample's factor shows
+        assert float(np.abs(got - want).max()) <= 3e-6
+    else:
+        want = ref.render(sc, vol, origin, spacing)
+        assert want[..., 3].max() > 0.3
+        assert float(np.abs(img - want).max()) <= MAX_ABS
+
+
 def test_transparent_block_does_no_work(device):
     """A block the transfer function makes transparent everywhere (every owned
     value below the first opaque point): with render.skip_empty it renders no

@@ -298,6 +298,14 @@ inline int light_ray(const light_t *l, float3 x, float3 *o, float3 *d, float *di
         float D = dot(x - l->position.xyz, dir);
         if (!(D > 0.0f)) return 0;
         *o = x - D * dir;
+        /* Along an axis the start plane is the volume's face through the
+         * first corner, and every ray's s_0 lies on it: put it there exactly
+         * (x - D dir rounds it off the face by an ulp for some x, and the
+         * sample of the face was dropped; kernels.start_corner puts the plane
+         * on the face in index space too: docs/numerics.md 5). */
+        if (dir.y == 0.0f && dir.z == 0.0f) o->x = l->position.x;
+        if (dir.x == 0.0f && dir.z == 0.0f) o->y = l->position.y;
+        if (dir.x == 0.0f && dir.y == 0.0f) o->z = l->position.z;
         *d = dir;
         *dist = D;
         return 1;

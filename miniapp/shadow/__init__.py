@@ -36,7 +36,7 @@ class ShadowVolume:
         res = scene.shadow.resolution
         lo, hi = db.block.bounds()
         self.grid = dev.empty(4 * int(np.prod(res)) * self.lights.count)
-        self.grid_t = grid_struct(res, lo, hi)
+        self.grid_t = grid_struct(res, lo, hi, (*db.block.volume_bounds(), db.block.spacing))
         self.local = LOCAL_METHODS[scene.shadow.method](dev, db, self.lights,
                                                         scene_defines(scene, dev.device),
                                                         scene.shadow, exchanged=comm.size > 1)
