@@ -261,6 +261,7 @@ def sweep_from_table(table: dict, where: str = "<sweep>", data_dir=None) -> Swee
                generate_ranks=_ints(s.get("generate_ranks", 2), "sweep.generate_ranks")[0],
                scene=_flatten(table.get("scene", {})), batch=dict(table.get("batch", {})),
                figure9=fig9)
+    check_configs(sw)
     return sw
 
 
@@ -276,19 +277,41 @@ def scene_path(sw: Sweep, dataset: str) -> Path:
     return ds.folder(sw.data_dir, sw.datasets[dataset]) / "scene.toml"
 
 
+def config_sets(sw: Sweep, c: Config) -> list[str]:
+    """The --set overrides of one configuration's run: the sweep's [scene]
+    ones, then the configuration's own."""
+    r = c.resolution
+    return sw.scene_sets() + [f"shadow.resolution=[{r},{r},{r}]", f'shadow.exchange="{c.exchange}"',
+                              f'shadow.traversal="{c.traversal}"', f'render.shading="{c.shading}"',
+                              f"camera.width={c.width}", f"camera.height={c.height}"]
+
+
 def render_args(sw: Sweep, c: Config, timings: str, render: str | None = None) -> list[str]:
     """miniapp-render's command line for one configuration (no launcher)."""
-    r = c.resolution
     args = [render or venv_bin("miniapp-render"), str(scene_path(sw, c.dataset))]
-    for s in sw.scene_sets():
+    for s in config_sets(sw, c):
         args += ["--set", s]
-    args += ["--set", f"shadow.resolution=[{r},{r},{r}]",
-             "--set", f'shadow.exchange="{c.exchange}"',
-             "--set", f'shadow.traversal="{c.traversal}"',
-             "--set", f'render.shading="{c.shading}"',
-             "--set", f"camera.width={c.width}", "--set", f"camera.height={c.height}",
-             "--frames", str(c.frames), "--timings", timings]
-    return args
+    return args + ["--frames", str(c.frames), "--timings", timings]
+
+
+def check_configs(sw: Sweep) -> None:
+    """Every configuration's scene, as its run will read it (the data set's
+    scene.toml, datasets.scene_table, with the run's overrides), validated
+    now: a bad exchange, shading or [scene] field is one error before any
+    data is made or any job is queued, not a failure in every run job."""
+    from .scene import apply_overrides, scene_from_table
+    seen = set()
+    for c in sw.configs():
+        key = (c.dataset, c.resolution, c.exchange, c.traversal, c.shading)
+        if key in seen:
+            continue
+        seen.add(key)
+        spec = sw.datasets[c.dataset]
+        table = ds.scene_table(spec, "volume.h5", c.width, c.height)
+        try:
+            scene_from_table(apply_overrides(table, config_sets(sw, c)), scene_path(sw, c.dataset))
+        except MiniappError as e:
+            raise SweepError(f"{sw.path}: configuration {c.key}: {e}") from None
 
 
 def run_env(sw: Sweep) -> dict:

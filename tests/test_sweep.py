@@ -59,6 +59,26 @@ def test_sweep_files_and_overrides():
         S.load_sweep(LAPTOP, ['sweep.datasets=["nope"]'])
 
 
+@pytest.mark.parametrize("override,field", [
+    ('sweep.exchange=["allreduce", "bogus"]', "shadow.exchange"),
+    ('sweep.traversal="bogus"', "shadow.traversal"),
+    ('sweep.shading="bogus"', "render.shading"),
+    ("scene.render.step=-1", "render.step"),
+    ("scene.render.bogus=1", "render.bogus"),
+])
+def test_run_settings_are_checked_before_any_job(tmp_path, override, field):
+    """A configuration whose run would refuse its scene is one error when the
+    sweep is read, before data is made or a job script written (it used to
+    emit every script and exit 0; every run job then failed in the queue)."""
+    with pytest.raises(S.SweepError, match=re.escape(field)):
+        S.load_sweep(LAPTOP, [override])
+    p = subprocess.run([str(BIN / "miniapp-sweep"), str(LAPTOP), "--emit", "slurm",
+                        "-o", str(tmp_path / "jobs"), "--set", override],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode != 0 and field in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "jobs").exists()
+
+
 def test_fields_are_split_invariant_and_perlin_is_the_papers():
     spec = D.DatasetSpec.from_table("p", {"kind": "perlin", "dims": [21, 19, 17], "seed": 3})
     whole = D.field_values(spec, (0, 0, 0), (20, 18, 16))
