@@ -99,7 +99,10 @@ class Heat:
         u[~self.interior] = 0.0
 
     def save(self, path: str) -> None:
-        """The field gathered at rank 0, written as HDF5 /data (nz, ny, nx)."""
+        """The field gathered at rank 0, written as HDF5 /data (nz, ny, nx),
+        with its geometry (origin, spacing: the unit cube, as rendered in
+        situ) and the blocks it ran on, so that miniapp-render reads it as
+        the same volume."""
         parts = self.cart.gather((self.extent, self.owned().astype(np.float32)), root=0)
         if self.cart.rank != 0:
             return
@@ -110,6 +113,8 @@ class Heat:
         with h5py.File(path, "w") as f:
             f["/data"] = whole
             f["/data"].attrs["blocks"] = np.array(self.blocks)
+            f["/data"].attrs["origin"] = np.zeros(3)
+            f["/data"].attrs["spacing"] = np.full(3, self.h)
 
 
 def orbit(camera: dict, k: int, views: int) -> dict:

@@ -317,10 +317,11 @@ def test_example_heat_shadows(tmp_path):
     with h5py.File(tmp_path / "field.h5", "r") as f:
         blocks = [int(b) for b in f["/data"].attrs["blocks"]]
         assert f["/data"].shape == (24, 24, 24)
+        # its geometry, as rendered in situ (the README's recipe needs no more)
+        assert list(f["/data"].attrs["spacing"]) == [1.0 / 23] * 3
+        assert list(f["/data"].attrs["origin"]) == [0.0] * 3
     scene = tmp_path / "heat.toml"
-    h = 1.0 / 23
-    scene.write_text(f'[volume]\nfile = "field.h5"\ndataset = "/data"\n'
-                     f"spacing = {toml_vec((h, h, h))}\n\n"
+    scene.write_text('[volume]\nfile = "field.h5"\ndataset = "/data"\n\n'
                      + (ROOT / "examples" / "heat_shadows.toml").read_text())
     p = mpirun(4, [BIN / "miniapp-render", scene, "--blocks", *blocks,
                    "--output", tmp_path / "ref.png"])
