@@ -808,9 +808,10 @@ def machine_stamp(devices: Sequence[str] = ()) -> dict:
 
 def stamp_markdown(stamp: dict) -> str:
     v = ", ".join(f"{k} {x}" for k, x in stamp["versions"].items())
-    return (f"Machine: `{stamp['host']}`, {stamp['cpu']}, {stamp['cores']} cores, {stamp['os']}. "
-            f"Device(s): {'; '.join(f'`{d}`' for d in stamp['devices']) or '-'}. "
-            f"MPI: {stamp['mpi']}. Python {stamp['python']}; {v}."
+    return (f"Measured on device(s) (the timings' `device` column): "
+            f"{'; '.join(f'`{d}`' for d in stamp['devices']) or '-'}. "
+            f"Report made on: Machine: `{stamp['host']}`, {stamp['cpu']}, {stamp['cores']} cores, "
+            f"{stamp['os']}. MPI: {stamp['mpi']}. Python {stamp['python']}; {v}."
             + (f" Commit `{stamp['commit']}`." if stamp["commit"] else ""))
 
 
