@@ -508,6 +508,11 @@ def _override_node(text: str, node: dict, part: str):
     if not index.endswith("]") or not index[:-1].isdigit():
         raise SceneError(f"--set {text}: bad key part {part!r}")
     items, i = node.get(name), int(index[:-1])
+    if isinstance(items, dict):                  # one [light]: it is light[0]
+        if i == 0:
+            return items
+        raise SceneError(f"--set {text}: the scene has one [{name}] table, no [{i}] "
+                         f"(set {name}.<field>, or write [[{name}]] tables for several)")
     if not isinstance(items, list) or i >= len(items):
         have = len(items) if isinstance(items, list) else 0
         raise SceneError(f"--set {text}: {name} has {have} [[{name}]] table(s), no [{i}]")

@@ -1282,4 +1282,11 @@ def test_set_on_a_missing_light_index_is_one_clear_error(tmp_path):
     path = _write(tmp_path, EXAMPLE)
     with pytest.raises(SceneError) as ei:
         load_scene(path, ["light[2].intensity=1"])
-    assert "light has 0 [[light]] table(s), no [2]" in str(ei.value)
+    assert "the scene has one [light] table, no [2]" in str(ei.value)
+    # the one [light] is light[0]
+    assert load_scene(path, ["light[0].intensity=0.25"]).lights[0].intensity == 0.25
+    lights = EXAMPLE[:EXAMPLE.index("[light]")] + "[[light]]\nposition = [1.0, 2.0, 3.0]\n\n" \
+        + EXAMPLE[EXAMPLE.index("[shadow]"):]
+    with pytest.raises(SceneError) as ei:
+        load_scene(_write(tmp_path, lights), ["light[1].intensity=1"])
+    assert "light has 1 [[light]] table(s), no [1]" in str(ei.value)
