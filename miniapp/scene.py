@@ -45,10 +45,10 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from .errors import SceneError
-
-FLOAT32_MAX = 3.4028234663852886e38      # numpy.finfo(numpy.float32).max
 from .registry import (COMPOSITORS, EXCHANGE_MODES, LANES_SHADING, RENDER_KERNELS, SHADING_MODES,
                        SHADOW_METHODS, SPANS_SHADING, TRAVERSALS)
+
+FLOAT32_MAX = 3.4028234663852886e38      # numpy.finfo(numpy.float32).max: the kernels' largest
 
 
 @dataclass(frozen=True)

@@ -88,8 +88,8 @@ inline float domain_factor(__global const float *bounds, __global const int *fac
      * a face of d that the ray leaves d through: d's samples before x are
      * d's local T at x, on that face.  Tested in space, not by t: for a
      * ray that grazes the face (dir[a] small), t1 moves by ulp(x) / dir[a]
-     * with the rounding of the light ray's start, far past tol (a
-     * directional light at 1e-3 to a block face had t1 1e-2 past dist, and
+     * with the rounding of the light ray's start, far past tol (for a
+     * directional light 1e-4 off a block face, t1 about 1e-2 past dist, and
      * a whole domain's attenuation was dropped: docs/numerics.md 5). */
     float xx[3] = {x.x, x.y, x.z};
     for (int a = 0; a < 3; ++a) {
