@@ -334,8 +334,7 @@ def _camera(c: _Checker, v: dict) -> Camera:
     fn = math.hypot(*fwd)
     if fn == 0.0:
         raise c.fail("camera.look_at", "must differ from camera.position")
-    if not math.isfinite(fn):
-        raise c.fail("camera.look_at", "is too far from camera.position")
+    # fn is finite: both points are within float32's range (_Checker.number)
     un = math.hypot(*up)
     if un == 0.0:
         raise c.fail("camera.up", "must not be zero")
