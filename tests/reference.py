@@ -520,10 +520,13 @@ def _owner_box(points, dirs, boxes):
 # Section 5 and 3: shading and compositing
 
 
-def _phong(rgb, grad, x, lights, cam, ambient, ph):
+def _phong(rgb, grad, x, lights, v, ambient, ph):
     """VTK two-sided Blinn-Phong summed over the lights (MODEL.md 5), white
     specular, no light attenuation; l towards a point light, -d for a
-    directional one."""
+    directional one; v the unit vector to the camera, given as -d for the
+    sample's view ray d: the same at every sample but one on the camera
+    itself, where "to the camera" has no direction and -d is its limit
+    along the ray (docs/model.md)."""
     gn = np.linalg.norm(grad, axis=-1)
     good = np.isfinite(gn) & (gn > 0)
 
@@ -533,7 +536,6 @@ def _phong(rgb, grad, x, lights, cam, ambient, ph):
             return np.where(nv > 0, v / nv, 0.0)
 
     n = unit(np.where(good[:, None], grad, 0.0))
-    v = unit(cam - x)
     diffuse = np.zeros(x.shape[0])
     specular = np.zeros(x.shape[0])
     for light in lights:
@@ -621,7 +623,8 @@ def render(scene, volume, origin, spacing, shading=None, shadow_boxes=None):
                     S[m] += float(light.intensity) * interp_grid(grid, lo, hi, x[m])
             c = rgb * (ambient + (1.0 - ambient) * S)[:, None]
         else:  # phong
-            c = _phong(rgb, field.gradient(x), x, lights, cam_o, ambient, scene.phong)
+            dx = np.broadcast_to(d[:, None, :], p.shape)[valid]
+            c = _phong(rgb, field.gradient(x), x, lights, -dx, ambient, scene.phong)
         # Transparent samples contribute nothing whatever their colour.
         c = np.where((ap > 0)[:, None], c, 0.0)
         A_s = np.zeros(valid.shape)

@@ -99,6 +99,22 @@ def test_modes_match_reference(device, shading):
 
 
 @pytest.mark.parametrize("kernel", ["ray", "auto"])
+def test_phong_with_the_camera_inside_the_volume(device, kernel):
+    """Each view ray's first sample lies on the camera itself, where MODEL.md
+    5's v ("to the camera") has no direction; v is -d there, its limit along
+    the ray, as at every other sample (docs/model.md).  Before the model
+    said so, it took v = 0 there (h = l): 73 dB, 2.2e-3 off."""
+    vol = blob_volume()
+    sc = scene_for("phong", position=(9.3, 8.1, 10.2), look_at=(0.0, 0.0, 0.0), fov=80.0)
+    sc = dataclasses.replace(sc, render=dataclasses.replace(sc.render, kernel=kernel))
+    img, _ = kernel_render(device, sc, vol)
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    assert want[..., 3].max() > 0.3
+    assert ref.metrics(img, want)["psnr"] >= PSNR_MIN
+    assert np.abs(img - want).max() <= MAX_ABS
+
+
+@pytest.mark.parametrize("kernel", ["ray", "auto"])
 @pytest.mark.parametrize("shininess", [0.0, 1.0, 7.0, 20.0, 128.0, 129.0, 12.5])
 def test_phong_specular_power_matches_reference(device, kernel, shininess):
     """phong.shininess an integer of at most 128: the specular power by
