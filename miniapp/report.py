@@ -65,8 +65,15 @@ class Run:
     @property
     def key(self) -> tuple:
         """The run's parameters: timing.COLUMNS' run columns, then any unknown
-        columns (so that runs differing there are not taken for repeats)."""
+        columns (a change of them starts a new run in a CSV)."""
         return _run_key(self.params, self.extra)
+
+    @property
+    def config_key(self) -> tuple:
+        """The configuration's: the key without REPEAT_COLUMNS (runs differing
+        only there are repeats; any other unknown column parts them)."""
+        return _run_key(self.params, {k: v for k, v in self.extra.items()
+                                      if k not in REPEAT_COLUMNS})
 
     @property
     def ranks(self) -> int:
@@ -107,6 +114,14 @@ class Run:
 
 def _run_key(params: dict, extra: dict) -> tuple:
     return (*(params[c] for c in params), *sorted(extra.items()))
+
+
+# Columns a study writes that differ between the repeats of one
+# configuration (miniapp.sweep's CONFIG_COLUMNS: the repeat's key and number,
+# and what the machine measured after it): they part one run from the next
+# but not one configuration from another, so the median over repeats takes
+# such runs together (without it every repeat of a sweep CSV was a row).
+REPEAT_COLUMNS = ("config", "repeat", "host_peak_rss_bytes", "load_average")
 
 
 def _cell(name: str, col, raw: dict):
@@ -216,10 +231,11 @@ def paper_face_values(resolution) -> int:
 
 
 def group_runs(runs: Sequence[Run]) -> dict[tuple, list[Run]]:
-    """Runs by their parameters, in order of first appearance."""
+    """Runs by their configuration (Run.config_key), in order of first
+    appearance."""
     groups: dict[tuple, list[Run]] = {}
     for r in runs:
-        groups.setdefault(r.key, []).append(r)
+        groups.setdefault(r.config_key, []).append(r)
     return groups
 
 
@@ -289,7 +305,7 @@ def run_metrics(run: Run) -> dict:
 
 SUMMARY_COLUMNS = (
     "dataset", "dims", "resolution", "ranks", "blocks", "exchange", "traversal", "shading",
-    "width", "height", "device", "composite", "radix", "runs", "frames",
+    "width", "height", "device", "composite", "radix", "variant", "runs", "frames",
     *(f"{p}_s" for p in SETUP_PHASES), "shadow_s",
     *(f"{p}_s" for p in FRAME_PHASES), "frame0_s", "frame_s", "render_composite_s",
     "exchange_bytes_sent_median", "exchange_bytes_sent_max",
@@ -312,20 +328,46 @@ def _sort_key(row: dict):
             row["composite"], row["radix"])
 
 
+# The run parameters a summary row shows in columns of their own.
+_SHOWN = ("dataset", "dims", "shadow_resolution", "ranks", "blocks", "exchange", "traversal",
+          "shading", "width", "height", "device", "composite", "radix")
+
+
+def _variants(groups: dict[tuple, list[Run]]) -> dict[tuple, str]:
+    """Per configuration, where other configurations share every shown
+    column with it: `name=value` of each other parameter that differs among
+    them (shadow.method, the table, skipping, an unknown column...), so that
+    such rows are told apart; empty where the shown columns already do."""
+    params = {k: {**g[0].params, **{c: v for c, v in g[0].extra.items()
+                                    if c not in REPEAT_COLUMNS}} for k, g in groups.items()}
+    alike: dict[tuple, list[tuple]] = {}
+    for k, p in params.items():
+        alike.setdefault(tuple(str(p[c]) for c in _SHOWN), []).append(k)
+    out = {}
+    for keys in alike.values():
+        names = sorted({n for k in keys for n in params[k]} - set(_SHOWN))
+        varying = [n for n in names if len({str(params[k].get(n, "")) for k in keys}) > 1]
+        for k in keys:
+            out[k] = " ".join(f"{n}={params[k].get(n, '')}" for n in varying)
+    return out
+
+
 def summarize(runs: Sequence[Run]) -> list[dict]:
     """One row per configuration (SUMMARY_COLUMNS): the median over its runs of
     each run's slowest-rank (or elapsed, see the module's doc) seconds."""
     if not runs:
         raise ReportError("no runs to summarise")
     out = []
-    for key, group in group_runs(runs).items():
+    groups = group_runs(runs)
+    variant = _variants(groups)
+    for key, group in groups.items():
         p = group[0].params
         metrics = [run_metrics(r) for r in group]
         row = {"dataset": p["dataset"], "dims": p["dims"], "resolution": p["shadow_resolution"],
                "ranks": p["ranks"], "blocks": p["blocks"], "exchange": p["exchange"],
                "traversal": p["traversal"], "shading": p["shading"], "width": p["width"],
                "height": p["height"], "device": p["device"], "composite": p["composite"],
-               "radix": p["radix"], "runs": len(group)}
+               "radix": p["radix"], "variant": variant[key], "runs": len(group)}
         for k in metrics[0]:
             row[k] = _median(m[k] for m in metrics)
         row["frames"] = int(row["frames"])
@@ -414,8 +456,9 @@ def summary_markdown(rows: Sequence[dict], title: str | None = None) -> str:
     for r in rows:
         sent = ("-" if math.isnan(r["exchange_bytes_sent_max"]) else
                 f"{_bytes(r['exchange_bytes_sent_median'])} / {_bytes(r['exchange_bytes_sent_max'])}")
+        name = r["dataset"] + (f" ({r['variant']})" if r["variant"] else "")
         lines.append(
-            f"| {r['dataset']} | {r['resolution']} | {r['ranks']} | {r['exchange'] or '-'} | {r['runs']} "
+            f"| {name} | {r['resolution']} | {r['ranks']} | {r['exchange'] or '-'} | {r['runs']} "
             f"| {_ms(r['shadow.local_s'])} | {_ms(r['shadow.exchange_s'])} | {_ms(r['shadow.global_s'])} "
             f"| {_ms(r['shadow_s'])} | {_ms(r['render_s'])} | {_ms(r['composite_s'])} "
             f"| {_ms(r['frame0_s'])} | {_ms(r['render_composite_s'])} | {sent} "

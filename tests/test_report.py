@@ -350,6 +350,39 @@ def test_agree_and_field_stats_wait_in_their_collectives(monkeypatch):
     assert (rec2.seconds, rec2.wait_seconds) == (0.0, 1.5)
 
 
+def test_a_sweeps_repeats_are_one_configuration(tmp_path):
+    """miniapp-sweep adds columns that differ between the repeats of one
+    configuration (config ends .rep1/.rep2, repeat, the machine's load and
+    peak memory after the run): the report takes the median over those
+    repeats, one row with runs = 3, not a row per repeat.  A column that
+    differs otherwise (here a scene override) still parts configurations."""
+    path = tmp_path / "t.csv"
+    for over in ("", "render.step=0.25"):
+        for k in range(3):
+            extra = {"config": f"synth.P2.R8.rep{k + 1}", "repeat": k + 1,
+                     "load_average": f"{1.5 + k:.2f}", "host_peak_rss_bytes": 1000 + k,
+                     "scene_overrides": over}
+            append_csv(path, {**run_params(8, 2, "allreduce"), **extra}, run_rows(2, k, 8))
+    rows = R.summarize(R.read_runs(path))
+    assert [r["runs"] for r in rows] == [3, 3]
+    assert sorted(r["variant"] for r in rows) == ["scene_overrides=", "scene_overrides=render.step=0.25"]
+    # the median over the repeats' factors 1, 3, 2 is 2; rank 1 is the slowest
+    assert rows[0]["shadow.local_s"] == pytest.approx(BASE["shadow.local"] * 5 * 2 * 8)
+
+
+def test_summary_rows_alike_in_every_shown_column_are_told_apart(tmp_path):
+    """Two configurations that differ only in a parameter the summary has no
+    column for (shadow.method) are two rows whose `variant` names it."""
+    path = tmp_path / "t.csv"
+    for method in ("march", "sweep"):
+        for k in range(2):
+            append_csv(path, {**run_params(8, 2, "allreduce"), "shadow_method": method},
+                       run_rows(2, k, 8))
+    rows = R.summarize(R.read_runs(path))
+    assert sorted(r["variant"] for r in rows) == ["shadow_method=march", "shadow_method=sweep"]
+    assert [r["runs"] for r in rows] == [2, 2]
+
+
 def test_old_csv_without_new_column_is_read(synth, monkeypatch):
     before = R.summarize(R.load_timings([synth]))
     monkeypatch.setitem(timing.COLUMNS, "spp", SPP)
