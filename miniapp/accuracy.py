@@ -52,6 +52,7 @@ from .errors import MiniappError
 from .registry import FRAME_PHASES, SHADOW_PHASES
 from .scene import Scene, ShadowSpec
 from .scene import parse_resolution as scene_parse_resolution
+from .volume.hdf5 import volume_files
 
 COLUMNS = ("scene", "dims", "ranks", "device", "shading", "shadow_resolution", "light_step",
            "shadow_seconds", "render_seconds", "total_seconds",
@@ -149,14 +150,16 @@ def exact_cache_key(scene: Scene, ranks: int) -> str:
     """What determines the `exact` image: the scene's content (normalised to
     shading exact; light.step is already the effective one; the shadow grid,
     exchange and traversal play no part), the rank count, the volume file's
-    path, size and mtime, and the render kernel's source.  A 24-hex-digit key."""
+    path, size and mtime (every file's, for a pattern of one file per
+    block), and the render kernel's source.  A 24-hex-digit key."""
     ex = replace(reference(scene), shadow=ShadowSpec((2, 2, 2)))
-    vol = Path(scene.volume.file)
-    try:
-        st = vol.stat()
-        stamp = (str(vol.resolve()), st.st_size, st.st_mtime_ns)
-    except OSError:
-        stamp = (str(vol), -1, -1)
+    stamp = []
+    for vol in volume_files(scene.volume.file) or [Path(scene.volume.file)]:
+        try:                     # every file of a pattern (one file per block)
+            st = vol.stat()
+            stamp.append((str(vol.resolve()), st.st_size, st.st_mtime_ns))
+        except OSError:
+            stamp.append((str(vol), -1, -1))
     blob = json.dumps([CACHE_FORMAT, ex.content_hash(), int(ranks), stamp,
                        _kernel_hash()], default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:24]

@@ -199,6 +199,26 @@ def test_exact_cache_key_follows_what_exact_uses(small_scene, override):
         load_scene(small_scene, ["light.step=0.125"]), 1) != base
 
 
+def test_exact_cache_key_follows_every_file_of_a_pattern(tmp_path):
+    """A volume of one file per block (`file = "blk-*.h5"`): a block file
+    rewritten, added or removed changes the key (it stamped the pattern
+    itself, which has no stat: a rewritten block reused a stale exact)."""
+    import os
+    for r in range(2):
+        write_volume(tmp_path / f"blk-{r}.h5", 4)
+    (tmp_path / "small.toml").write_text(SCENE.replace('"vol.h5"', '"blk-*.h5"'))
+    scene = load_scene(tmp_path / "small.toml")
+    assert scene.volume.file.name == "blk-*.h5"
+    base = acc.exact_cache_key(scene, 1)
+    assert acc.exact_cache_key(scene, 1) == base
+    st = os.stat(tmp_path / "blk-1.h5")
+    os.utime(tmp_path / "blk-1.h5", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))   # rewritten
+    moved = acc.exact_cache_key(scene, 1)
+    assert moved != base
+    write_volume(tmp_path / "blk-2.h5", 4)                                          # one more
+    assert acc.exact_cache_key(scene, 1) not in (base, moved)
+
+
 def test_table_error_is_reported_against_the_exact_function(study):
     """transfer_function.table = N: the reference row is the exact function
     (tf_table 0, the same cached image), every other row says N, and a

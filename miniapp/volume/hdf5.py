@@ -110,12 +110,19 @@ def _is_pattern(path: str) -> bool:
     return any(c in path for c in "*?[") and not Path(path).exists()
 
 
+def volume_files(path) -> list[Path]:
+    """The files a volume's `file` names: the files a pattern matches (one
+    file per block), sorted, else the one file."""
+    path = str(path)
+    return [Path(f) for f in sorted(glob.glob(path))] if _is_pattern(path) else [Path(path)]
+
+
 def _resolve(path, dataset: str) -> _Source:
     path = str(path)
     if not isinstance(dataset, str) or not dataset.strip("/"):
         raise InputError(f"{path}: no dataset named (got {dataset!r})")
     if _is_pattern(path):
-        files = sorted(glob.glob(path))
+        files = [str(f) for f in volume_files(path)]
         if not files:
             raise InputError(f"{path}: no file matches this pattern")
         return _resolve_files(path, files, dataset)
