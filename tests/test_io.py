@@ -309,6 +309,12 @@ def test_block_extent_errors(tmp_path):
         f.create_group("data").attrs["dims"] = (NX, NY, NZ)
     with _raises(p, "no datasets"):
         io.volume_info(p, "/data")
+    p = tmp_path / "stray.h5"                     # a dataset without an extent beside the blocks
+    write_group(p, v, [(0, 7, 0, 6, 0, 5)])
+    with h5py.File(p, "a") as f:
+        f["data/mask"] = np.zeros((NZ, NY, NX), np.float32)
+    with _raises(p, "/data/mask", "no 'extent' attribute"):
+        io.volume_info(p, "/data")
 
 
 def test_block_files_errors(tmp_path, layouts):

@@ -235,6 +235,9 @@ def _resolve_files(where, files, dataset) -> _Source:
 
 def _block_piece(file, ds, dims) -> _Piece:
     _check_array(file, ds, min_vertices=1)
+    if "extent" not in ds.attrs:
+        raise InputError(f"{file}: {ds.name} has no 'extent' attribute, so it is not a block "
+                         "of this group (every dataset in a block group is one)")
     e = _ints(file, f"{ds.name} attribute extent", ds.attrs["extent"], 6)
     lo, hi = (e[0], e[2], e[4]), (e[1], e[3], e[5])
     for a in range(3):

@@ -67,6 +67,7 @@ def read_raw(path, lo, hi, dtype) -> np.ndarray:
         raise InputError(f"{path}: extent {tuple(lo)}..{tuple(hi)} is outside {info.dims}")
     mm = np.memmap(path, dtype=info.dtype, mode="r", shape=(nz, ny, nx))
     part = mm[lo[2]:hi[2] + 1, lo[1]:hi[1] + 1, lo[0]:hi[0] + 1]
-    out = np.array(part, dtype=info.dtype if dtype is None else np.dtype(dtype))
+    with np.errstate(over="ignore"):   # float64 beyond float32 becomes +-inf, as HDF5's read
+        out = np.array(part, dtype=info.dtype if dtype is None else np.dtype(dtype))
     del mm
     return out
