@@ -172,16 +172,25 @@ def read_runs(path: str | Path) -> list[Run]:
     extra_names = [c for c in header if c not in timing.COLUMNS]
     runs: list[Run] = []
     cur: Run | None = None
+    last_rank = -1
     for raw in reader:
         where = f"{path}:{reader.line_num}"
         if None in raw or any(raw[c] is None for c in header):
             raise ReportError(f"{where}: {len(header)} columns expected")
         params, row, extra = _parse_row(raw, where, extra_names)
         rk = (row["rank"], row["frame"], row["phase"])
-        if cur is None or _run_key(params, extra) != cur.key or rk in cur.records:
+        # A run's rows come rank by rank, each rank's set-up before its
+        # frames; so a new run starts where its parameters change, a row
+        # repeats, the rank goes back, or a rank's set-up follows its frames
+        # (in situ calls that render the camera alone hold no set-up rows,
+        # and a call after one begins with them).
+        if (cur is None or _run_key(params, extra) != cur.key or rk in cur.records
+                or row["rank"] < last_rank
+                or (row["phase"] in SETUP_PHASES and (row["rank"], 0, "total") in cur.records)):
             cur = Run(params, str(path), reader.line_num, extra=extra)
             runs.append(cur)
         cur.records[rk] = row
+        last_rank = row["rank"]
     if not runs:
         raise ReportError(f"{path}: no timing rows (header only)")
     for run in runs:

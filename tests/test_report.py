@@ -383,6 +383,25 @@ def test_summary_rows_alike_in_every_shown_column_are_told_apart(tmp_path):
     assert [r["runs"] for r in rows] == [2, 2]
 
 
+@pytest.mark.parametrize("ranks", [1, 2])
+def test_in_situ_calls_are_runs_of_their_own(tmp_path, ranks):
+    """An in situ CSV (README: append_csv(path, viz.run, viz.timings) after
+    each call): a call with new data (set-up and frame 0), one that moves
+    the camera alone (frame 0's rows only), then new data again, all with
+    the same parameters: three runs, each whole.  The third's set-up was
+    filed under the second (2 ranks: refused as incomplete)."""
+    path = tmp_path / "t.csv"
+    full = run_rows(ranks, 0, 8)
+    camera = [r for r in full if r["phase"] in FRAME_PHASES and r["frame"] == 0]
+    for rows in (full, camera, full):
+        append_csv(path, run_params(8, ranks, "allreduce"), rows)
+    runs = R.read_runs(path)
+    assert len(runs) == 3
+    assert [sorted({p for (_, _, p) in r.records}) == sorted({x["phase"] for x in rows})
+            for r, rows in zip(runs, (full, camera, full))] == [True] * 3
+    assert all(len({k[0] for k in r.records}) == ranks for r in runs)
+
+
 def test_old_csv_without_new_column_is_read(synth, monkeypatch):
     before = R.summarize(R.load_timings([synth]))
     monkeypatch.setitem(timing.COLUMNS, "spp", SPP)
