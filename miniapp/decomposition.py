@@ -271,10 +271,10 @@ def _check_extents(extents) -> np.ndarray:
             raise DecompositionError(f"extent of rank {r}: must be six integers "
                                      f"(x0, x1, y0, y1, z0, z1), got {e!r}")
         for a in range(3):
-            if v[2 * a] < 0 or v[2 * a + 1] <= v[2 * a]:
+            if v[2 * a + 1] <= v[2 * a]:           # any start: VTK's extents may be < 0
                 raise DecompositionError(
                     f"extent of rank {r}: {'xyz'[a]} {v[2 * a]}..{v[2 * a + 1]} must satisfy "
-                    f"0 <= {'xyz'[a]}0 < {'xyz'[a]}1 (at least one cell), got {tuple(v)}")
+                    f"{'xyz'[a]}0 < {'xyz'[a]}1 (at least one cell), got {tuple(v)}")
         out.append(v)
     if not out:
         raise DecompositionError("extents: no block")

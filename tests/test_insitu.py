@@ -239,6 +239,9 @@ def test_from_extents_moves_a_whole_extent_to_vertex_zero():
     moved = [tuple(v + SHIFT[i // 2] for i, v in enumerate(e)) for e in _extents(d)]
     origin = tuple(o - s * k for o, s, k in zip(ORIGIN, SPACING, SHIFT))
     assert from_extents(moved, origin, SPACING) == d
+    # VTK's extents may start below 0 (a wavelet source's -10..10)
+    below = [tuple(v - 7 for v in e) for e in _extents(d)]
+    assert from_extents(below, tuple(o + 7 * s for o, s in zip(ORIGIN, SPACING)), SPACING) == d
 
 
 @pytest.mark.parametrize("extents,words", [
