@@ -337,9 +337,11 @@ def _sort_key(row: dict):
             row["composite"], row["radix"])
 
 
-# The run parameters a summary row shows in columns of their own.
+# The run parameters a summary row shows in columns of their own, and the
+# one whose column has another name.
 _SHOWN = ("dataset", "dims", "shadow_resolution", "ranks", "blocks", "exchange", "traversal",
           "shading", "width", "height", "device", "composite", "radix")
+_SHOWN_AS = {"shadow_resolution": "resolution"}
 
 
 def _variants(groups: dict[tuple, list[Run]]) -> dict[tuple, str]:
@@ -372,11 +374,8 @@ def summarize(runs: Sequence[Run]) -> list[dict]:
     for key, group in groups.items():
         p = group[0].params
         metrics = [run_metrics(r) for r in group]
-        row = {"dataset": p["dataset"], "dims": p["dims"], "resolution": p["shadow_resolution"],
-               "ranks": p["ranks"], "blocks": p["blocks"], "exchange": p["exchange"],
-               "traversal": p["traversal"], "shading": p["shading"], "width": p["width"],
-               "height": p["height"], "device": p["device"], "composite": p["composite"],
-               "radix": p["radix"], "variant": variant[key], "runs": len(group)}
+        row = {_SHOWN_AS.get(c, c): p[c] for c in _SHOWN}
+        row.update(variant=variant[key], runs=len(group))
         for k in metrics[0]:
             row[k] = _median(m[k] for m in metrics)
         row["frames"] = int(row["frames"])

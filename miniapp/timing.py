@@ -211,17 +211,22 @@ def _new_columns(run: dict, rows: list[dict]) -> list[str]:
 _REQUIRED = ("rank", "frame", "phase", "seconds")
 
 
+def _timings_header(path: Path, header) -> list[str]:
+    """`path`'s header, refused unless it is a timings CSV's."""
+    header = list(header or [])
+    if not header or len(set(header)) != len(header) or not set(_REQUIRED) <= set(header):
+        raise OutputError(f"{path}: not a timings CSV (its header is empty, repeats a column or "
+                          f"lacks one of {', '.join(_REQUIRED)}); not appending to it")
+    return header
+
+
 def _csv_header(path: Path) -> list[str] | None:
     """An existing file's header (None: no file, or an empty one), refused
     unless it is a timings CSV's."""
     if not path.exists() or path.stat().st_size == 0:
         return None
     with open(path, newline="") as f:
-        header = next(csv.reader(f), [])
-    if not header or len(set(header)) != len(header) or not set(_REQUIRED) <= set(header):
-        raise OutputError(f"{path}: not a timings CSV (its header is empty, repeats a column or "
-                          f"lacks one of {', '.join(_REQUIRED)}); not appending to it")
-    return header
+        return _timings_header(path, next(csv.reader(f), []))
 
 
 def check_csv(path: str | Path) -> Path:
@@ -261,7 +266,7 @@ def _append_csv(path: Path, run: dict, rows: list[dict]) -> None:
     old_rows = None
     if old:
         reader = csv.DictReader(io.StringIO(old, newline=""))
-        header = _csv_header(path)
+        header = _timings_header(path, reader.fieldnames)     # as read, under the lock
         added = [c for c in new if c not in header]
         cols = header + added
         if added:
