@@ -155,6 +155,20 @@ def test_parse_raw_name():
         inputs.parse_raw_name("v_4x1x6_uint8.raw")
 
 
+def test_raw_name_in_upper_case_is_read(tmp_path):
+    """A raw file copied from a case-insensitive file system keeps its
+    upper-case name (NAME_NXxNYxNZ_DTYPE.RAW): its dims and type come from
+    the name as in lower case, and its values are the file's."""
+    assert inputs.parse_raw_name("SCAN_4X3X2_UINT16.RAW") == ((4, 3, 2), np.dtype("<u2"))
+    data = np.arange(4 * 3 * 2, dtype="<u2").reshape(2, 3, 4)
+    raw = tmp_path / "SCAN_4x3x2_UInt16.Raw"
+    data.tofile(raw)
+    info = io.volume_info(raw, "ignored")
+    assert info.dims == (4, 3, 2) and info.layout == "raw"
+    np.testing.assert_array_equal(io.read_extent(raw, "ignored", (0, 0, 0), (3, 2, 1)),
+                                  data.astype(np.float32))
+
+
 def test_import_raw_errors_and_options(tmp_path):
     data = np.arange(4 * 3 * 2, dtype="<u2").reshape(2, 3, 4)
     raw = tmp_path / "scan.raw"

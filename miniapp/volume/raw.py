@@ -18,7 +18,10 @@ from .info import VolumeInfo
 
 RAW_DTYPES = {"uint8": "<u1", "uint16": "<u2", "int16": "<i2", "uint32": "<u4",
               "int32": "<i4", "float32": "<f4", "float64": "<f8"}
-_RAW_NAME = re.compile(r"^(?P<name>.+)_(?P<nx>\d+)x(?P<ny>\d+)x(?P<nz>\d+)_(?P<dtype>[a-z0-9]+)\.raw$")
+# The extension and the type in any case, as is_raw takes the extension
+# (a NEGHIP_66X66X66_UINT8.RAW copied from a case-insensitive file system).
+_RAW_NAME = re.compile(r"^(?P<name>.+)_(?P<nx>\d+)x(?P<ny>\d+)x(?P<nz>\d+)_(?P<dtype>[a-z0-9]+)\.raw$",
+                       re.IGNORECASE)
 
 
 def is_raw(path) -> bool:
@@ -42,10 +45,11 @@ def parse_raw_name(path) -> tuple[tuple[int, int, int], np.dtype]:
     if not m:
         raise InputError(f"{path}: the name does not follow NAME_NXxNYxNZ_DTYPE.raw "
                          "(e.g. neghip_66x66x66_uint8.raw); give dims and dtype")
-    if m["dtype"] not in RAW_DTYPES:
+    dtype = m["dtype"].lower()
+    if dtype not in RAW_DTYPES:
         raise InputError(f"{path}: unknown raw data type {m['dtype']!r} "
                          f"(known: {', '.join(RAW_DTYPES)})")
-    return check_dims(str(path), (m["nx"], m["ny"], m["nz"])), np.dtype(RAW_DTYPES[m["dtype"]])
+    return check_dims(str(path), (m["nx"], m["ny"], m["nz"])), np.dtype(RAW_DTYPES[dtype])
 
 
 def raw_info(path) -> VolumeInfo:
