@@ -270,9 +270,9 @@ def run_metrics(run: Run) -> dict:
     later = run.frames[1:]
     m["frame_s"] = statistics.median(run.elapsed("total", f) for f in later) if later else math.nan
 
-    def rc(f):
-        return max(run.records[(r, f, "render")]["seconds"] + run.records[(r, f, "composite")]["seconds"]
-                   + run.records[(r, f, "composite")]["wait_seconds"] for r in range(run.ranks))
+    def rc(f):      # each rank's render and composite, work and waits
+        return max(sum(run.records[(r, f, p)][c] for p in ("render", "composite")
+                       for c in ("seconds", "wait_seconds")) for r in range(run.ranks))
     m["render_composite_s"] = _steady(run, rc)
     if run.has("shadow.exchange", 0) and run.ranks > 1:
         sent = run.values("shadow.exchange", 0, "bytes_sent")

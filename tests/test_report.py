@@ -57,7 +57,7 @@ def run_rows(ranks, k, res):
             rows.append(dict(rank=r, frame=0, phase="shadow.global", seconds=0.0))
         for fr in range(FRAMES):
             rw = BASE["render"] * w * (FRAME0_RENDER if fr == 0 else 1.0)
-            rows.append(dict(rank=r, frame=fr, phase="render", seconds=rw))
+            rows.append(dict(rank=r, frame=fr, phase="render", seconds=rw, wait_seconds=0.003))
             rows.append(dict(rank=r, frame=fr, phase="composite", seconds=BASE["composite"] * w,
                              wait_seconds=0.002, bytes_sent=64, bytes_recv=64))
             rows.append(dict(rank=r, frame=fr, phase="write", seconds=BASE["write"] * w))
@@ -125,8 +125,9 @@ def test_summarize_slowest_rank_median_of_runs(synth, res, P, x):
     assert row["composite_s"] == pytest.approx(BASE["composite"] * wmax * med)
     assert row["frame0_s"] == pytest.approx(1.0 * wmax * med + 0.5)          # elapsed: + wait
     assert row["frame_s"] == pytest.approx(2.0 * wmax * med + 0.5)
+    # render and composite, each with its waits (0.003 + 0.002)
     assert row["render_composite_s"] == pytest.approx((BASE["render"] + BASE["composite"]) * wmax * med
-                                                      + 0.002)
+                                                      + 0.005)
     if P == 1:
         assert row["shadow.exchange_s"] == 0 and row["shadow.global_s"] == 0
         assert math.isnan(row["exchange_bytes_sent_max"]) and math.isnan(row["paper_N"])
