@@ -48,6 +48,7 @@ import numpy as np
 
 from . import pipeline
 from .atomic import atomic_write
+from .device import describe, pick_device
 from .errors import MiniappError
 from .registry import FRAME_PHASES, SHADOW_PHASES
 from .scene import Scene, ShadowSpec
@@ -138,20 +139,29 @@ def default_cache_dir() -> Path:
     return (Path(root) if root else Path.home() / ".cache" / "miniapp") / "exact"
 
 
+def kernel_sources() -> list:
+    """Every OpenCL source of the package (cl/*.cl, *.h), by name: the exact
+    render builds render.cl with common.h, and its skipping reads the
+    macrocells' kernel; any of them may change, so the key takes them all."""
+    cl_dir = resources.files("miniapp") / "cl"
+    return sorted((f for f in cl_dir.iterdir() if f.name.endswith((".cl", ".h"))),
+                  key=lambda f: f.name)
+
+
 def _kernel_hash() -> str:
     h = hashlib.sha256()
-    cl_dir = resources.files("miniapp") / "cl"
-    for name in ("common.h", "render.cl"):
-        h.update((cl_dir / name).read_bytes())
+    for f in kernel_sources():
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
     return h.hexdigest()[:16]
 
 
-def exact_cache_key(scene: Scene, ranks: int) -> str:
+def exact_cache_key(scene: Scene, ranks: int, device: str = "") -> str:
     """What determines the `exact` image: the scene's content (normalised to
     shading exact; light.step is already the effective one; the shadow grid,
     exchange and traversal play no part), the rank count, the volume file's
     path, size and mtime (every file's, for a pattern of one file per
-    block), and the render kernel's source.  A 24-hex-digit key."""
+    block), the kernels' sources and the device that renders it (`device`:
+    its description; another device rounds otherwise).  A 24-hex-digit key."""
     ex = replace(reference(scene), shadow=ShadowSpec((2, 2, 2)))
     stamp = []
     for vol in volume_files(scene.volume.file) or [Path(scene.volume.file)]:
@@ -161,7 +171,7 @@ def exact_cache_key(scene: Scene, ranks: int) -> str:
         except OSError:
             stamp.append((str(vol), -1, -1))
     blob = json.dumps([CACHE_FORMAT, ex.content_hash(), int(ranks), stamp,
-                       _kernel_hash()], default=str).encode()
+                       _kernel_hash(), str(device)], default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:24]
 
 
@@ -200,7 +210,10 @@ def exact_image(scene: Scene, comm=None, cache_dir=None, device: str | None = No
     ex = reference(scene)
     use_cache = cache_dir is not False
     cdir = Path(cache_dir) if (use_cache and cache_dir is not None) else default_cache_dir()
-    key = exact_cache_key(scene, comm.size)
+    # The device the root renders on (--device, else pick_device's choice):
+    # an image made on another device is not this one's exact image.  Every
+    # rank picks it, so a selector that matches nothing fails on each alike.
+    key = exact_cache_key(scene, comm.size, describe(pick_device(device)))
     npy, meta = cdir / f"{key}.npy", cdir / f"{key}.json"
     shape = (scene.camera.height, scene.camera.width, 4)
 

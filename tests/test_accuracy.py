@@ -152,6 +152,33 @@ def test_exact_is_cached(study, monkeypatch):
     os.utime(d / "vol.h5", ns=(st.st_atime_ns, st.st_mtime_ns))
 
 
+def test_exact_cache_follows_the_device_and_every_kernel_source(study, tmp_path, monkeypatch):
+    """An exact image made on one device is not another's (--device, or
+    another machine's default sharing the cache): the key holds the picked
+    device's description; and it hashes every OpenCL source, not only
+    render.cl and common.h (the exact render's skipping reads macrocells.cl)."""
+    d = study[0]
+    scene = load_scene(d / "small.toml")
+    calls = []
+    real = acc.pipeline.run
+
+    def counting(sc, comm=None, options=None):
+        calls.append(options.device if options else None)
+        return real(sc, comm, options)
+
+    monkeypatch.setattr(acc.pipeline, "run", counting)
+    cache = tmp_path / "cache"
+    first = acc.exact_image(scene, None, cache, warmup=False)
+    assert not first.cached and len(calls) == 1
+    assert acc.exact_image(scene, None, cache, warmup=False).cached and len(calls) == 1
+    monkeypatch.setattr(acc, "describe", lambda dev: "Another GPU (Another platform, OpenCL 3.0)")
+    other = acc.exact_image(scene, None, cache, warmup=False)
+    assert not other.cached and len(calls) == 2
+    assert len(list(cache.glob("*.npy"))) == 2
+    names = {f.name for f in acc.kernel_sources()}
+    assert {"common.h", "render.cl", "macrocells.cl", "shadow_local.cl"} <= names
+
+
 @pytest.fixture
 def small_scene(tmp_path):
     """The study's scene file, with a volume file (its stamp is in the key)."""
