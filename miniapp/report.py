@@ -71,9 +71,11 @@ class Run:
     @property
     def config_key(self) -> tuple:
         """The configuration's: the key without REPEAT_COLUMNS (runs differing
-        only there are repeats; any other unknown column parts them)."""
-        return _run_key(self.params, {k: v for k, v in self.extra.items()
-                                      if k not in REPEAT_COLUMNS})
+        only there are repeats; any other unknown column parts them), and
+        the frame count (runs of --frames 2 and 4 are not repeats of one
+        measurement: a summary row's `frames` is each of its runs')."""
+        return (*_run_key(self.params, {k: v for k, v in self.extra.items()
+                                        if k not in REPEAT_COLUMNS}), len(self.frames))
 
     @property
     def ranks(self) -> int:

@@ -38,7 +38,7 @@ def run_params(res, ranks, exchange):
             "traversal": "exit-faces" if ranks > 1 else "", "width": 16, "height": 16}
 
 
-def run_rows(ranks, k, res):
+def run_rows(ranks, k, res, frames=FRAMES):
     """The rows of one run, in the pipeline's order (rank by rank)."""
     f = FACTOR[k]
     rows = []
@@ -55,7 +55,7 @@ def run_rows(ranks, k, res):
         else:
             rows.append(dict(rank=r, frame=0, phase="shadow.exchange", seconds=0.0))
             rows.append(dict(rank=r, frame=0, phase="shadow.global", seconds=0.0))
-        for fr in range(FRAMES):
+        for fr in range(frames):
             rw = BASE["render"] * w * (FRAME0_RENDER if fr == 0 else 1.0)
             rows.append(dict(rank=r, frame=fr, phase="render", seconds=rw, wait_seconds=0.003))
             rows.append(dict(rank=r, frame=fr, phase="composite", seconds=BASE["composite"] * w,
@@ -108,7 +108,18 @@ def test_runs_and_repeats(synth):
     assert [r.slowest("shadow.local") for r in b2b] == pytest.approx(
         [BASE["shadow.local"] * 5 * 8 * f for f in FACTOR])
     # two files: the same configurations again are more repeats of them
-    assert len(R.group_runs(R.load_timings([synth, synth]))[b2b[0].key]) == 6
+    assert len(R.group_runs(R.load_timings([synth, synth]))[b2b[0].config_key]) == 6
+
+
+def test_runs_of_another_frame_count_are_another_row(tmp_path):
+    """Runs of one configuration with --frames 2 and 4 are two rows, each
+    with its frame count: as repeats of one row its `frames` was their
+    median, 3, a count no run had."""
+    path = tmp_path / "t.csv"
+    for k, frames in ((0, 2), (1, 4), (2, 4)):
+        append_csv(path, run_params(8, 1, "allreduce"), run_rows(1, k, 8, frames))
+    rows = R.summarize(R.load_timings([path]))
+    assert sorted((r["frames"], r["runs"]) for r in rows) == [(2, 1), (4, 2)]
 
 
 @pytest.mark.parametrize("res,P,x", CONFIGS)
