@@ -93,10 +93,18 @@ class Device:
         """describe(): the device, its platform and version."""
         return describe(self.device)
 
+    @property
+    def build_options(self) -> list[str]:
+        """The options every program of this device is built with: on a CPU,
+        TF_U_DIVIDE (its float division is correctly rounded and cheaper
+        than the fma correction that stands in for it elsewhere,
+        cl/common.h TF_U)."""
+        return ["-DTF_U_DIVIDE=1"] if self.device.type & cl.device_type.CPU else []
+
     def kernel(self, source: str, name: str, defines: dict | None = None) -> cl.Kernel:
         """Kernel `name` of cl/`source`, built once per (source, defines)."""
         opts = tuple(sorted((defines or {}).items()))
-        key = (source, opts)
+        key = (source, opts, tuple(self.build_options))
         prg = self._programs.get(key)
         if prg is None:
             text = (CL_DIR / source).read_text()
@@ -104,7 +112,7 @@ class Device:
             # The header is inlined rather than found through -I, so that a
             # path with spaces or an installed zip never breaks the build.
             text = text.replace('#include "common.h"', header)
-            options = [f"-D{k}={v}" for k, v in opts]
+            options = [f"-D{k}={v}" for k, v in opts] + self.build_options
             prg = self._programs[key] = _build(self.context, text, options, source, self.name)
         kkey = (key, name)
         k = self._kernels.get(kkey)

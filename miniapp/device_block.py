@@ -138,8 +138,9 @@ def _transparent(block: Block, ranges: np.ndarray, opacity, tf_range) -> bool:
 # the image, so u_bounds widens each range by a bound of these errors: with
 # EPS32 float32's unit roundoff, M the largest |vertex|, about 15 EPS32 M
 # for the three lerps (each rounds b - a, the product and the sum), 3 EPS32
-# |u| + EPS32 |smin| / (smax - smin) for (s - smin) * inv_srange with float32
-# smin and inv_srange, and EPS32 of u for the table's x = u (n - 1).  As M /
+# |u| + EPS32 |smin| / (smax - smin) for u = (s - smin) / srange with float32
+# smin and srange (cl/common.h tf_u: rounded as the division), and EPS32 of u
+# for the table's x = u (n - 1).  As M /
 # (smax - smin) <= |u| + |smin| / (smax - smin), one bound covers them all,
 # U_ULPS EPS32 (|u| + |smin| / (smax - smin) + 1), with about twice the room.
 EPS32 = 2.0 ** -24

@@ -15,7 +15,7 @@ VOLUME_T = np.dtype([("dim", ct.int4), ("off", ct.int4), ("own_lo", ct.int4),
                      ("own_hi", ct.int4), ("closed", ct.int4), ("origin", ct.float4),
                      ("inv_spacing", ct.float4)])
 TF_T = np.dtype([("smin", np.float32), ("inv_srange", np.float32), ("n", np.int32),
-                 ("table_clear", np.float32)])
+                 ("table_clear", np.float32), ("srange", np.float32)])
 CAMERA_T = np.dtype([("eye", ct.float4), ("forward", ct.float4), ("right", ct.float4),
                      ("up", ct.float4), ("tan_x", np.float32), ("tan_y", np.float32),
                      ("width", np.int32), ("height", np.int32), ("rect", ct.int4),
@@ -62,13 +62,17 @@ def volume_struct(held, off, own_lo, own_hi, closed, origin, spacing) -> np.ndar
 
 
 def tf_struct(n_points: int, tf_range, table: np.ndarray | None = None) -> np.ndarray:
-    """tf_t: u = (s - smin) * inv_srange (MODEL.md 2); n the points, or the
-    entries of `table` (tf_table's, flattened), and then its transparent
-    start (table_clear)."""
+    """tf_t: u = (s - smin) / srange (MODEL.md 2; cl/common.h tf_u, by the
+    float32 reciprocal and a correction); n the points, or the entries of
+    `table` (tf_table's, flattened), and then its transparent start
+    (table_clear).  A width beyond float32 is float32's largest."""
     smin, smax = tf_range
-    inv = np.float32(1.0 / (smax - smin)) if smax > smin else np.float32(0.0)
+    srange = (np.float32(min(smax - smin, float(np.finfo(np.float32).max))) if smax > smin
+              else np.float32(0.0))
+    inv = np.float32(1.0) / srange if srange > 0 else np.float32(0.0)
     return pack(TF_T, smin=np.float32(smin), inv_srange=inv, n=n_points,
-                table_clear=table_clear(table) if table is not None else np.float32(-1.0))
+                table_clear=table_clear(table) if table is not None else np.float32(-1.0),
+                srange=srange)
 
 
 def table_clear(table: np.ndarray) -> np.float32:

@@ -236,6 +236,7 @@ class Field:
         i0, f = self._cells(points)
         nx, ny = int(self.n[0]), int(self.n[1])
         outs = [np.zeros(i0.shape[:-1]) for _ in flat_arrays]
+        corners = [[] for _ in flat_arrays]
         nanhit = np.zeros(i0.shape[:-1], dtype=bool)
         for dx, dy, dz in _CORNERS:
             wx = f[..., 0] if dx else 1.0 - f[..., 0]
@@ -246,12 +247,25 @@ class Field:
             idx = ((i0[..., 2] + dz) * ny + (i0[..., 1] + dy)) * nx + (i0[..., 0] + dx)
             for k, arr in enumerate(flat_arrays):
                 v = arr[idx]
+                corners[k].append(v)
                 nanhit |= nzw & np.isnan(v)
                 # Zero weights never enter (0 * Inf would be NaN); with non-zero
                 # weights Inf stays Inf and +Inf + -Inf is NaN, hence transparent
                 # (docs/model.md).
                 with np.errstate(invalid="ignore"):
                     outs[k] += np.where(nzw, w * np.where(np.isnan(v), 0.0, v), 0.0)
+        # Finite corners: the same trilinear function by lerps, a + f (b - a),
+        # which is exact where the corners are equal (the weights' sum is 1
+        # only to rounding: a constant label of 10 came out 10 - 2e-15, below
+        # a transfer-function jump at its value, MODEL.md 2).
+        fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
+        with np.errstate(invalid="ignore", over="ignore"):
+            for k, c in enumerate(corners):
+                lerp = lambda a, b, t: a + t * (b - a)
+                x = [lerp(c[2 * j], c[2 * j + 1], fx) for j in range(4)]
+                y = [lerp(x[0], x[1], fy), lerp(x[2], x[3], fy)]
+                finite = np.all(np.isfinite(np.stack(c)), axis=0)
+                outs[k] = np.where(finite, lerp(y[0], y[1], fz), outs[k])
         for o in outs:
             o[nanhit] = np.nan
         return outs

@@ -223,7 +223,7 @@ def _lerp32(a, b, f, fused):
 def test_u_bounds_hold_every_float32_trilinear_sample(fused):
     """device_block.u_bounds: the u a kernel computes in float32 for a
     trilinear sample of eight corners (three levels of lerps, then (s -
-    smin) * inv_srange with both rounded to float32) lies in the bounds of
+    smin) / srange with both rounded to float32) lies in the bounds of
     the corners' value range, for corners of mixed signs and magnitudes
     (where a lerp's rounding carries a sample out of its corners' range) and
     fractions at 0, 1 and one ulp from them.  Without the widening, some of
@@ -242,8 +242,11 @@ def test_u_bounds_hold_every_float32_trilinear_sample(fused):
     vmin, vmax = c.min(axis=1), c.max(axis=1)
     outside_exact = 0
     for smin, smax in [(0.0, 1.0), (1000.0, 1001.0), (1000.25, 1000.75), (-1e6, 3e6), (0.0, 1e10)]:
-        inv = np.float32(1.0 / (smax - smin))
-        u32 = np.clip((s - np.float32(smin)).astype(np.float32) * inv, 0.0, 1.0).astype(np.float32)
+        # cl/common.h tf_u: (s - smin) clamped to [0, srange], divided by it
+        # (the kernels' product and correction round as the division)
+        d = np.float32(smax - smin)
+        x = np.clip((s - np.float32(smin)).astype(np.float32), np.float32(0), d)
+        u32 = (x / d).astype(np.float32)
         umin, umax = u_bounds(vmin, vmax, (smin, smax))
         assert ((u32 >= umin) & (u32 <= umax)).all(), (smin, smax)
         lo = np.clip((vmin.astype(np.float64) - smin) / (smax - smin), 0.0, 1.0)

@@ -77,7 +77,7 @@ def test_library_math_build_matches_reference(device, monkeypatch, shading, kern
     sc = dataclasses.replace(sc, render=dataclasses.replace(sc.render, kernel=kernel))
     img, r = kernel_render(device, sc, vol)
     assert any(("LIBRARY_MATH", 1) in opts and src == "render.cl"
-               for src, opts in device._programs)         # the library's build rendered
+               for src, opts, _ in device._programs)      # the library's build rendered
     want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
     m = ref.metrics(img, want)
     assert want[..., 3].max() > 0.3, "the scene must show something"
@@ -546,3 +546,57 @@ class _NullTimer:
 
     def add(self, *a, **k):
         pass
+
+
+# A label field whose label sits on a jump of the transfer function (MODEL.md
+# 2: at a repeated u the later point applies).  (label, range, jump u): 10 in
+# [0, 25] at u = 0.4; 41 = smax in [0, 41] at u = 1.
+LABEL_JUMPS = [(10.0, (0.0, 25.0), 0.4), (41.0, (0.0, 41.0), 1.0)]
+
+
+@pytest.mark.parametrize("label,srange,u", LABEL_JUMPS, ids=["inside", "at-smax"])
+@pytest.mark.parametrize("shading,kernel", [("none", "ray"), ("none", "lanes"), ("none", "spans"),
+                                            ("exact", "ray"), ("shadow", "auto"),
+                                            ("phong", "auto")])
+def test_a_label_on_a_transfer_function_jump_takes_the_later_point(device, label, srange, u,
+                                                                   shading, kernel):
+    """u = (s - smin) / (smax - smin) rounded as the division is: the
+    kernels' product by a rounded reciprocal put the label's u an ulp below
+    the jump's point (10 * f32(1/25) = 0.39999998, 41 * f32(1/41) =
+    0.99999994), so the earlier, transparent side applied and the cube
+    vanished (in 27 % of the labels s of [0, N], N <= 1000).  Every kernel
+    shows it as the float64 model does."""
+    points = ((0.0, 0.0, 0.0, 0.0, 0.0), (u, 0.0, 0.0, 0.0, 0.0),
+              (u, 1.0, 0.5, 0.1, 0.6), (1.0, 1.0, 0.5, 0.1, 0.6))
+    vol = np.zeros((16, 16, 16), np.float32)
+    vol[3:13, 3:13, 3:13] = label
+    sc = scene_for(shading, points=points, range=srange, position=(40.0, 30.0, 45.0),
+                   look_at=(7.5, 7.5, 7.5), width=32, height=32, resolution=(8, 8, 8))
+    sc = dataclasses.replace(sc, render=dataclasses.replace(sc.render, kernel=kernel))
+    img, _ = kernel_render(device, sc, vol)
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    assert want[..., 3].max() > 0.9, "the model shows the cube"
+    m = ref.metrics(img, want)
+    assert m["psnr"] >= PSNR_MIN and np.abs(img - want).max() <= MAX_ABS, m
+
+
+@pytest.mark.parametrize("label,srange,u", LABEL_JUMPS, ids=["inside", "at-smax"])
+def test_a_label_on_a_jump_through_the_fma_correction(device, monkeypatch, label, srange, u):
+    """The other devices' u (cl/common.h TF_U without TF_U_DIVIDE: the
+    product by the reciprocal and Markstein's fma correction), built here on
+    the CPU: the label on its jump shows as the float64 model has it."""
+    from miniapp.device import Device
+    monkeypatch.setattr(Device, "build_options", property(lambda self: []))
+    points = ((0.0, 0.0, 0.0, 0.0, 0.0), (u, 0.0, 0.0, 0.0, 0.0),
+              (u, 1.0, 0.5, 0.1, 0.6), (1.0, 1.0, 0.5, 0.1, 0.6))
+    vol = np.zeros((16, 16, 16), np.float32)
+    vol[3:13, 3:13, 3:13] = label
+    sc = scene_for("none", points=points, range=srange, position=(40.0, 30.0, 45.0),
+                   look_at=(7.5, 7.5, 7.5), width=32, height=32, resolution=(8, 8, 8))
+    sc = dataclasses.replace(sc, render=dataclasses.replace(sc.render, kernel="ray"))
+    img, _ = kernel_render(device, sc, vol)
+    assert any(k[0] == "render.cl" and k[2] == () for k in device._programs)   # no TF_U_DIVIDE
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    assert want[..., 3].max() > 0.9
+    m = ref.metrics(img, want)
+    assert m["psnr"] >= PSNR_MIN and np.abs(img - want).max() <= MAX_ABS, m

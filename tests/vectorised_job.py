@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     # vectorize(enable) that it could not vectorise when the program was built
     logs = [[source, [list(o) for o in opts],
              prg.get_build_info(dev.device, cl.program_build_info.LOG)]
-            for (source, opts), prg in dev._programs.items()]
+            for (source, opts, _), prg in dev._programs.items()]
     with open(out, "w") as f:   # and the device that compiled them (its LLVM, its target)
         json.dump({"platform": dev.device.platform.version, "device": dev.device.version,
                    "built": built, "logs": logs}, f)

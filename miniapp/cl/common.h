@@ -254,11 +254,41 @@ typedef struct {
 /* The transfer function (MODEL.md 2): n points of (u, r, g, b, a). */
 typedef struct {
     float smin;
-    float inv_srange;   /* 1 / (smax - smin) */
+    float inv_srange;   /* 1 / srange, rounded to float32 */
     int n;              /* points, or TF_TABLE's entries */
     float table_clear;  /* TF_TABLE: a lookup at x = u (n - 1) below it reads two
                            entries of opacity 0 (kernels.table_clear; -1: none) */
+    float srange;       /* smax - smin (0: u = 0 everywhere) */
 } tf_t;
+
+/* u = clamp((s - smin) / (smax - smin), 0, 1) (MODEL.md 2), rounded as the
+ * division is (docs/numerics.md 1).  A product by the rounded reciprocal put
+ * u an ulp below a transfer-function point, so on the earlier side of a
+ * jump, for 27 % of the integer labels s of [0, N], N <= 1000 (a label field
+ * on its jump rendered nothing).  On a CPU (TF_U_DIVIDE, device.py) the
+ * division itself, correctly rounded there (with PoCL the next form's fma
+ * are calls: none's render 1.75x slower); elsewhere the product and one
+ * correction by its remainder (Markstein's; fma is exact, and a GPU's
+ * default division need not be correctly rounded): no quotient of 38.5 M
+ * (those labels and random pairs) differs from the division.  s - smin is
+ * clamped to [0, srange] first, so u is in [0, 1] (+-Inf: 1 and 0); the
+ * callers test NaN themselves. */
+#ifdef TF_U_DIVIDE
+#define TF_U(T_, X_, S_) { \
+    __typeof__(X_) x_ = clamp((S_) - (T_)->smin, 0.0f, (T_)->srange); \
+    (X_) = (T_)->srange > 0.0f ? x_ / (T_)->srange : (__typeof__(X_))(0.0f); }
+#else
+#define TF_U(T_, X_, S_) { \
+    __typeof__(X_) x_ = clamp((S_) - (T_)->smin, 0.0f, (T_)->srange); \
+    __typeof__(X_) q_ = x_ * (T_)->inv_srange; \
+    (X_) = fma(fma(-q_, (__typeof__(X_))((T_)->srange), x_), (__typeof__(X_))((T_)->inv_srange), q_); }
+#endif
+inline float tf_u(const tf_t *tf, float s)
+{
+    float u;
+    TF_U(tf, u, s);
+    return u;
+}
 
 /* The kernels' other arguments, each a struct filled once on the host
  * (miniapp/kernels.py packs them with the same layout: every member is a
@@ -527,7 +557,7 @@ inline float sample_volume(__global const float *vol, const volume_t *v, float3 
 inline float4 tf_lookup(__constant const float *pts, const tf_t *tf, float s)
 {
     if (isnan(s)) return (float4)(0.0f);
-    float u = clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f);
+    float u = tf_u(tf, s);
     int n = tf->n;
     if (u < pts[0]) return vload4(0, pts + 1);
     int k = 0;
@@ -559,7 +589,7 @@ inline float optical_depth(float a, float r)
 inline float4 tf_table_at(__constant const float *tab, const tf_t *tf, float s)
 {
     if (isnan(s)) return (float4)(0.0f);
-    float u = clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f);
+    float u = tf_u(tf, s);
     float x = u * (float)(tf->n - 1);
     int i = min((int)x, tf->n - 2);
     float f = x - (float)i;
@@ -1462,7 +1492,9 @@ inline intL jump_past_lanes(floatL te, floatL ie, float err, float step, float i
  * bits); 0 for NaN. */
 inline floatL lanes_tf_u(const tf_t *tf, floatL s)
 {
-    return select(clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f), (floatL)(0.0f), isnan(s));
+    floatL u;
+    TF_U(tf, u, s);
+    return select(u, (floatL)(0.0f), isnan(s));
 }
 
 /* 1 where every lane of `act` samples the transfer function below its
@@ -1654,7 +1686,7 @@ inline void span_view_sample(__constant const float *tab, const tf_t *tf, float 
                              float *r, float *g, float *b, float *w)
 {
     int bad = isnan(s);
-    float u = bad ? 0.0f : clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f);
+    float u = bad ? 0.0f : tf_u(tf, s);
     float x = u * (float)(tf->n - 1);
     int i = min((int)x, tf->n - 2);
     float f = x - (float)i;
@@ -1686,7 +1718,7 @@ inline void span_tf_points(__constant const float *pts, float *P)
 
 inline float span_tf_u(const tf_t *tf, float s)
 {
-    return isnan(s) ? 0.0f : clamp((s - tf->smin) * tf->inv_srange, 0.0f, 1.0f);
+    return isnan(s) ? 0.0f : tf_u(tf, s);
 }
 
 /* One channel of span_tf_lookup from its candidates, already loaded: the
