@@ -105,12 +105,16 @@ def index_inward(p, lo, hi, spacing) -> np.ndarray:
     Without it a face whose float32 coordinate maps an ulp past n - 1 held
     no sample: rays along it, or started on it, lost theirs (a constant
     volume's T off by up to 1; docs/numerics.md 5).  Elsewhere p rounded to
-    float32."""
-    c = np.asarray(p, dtype=np.float64).astype(np.float32)
+    float32.  Only the axes on which p lies within [lo, hi] in float64 move:
+    a point light or a camera beyond a face keeps its coordinate there."""
+    p64 = np.asarray(p, dtype=np.float64)
+    c = p64.astype(np.float32)
     o = np.asarray(lo, dtype=np.float64).astype(np.float32)
     inv = (1.0 / np.asarray(spacing, dtype=np.float64)).astype(np.float32)
     top = np.rint((np.asarray(hi, float) - np.asarray(lo, float)) / np.asarray(spacing, float))
     for a in range(3):
+        if not np.asarray(lo, float)[a] <= p64[a] <= np.asarray(hi, float)[a]:
+            continue
         for _ in range(16):                  # an ulp or two in practice
             g = (c[a] - o[a]) * inv[a]
             if g > top[a]:
@@ -133,12 +137,17 @@ def start_corner(direction, lo, hi, spacing=None) -> np.ndarray:
 def light_struct(light, r, bounds, spacing=None) -> np.ndarray:
     """light_t for a scene Light; `bounds` (lo, hi) are the whole volume's
     and `spacing` its grid's (a directional light's start plane,
-    start_corner), `r` is step / unit_distance."""
+    start_corner; a point light on or in the volume moved onto its faces in
+    index space, index_inward: on an upper face whose float32 index maps
+    past n - 1 it lost its own sample s_0 and the rays in the face, T off
+    by 0.32), `r` is step / unit_distance."""
     if light.directional:
         return pack(LIGHT_T, position=start_corner(light.direction, *bounds, spacing),
                     direction=f4(light.direction), step=np.float32(light.step),
                     r=np.float32(r), intensity=np.float32(light.intensity), directional=1)
-    return pack(LIGHT_T, position=f4(light.position), direction=f4((0.0, 0.0, 0.0)),
+    position = f4(light.position if spacing is None
+                  else index_inward(light.position, *bounds, spacing))
+    return pack(LIGHT_T, position=position, direction=f4((0.0, 0.0, 0.0)),
                 step=np.float32(light.step), r=np.float32(r),
                 intensity=np.float32(light.intensity), directional=0)
 
@@ -183,9 +192,15 @@ def phong_struct(diffuse: float, specular: float, shininess: float, spacing) -> 
                 spacing=f4(spacing))
 
 
-def camera_struct(frame, rect, step: float, r_view, ambient: float) -> np.ndarray:
-    """camera_t for a CameraFrame and a partial image's rectangle (x, y, w, h)."""
-    return pack(CAMERA_T, eye=f4(frame.eye), forward=f4(frame.forward), right=f4(frame.right),
+def camera_struct(frame, rect, step: float, r_view, ambient: float, volume=None) -> np.ndarray:
+    """camera_t for a CameraFrame and a partial image's rectangle (x, y, w,
+    h).  `volume` (lo, hi, spacing), the whole volume's: an eye on its faces
+    is put on them in index space too (index_inward), so that view rays in
+    a face plane keep their samples (MODEL.md 3: a point on the bounds is
+    inside; rays in an upper face whose float32 index maps past n - 1 had
+    none)."""
+    eye = f4(frame.eye if volume is None else index_inward(frame.eye, *volume))
+    return pack(CAMERA_T, eye=eye, forward=f4(frame.forward), right=f4(frame.right),
                 up=f4(frame.up), tan_x=np.float32(frame.tan_x), tan_y=np.float32(frame.tan_y),
                 width=frame.width, height=frame.height,
                 rect=np.array([*rect], dtype=np.int32).view(ct.int4)[0],

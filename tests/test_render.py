@@ -323,16 +323,18 @@ def test_empty_space_skipping_with_the_table_changes_nothing(device, shading, sk
 
 @pytest.mark.parametrize("shading", ["none", "shadow"])
 def test_empty_space_skipping_at_a_jump_within_float32_rounding(device, shading):
-    """Values one float32 ulp below a jump of the opacity (from 0 to 0.5 at
-    u = 7/255, the range [0, 255]): the kernels' float32 u rounds onto the
-    jump's point, so they take the opacity after it (MODEL.md 2: the later
-    point applies), though the float64 u lies below it.  Skipping must not
-    call those macrocells transparent: on and off, the same image to the
-    bit, and it shows them; the half of the volume at 3 is still skipped."""
+    """Values on a jump of the opacity (from 0 to 0.5 at u = 7/255, the
+    range [0, 255]), at 7: the kernels' float32 u, 7/255 rounded, is the
+    jump's float32 point, so they take the opacity after it (MODEL.md 2: the
+    later point applies), though the float64 u lies below that point
+    (f32(7/255) > 7/255).  Skipping must not call those macrocells
+    transparent: on and off, the same image to the bit, and it shows them;
+    the half of the volume at 3 is still skipped."""
     jump = ((0.0, 0.9, 0.5, 0.1, 0.0), (7 / 255, 0.9, 0.5, 0.1, 0.0),
             (7 / 255, 0.2, 0.8, 0.4, 0.5), (1.0, 0.2, 0.8, 0.4, 0.5))
+    assert float(np.float32(7 / 255)) > 7 / 255
     vol = np.full((20, 18, 22), 3.0, np.float32)
-    vol[:, :, 9:] = np.nextafter(np.float32(7.0), np.float32(0.0))
+    vol[:, :, 9:] = 7.0
     sc = scene_for(shading, points=jump, range=(0.0, 255.0), look_at=(10.5, 8.5, 9.5),
                    position=(60.0, 40.0, 55.0), resolution=(8, 8, 8))
     db, (skipped, plain) = _skip_on_and_off(device, sc, vol, (0.0, 255.0))
@@ -598,5 +600,52 @@ def test_a_label_on_a_jump_through_the_fma_correction(device, monkeypatch, label
     assert any(k[0] == "render.cl" and k[2] == () for k in device._programs)   # no TF_U_DIVIDE
     want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
     assert want[..., 3].max() > 0.9
+    m = ref.metrics(img, want)
+    assert m["psnr"] >= PSNR_MIN and np.abs(img - want).max() <= MAX_ABS, m
+
+
+@pytest.mark.parametrize("shading", ["shadow", "exact"])
+@pytest.mark.parametrize("light_y", [12.1, 11 * 1.1], ids=["typed", "on-the-face"])
+def test_point_light_on_an_upper_face_keeps_its_samples(device, shading, light_y):
+    """A point light on the volume's upper y face (spacing 1.1, 12 vertices:
+    the face at 11 * 1.1 = 12.100000000000001, and 12.1 typed just inside
+    it): float32 put the light an ulp past n - 1 in index space, so its own
+    sample s_0 and the rays in the face plane were dropped (the grid's T off
+    by 0.32, the image by 0.105).  kernels.light_struct puts it on the face
+    in index space; the grid and the image are the float64 model's."""
+    sp = (1.0, 1.1, 1.0)
+    vol = np.full((12, 12, 12), 0.8)
+    pts = ((0.0, 0.0, 0.0, 0.0, 0.0), (1.0, 1.0, 1.0, 1.0, 0.5))
+    light = (5.5, light_y, 5.5)
+    sc = scene_for(shading, points=pts, position=(30.0, 25.0, 35.0), look_at=(5.5, 6.05, 5.5),
+                   width=24, height=24, spacing=sp, light=light, light_step=0.5,
+                   resolution=(12, 12, 12))
+    img, r = kernel_render(device, sc, vol, spacing=sp)
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), sp)
+    m = ref.metrics(img, want)
+    assert m["psnr"] >= PSNR_MIN and np.abs(img - want).max() <= MAX_ABS, m
+    if shading == "shadow":
+        field = ref.Field(vol, (0.0, 0.0, 0.0), sp)
+        grid = ref.shadow_grid(field, sc.transfer_function, light, 0.5, (12, 12, 12),
+                               field.lo, field.hi)
+        assert np.abs(r.read_shadow() - grid).max() < 1e-5
+
+
+def test_view_rays_in_an_upper_face_keep_their_samples(device):
+    """A camera in the plane of the volume's upper y face (spacing 0.7, 8
+    vertices: the face at 4.8999999999999995 maps to 7.0000005 in float32),
+    looking along it: the middle row's rays lie in the face, where MODEL.md
+    3 keeps the samples (a point on the bounds is inside); they had none
+    (alpha 0 where the model has 0.99).  kernels.camera_struct puts the eye
+    on the face in index space."""
+    sp = (1.0, 0.7, 1.0)
+    vol = np.full((12, 8, 12), 0.8)
+    top = 7 * 0.7
+    pts = ((0.0, 0.0, 0.0, 0.0, 0.0), (1.0, 1.0, 1.0, 1.0, 0.5))
+    sc = scene_for("none", points=pts, position=(5.5, top, 40.0), look_at=(5.5, top, 5.5),
+                   width=9, height=9, fov=20.0, spacing=sp)
+    img, _ = kernel_render(device, sc, vol, spacing=sp)
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), sp)
+    assert want[4, :, 3].min() > 0.9, "the model sees the face"
     m = ref.metrics(img, want)
     assert m["psnr"] >= PSNR_MIN and np.abs(img - want).max() <= MAX_ABS, m

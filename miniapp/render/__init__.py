@@ -84,6 +84,7 @@ class Renderer:
     def __init__(self, dev: Device, db: DeviceBlock, scene: Scene, *, lights=None, **_needs):
         self.dev, self.db, self.scene, self.lights = dev, db, scene, lights
         self.lo, self.hi = db.block.bounds()
+        self.volume = (*db.block.volume_bounds(), db.block.spacing)   # camera_struct's
         # render.termination (ERT_TAU), transfer_function.table (TF_TABLE),
         # on a CPU the light marches in spans (kernels.span_defines).
         self.defines = {"SHADING": SHADING_CODES[self.shading],
@@ -124,7 +125,7 @@ class Renderer:
         first frame's render: one group over an empty rectangle."""
         s = self.scene
         camera = camera_struct(camera_frame(s.camera), (0, 0, 0, 0), s.render.step,
-                               self.db.ratio(s.render.step), s.render.ambient)
+                               self.db.ratio(s.render.step), s.render.ambient, self.volume)
         if self._out is None:
             self._out = (self.dev.empty(16), 16)
         self.dev.warm(self.kernel, self.local, *self._args(camera, self._out[0]))
@@ -154,7 +155,7 @@ class Renderer:
         if self._out is None or self._out[1] < img.nbytes:
             self._out = (self.dev.empty(img.nbytes), img.nbytes)
         camera = camera_struct(frame, rect, s.render.step, self.db.ratio(s.render.step),
-                               s.render.ambient)
+                               s.render.ambient, self.volume)
         self._launch(self.kernel, w, h, camera, self._out[0])
         cl.enqueue_copy(self.dev.queue, img, self._out[0])
         self.dev.queue.finish()
@@ -174,7 +175,7 @@ class Renderer:
         img = np.zeros((h, w, 4), dtype=np.float32)
         out = self.dev.empty(img.nbytes)
         camera = camera_struct(frame, rect, s.render.step, self.db.ratio(s.render.step),
-                               s.render.ambient)
+                               s.render.ambient, self.volume)
         self._launch(k, w, h, camera, out)
         cl.enqueue_copy(self.dev.queue, img, out)
         self.dev.queue.finish()
