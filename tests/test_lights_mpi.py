@@ -23,7 +23,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import reference as R  # noqa: E402
-from test_mpi import CUBE, JOB, ORIGIN, SPACING, blobs, mpirun, write_scene  # noqa: E402
+from test_mpi import CUBE, JOB, ORIGIN, SPACING, blobs, mpirun, toml_vec, write_scene  # noqa: E402
 
 from miniapp.decomposition import decompose
 from miniapp.scene import load_scene
@@ -248,3 +248,46 @@ def test_grazing_directional_light_keeps_the_lower_blocks_attenuation(grazing):
     worst = float(np.abs(z["allreduce/all-domains/image"] - ideal)[..., :3].max())
     assert ideal[..., 3].max() > 0.3
     assert worst <= 1.5 * GRAZING_MEASURED[2], worst
+
+
+@pytest.fixture(scope="module")
+def on_a_plane(tmp_path_factory):
+    """A point light on the plane between two blocks in float32, off it in
+    float64: spacing 0.1, the plane at 3 * 0.1 = 0.30000000000000004 and
+    the light at x = 0.3 (one float32 number).  2 ranks, --blocks 2 1 1."""
+    root = tmp_path_factory.mktemp("plane")
+    dims = (7, 9, 9)
+    with h5py.File(root / "plane.h5", "w") as f:
+        f["/data"] = blobs(dims, 5, dense_at=(3, 4, 4))
+    text = write_scene(root / "plane.toml", "plane.h5", position=(0.3, 1.6, 1.5),
+                       look_at=(0.3, 0.4, 0.4), light=(0.3, 0.4, 0.4), fov=50.0,
+                       width=40, height=40, res=(8, 8, 8)).read_text()
+    text = text.replace(f"origin = {toml_vec(ORIGIN)}", "origin = [0.0, 0.0, 0.0]")
+    text = text.replace(f"spacing = {toml_vec(SPACING)}", "spacing = [0.1, 0.1, 0.1]")
+    text = text.replace("step = 0.5", "step = 0.05")
+    assert "spacing = [0.1, 0.1, 0.1]" in text and "step = 0.05" in text, text
+    (root / "plane.toml").write_text(text)
+    cfg = [{"name": f"{ex}/{tr}", "blocks": [2, 1, 1],
+            "set": ['render.shading="shadow"', f'shadow.exchange="{ex}"', f'shadow.traversal="{tr}"']}
+           for ex, tr in MODES]
+    path = root / "job.npz"
+    p = mpirun(2, [sys.executable, JOB, root / "plane.toml", "--out", path, "--configs",
+                   json.dumps(cfg)])
+    assert p.returncode == 0, p.stderr + p.stdout
+    return np.load(path)
+
+
+def test_point_light_on_a_block_plane_in_float32_gets_every_face_it_needs(on_a_plane):
+    """shadow.exchange = exit-faces sends the face the other domain reads
+    for a light that the global phase sees on their shared plane (float32)
+    though float64 puts it off it (exchange.exit_faces): every exchange and
+    traversal gives the same grids and image.  Before, block 1 did not send
+    its x-lo face, block 0's global phase dropped its attenuation, and the
+    image was 0.43 off allreduce's."""
+    z = on_a_plane
+    base = "allreduce/all-domains"
+    assert z[f"{base}/image"][..., 3].max() > 0.3
+    for ex, tr in MODES[1:]:
+        for r in range(2):
+            assert float(np.abs(z[f"{ex}/{tr}/grid{r}"] - z[f"{base}/grid{r}"]).max()) <= 1e-6
+        assert float(np.abs(z[f"{ex}/{tr}/image"] - z[f"{base}/image"]).max()) <= 1e-6, (ex, tr)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..decomposition import Decomposition
+from ..kernels import index_inward
 
 
 def face_slices(grid: np.ndarray) -> list[np.ndarray]:
@@ -49,15 +50,28 @@ def exit_faces(decomp: Decomposition, rank: int, light) -> list[int]:
     plane run along the face, their samples are this domain's (lower faces
     belong to the block), and the domain on the other side reads them there.
     Directional light d: the upper face where d[a] > 0, the lower face where
-    d[a] <= 0 (rays in its plane, d[a] == 0, likewise)."""
+    d[a] <= 0 (rays in its plane, d[a] == 0, likewise).
+
+    A point light is placed as the global phase sees it: its float32
+    position (kernels.light_struct's) against the float32 bounds, each
+    plane widened by the kernel's own slack (shadow_global.cl
+    domain_factor), so that a light on a block plane in float32 but off it
+    in float64 (0.3 against 3 * 0.1 = 0.30000000000000004) sends the face
+    the other domain reads; it was not sent, and that domain's attenuation
+    was dropped (an image off by 0.43).  A face sent in a near tie costs
+    bytes only."""
     lo, hi = decomp.bounds(rank)
     b = decomp.blocks[rank]
+    if not light.directional:
+        p = index_inward(light.position, *b.volume_bounds(), b.spacing)
+        lo, hi = np.asarray(lo).astype(np.float32), np.asarray(hi).astype(np.float32)
+        slack = np.float32(1e-6) * (np.maximum(np.abs(lo), np.abs(hi)) + (hi - lo))
     out = []
     for a in range(3):
         if light.directional:
             down, up = light.direction[a] <= 0, light.direction[a] > 0
         else:
-            down, up = light.position[a] >= lo[a], light.position[a] < hi[a]
+            down, up = p[a] >= lo[a] - slack[a], p[a] < hi[a] + slack[a]
         if b.lo[a] > 0 and down:
             out.append(2 * a)
         if b.hi[a] < decomp.dims[a] - 1 and up:
