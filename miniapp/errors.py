@@ -5,6 +5,11 @@ class MiniappError(Exception):
     """Base class: the message is meant for the user, as it is."""
 
 
+class AgreedError(MiniappError):
+    """Raised on every rank at once (pipeline.agree: the first failing
+    rank's message), so a driver may report it from the root alone."""
+
+
 class SceneError(MiniappError):
     """A scene file (or a --set override) is invalid."""
 

@@ -28,7 +28,7 @@ from .composite import compositor
 from .decomposition import Block, Decomposition, decompose
 from .device import Device, describe, open_device, pick_device
 from .device_block import DeviceBlock, DeviceLights
-from .errors import MiniappError
+from .errors import AgreedError, MiniappError
 from .output import check_output_path, write_image
 from .render import make_renderer, orbit_cameras, render_kernel
 from .scene import Camera, Scene
@@ -136,7 +136,7 @@ def agree(comm, fn, *args, **kwargs):
         errs = comm.allgather(err)
     for e in errs:
         if e is not None:
-            raise MiniappError(e)
+            raise AgreedError(e)
     return out
 
 

@@ -662,3 +662,54 @@ def test_bad_decomposition(work, tmp_path, case):
     assert lines[0].startswith("miniapp-render: error: ") and needle in lines[0], lines[0]
     assert "Traceback" not in p.stderr + p.stdout
     assert not (tmp_path / "x.npy").exists()
+
+
+# ---------------------------------------------------------------------------
+# 6. an error on some ranks only ends the job with its message (no hang)
+
+
+def _small_case(tmp_path):
+    with h5py.File(tmp_path / "cube.h5", "w") as f:
+        f["/data"] = blobs(CUBE, 3)
+    return write_scene(tmp_path / "cube.toml", "cube.h5", position=(40.0, 30.0, 45.0),
+                       look_at=(9.0, 14.75, 12.4), light=(-10.0, 40.0, 5.0), width=16, height=16)
+
+
+def test_a_scene_file_only_the_root_can_read_is_one_error(tmp_path):
+    """A scene on a node-local path that rank 1 cannot see: load_scene ran
+    outside pipeline.agree, so rank 1 returned 1 silently while rank 0
+    waited in the plan's first collective, forever.  Now every rank ends,
+    with the scene's error once."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    scene = _small_case(a)
+    cmd = [str(MPIEXEC), "-n", "1", "-wdir", str(a), str(RENDER), scene.name, "-o", "x.npy", ":",
+           "-n", "1", "-wdir", str(b), str(RENDER), scene.name, "-o", "x.npy"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1, p.stderr
+    lines = [line for line in p.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "cube.toml: cannot read scene file" in lines[0], p.stderr
+    assert not (a / "x.npy").exists()
+
+
+def test_an_error_on_one_rank_aborts_the_job_with_its_message(tmp_path):
+    """A MiniappError / OSError / ValueError that only rank 1 raises, in its
+    render: the other rank waits in the composite, so the job used to hang
+    with nothing printed.  drivers.render.fail_run says it with the rank and
+    aborts the job."""
+    scene = _small_case(tmp_path)
+    job = tmp_path / "inject.py"
+    job.write_text(
+        "import sys\n"
+        "from mpi4py import MPI\n"
+        "from miniapp.render import Renderer\n"
+        "if MPI.COMM_WORLD.rank == 1:\n"
+        "    def boom(self, *a, **k):\n"
+        "        raise ValueError('injected on rank 1')\n"
+        "    Renderer.render = boom\n"
+        "from miniapp.drivers.render import main\n"
+        "sys.exit(main(sys.argv[1:]))\n")
+    p = mpirun(2, [sys.executable, job, scene, "-o", tmp_path / "x.npy"], timeout=120)
+    assert p.returncode != 0
+    assert "miniapp-render: error on rank 1: injected on rank 1" in p.stderr, p.stderr
+    assert "Traceback" not in p.stderr and not (tmp_path / "x.npy").exists()

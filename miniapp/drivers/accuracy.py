@@ -22,7 +22,7 @@ import math
 import sys
 from pathlib import Path
 
-from .render import _install_abort_hook
+from .render import _install_abort_hook, fail_run
 
 PROG = "miniapp-accuracy"
 
@@ -89,18 +89,15 @@ def main(argv=None) -> int:
         if root:
             print(*a, **kw, flush=True)
 
-    def fail(msg: str) -> int:
-        say(f"{PROG}: error: {msg}", file=sys.stderr)
-        return 1
-
     from miniapp import accuracy as acc
     from miniapp.errors import MiniappError
+    from miniapp.pipeline import agree
     from miniapp.scene import load_scene
     try:
-        scene = load_scene(args.scene, args.overrides)
-        acc.check_sweep_args(args.resolutions, args.light_steps, args.repeat)
+        scene = agree(comm, load_scene, args.scene, args.overrides)
+        agree(comm, acc.check_sweep_args, args.resolutions, args.light_steps, args.repeat)
         if args.max_rmse is not None:
-            acc.cheapest([], args.max_rmse)           # checks the number
+            agree(comm, acc.cheapest, [], args.max_rmse)   # checks the number
         out_dir = Path(args.out_dir) if args.out_dir else Path("reports/accuracy") / Path(args.scene).stem
         cache = False if args.no_cache else args.cache_dir
 
@@ -121,7 +118,7 @@ def main(argv=None) -> int:
             png_path = acc.plot(rows, out_dir / "accuracy.png")
         comm.Barrier()
     except (MiniappError, OSError, ValueError) as e:
-        return fail(str(e))
+        return fail_run(comm, PROG, e)
 
     if root:
         ex = rows[0]

@@ -80,8 +80,10 @@ def main(argv=None) -> int:
     from miniapp.errors import MiniappError
     from miniapp.scene import load_scene
 
+    from .render import _install_abort_hook, fail_run
     comm = MPI.COMM_WORLD
     root = comm.rank == 0
+    _install_abort_hook(comm)
     if args.devices and args.vs:
         p.error("--devices and --vs: one comparison at a time")
     devices = args.devices or [args.device] * (2 if args.vs else 1)
@@ -94,8 +96,10 @@ def main(argv=None) -> int:
             from miniapp.pipeline import agree
             from miniapp.timing import check_csv
             agree(comm, lambda: check_csv(args.csv) if root else None)
-        scene = load_scene(args.scene, args.overrides)
-        scenes = [scene] + ([load_scene(args.scene, args.overrides + args.vs)] if args.vs else [])
+        from miniapp.pipeline import agree
+        scene = agree(comm, load_scene, args.scene, args.overrides)
+        scenes = [scene] + ([agree(comm, load_scene, args.scene, args.overrides + args.vs)]
+                            if args.vs else [])
         scenes += [scene] * (len(devices) - len(scenes))
         if args.tune:
             return _tune(comm, scene, devices[0])
@@ -104,9 +108,7 @@ def main(argv=None) -> int:
         if not args.no_ceilings:
             rates = [_rates(comm, scenes[d], args.modes, opened[d]) for d in range(len(devices))]
     except (MiniappError, OSError, ValueError) as e:
-        if root:
-            print(f"miniapp-bench: error: {e}", file=sys.stderr)
-        return 1
+        return fail_run(comm, "miniapp-bench", e)
     if root:
         _report(args, scene, table, names, rates, len(devices))
     return 0

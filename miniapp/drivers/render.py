@@ -47,6 +47,23 @@ def _install_abort_hook(comm) -> None:
     sys.excepthook = hook
 
 
+def fail_run(comm, prog: str, e: Exception) -> int:
+    """A failed run as one line and exit status 1.  Where every rank has the
+    error (an AgreedError, or one rank alone) the root says it; an error
+    that only some ranks raised is said by each of them, which then abort
+    the job: the other ranks wait in a collective they will never leave (a
+    scene file only the root could read hung every rank, silently)."""
+    from miniapp.errors import AgreedError
+    if comm.size == 1 or isinstance(e, AgreedError):
+        if comm.rank == 0:
+            print(f"{prog}: error: {e}", file=sys.stderr)
+        return 1
+    print(f"{prog}: error on rank {comm.rank}: {e}", file=sys.stderr)
+    sys.stderr.flush()
+    comm.Abort(1)
+    return 1
+
+
 def banner(planned) -> list[str]:
     """The run's inputs, printed before it starts (XSBench's habit)."""
     d, s = planned.describe(), planned.scene
@@ -117,7 +134,7 @@ def main(argv=None) -> int:
     try:
         if args.timings:                         # before the run, not after it
             agree(comm, lambda: check_csv(args.timings) if root else None)
-        scene = load_scene(args.scene, args.overrides)
+        scene = agree(comm, load_scene, args.scene, args.overrides)
         opts = RunOptions(device=args.device, blocks=tuple(args.blocks) if args.blocks else None,
                           repeat=args.repeat, frames=args.frames, outputs=tuple(args.output))
         planned = plan(scene, comm, opts)
@@ -129,7 +146,7 @@ def main(argv=None) -> int:
             agree(comm, lambda: append_csv(args.timings, result.run, result.records)
                   if root else None)
     except (MiniappError, OSError, ValueError) as e:
-        return fail(str(e))
+        return fail_run(comm, "miniapp-render", e)
 
     if root:
         img = result.image
