@@ -31,7 +31,7 @@ from .decomposition import Decomposition, from_extents
 from .errors import MiniappError, SceneError
 from .pipeline import RenderState, agree, rank_device, run_columns
 from .scene import Scene, read_table, scene_from_table
-from .timing import PhaseTimer
+from .timing import PhaseTimer, waited, waiting
 from .volume.ghosts import check_owned, exchange_ghosts
 
 __all__ = ["InSitu"]
@@ -61,6 +61,7 @@ class InSitu:
         scene = agree(comm, scene_from_table, self._table, self._path, volume=False)
         cl_device = rank_device(comm, device or scene.device)
         self._state = RenderState(comm, scene, cl_device)
+        self._state.guard = True           # a device error on one rank: every rank's
         self.timings: list[dict] = []      # the last render's rows (every rank's), as in the CSV
         self.run: dict = {}                # the last render's run columns
         self.nonfinite = 0                 # NaN/Inf among the last values handed over
@@ -95,22 +96,37 @@ class InSitu:
         invalidates is rebuilt (pipeline.RenderState)."""
         comm, state = self.comm, self._state
         timer = PhaseTimer(comm.rank)
-        t0 = time.perf_counter()
+        t0, w0 = time.perf_counter(), waited()
         allocated0 = state.dev.allocated_bytes if state.dev else 0
         table, scene = self._agreed(camera=camera, light=light,
                                     transfer_function=transfer_function)
-        handed = comm.allgather(None if values is None else
-                                (_extent_of(values, extent), origin, spacing))
+        # The extent in agree: values numpy cannot shape (ragged lists) on
+        # one rank left the others in the allgather.
+        mine = agree(comm, lambda: None if values is None else
+                     (_extent_of(values, extent), origin, spacing))
+        with waiting():
+            handed = comm.allgather(mine)
         if all(h is None for h in handed) and state.block is None:
             raise MiniappError("InSitu.render: the first call needs values and extent")
         if any(h is None for h in handed) and any(h is not None for h in handed):
             none = [r for r, h in enumerate(handed) if h is None]
             raise MiniappError(f"InSitu.render: values on some ranks but not on rank(s) "
                                f"{_ranks(none)}: hand every rank's block, or none")
-        if values is not None:
-            self._load(timer, handed, values)
-        self._commit(table, scene)
-        state.prepare(timer)
+        # A refused call keeps the data and scene it had (README): the
+        # state as it was, put back if the load, the change or the build
+        # fails (a refused transfer function or a constant first field
+        # stayed, and every later call failed with it).
+        kept = (copy.copy(state), self._table, self.nonfinite)
+        try:
+            if values is not None:
+                self._load(timer, handed, values, t0, w0)
+            self._commit(table, scene)
+            state.prepare(timer)
+        except MiniappError:
+            saved, self._table, self.nonfinite = kept
+            state.__dict__.update(saved.__dict__)
+            state.shadow_stale = True      # a grid a failed compute may have half written
+            raise
         scene = state.scene
         image, _ = state.frames(timer, [scene.camera], (), time.perf_counter() - t0)
         timer.memory(state.dev.allocated_bytes - allocated0)
@@ -145,16 +161,19 @@ class InSitu:
         table = self._changed(changes)
         return table, scene_from_table(table, self._path, volume=False)
 
-    def _load(self, timer: PhaseTimer, handed: list, values) -> None:
+    def _load(self, timer: PhaseTimer, handed: list, values, t0: float, w0: float) -> None:
         """The decomposition the extents form, this rank's block with its
-        ghost layer, handed to the render state (the `load` record)."""
+        ghost layer, handed to the render state (the `load` record: from the
+        call's start, t0, its waits since w0 apart, as miniapp-render's load
+        holds its plan: the collectives' waits were booked as work)."""
         comm = self.comm
-        t0 = time.perf_counter()
         decomp = agree(comm, _decompose, handed)
         owned = agree(comm, check_owned, decomp.blocks[comm.rank], values)
         block, sent, recv = exchange_ghosts(comm, decomp, owned)
         self.nonfinite = self._state.load(decomp, block)
-        timer.add("load", time.perf_counter() - t0, bytes_sent=sent, bytes_recv=recv)
+        waits = waited() - w0
+        timer.add("load", time.perf_counter() - t0 - waits, wait_seconds=waits,
+                  bytes_sent=sent, bytes_recv=recv)
 
     def _changed(self, changes: dict) -> dict:
         """The scene table with `changes` made."""

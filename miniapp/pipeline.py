@@ -125,12 +125,13 @@ def run_columns(s: Scene, ranks: int, d: Decomposition, cl_device, dataset: str)
 def agree(comm, fn, *args, **kwargs):
     """Run fn on every rank; if it fails on any rank, raise on every rank the
     first failing rank's message (so no rank waits forever in a collective)."""
+    import pyopencl as cl
     err, out = None, None
     try:
         out = fn(*args, **kwargs)
     except MiniappError as e:
         err = str(e)
-    except (OSError, ValueError, MemoryError) as e:
+    except (OSError, ValueError, MemoryError, cl.Error) as e:   # cl.Error: the device's
         err = f"{type(e).__name__}: {e}"
     with waiting():                              # for the slowest rank's fn
         errs = comm.allgather(err)
@@ -227,6 +228,11 @@ class RenderState:
         self.db = self.wdb = self.shadow = self.renderer = None
         self.shadow_stale = True
         self.built: tuple[str, ...] = ()
+        # InSitu: each rank's own device work (render, the shadow volume's
+        # local and global phases) in agree, so that an error there is every
+        # rank's (a library cannot abort its simulation as miniapp-render's
+        # hook does); an allgather more per frame.
+        self.guard = False
 
     def load(self, decomp: Decomposition, block: Block, whole: Block | None = None) -> int:
         """New values (and, for `exact` on P ranks, the whole volume, else
@@ -283,7 +289,7 @@ class RenderState:
         else:
             agree(comm, _check_image_fits, self.dev, self.scene.camera)
         if self.shading == "shadow" and self.shadow_stale:
-            self.shadow.compute(timer)
+            self.shadow.compute(timer, self.guard)
             self.shadow_stale = False
         self.built = tuple(built)
 
@@ -329,7 +335,8 @@ class RenderState:
         for f, cam in enumerate(cams):
             tf0 = time.perf_counter()
             with timer.phase("render", f):
-                rect, partial = self.renderer.render(cam)
+                rect, partial = (agree(comm, self.renderer.render, cam) if self.guard
+                                 else self.renderer.render(cam))
             with timer.phase("composite", f) as rec:
                 order = self.decomp.visibility_order(cam.position)
                 res = composite(comm, rect, partial, order, cam.width, cam.height)

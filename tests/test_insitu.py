@@ -410,3 +410,33 @@ def test_scene_file_with_a_light_list(tmp_path):
         viz.render()
     (tmp_path / "two.toml").write_text(text + '\n[[light]]\nposition = [0.0, 0.0, 0.0]\n')
     assert len(miniapp.InSitu(MPI.COMM_WORLD, tmp_path / "two.toml").scene.lights) == 2
+
+
+def test_a_failed_or_refused_call_is_every_ranks_and_keeps_the_state(tmp_path):
+    """On 2 ranks (tests/insitu_faults_job.py):
+    - values numpy cannot shape on rank 1 only, and a device error in rank
+      1's render: one MiniappError on every rank (rank 0 used to wait in an
+      allgather, or in the composite, forever);
+    - a change the build refuses (a table too large for __constant memory),
+      and new values it refuses (a constant field with range "auto"): the
+      call fails, and the data and scene stay as they were (README): the
+      next call renders the first image to the bit, the table back at 0
+      (the refused change used to stay, and every later call failed);
+    - a slow rank's load is its own seconds; the other rank waits for it in
+      wait_seconds (its load used to book the wait as work)."""
+    scene = write_scene(tmp_path / "s.toml", "none.h5", position=(30.0, 20.0, 40.0),
+                        look_at=(4.0, 4.0, 4.0), light=(-10.0, 30.0, 5.0), width=24,
+                        height=24)
+    text = scene.read_text()
+    scene.write_text(text.replace(f"origin = {toml_vec(ORIGIN)}", "origin = [0.0, 0.0, 0.0]")
+                     .replace(f"spacing = {toml_vec(SPACING)}", "spacing = [1.0, 1.0, 1.0]"))
+    out = tmp_path / "out.json"
+    p = mpirun(2, [sys.executable, HERE / "insitu_faults_job.py", scene, out], timeout=180)
+    assert p.returncode == 0, p.stderr + p.stdout
+    r = json.loads(out.read_text())
+    for case in ("ragged", "device", "table", "constant"):
+        assert r[case] == ["AgreedError", "AgreedError"], (case, r[case])
+        assert r[f"after {case}"], case
+    assert r["table after"] == 0
+    (r0, s0, w0), (r1, s1, w1) = sorted(r["load"])
+    assert s1 >= 0.45 and w0 >= 0.4 and s0 < 0.3, r["load"]

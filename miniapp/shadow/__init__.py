@@ -48,15 +48,24 @@ class ShadowVolume:
         if self.traversal is not None:
             self.traversal.warm(self.grid, self.grid_t, self.lights, comm.rank)
 
-    def compute(self, timer) -> None:
-        """Local, face exchange, global: the grid then holds T (MODEL.md 6)."""
-        with timer.phase("shadow.local"):
+    def compute(self, timer, guard: bool = False) -> None:
+        """Local, face exchange, global: the grid then holds T (MODEL.md 6).
+        `guard`: the local and global phases in pipeline.agree (InSitu)."""
+        from ..pipeline import agree
+
+        def local():
             if self.db.transparent:        # no light sample has opacity: T = 1, exactly
                 n = 4 * int(np.prod(self.scene.shadow.resolution)) * self.lights.count
                 cl.enqueue_fill_buffer(self.dev.queue, self.grid, np.float32(1.0), 0, n)
                 self.dev.queue.finish()
             else:
                 self.local.run(self.grid, self.grid_t)
+
+        with timer.phase("shadow.local"):
+            if guard:
+                agree(self.comm, local)
+            else:
+                local()
         if self.traversal is None:
             timer.add("shadow.exchange", 0.0)
             timer.add("shadow.global", 0.0)
@@ -67,7 +76,11 @@ class ShadowVolume:
         timer.add("shadow.exchange", ex.seconds, wait_seconds=ex.wait_seconds,
                   bytes_sent=ex.bytes_sent, bytes_recv=ex.bytes_recv)
         with timer.phase("shadow.global"):
-            self.traversal.run(self.grid, self.grid_t, self.lights, self.comm.rank, ex)
+            if guard:
+                agree(self.comm, self.traversal.run, self.grid, self.grid_t, self.lights,
+                      self.comm.rank, ex)
+            else:
+                self.traversal.run(self.grid, self.grid_t, self.lights, self.comm.rank, ex)
 
     def read(self) -> np.ndarray:
         """The shadow grids as numpy (nlights, H, W, L), x fastest."""

@@ -87,8 +87,12 @@ def _plane(held: np.ndarray, rng, axis: int, at: int) -> np.ndarray:
 
 
 def _waitall(reqs) -> None:
+    """The planes' sends and receives: time spent waiting for the
+    neighbours (timing.waiting), not this rank's work."""
     from mpi4py import MPI
-    MPI.Request.Waitall(reqs)
+    from ..timing import waiting
+    with waiting():
+        MPI.Request.Waitall(reqs)
 
 
 def gather_whole(comm, decomp: Decomposition, block: Block) -> Block:
