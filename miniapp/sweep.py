@@ -365,9 +365,12 @@ def done_configs(out, sw: Sweep | None = None) -> set[str]:
     return set(seen)
 
 
-def append_rows(out, rows: list[dict], columns_first=()) -> None:
+def append_rows(out, rows: list[dict], columns_first=(), unless_config: str | None = None) -> int:
     """Append rows to the sweep CSV, atomically; a new column widens the header
-    (old rows get it empty), so a renderer that adds columns later is taken as it is."""
+    (old rows get it empty), so a renderer that adds columns later is taken as it is.
+    With `unless_config`, nothing is appended when the CSV holds that
+    configuration already, checked under the lock (a second copy of a job
+    that ran at the same time adds nothing). Returns the rows appended."""
     out = Path(out)
     with _locked(out):
         old_rows, cols = [], list(columns_first)
@@ -376,6 +379,8 @@ def append_rows(out, rows: list[dict], columns_first=()) -> None:
                 r = csv.DictReader(f)
                 cols = list(r.fieldnames or [])
                 old_rows = list(r)
+        if unless_config is not None and any(r.get("config") == unless_config for r in old_rows):
+            return 0
         for row in rows:
             for k in row:
                 if k not in cols:
@@ -388,24 +393,34 @@ def append_rows(out, rows: list[dict], columns_first=()) -> None:
         tmp = out.with_name(out.name + f".tmp{os.getpid()}")
         tmp.write_text(buf.getvalue())
         os.replace(tmp, out)
+    return len(rows)
 
 
 def merge_raw(sw: Sweep, c: Config, raw: Path, out, launcher: str, peak_rss=None) -> int:
-    """Rows of one run's --timings CSV, with the configuration added, into `out`.
-    The `dataset` column becomes the sweep's data set name (the file pattern is
-    in `volume`). Returns the number of rows."""
+    """Rows of one run's --timings CSV, with the configuration added, into `out`,
+    unless `out` holds the configuration already (then 0). The `dataset`
+    column becomes the sweep's data set name (the file pattern is in
+    `volume`). Returns the number of rows appended."""
     with open(raw, newline="") as f:
         r = csv.DictReader(f)
         head = list(r.fieldnames or [])
         rows = list(r)
     if not rows:
         raise SweepError(f"{raw}: the run wrote no timing rows")
+    # One run records each (rank, frame, phase) once: more is two runs'
+    # rows in one file, which would count as one repeat.
+    seen = set()
+    for row in rows:
+        k = (row.get("rank"), row.get("frame"), row.get("phase"))
+        if k in seen:
+            raise SweepError(f"{raw}: holds more than one run's rows (rank {k[0]}, frame {k[1]}, "
+                             f"phase {k[2]} twice); not merging it into {out}")
+        seen.add(k)
     extra = config_columns(sw, c, launcher, peak_rss)
     for row in rows:
         row["dataset"] = c.dataset
         row.update(extra)
-    append_rows(out, rows, columns_first=head + list(CONFIG_COLUMNS))
-    return len(rows)
+    return append_rows(out, rows, columns_first=head + list(CONFIG_COLUMNS), unless_config=c.key)
 
 
 # ----------------------------------------------------------------------------- local runs
@@ -496,7 +511,7 @@ def run_local(sw: Sweep, out, launcher: str | None = None,
         rem = el / done_work * (total_work - done_work) if done_work else None
         if progress:
             progress(Progress(i, len(todo), c, el, rem, skipped))
-        raw = work / f"{c.key}.csv"
+        raw = work / f"{c.key}.{os.getpid()}.csv"      # this run's own: another runner's is another file
         raw.unlink(missing_ok=True)
         cmd = launcher_cmd(launcher, c.ranks) + render_args(sw, c, str(raw))
         rc, rss = _wait_rss(cmd, env, work / f"{c.key}.log")
@@ -720,22 +735,32 @@ def emit(sw: Sweep, scheduler: str, out_dir, csv_out=None, python: str | None = 
                 f"{per} per node); each is skipped when its rows are in $OUT"]
         for c in cs:
             manifest[c.key] = c.__dict__
-            args = render_args(sw, c, f"$RAW/{c.key}.csv", render="$RENDER")
-            argstr = " ".join(a if a.startswith("$") else shlex.quote(a) for a in args[1:])
-            argstr = argstr.replace(shlex.quote(f"$RAW/{c.key}.csv"), f"\"$RAW/{c.key}.csv\"")
-            body += [f"if ! \"$PY\" -m miniapp.drivers.sweep \"$SWEEP\" --is-done {c.key} -o \"$OUT\"; then",
-                     f"  rm -f \"$RAW/{c.key}.csv\"",
+            args = render_args(sw, c, _RAW_ARG, render="$RENDER")
+            argstr = " ".join('"$raw"' if a == _RAW_ARG else shlex.quote(a) for a in args[1:])
+            body += [f"raw=\"$RAW/{c.key}.$RUN_ID.csv\"",
+                     f"if ! \"$PY\" -m miniapp.drivers.sweep \"$SWEEP\" --is-done {c.key} -o \"$OUT\"; then",
+                     "  rm -f \"$raw\"",
                      f"  launch {P} {shlex.quote(native)} -- \"$RENDER\" {argstr}",
                      f"  \"$PY\" -m miniapp.drivers.sweep \"$SWEEP\" --collect {c.key} "
-                     f"--raw \"$RAW/{c.key}.csv\" --launcher {shlex.quote(native)} -o \"$OUT\"",
+                     f"--raw \"$raw\" --launcher {shlex.quote(native)} -o \"$OUT\"",
+                     "  rm -f \"$raw\"",
                      "fi"]
         runs.append((dname, script(f"{job0}-{dname}-P{P}", nodes, P, per, minutes,
                                    [f"RENDER=${{RENDER:-{shlex.quote(_abs_bin('miniapp-render'))}}}",
-                                    f"RAW={shlex.quote(str(out / 'raw'))}", "mkdir -p \"$RAW\""]
+                                    f"RAW={shlex.quote(str(out / 'raw'))}", "mkdir -p \"$RAW\"",
+                                    # Each attempt renders into its own raw files (the
+                                    # scheduler's job id and this shell's PID): a second
+                                    # copy of this job running at the same time, or a
+                                    # resubmission, never appends to the first's.
+                                    _RUN_ID]
                                    + body)))
     (out / "configs.json").write_text(json.dumps(manifest, indent=1))
     written.append(_submit_all(scheduler, out, gens, runs))
     return written
+
+
+_RAW_ARG = "\0raw"          # render_args' --timings placeholder, written as "$raw"
+_RUN_ID = ('RUN_ID="${SLURM_JOB_ID:-${LSB_JOBID:-${PBS_JOBID:-${FLUX_JOB_ID:-local}}}}.$$"')
 
 
 def _abs_bin(name: str) -> str:
@@ -786,10 +811,9 @@ def _as_toml(table: dict) -> str:
 
 
 def collect(sw: Sweep, key: str, raw, out, launcher: str = "") -> int:
-    """Merge one emitted job's raw --timings CSV for configuration `key` into out."""
+    """Merge one emitted job's raw --timings CSV for configuration `key` into out;
+    0 rows when out holds `key` already (checked under out's lock)."""
     cs = {c.key: c for c in sw.configs()}
     if key not in cs:
         raise SweepError(f"{key}: not a configuration of {sw.path}")
-    if key in done_configs(out):
-        return 0
     return merge_raw(sw, cs[key], Path(raw), out, launcher)

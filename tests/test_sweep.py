@@ -431,3 +431,52 @@ def test_resume_refuses_a_csv_of_other_dims(tmp_path):
     sw = S.load_sweep(LAPTOP, tiny(tmp_path, "datasets.perlin.dims=[32,32,32]"))
     with pytest.raises(S.SweepError, match="for a 40x40x40 volume"):
         S.run_local(sw, out, dry_run=True)
+
+
+# ----------------------------------------------------------------------------- concurrent job copies
+
+_FAKE_RENDER = """#!/usr/bin/env bash
+# miniapp-render's stand-in: one run's rows (2 ranks, 1 frame) appended to --timings
+while [ $# -gt 0 ]; do [ "$1" = --timings ] && t=$2; shift; done
+sleep 1
+[ -s "$t" ] || echo rank,frame,phase,seconds,dims >> "$t"
+for r in 0 1; do echo $r,0,total,0.5,40x40x40 >> "$t"; done
+"""
+
+
+def _fake_tools(tmp_path) -> dict:
+    render, launch = tmp_path / "fake-render", tmp_path / "fake-launch"
+    render.write_text(_FAKE_RENDER)
+    launch.write_text('#!/usr/bin/env bash\nshift 2\nexec "$@"\n')      # drops "-n N"
+    for p in (render, launch):
+        p.chmod(0o755)
+    return dict(os.environ, RENDER=str(render), MINIAPP_LAUNCH=str(launch),
+                PYTHONPATH=str(ROOT))
+
+
+def test_two_copies_of_a_run_job_at_once_add_one_run(tmp_path):
+    """submit_all.sh run twice (or a resubmission while the first runs): the
+    copies render into their own raw files, and the CSV gets one run's rows."""
+    sw, written = _emit(tmp_path, "slurm", LAPTOP, tiny(tmp_path, "sweep.ranks=[2]"))
+    run = next(p for p in written if p.name.endswith("-perlin-P2.sh"))
+    env = _fake_tools(tmp_path)
+    ps = [subprocess.Popen(["bash", str(run)], env=env, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True) for _ in range(2)]
+    logs = [p.communicate(timeout=120)[0] for p in ps]
+    assert [p.returncode for p in ps] == [0, 0], logs
+    rows = list(csv.DictReader(open(tmp_path / "slurm" / "laptop.csv")))
+    assert sorted(r["rank"] for r in rows) == ["0", "1"], logs     # one run, not two merged
+    assert not list((tmp_path / "slurm" / "raw").iterdir())         # each copy cleans up its own
+
+
+def test_collect_refuses_a_raw_file_of_two_runs_and_adds_a_done_config_once(tmp_path):
+    sw = S.load_sweep(LAPTOP, tiny(tmp_path, "sweep.ranks=[2]"))
+    key = sw.configs()[0].key
+    raw, out = tmp_path / "raw.csv", tmp_path / "out.csv"
+    raw.write_text("rank,frame,phase,seconds\n0,0,total,1\n1,0,total,1\n0,0,total,2\n1,0,total,2\n")
+    with pytest.raises(S.SweepError, match="more than one run"):
+        S.collect(sw, key, raw, out)
+    raw.write_text("rank,frame,phase,seconds\n0,0,total,1\n1,0,total,1\n")
+    assert S.collect(sw, key, raw, out) == 2
+    assert S.collect(sw, key, raw, out) == 0
+    assert len(list(csv.DictReader(open(out)))) == 2
