@@ -343,8 +343,10 @@ def _locked(path: Path):
 
 def done_configs(out, sw: Sweep | None = None) -> set[str]:
     """The `config` values already in a sweep CSV. With `sw`, a configuration
-    held for other volume dims than the sweep's is an error (the key names the
-    data set, not its size)."""
+    held for other volume dims than the sweep's, or one of the sweep's held
+    with other [scene] overrides or pin_threads, is an error: the key names
+    the data set and the run's shape, not the data set's size or the scene,
+    so such a row would count as done for a study it does not belong to."""
     p = Path(out)
     if not p.exists() or p.stat().st_size == 0:
         return set()
@@ -354,14 +356,24 @@ def done_configs(out, sw: Sweep | None = None) -> set[str]:
             raise SweepError(f"{out}: not a sweep CSV (no config column); write to a new file")
         seen = {}
         for row in r:
-            seen.setdefault(row["config"], row.get("dims", ""))
+            seen.setdefault(row["config"], row)
     if sw is not None:
-        for key, dims in seen.items():
-            name = key.split(".P", 1)[0]
+        mine = {c.key for c in sw.configs()}
+        study = {"scene_overrides": ("[scene] overrides", " ".join(sw.scene_sets())),
+                 "pin_threads": ("pin_threads", str(sw.pin_threads or ""))}
+        for key, row in seen.items():
+            name, dims = key.split(".P", 1)[0], row.get("dims") or ""
             spec = sw.datasets.get(name)
             if spec is not None and dims and dims != "x".join(map(str, spec.dims)):
                 raise SweepError(f"{out}: holds {key} for a {dims} volume, but this sweep's "
                                  f"{name} is {'x'.join(map(str, spec.dims))}; write to a new file")
+            if key not in mine:
+                continue
+            for col, (what, want) in study.items():
+                have = row.get(col)
+                if have is not None and have != want:      # None: a CSV without the column
+                    raise SweepError(f"{out}: holds {key} run with {what} {have!r}; this "
+                                     f"sweep has {want!r}; write to a new file")
     return set(seen)
 
 
@@ -816,4 +828,5 @@ def collect(sw: Sweep, key: str, raw, out, launcher: str = "") -> int:
     cs = {c.key: c for c in sw.configs()}
     if key not in cs:
         raise SweepError(f"{key}: not a configuration of {sw.path}")
+    done_configs(out, sw)          # refuses a CSV of another study (dims, [scene], pin_threads)
     return merge_raw(sw, cs[key], Path(raw), out, launcher)

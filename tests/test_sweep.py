@@ -480,3 +480,32 @@ def test_collect_refuses_a_raw_file_of_two_runs_and_adds_a_done_config_once(tmp_
     assert S.collect(sw, key, raw, out) == 2
     assert S.collect(sw, key, raw, out) == 0
     assert len(list(csv.DictReader(open(out)))) == 2
+
+
+def test_resume_key_holds_dims_scene_and_pin_threads_on_the_batch_path_too(tmp_path, capsys):
+    """--is-done, --list and --collect (the emitted jobs' path) refuse a CSV
+    measured at other dims, and both paths refuse one of other [scene]
+    overrides or pin_threads, rather than count its rows as done."""
+    from miniapp.drivers import sweep as DS
+    sw = S.load_sweep(LAPTOP, tiny(tmp_path))
+    key = sw.configs()[0].key
+    out = tmp_path / "o.csv"
+    S.append_rows(out, [{"config": key, "dims": "40x40x40", "pin_threads": "1",
+                         "scene_overrides": "render.step=0.5"}])
+    assert key in S.done_configs(out, sw)
+    base = [str(LAPTOP), *sum((["--set", s] for s in tiny(tmp_path)), []), "-o", str(out)]
+    assert DS.main(base + ["--is-done", key]) == 0
+    for more, what in (("datasets.perlin.dims=[32,32,32]", "for a 40x40x40 volume"),
+                       ("scene.render.step=2.0", "overrides 'render.step=0.5'"),
+                       ("sweep.pin_threads=2", "pin_threads '1'")):
+        changed = S.load_sweep(LAPTOP, tiny(tmp_path, more))
+        with pytest.raises(S.SweepError, match=re.escape(what)):
+            S.run_local(changed, out, dry_run=True)
+        capsys.readouterr()
+        assert DS.main(base + ["--set", more, "--is-done", key]) != 0
+        assert DS.main(base + ["--set", more, "--list"]) != 0
+        assert what in capsys.readouterr().err
+        raw = tmp_path / "raw.csv"
+        raw.write_text("rank,frame,phase,seconds\n0,0,total,1\n")
+        with pytest.raises(S.SweepError, match=re.escape(what)):
+            S.collect(changed, key, raw, out)

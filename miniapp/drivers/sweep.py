@@ -116,7 +116,7 @@ def _collect(args, S, sw) -> int:
 
 
 def _list(args, S, sw) -> int:
-    done = S.done_configs(args.output) if args.output else set()
+    done = S.done_configs(args.output, sw) if args.output else set()
     cs = sw.configs()
     for c in cs:
         print(f"{'done ' if c.key in done else 'todo '}{c.key}")
@@ -180,7 +180,7 @@ def main(argv=None) -> int:
             return _bench_mpi(args, S)
         sw = S.load_sweep(args.sweep, args.overrides, args.data_dir)
         if args.is_done:
-            return 0 if args.output and args.is_done in S.done_configs(args.output) else 1
+            return 0 if args.output and args.is_done in S.done_configs(args.output, sw) else 1
         for flag, action in (("model", _model), ("collect", _collect), ("list", _list),
                              ("emit", _emit), ("figure9", _figure9)):
             if getattr(args, flag):
