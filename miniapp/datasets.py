@@ -29,7 +29,9 @@ holding ``/data`` (float32, shape (nz, ny, nx) of the block) with ``extent``
 ``dims``, ``origin`` and ``spacing``; a block file is written by the rank that
 owns it under a temporary name and renamed, in z-slabs of bounded memory, so a
 2048^3 set never sits in one process. ``manifest.json`` (written last, by
-rank 0) marks the set complete; ``scene.toml`` beside it renders it.
+rank 0) marks the set complete; ``scene.toml`` beside it renders it. A set
+regenerated for another description loses its old block files first (the
+reader's glob would take them).
 
 No printing here.
 """
@@ -39,6 +41,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -302,6 +305,11 @@ def generate(root, spec: DatasetSpec, comm=None, width: int = 256, height: int =
     if rank == 0:
         d.mkdir(parents=True, exist_ok=True)
         (d / "manifest.json").unlink(missing_ok=True)
+        # The old set's block files go too: the reader globs NAME-b*.h5, so one
+        # left from a set of more blocks would overlap the new ones.
+        for old in d.glob(f"{spec.name}-b*.h5"):
+            if re.fullmatch(rf"{re.escape(spec.name)}-b\d+\.h5", old.name):
+                old.unlink()
     if comm is not None:
         comm.Barrier()
     written, error = 0, None
