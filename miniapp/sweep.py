@@ -548,7 +548,9 @@ def _weight(c: Config) -> float:
 def run_figure9(sw: Sweep, out_dir, launcher: str | None = None,
                 progress: Callable[[Progress], None] | None = None) -> Path:
     """Images of [figure9]'s data set at each shadow resolution and with `exact`
-    (float32 .npy), and their timings, into out_dir; skips what is there."""
+    (float32 .npy), and their timings, into out_dir; skips an image that is
+    there with the same settings (its NAME.settings.json: the data set and
+    the renderer's arguments), re-renders one made with others."""
     if not sw.figure9:
         raise SweepError(f"{sw.path}: no [figure9] table")
     f9 = sw.figure9
@@ -560,20 +562,27 @@ def run_figure9(sw: Sweep, out_dir, launcher: str | None = None,
     t0 = time.perf_counter()
     for i, (shading, r) in enumerate(runs, 1):
         name = "exact" if r is None else f"shadow-{r}"
-        img = out / f"{name}.npy"
-        if img.exists():
+        img, stamp = out / f"{name}.npy", out / f"{name}.settings.json"
+        c = Config(f9["dataset"], f9["ranks"], r or 2, "allreduce", "block-walk", shading,
+                   f9["width"], f9["height"], 2, 1)
+        # What the image depends on; an image of other settings (size, [scene],
+        # data set) beside the others would be compared as if it were theirs.
+        settings = json.dumps({"dataset": sw.datasets[c.dataset].digest(), "ranks": c.ranks,
+                               "pin_threads": sw.pin_threads,
+                               "args": render_args(sw, c, "")[1:-2]}, indent=1)
+        if img.exists() and stamp.exists() and stamp.read_text() == settings:
             continue
         if progress:
             progress(Progress(i, len(runs), None, time.perf_counter() - t0, None,
                               what="figure9", note=name))
-        c = Config(f9["dataset"], f9["ranks"], r or 2, "allreduce", "block-walk", shading,
-                   f9["width"], f9["height"], 2, 1)
+        stamp.unlink(missing_ok=True)
         raw = out / f"{name}.timings.csv"
         raw.unlink(missing_ok=True)
         cmd = launcher_cmd(launcher, c.ranks) + render_args(sw, c, str(raw)) + ["--output", str(img)]
         rc, _ = _wait_rss(cmd, run_env(sw), out / f"{name}.log")
         if rc != 0 or not img.exists():
             raise SweepError(f"figure9 {name} failed (exit {rc}):\n{_tail(out / (name + '.log'))}")
+        stamp.write_text(settings)
     meta = {"dataset": f9["dataset"], "resolutions": f9["resolutions"], "crop": f9["crop"],
             "ranks": f9["ranks"], "kind": sw.datasets[f9["dataset"]].kind}
     (out / "figure9.json").write_text(json.dumps(meta, indent=1))

@@ -509,3 +509,39 @@ def test_resume_key_holds_dims_scene_and_pin_threads_on_the_batch_path_too(tmp_p
         raw.write_text("rank,frame,phase,seconds\n0,0,total,1\n")
         with pytest.raises(S.SweepError, match=re.escape(what)):
             S.collect(changed, key, raw, out)
+
+
+_FAKE_FIG9 = """#!{py}
+# mpiexec and miniapp-render's stand-in: drops "-n N RENDER", writes a blank
+# image of the asked size to --output and notes the call
+import sys, numpy as np
+a = sys.argv[4:]
+w = int(next(s for s in a if s.startswith("camera.width=")).split("=")[1])
+h = int(next(s for s in a if s.startswith("camera.height=")).split("=")[1])
+np.save(a[a.index("--output") + 1], np.zeros((h, w, 4), np.float32))
+open({log!r}, "a").write(a[a.index("--output") + 1] + "\\n")
+"""
+
+
+def test_figure9_reuses_an_image_only_for_the_same_settings(tmp_path):
+    log = tmp_path / "calls"
+    launch = tmp_path / "fake-launch"
+    launch.write_text(_FAKE_FIG9.format(py=sys.executable, log=str(log)))
+    launch.chmod(0o755)
+    sets = tiny(tmp_path, "datasets.perlin.dims=[8,8,8]", "figure9.resolutions=[4]",
+                "figure9.ranks=1", "figure9.width=16", "figure9.height=16")
+    sw = S.load_sweep(LAPTOP, sets)
+    D.generate(sw.data_dir, sw.datasets["perlin"])
+    out = tmp_path / "f9"
+
+    def renders(*more):
+        log.unlink(missing_ok=True)
+        S.run_figure9(S.load_sweep(LAPTOP, sets + list(more)), out, launcher=str(launch))
+        return sorted(Path(p).name for p in log.read_text().split()) if log.exists() else []
+    assert renders() == ["exact.npy", "shadow-4.npy"]
+    assert renders() == []                                        # the same settings: reused
+    assert renders("figure9.width=24") == ["exact.npy", "shadow-4.npy"]
+    assert np.load(out / "exact.npy").shape == (16, 24, 4)
+    assert renders("figure9.width=24", "scene.render.step=2.0") == ["exact.npy", "shadow-4.npy"]
+    assert renders("figure9.width=24", "scene.render.step=2.0", "figure9.resolutions=[4,8]") \
+        == ["shadow-8.npy"]
