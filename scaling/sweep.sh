@@ -5,6 +5,9 @@
 #   scaling/sweep.sh SCENE.toml OUT.csv            # on a workstation (mpiexec)
 #   sbatch -N 4 --ntasks-per-node=8 scaling/sweep.sh SCENE.toml OUT.csv   # under Slurm (srun)
 #
+# Under sbatch the script runs from Slurm's spool copy, so the repository (for
+# .venv/bin) is MINIAPP_ROOT when set, else the folder of the script as
+# submitted (scontrol show job), else SLURM_SUBMIT_DIR when it holds .venv.
 # Environment: RANKS (default "1 2 4 8"), RESOLUTIONS ("32 64 128 256"),
 # EXCHANGES ("allreduce allgather exit-faces"), FRAMES (frames per run, the
 # shadow volume reused: 3), RUNS (runs per configuration, for medians: 1),
@@ -17,6 +20,15 @@ scene=${1:?usage: sweep.sh SCENE.toml OUT.csv [--set k=v ...]}
 out=${2:?usage: sweep.sh SCENE.toml OUT.csv [--set k=v ...]}
 shift 2
 here=$(cd "$(dirname "$0")/.." && pwd)
+if [ -n "${MINIAPP_ROOT:-}" ]; then here=$MINIAPP_ROOT
+elif [ -n "${SLURM_JOB_ID:-}" ] && [ ! -d "$here/.venv/bin" ]; then
+  # $0 is Slurm's copy in its spool folder: find the submitted script instead.
+  cmd=$(scontrol show job "$SLURM_JOB_ID" 2>/dev/null | sed -n 's/^ *Command=\([^ ]*\).*/\1/p' | head -1 || true)
+  if [ -n "$cmd" ] && [ -d "$(dirname "$cmd")/../.venv/bin" ]; then here=$(cd "$(dirname "$cmd")/.." && pwd)
+  elif [ -d "${SLURM_SUBMIT_DIR:-}/.venv/bin" ]; then here=$SLURM_SUBMIT_DIR
+  else echo "sweep.sh: cannot find the repository (its .venv) from Slurm's copy of the script; set MINIAPP_ROOT" >&2; exit 2
+  fi
+fi
 render=${RENDER:-$here/.venv/bin/miniapp-render}
 if [ -n "${SLURM_JOB_ID:-}" ]; then launch=${LAUNCH:-srun}; nflag=-n
 else launch=${LAUNCH:-$here/.venv/bin/mpiexec}; nflag=-n; fi

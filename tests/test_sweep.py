@@ -545,3 +545,34 @@ def test_figure9_reuses_an_image_only_for_the_same_settings(tmp_path):
     assert renders("figure9.width=24", "scene.render.step=2.0") == ["exact.npy", "shadow-4.npy"]
     assert renders("figure9.width=24", "scene.render.step=2.0", "figure9.resolutions=[4,8]") \
         == ["shadow-8.npy"]
+
+
+@pytest.mark.parametrize("how", ["scontrol", "submit-dir"])
+def test_sweep_sh_finds_the_repository_from_slurms_spool_copy(tmp_path, how):
+    """Under sbatch, $0 is Slurm's copy in its spool folder: sweep.sh finds the
+    repository's .venv from the submitted script (scontrol) or SLURM_SUBMIT_DIR."""
+    repo, spool, tools = tmp_path / "repo", tmp_path / "spool" / "job7", tmp_path / "bin"
+    for d in (repo / "scaling", repo / ".venv" / "bin", spool, tools):
+        d.mkdir(parents=True)
+    text = (ROOT / "scaling" / "sweep.sh").read_text()
+    (repo / "scaling" / "sweep.sh").write_text(text)
+    (spool / "slurm_script").write_text(text)
+    render = repo / ".venv" / "bin" / "miniapp-render"
+    render.write_text(f'#!/usr/bin/env bash\necho "$@" >> {tmp_path}/calls\n')
+    launch = tools / "srun"
+    launch.write_text('#!/usr/bin/env bash\nshift 2\nexec "$@"\n')
+    for p in (render, launch):
+        p.chmod(0o755)
+    env = dict(os.environ, SLURM_JOB_ID="7", RANKS="1", RESOLUTIONS="8", EXCHANGES="allreduce",
+               PATH=f"{tools}:{os.environ['PATH']}")
+    if how == "scontrol":
+        sc = tools / "scontrol"
+        sc.write_text(f'#!/usr/bin/env bash\necho "   Command={repo}/scaling/sweep.sh"\n')
+        sc.chmod(0o755)
+        env["SLURM_SUBMIT_DIR"] = str(tmp_path)
+    else:
+        env["SLURM_SUBMIT_DIR"] = str(repo)
+    r = subprocess.run(["bash", str(spool / "slurm_script"), "scene.toml", "out.csv"],
+                       capture_output=True, text=True, env=env, cwd=tmp_path, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "calls").read_text().startswith("scene.toml --set shadow.resolution=[8,8,8]")
