@@ -13,6 +13,20 @@ import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
+from .errors import OutputError
+
+
+def check_writable(path: str | Path) -> Path:
+    """Before a run: `path`'s folder takes new files (the temporary name beside
+    `path`, a lock file), so that a read-only or foreign folder is one line up
+    front, not a failure after the work. A read-only file system counts, for
+    root too (access(2) reports EROFS)."""
+    path = Path(path)
+    folder = path.parent
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"{path}: folder {folder} is not writable")
+    return path
+
 
 @contextmanager
 def atomic_path(path: str | Path, suffix: str = ".tmp"):

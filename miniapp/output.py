@@ -8,15 +8,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_path
+from .atomic import atomic_path, check_writable
 from .errors import OutputError
 
 FORMATS = (".exr", ".png", ".npy")
 
 
 def check_output_path(path: str | Path) -> Path:
-    """An output's name, checked before the run: its format, its folder, and
-    (a name with "{frame") the pattern, as _write_frame formats it."""
+    """An output's name, checked before the run: its format, its folder (there
+    and writable), and (a name with "{frame") the pattern, as _write_frame
+    formats it."""
     path = Path(path)
     if path.suffix.lower() not in FORMATS:
         raise OutputError(f"{path}: output must end in {', '.join(FORMATS)}")
@@ -31,6 +32,7 @@ def check_output_path(path: str | Path) -> Path:
         raise OutputError(f"{path}: folder {path.parent} does not exist")
     if Path(name).is_dir():
         raise OutputError(f"{name}: is a folder")
+    check_writable(name)
     return path
 
 

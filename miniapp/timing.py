@@ -21,7 +21,7 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from .atomic import atomic_path, locked
+from .atomic import atomic_path, check_writable, locked
 from .errors import OutputError
 from .registry import PHASES
 
@@ -230,14 +230,15 @@ def _csv_header(path: Path) -> list[str] | None:
 
 
 def check_csv(path: str | Path) -> Path:
-    """Before a run: `path` can take append_csv's rows (its folder exists, it
-    is not a folder, and a file there is a timings CSV), so that no run's
-    rows are lost at its end."""
+    """Before a run: `path` can take append_csv's rows (its folder exists and
+    is writable, it is not a folder, and a file there is a timings CSV), so
+    that no run's rows are lost at its end."""
     path = Path(path)
     if path.is_dir():
         raise OutputError(f"{path}: is a folder, not a timings CSV")
     if not path.parent.is_dir():
         raise OutputError(f"{path}: folder {path.parent} does not exist")
+    check_writable(path)
     _csv_header(path)
     return path
 

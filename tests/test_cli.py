@@ -197,3 +197,25 @@ def test_device_selection(tmp_path, how):
     p = run_cli(DEFAULT, *SMALL, *how, "--output", out)
     assert p.returncode == 0, p.stderr
     assert "Portable Computing Language" in p.stdout and out.exists()
+
+
+@pytest.mark.parametrize("flag,name", [("--timings", "t.csv"), ("--output", "o.png")])
+def test_an_unwritable_timings_or_output_folder_is_refused_before_the_run(tmp_path, monkeypatch,
+                                                                          capsys, flag, name):
+    """A read-only folder (os.access says so, as on a read-only mount, root
+    included) is one clear line before anything is rendered."""
+    import os
+    from miniapp import pipeline
+    from miniapp.drivers import render as R
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if Path(p) == ro and mode & os.W_OK
+                        else real(p, mode, **kw))
+
+    def no_render(*a, **kw):
+        raise AssertionError("rendered before refusing the unwritable folder")
+    monkeypatch.setattr(pipeline, "execute", no_render)
+    assert R.main([str(DEFAULT), *SMALL, flag, str(ro / name)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"miniapp-render: error: {ro / name}: folder {ro} is not writable"]
