@@ -51,7 +51,7 @@ CONFIG_COLUMNS = ("sweep", "config", "repeat", "resolution", "frames", "volume",
                   "stand_in", "pin_threads", "scene_overrides", "launcher", "host_peak_rss_bytes", "load_average")
 _SWEEP_KEYS = {"name", "ranks", "resolutions", "repeats", "frames", "datasets", "exchange",
                "traversal", "shading", "width", "height", "data_dir", "pin_threads",
-               "generate_ranks", "timeout"}
+               "generate_ranks"}
 _BATCH_KEYS = {"n_nodes", "n_ranks_per_node", "n_gpus", "gpus_per_node", "cores_per_node",
                "timeout", "queue", "account", "pre_exec_cmds", "srun_flags", "job_name",
                "generate_timeout"}
@@ -217,6 +217,9 @@ def sweep_from_table(table: dict, where: str = "<sweep>", data_dir=None) -> Swee
     s = table.get("sweep")
     if not isinstance(s, dict):
         raise SweepError(f"{where}: no [sweep] table")
+    if "timeout" in s:          # the emitted jobs read [batch]'s; one here would be ignored
+        raise SweepError(f"{where}: [sweep] timeout is not a sweep field: the jobs' time limit "
+                         "is [batch] timeout (and [batch] generate_timeout)")
     for k, known in (("sweep", _SWEEP_KEYS), ("batch", _BATCH_KEYS), ("figure9", _FIG9_KEYS)):
         bad = set(table.get(k, {})) - known
         if bad:

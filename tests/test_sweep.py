@@ -576,3 +576,10 @@ def test_sweep_sh_finds_the_repository_from_slurms_spool_copy(tmp_path, how):
                        capture_output=True, text=True, env=env, cwd=tmp_path, timeout=60)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "calls").read_text().startswith("scene.toml --set shadow.resolution=[8,8,8]")
+
+
+def test_a_timeout_under_sweep_is_refused_naming_batch_timeout(tmp_path):
+    with pytest.raises(S.SweepError, match=re.escape("[batch] timeout")):
+        S.load_sweep(LAPTOP, tiny(tmp_path, 'sweep.timeout="04:00:00"'))
+    sw, written = _emit(tmp_path, "slurm", LAPTOP, tiny(tmp_path, 'batch.timeout="04:00:00"'))
+    assert all("#SBATCH --time=04:00:00" in p.read_text() for p in written if "-P" in p.name)
