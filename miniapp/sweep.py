@@ -11,7 +11,7 @@ A sweep file is TOML:
     [scene]                 # overrides applied to every run (nested tables)
     [batch]                 # job scripts, with benchpark/ramble names:
     n_nodes, n_ranks_per_node, n_gpus (per rank), gpus_per_node, cores_per_node,
-    timeout, queue, account, pre_exec_cmds, srun_flags, job_name
+    timeout, queue, account, pre_exec_cmds, srun_flags, mpiexec_flags (PBS), job_name
     [figure9]               # images per shadow resolution against `exact`
     dataset, ranks, resolutions, crop
 
@@ -53,8 +53,11 @@ _SWEEP_KEYS = {"name", "ranks", "resolutions", "repeats", "frames", "datasets", 
                "traversal", "shading", "width", "height", "data_dir", "pin_threads",
                "generate_ranks"}
 _BATCH_KEYS = {"n_nodes", "n_ranks_per_node", "n_gpus", "gpus_per_node", "cores_per_node",
-               "timeout", "queue", "account", "pre_exec_cmds", "srun_flags", "job_name",
-               "generate_timeout"}
+               "timeout", "queue", "account", "pre_exec_cmds", "srun_flags", "mpiexec_flags",
+               "job_name", "generate_timeout"}
+# PBS's launcher, `mpiexec -n P FLAGS`: Cray PALS's flags unless [batch]
+# mpiexec_flags says otherwise ({ppn}: ranks per node, {depth}: cores per rank).
+_PBS_FLAGS = "--ppn {ppn} --depth {depth} --cpu-bind depth"
 _FIG9_KEYS = {"dataset", "ranks", "resolutions", "crop", "width", "height"}
 
 
@@ -225,6 +228,13 @@ def sweep_from_table(table: dict, where: str = "<sweep>", data_dir=None) -> Swee
         if bad:
             raise SweepError(f"{where}: [{k}] unknown field(s) {', '.join(sorted(bad))} "
                              f"(known: {', '.join(sorted(known))})")
+    flags = table.get("batch", {}).get("mpiexec_flags")
+    if flags is not None:
+        try:
+            str(flags).format(ppn=1, depth=1)
+        except (KeyError, IndexError, ValueError) as e:
+            raise SweepError(f"{where}: batch.mpiexec_flags {flags!r}: only {{ppn}} and {{depth}} "
+                             f"may be filled in ({type(e).__name__} {e})") from None
     name = str(s.get("name", Path(where).stem))
     dsets = table.get("datasets", {})
     names = [str(x) for x in _list(s.get("datasets"), "sweep.datasets")] or list(dsets)
@@ -682,7 +692,8 @@ def launch_line(sched: str, sw: Sweep, nodes: int, ranks: int, per_node: int) ->
     if sched == "lsf":          # one resource set per rank: 1 task, c cores, g GPUs
         return f"jsrun -n {ranks} -a 1 -c {cpr} -g {g} -r {per_node}"
     if sched == "pbs":
-        return f"mpiexec -n {ranks} --ppn {per_node} --depth {cpr} --cpu-bind depth"
+        flags = str(sw.batch.get("mpiexec_flags", _PBS_FLAGS)).format(ppn=per_node, depth=cpr)
+        return f"mpiexec -n {ranks} {flags}".strip()
     if sched == "flux":
         return f"flux run -N {nodes} -n {ranks}" + (f" -g {g}" if g else "") + f" -c {cpr}"
     raise SweepError(f"unknown scheduler {sched!r}")

@@ -583,3 +583,14 @@ def test_a_timeout_under_sweep_is_refused_naming_batch_timeout(tmp_path):
         S.load_sweep(LAPTOP, tiny(tmp_path, 'sweep.timeout="04:00:00"'))
     sw, written = _emit(tmp_path, "slurm", LAPTOP, tiny(tmp_path, 'batch.timeout="04:00:00"'))
     assert all("#SBATCH --time=04:00:00" in p.read_text() for p in written if "-P" in p.name)
+
+
+def test_the_pbs_launchers_flags_are_a_batch_setting(tmp_path):
+    sw = S.load_sweep(PAPER)
+    assert S.launch_line("pbs", sw, 2, 8, 6) == "mpiexec -n 8 --ppn 6 --depth 7 --cpu-bind depth"
+    sw = S.load_sweep(PAPER, ['batch.mpiexec_flags="-ppn {ppn} -bind-to core"'])   # MPICH Hydra
+    assert S.launch_line("pbs", sw, 2, 8, 6) == "mpiexec -n 8 -ppn 6 -bind-to core"
+    assert "'mpiexec -n 8 -ppn 6 -bind-to core'" in (
+        S.emit(sw, "pbs", tmp_path / "pbs")[0].parent / "miniapp-paper-perlin-P8.sh").read_text()
+    with pytest.raises(S.SweepError, match="mpiexec_flags"):
+        S.load_sweep(PAPER, ['batch.mpiexec_flags="--ppn {nodes}"'])
