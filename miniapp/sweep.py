@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Callable
 
 from . import datasets as ds
-from .atomic import locked
+from .atomic import check_writable, locked
 from .errors import MiniappError
 
 SCHEDULERS = ("slurm", "lsf", "pbs", "flux")
@@ -723,6 +723,17 @@ def emit(sw: Sweep, scheduler: str, out_dir, csv_out=None, python: str | None = 
     out.mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(exist_ok=True)
     csv_out = Path(csv_out).absolute() if csv_out else out / f"{sw.name}.csv"
+    # The CSV every job appends to, checked now rather than in every job:
+    # a folder that takes files, and a sweep CSV of this study if it exists.
+    if not csv_out.parent.is_dir():
+        raise SweepError(f"--csv {csv_out}: folder {csv_out.parent} does not exist")
+    if csv_out.is_dir():
+        raise SweepError(f"--csv {csv_out}: is a folder")
+    try:
+        check_writable(csv_out)
+    except MiniappError as e:
+        raise SweepError(f"--csv {e}") from None
+    done_configs(csv_out, sw)
     py = python or sys.executable
     spec_copy = out / "sweep.toml"
     table = copy.deepcopy(sw.table)
@@ -773,7 +784,7 @@ def emit(sw: Sweep, scheduler: str, out_dir, csv_out=None, python: str | None = 
             args = render_args(sw, c, _RAW_ARG, render="$RENDER")
             argstr = " ".join('"$raw"' if a == _RAW_ARG else shlex.quote(a) for a in args[1:])
             body += [f"raw=\"$RAW/{c.key}.$RUN_ID.csv\"",
-                     f"if ! \"$PY\" -m miniapp.drivers.sweep \"$SWEEP\" --is-done {c.key} -o \"$OUT\"; then",
+                     f"if ! is_done {c.key}; then",
                      "  rm -f \"$raw\"",
                      f"  launch {P} {shlex.quote(native)} -- \"$RENDER\" {argstr}",
                      f"  \"$PY\" -m miniapp.drivers.sweep \"$SWEEP\" --collect {c.key} "
@@ -787,13 +798,21 @@ def emit(sw: Sweep, scheduler: str, out_dir, csv_out=None, python: str | None = 
                                     # scheduler's job id and this shell's PID): a second
                                     # copy of this job running at the same time, or a
                                     # resubmission, never appends to the first's.
-                                    _RUN_ID]
+                                    _RUN_ID, _IS_DONE]
                                    + body)))
     (out / "configs.json").write_text(json.dumps(manifest, indent=1))
     written.append(_submit_all(scheduler, out, gens, runs))
     return written
 
 
+# --is-done: 0 done, 1 not done, 2 an error (a CSV of another study, say),
+# on which the job stops rather than render what it could not record.
+_IS_DONE = """is_done() {
+  local rc=0
+  "$PY" -m miniapp.drivers.sweep "$SWEEP" --is-done "$1" -o "$OUT" || rc=$?
+  if [ "$rc" -gt 1 ]; then echo "$1: miniapp-sweep --is-done failed (exit $rc); stopping" >&2; exit "$rc"; fi
+  return "$rc"
+}"""
 _RAW_ARG = "\0raw"          # render_args' --timings placeholder, written as "$raw"
 _RUN_ID = ('RUN_ID="${SLURM_JOB_ID:-${LSB_JOBID:-${PBS_JOBID:-${FLUX_JOB_ID:-local}}}}.$$"')
 

@@ -214,7 +214,7 @@ def test_emitted_scripts_for_the_paper_matrix(tmp_path, sched):
         launch = {"slurm": f"srun -N {nodes} -n {P} ", "lsf": f"jsrun -n {P} -a 1 -c 7 -g 1",
                   "pbs": f"mpiexec -n {P} --ppn 6", "flux": f"flux run -N {nodes} -n {P} -g 1"}[sched]
         assert launch in text
-        assert text.count("--is-done") == 4 * 3          # resolutions x repeats
+        assert text.count("if ! is_done ") == 4 * 3      # resolutions x repeats
         assert "module load gcc cuda python" in text
     sub = (tmp_path / sched / "submit_all.sh").read_text()
     assert sub.count("\n") >= 4 + 24
@@ -594,3 +594,28 @@ def test_the_pbs_launchers_flags_are_a_batch_setting(tmp_path):
         S.emit(sw, "pbs", tmp_path / "pbs")[0].parent / "miniapp-paper-perlin-P8.sh").read_text()
     with pytest.raises(S.SweepError, match="mpiexec_flags"):
         S.load_sweep(PAPER, ['batch.mpiexec_flags="--ppn {nodes}"'])
+
+
+def test_is_done_errors_have_their_own_exit_status_and_stop_the_job(tmp_path, capsys):
+    from miniapp.drivers import sweep as DS
+    sets = tiny(tmp_path, "sweep.ranks=[2]")
+    sw = S.load_sweep(LAPTOP, sets)
+    key = sw.configs()[0].key
+    timings_only = tmp_path / "render-only.csv"          # a renderer's CSV, not a sweep's
+    timings_only.write_text("rank,frame,phase,seconds\n0,0,total,1\n")
+    base = [str(LAPTOP), *sum((["--set", s] for s in sets), [])]
+    assert DS.main(base + ["--is-done", key, "-o", str(tmp_path / "none.csv")]) == 1
+    assert DS.main(base + ["--is-done", key, "-o", str(timings_only)]) == 2      # error, not "no"
+    assert "not a sweep CSV" in capsys.readouterr().err
+    with pytest.raises(S.SweepError, match="not a sweep CSV"):       # --emit checks --csv first
+        S.emit(sw, "slurm", tmp_path / "jobs", csv_out=timings_only)
+    with pytest.raises(S.SweepError, match="does not exist"):
+        S.emit(sw, "slurm", tmp_path / "jobs", csv_out=tmp_path / "no" / "o.csv")
+    written = S.emit(sw, "slurm", tmp_path / "slurm")
+    run = next(p for p in written if p.name.endswith("-perlin-P2.sh"))
+    (tmp_path / "slurm" / "laptop.csv").write_text(timings_only.read_text())   # spoilt later
+    r = subprocess.run(["bash", str(run)], capture_output=True, text=True, env=_fake_tools(tmp_path),
+                       timeout=120)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "--is-done failed (exit 2); stopping" in r.stderr
+    assert not list((tmp_path / "slurm" / "raw").iterdir())          # nothing rendered

@@ -17,6 +17,9 @@ import argparse
 import sys
 
 PROG = "miniapp-sweep"
+# --is-done's exit status: 0 done, 1 not done, this on an error (a job must
+# stop on it, not render a configuration it cannot record).
+IS_DONE_ERROR = 2
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -180,7 +183,9 @@ def main(argv=None) -> int:
             return _bench_mpi(args, S)
         sw = S.load_sweep(args.sweep, args.overrides, args.data_dir)
         if args.is_done:
-            return 0 if args.output and args.is_done in S.done_configs(args.output, sw) else 1
+            if not args.output:
+                raise S.SweepError("--is-done needs -o OUT.csv")
+            return 0 if args.is_done in S.done_configs(args.output, sw) else 1
         for flag, action in (("model", _model), ("collect", _collect), ("list", _list),
                              ("emit", _emit), ("figure9", _figure9)):
             if getattr(args, flag):
@@ -188,10 +193,10 @@ def main(argv=None) -> int:
         return _local(args, S, sw)
     except MiniappError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 1
+        return IS_DONE_ERROR if args.is_done else 1
     except OSError as e:
         print(f"{PROG}: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
-        return 1
+        return IS_DONE_ERROR if args.is_done else 1
 
 
 if __name__ == "__main__":
