@@ -212,7 +212,15 @@ def _toml_value(v) -> str:
         return json.dumps(v)                       # a TOML basic string
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):           # an inline table: [[light]] arrays come as lists of these
+        return "{" + ", ".join(f"{toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
     raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def toml_key(k: str) -> str:
+    """A key as TOML writes it: bare when it may be, else quoted (a dot in a
+    bare key would split it into two)."""
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
 
 
 def to_toml(table: dict) -> str:

@@ -619,3 +619,18 @@ def test_is_done_errors_have_their_own_exit_status_and_stop_the_job(tmp_path, ca
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert "--is-done failed (exit 2); stopping" in r.stderr
     assert not list((tmp_path / "slurm" / "raw").iterdir())          # nothing rendered
+
+
+def test_several_lights_in_a_sweeps_scene_reach_every_run_and_the_emitted_sweep(tmp_path):
+    from miniapp.scene import apply_overrides, scene_from_table
+    table = S.load_sweep(LAPTOP, tiny(tmp_path)).table
+    table["scene"]["light"] = [{"position": [0.0, 60.0, 0.0]}, {"direction": [0.0, -1.0, 0.0]}]
+    sw = S.sweep_from_table(table, str(LAPTOP))
+    assert "light=[{position = [0.0, 60.0, 0.0]}, {direction = [0.0, -1.0, 0.0]}]" in sw.scene_sets()
+    c = sw.configs()[0]
+    base = D.scene_table(sw.datasets["perlin"], "volume.h5", c.width, c.height)
+    scene = scene_from_table(apply_overrides(base, S.config_sets(sw, c)), tmp_path / "s.toml")
+    assert len(scene.lights) == 2
+    S.emit(sw, "slurm", tmp_path / "jobs")
+    again = S.load_sweep(tmp_path / "jobs" / "sweep.toml")
+    assert again.table["scene"]["light"] == table["scene"]["light"]
