@@ -52,6 +52,12 @@ from .errors import MiniappError
 from .inputs import improved_noise, permutation
 
 KINDS = ("perlin", "rayleigh-taylor", "richtmyer-meshkov", "turbulence")
+# The knobs each kind reads (field_values), beside kind, dims, blocks and seed.
+KNOBS = {"perlin": ("octaves", "frequency"),
+         "rayleigh-taylor": ("frequency", "amplitude", "width", "octaves"),
+         "richtmyer-meshkov": ("frequency", "amplitude", "thickness"),
+         "turbulence": ("frequency", "octaves", "stratification")}
+_FIELDS = ("kind", "dims", "blocks", "seed")
 _SLAB_VOXELS = 1 << 21           # voxels per generated slab (~300 MiB peak working memory)
 FORMAT_VERSION = 1
 
@@ -88,7 +94,12 @@ class DatasetSpec:
             if blocks[a] > dims[a] - 1:
                 raise DatasetError(f"dataset {name}: {blocks[a]} blocks along an axis of "
                                    f"{dims[a]} vertices")
-        params = {k: v for k, v in t.items() if k not in ("kind", "dims", "blocks", "seed")}
+        params = {k: v for k, v in t.items() if k not in _FIELDS}
+        # A typo (block, octave) would otherwise be a knob nothing reads.
+        bad = sorted(set(params) - set(KNOBS[kind]))
+        if bad:
+            raise DatasetError(f"dataset {name}: unknown field(s) {', '.join(bad)} (known for "
+                               f"{kind}: {', '.join(_FIELDS + KNOBS[kind])})")
         return DatasetSpec(name, kind, dims, seed, blocks, params)
 
     @property
