@@ -32,7 +32,7 @@ import math
 import statistics
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 from .atomic import atomic_write
 from .errors import MiniappError
@@ -448,8 +448,30 @@ def _bytes(v) -> str:
     return f"{int(v)} B"
 
 
+# The columns summary.md's tables show only where they vary among the rows
+# (heading, value of a row): without them two configurations that differ only
+# there would be two rows that look the same.
+_MD_COLUMNS = {
+    "dataset": ("dataset", lambda r: r["dataset"] + (f" ({r['variant']})" if r["variant"] else "")),
+    "dims": ("dims", lambda r: r["dims"]),
+    "blocks": ("blocks", lambda r: r["blocks"]),
+    "exchange": ("exchange", lambda r: r["exchange"] or "-"),
+    "traversal": ("traversal", lambda r: r["traversal"] or "-"),
+    "shading": ("shading", lambda r: r["shading"]),
+    "image": ("image", lambda r: f"{r['width']}x{r['height']}"),
+    "device": ("device", lambda r: r["device"]),
+    "method": ("composite", lambda r: _method(r)),
+}
+
+
+def _varying(rows: Sequence[dict], names) -> list[tuple[str, Callable]]:
+    return [_MD_COLUMNS[n] for n in names if len({_MD_COLUMNS[n][1](r) for r in rows}) > 1]
+
+
 def summary_markdown(rows: Sequence[dict], title: str | None = None) -> str:
-    """A short Markdown table (milliseconds, slowest rank, median over runs)."""
+    """A short Markdown table (milliseconds, slowest rank, median over runs);
+    the parameters its tables do not always show get a column where they
+    vary among the rows, so that every row is told apart."""
     lines = [f"# {title}" if title else "# Timings summary", ""]
     devices = sorted({r["device"] for r in rows})
     lines.append("Device: " + "; ".join(f"`{d}`" for d in devices) + ".")
@@ -460,15 +482,18 @@ def summary_markdown(rows: Sequence[dict], title: str | None = None) -> str:
                  "(median / max over ranks); the paper's N = 2(LW+WH+HL) values per rank "
                  "are 4N bytes (and 16N with the 3N vertex positions the paper's allreduce sends).")
     lines.append("")
-    head = ("| dataset | res | ranks | exchange | runs | local | exchange | global | shadow "
+    more = _varying(rows, ("dims", "blocks", "traversal", "shading", "image", "device", "method"))
+    head = ("| dataset | res | ranks | exchange | " + "".join(f"{h} | " for h, _ in more)
+            + "runs | local | exchange | global | shadow "
             "| render | composite | frame 0 total | render+composite | sent (median / max) | paper 4N |")
     lines += [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         sent = ("-" if math.isnan(r["exchange_bytes_sent_max"]) else
                 f"{_bytes(r['exchange_bytes_sent_median'])} / {_bytes(r['exchange_bytes_sent_max'])}")
-        name = r["dataset"] + (f" ({r['variant']})" if r["variant"] else "")
+        name = _MD_COLUMNS["dataset"][1](r)
         lines.append(
-            f"| {name} | {r['resolution']} | {r['ranks']} | {r['exchange'] or '-'} | {r['runs']} "
+            f"| {name} | {r['resolution']} | {r['ranks']} | {r['exchange'] or '-'} | "
+            + "".join(f"{v(r)} | " for _, v in more) + f"{r['runs']} "
             f"| {_ms(r['shadow.local_s'])} | {_ms(r['shadow.exchange_s'])} | {_ms(r['shadow.global_s'])} "
             f"| {_ms(r['shadow_s'])} | {_ms(r['render_s'])} | {_ms(r['composite_s'])} "
             f"| {_ms(r['frame0_s'])} | {_ms(r['render_composite_s'])} | {sent} "
@@ -477,12 +502,16 @@ def summary_markdown(rows: Sequence[dict], title: str | None = None) -> str:
     lines += ["Compositing: the composite phase per rank, own work (median / slowest rank), "
               "elapsed with waits (slowest), bytes sent + received and messages sent per rank "
               "(median / max over ranks).", ""]
-    head = ("| ranks | image | res | method | composite median / max | elapsed max "
+    more = _varying(rows, ("dataset", "dims", "blocks", "exchange", "traversal", "shading",
+                           "device"))
+    head = ("| " + "".join(f"{h} | " for h, _ in more) + "ranks | image | res | method "
+            "| composite median / max | elapsed max "
             "| bytes (median / max) | messages (median / max) |")
     lines += [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         lines.append(
-            f"| {r['ranks']} | {r['width']}x{r['height']} | {r['resolution']} | {_method(r)} "
+            "| " + "".join(f"{v(r)} | " for _, v in more)
+            + f"{r['ranks']} | {r['width']}x{r['height']} | {r['resolution']} | {_method(r)} "
             f"| {_ms(r['composite_median_s'])} / {_ms(r['composite_s'])} "
             f"| {_ms(r['composite_elapsed_s'])} "
             f"| {_bytes(r['composite_bytes_median'])} / {_bytes(r['composite_bytes_max'])} "

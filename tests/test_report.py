@@ -489,3 +489,26 @@ def test_end_to_end_mpiexec(tmp_path):
         assert row["exchange_bytes_sent_max"] >= 2 * 16 * 384
     for name in R.REPORT_FILES:
         assert (out / name).stat().st_size > 0, name
+
+
+def test_summary_md_rows_that_differ_only_in_an_unshown_column_are_told_apart(tmp_path):
+    """Two configurations differing only in traversal (and two only in the
+    image size): summary.md shows those columns, so no two rows look alike;
+    summary.csv's columns stay as they are."""
+    path = tmp_path / "t.csv"
+    for trav, w in (("all-domains", 16), ("block-walk", 16), ("block-walk", 32)):
+        for k in range(2):
+            p = {**run_params(8, 2, "allreduce"), "traversal": trav, "width": w, "height": w}
+            append_csv(path, p, run_rows(2, k, 8))
+    rows = R.summarize(R.load_timings([path]))
+    assert len(rows) == 3
+    md = R.summary_markdown(rows).splitlines()
+    head = next(line for line in md if line.startswith("| dataset |"))
+    assert "| traversal | image |" in head and "| shading |" not in head
+    body = [line for line in md if line.startswith("| synth.h5 |")]
+    n = [c.strip() for c in head.split("|")].index("runs")          # the parameters' cells
+    assert len(body) == 3 and len({tuple(line.split("|")[:n]) for line in body}) == 3
+    assert "| all-domains | 16x16 |" in body[0] and "| block-walk | 32x32 |" in body[2]
+    assert all(line.count("|") == head.count("|") for line in body)
+    R.write_summary_csv(rows, tmp_path / "s.csv")
+    assert list(R.read_summary_csv(tmp_path / "s.csv")[0]) == list(R.SUMMARY_COLUMNS)

@@ -8,7 +8,9 @@ reduced by the median), and writes to OUTDIR:
 
   summary.csv         one row per configuration: slowest-rank seconds per phase
                       (median over runs), frame times, exchange bytes, imbalance
-  summary.md          the same as a short Markdown table (ms), and one of compositing
+  summary.md          the same as a short Markdown table (ms), and one of compositing;
+                      dims, blocks, traversal, shading, image, device and method
+                      get a column where they vary among the rows
   composite.png       composite time and bytes per rank against ranks, per
                       composite.method (and radix-k's k)
   shadow_phases.png   Figure 5 analogue: shadow.local / exchange / global per
