@@ -633,6 +633,12 @@ def _hms(minutes: int) -> str:
     return f"{minutes // 60:02d}:{minutes % 60:02d}:00"
 
 
+def _quoted(text: str) -> str:
+    """A directive's path argument: in double quotes where it has a space (sbatch,
+    bsub, qsub and flux read quoted directive arguments), else as it is."""
+    return f'"{text}"' if any(ch.isspace() for ch in text) else text
+
+
 def _header(sched: str, sw: Sweep, job: str, nodes: int, ranks: int, per_node: int,
             minutes: int, logdir: str) -> list[str]:
     b = sw.batch
@@ -642,7 +648,7 @@ def _header(sched: str, sw: Sweep, job: str, nodes: int, ranks: int, per_node: i
     if sched == "slurm":
         h = [f"#SBATCH --job-name={job}", f"#SBATCH --nodes={nodes}", f"#SBATCH --ntasks={ranks}",
              f"#SBATCH --ntasks-per-node={per_node}", f"#SBATCH --cpus-per-task={cpr}",
-             f"#SBATCH --time={_hms(minutes)}", f"#SBATCH --output={logdir}/{job}.%j.out"]
+             f"#SBATCH --time={_hms(minutes)}", f"#SBATCH --output={_quoted(f'{logdir}/{job}.%j.out')}"]
         if g:
             h.append(f"#SBATCH --gpus-per-task={g}")
         if q:
@@ -652,7 +658,7 @@ def _header(sched: str, sw: Sweep, job: str, nodes: int, ranks: int, per_node: i
         return h
     if sched == "lsf":
         h = [f"#BSUB -J {job}", f"#BSUB -nnodes {nodes}", f"#BSUB -W {minutes}",
-             f"#BSUB -o {logdir}/{job}.%J.out"]
+             f"#BSUB -o {_quoted(f'{logdir}/{job}.%J.out')}"]
         if q:
             h.append(f"#BSUB -q {q}")
         if acct:
@@ -663,7 +669,7 @@ def _header(sched: str, sw: Sweep, job: str, nodes: int, ranks: int, per_node: i
         if g:
             sel += f":ngpus={g * per_node}"
         h = [f"#PBS -N {job}", f"#PBS -l {sel}", f"#PBS -l walltime={_hms(minutes)}",
-             "#PBS -j oe", f"#PBS -o {logdir}/{job}.out"]
+             "#PBS -j oe", f"#PBS -o {_quoted(f'{logdir}/{job}.out')}"]
         if q:
             h.append(f"#PBS -q {q}")
         if acct:
@@ -671,7 +677,7 @@ def _header(sched: str, sw: Sweep, job: str, nodes: int, ranks: int, per_node: i
         return h
     if sched == "flux":
         h = [f"# flux: --job-name={job}", f"# flux: -N {nodes}", f"# flux: -n {ranks}",
-             f"# flux: -t {minutes}m", f"# flux: --output={logdir}/{job}.{{{{id}}}}.out"]
+             f"# flux: -t {minutes}m", f"# flux: --output={_quoted(f'{logdir}/{job}.{{{{id}}}}.out')}"]
         if g:
             h.append(f"# flux: -g {g}")
         if q:
@@ -838,8 +844,9 @@ def _submit_all(sched: str, out: Path, gens: dict, runs: list) -> Path:
 
     def var(d):
         return "gen_" + "".join(ch if ch.isalnum() else "_" for ch in d)
-    lines += [first.format(v=var(d), job=p.name, stem=p.stem) for d, p in gens.items()]
-    lines += [then.format(v=var(d), job=p.name, stem=p.stem) for d, p in runs]
+    q = shlex.quote
+    lines += [first.format(v=var(d), job=q(p.name), stem=q(p.stem)) for d, p in gens.items()]
+    lines += [then.format(v=var(d), job=q(p.name), stem=q(p.stem)) for d, p in runs]
     p = out / "submit_all.sh"
     p.write_text("\n".join(lines) + "\n")
     p.chmod(0o755)

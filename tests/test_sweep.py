@@ -634,3 +634,18 @@ def test_several_lights_in_a_sweeps_scene_reach_every_run_and_the_emitted_sweep(
     S.emit(sw, "slurm", tmp_path / "jobs")
     again = S.load_sweep(tmp_path / "jobs" / "sweep.toml")
     assert again.table["scene"]["light"] == table["scene"]["light"]
+
+
+def test_an_emit_folder_with_a_space_runs_and_its_directives_are_quoted(tmp_path):
+    import shlex
+    d = tmp_path / "my jobs"
+    sw = S.load_sweep(LAPTOP, tiny(tmp_path, "sweep.ranks=[2]"))
+    written = S.emit(sw, "slurm", d)
+    run = next(p for p in written if p.name.endswith("-perlin-P2.sh"))
+    r = subprocess.run(["bash", str(run)], capture_output=True, text=True, env=_fake_tools(tmp_path),
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert sorted(x["rank"] for x in csv.DictReader(open(d / "laptop.csv"))) == ["0", "1"]
+    for p in written[:-1]:                                          # submit_all.sh last
+        out = next(line for line in p.read_text().splitlines() if line.startswith("#SBATCH --output"))
+        assert shlex.split(out)[1] == f"--output={d}/logs/{p.stem}.%j.out"
