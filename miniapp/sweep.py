@@ -70,14 +70,28 @@ class SweepError(MiniappError):
 def parse_override(text: str) -> tuple[list[str], object]:
     """``sweep.ranks=[1,2]`` -> (["sweep", "ranks"], [1, 2]); bare words are strings."""
     key, eq, raw = text.partition("=")
-    parts = key.strip().split(".")
-    if not eq or not all(p.strip() for p in parts):
+    parts = _key_parts(key) if eq else None
+    if not parts:
         raise SweepError(f"--set {text}: expected section.key=value")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()
-    return [p.strip() for p in parts], value
+    return parts, value
+
+
+def _key_parts(key: str) -> list[str] | None:
+    """A TOML dotted key's parts, quoted ones included (datasets."perlin.v2".dims
+    -> ["datasets", "perlin.v2", "dims"]); None if it is not one."""
+    try:
+        node = tomllib.loads(f"{key.strip()} = 0")
+    except tomllib.TOMLDecodeError:
+        return None
+    parts = []
+    while isinstance(node, dict) and len(node) == 1:
+        k, node = next(iter(node.items()))
+        parts.append(k)
+    return parts if parts and all(p.strip() for p in parts) else None
 
 
 def apply_overrides(table: dict, overrides) -> dict:
@@ -111,12 +125,14 @@ def _ints(v, what, lo=1) -> list[int]:
 
 
 def _flatten(table: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """(dotted key, value) of every leaf; a key that needs it is quoted, so
+    the dotted key reads back as the same parts."""
     out = []
     for k, v in table.items():
         if isinstance(v, dict):
-            out += _flatten(v, f"{prefix}{k}.")
+            out += _flatten(v, f"{prefix}{ds.toml_key(k)}.")
         else:
-            out.append((f"{prefix}{k}", v))
+            out.append((f"{prefix}{ds.toml_key(k)}", v))
     return out
 
 
@@ -862,12 +878,12 @@ def _as_toml(table: dict) -> str:
         subs = {k: v for k, v in t.items() if isinstance(v, dict)}
         if scal or not subs:
             lines.append(f"[{name}]")
-            lines.extend(f"{json.dumps(k) if '.' in k else k} = {ds._toml_value(v)}" for k, v in scal.items())
+            lines.extend(f"{ds.toml_key(k)} = {ds._toml_value(v)}" for k, v in scal.items())
             lines.append("")
         for k, v in subs.items():
-            section(f"{name}.{k}", v)
+            section(f"{name}.{ds.toml_key(k)}", v)      # [datasets."perlin.v2"], not [datasets.perlin.v2]
     for k, v in table.items():
-        section(k, v)
+        section(ds.toml_key(k), v)
     return "\n".join(lines)
 
 

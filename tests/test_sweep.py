@@ -649,3 +649,20 @@ def test_an_emit_folder_with_a_space_runs_and_its_directives_are_quoted(tmp_path
     for p in written[:-1]:                                          # submit_all.sh last
         out = next(line for line in p.read_text().splitlines() if line.startswith("#SBATCH --output"))
         assert shlex.split(out)[1] == f"--output={d}/logs/{p.stem}.%j.out"
+
+
+def test_a_data_set_name_with_a_dot_survives_the_emitted_sweep_and_the_overrides(tmp_path):
+    table = S.load_sweep(LAPTOP, tiny(tmp_path)).table
+    table["datasets"] = {"perlin.v2": {**table["datasets"]["perlin"], "dims": [8, 8, 8]}}
+    table["sweep"]["datasets"] = ["perlin.v2"]
+    del table["figure9"]
+    sw = S.sweep_from_table(table, str(LAPTOP))
+    S.emit(sw, "slurm", tmp_path / "jobs")
+    assert '[datasets."perlin.v2"]' in (tmp_path / "jobs" / "sweep.toml").read_text()
+    again = S.load_sweep(tmp_path / "jobs" / "sweep.toml")
+    assert again.datasets == sw.datasets and list(again.table["datasets"]) == ["perlin.v2"]
+    # what a --local run hands its generation child: the same data set back
+    assert S.parse_override('datasets."perlin.v2".dims=[8,8,8]') == (["datasets", "perlin.v2", "dims"],
+                                                                      [8, 8, 8])
+    child = S.sweep_from_table(S.apply_overrides(table, S._overrides_of(sw)), str(LAPTOP))
+    assert child.datasets == sw.datasets

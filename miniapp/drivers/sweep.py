@@ -6,7 +6,8 @@
     mpiexec -n 4 miniapp-sweep scaling/paper.toml --generate perlin   # one data set, in parallel
 
 --set section.key=VALUE overrides any field (TOML value, bare words are strings):
---set sweep.ranks=[1,2] --set datasets.perlin.dims=[64,64,64] --set batch.queue=debug.
+--set sweep.ranks=[1,2] --set datasets.perlin.dims=[64,64,64] --set batch.queue=debug;
+a key part with a dot is quoted as in TOML: --set 'datasets."perlin.v2".dims=[64,64,64]'.
 
 Thin: the work is in miniapp.sweep, miniapp.datasets and miniapp.model.
 """
