@@ -685,7 +685,9 @@ def _header(sched: str, sw: Sweep, job: str, nodes: int, ranks: int, per_node: i
         if g:
             sel += f":ngpus={g * per_node}"
         h = [f"#PBS -N {job}", f"#PBS -l {sel}", f"#PBS -l walltime={_hms(minutes)}",
-             "#PBS -j oe", f"#PBS -o {_quoted(f'{logdir}/{job}.out')}"]
+             # A folder: PBS names the log JOBNAME.oSEQ in it, a file per job id
+             # (PBS fills no job id into a file name, so a resubmission would overwrite it).
+             "#PBS -j oe", f"#PBS -o {_quoted(f'{logdir}/')}"]
         if q:
             h.append(f"#PBS -q {q}")
         if acct:

@@ -666,3 +666,15 @@ def test_a_data_set_name_with_a_dot_survives_the_emitted_sweep_and_the_overrides
                                                                       [8, 8, 8])
     child = S.sweep_from_table(S.apply_overrides(table, S._overrides_of(sw)), str(LAPTOP))
     assert child.datasets == sw.datasets
+
+
+def test_each_scheduler_log_is_one_per_job_id(tmp_path):
+    """A resubmitted job writes a log of its own: Slurm %j, LSF %J, Flux {{id}},
+    PBS a folder (its JOBNAME.oSEQ files)."""
+    for sched, want in (("slurm", "%j"), ("lsf", "%J"), ("flux", "{{id}}"), ("pbs", "logs/")):
+        sw, written = _emit(tmp_path, sched, LAPTOP, tiny(tmp_path, "sweep.ranks=[1]"))
+        head = [line for line in written[0].read_text().splitlines()
+                if re.match(r"#SBATCH --output|#BSUB -o|#PBS -o|# flux: --output", line)]
+        assert len(head) == 1 and want in head[0], (sched, head)
+        if sched == "pbs":
+            assert head[0] == f"#PBS -o {tmp_path / sched / 'logs'}/"
