@@ -561,6 +561,7 @@ def run_local(sw: Sweep, out, launcher: str | None = None,
                              f"{work / (c.key + '.log')}:\n{_tail(work / (c.key + '.log'))}")
         rows += merge_raw(sw, c, raw, out, shlex.join(launcher_cmd(launcher, c.ranks)), rss)
         raw.unlink()
+        Path(str(raw) + ".lock").unlink(missing_ok=True)      # the renderer's, for this file alone
         done_work += _weight(c)
     el = time.perf_counter() - t0
     if progress:
@@ -813,7 +814,7 @@ def emit(sw: Sweep, scheduler: str, out_dir, csv_out=None, python: str | None = 
                      f"  launch {P} {shlex.quote(native)} -- \"$RENDER\" {argstr}",
                      f"  \"$PY\" -m miniapp.drivers.sweep \"$SWEEP\" --collect {c.key} "
                      f"--raw \"$raw\" --launcher {shlex.quote(native)} -o \"$OUT\"",
-                     "  rm -f \"$raw\"",
+                     "  rm -f \"$raw\" \"$raw.lock\"",        # this attempt's own: no one else locks it
                      "fi"]
         runs.append((dname, script(f"{job0}-{dname}-P{P}", nodes, P, per, minutes,
                                    [f"RENDER=${{RENDER:-{shlex.quote(_abs_bin('miniapp-render'))}}}",

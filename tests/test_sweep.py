@@ -143,6 +143,7 @@ def test_local_sweep_runs_then_resumes_with_nothing_to_do(tmp_path):
     assert re.search(r"\] 2/2 perlin\.P2\.R8\.", p.stderr), p.stderr      # progress line
     assert "elapsed" in p.stderr
     rows = list(csv.DictReader(open(out)))
+    assert not list(Path(str(out) + ".runs").glob("*.csv*"))     # no raw file or its lock left
     keys = {r["config"] for r in rows}
     assert keys == {"perlin.P1.R8.allreduce.all-domains.shadow.48x48.f2.rep1",
                     "perlin.P2.R8.allreduce.all-domains.shadow.48x48.f2.rep1"}
@@ -441,6 +442,7 @@ while [ $# -gt 0 ]; do [ "$1" = --timings ] && t=$2; shift; done
 sleep 1
 [ -s "$t" ] || echo rank,frame,phase,seconds,dims >> "$t"
 for r in 0 1; do echo $r,0,total,0.5,40x40x40 >> "$t"; done
+touch "$t.lock"                 # as the renderer's append_csv leaves one
 """
 
 
