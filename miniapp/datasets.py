@@ -29,7 +29,9 @@ holding ``/data`` (float32, shape (nz, ny, nx) of the block) with ``extent``
 ``dims``, ``origin`` and ``spacing``; a block file is written by the rank that
 owns it under a temporary name and renamed, in z-slabs of bounded memory, so a
 2048^3 set never sits in one process. ``manifest.json`` (written last, by
-rank 0) marks the set complete; ``scene.toml`` beside it renders it.
+rank 0) marks the set complete; ``scene.toml`` beside it renders it. A set
+regenerated for another description loses its old block files first (the
+reader's glob would take them).
 
 No printing here.
 """
@@ -39,6 +41,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -49,6 +52,12 @@ from .errors import MiniappError
 from .inputs import improved_noise, permutation
 
 KINDS = ("perlin", "rayleigh-taylor", "richtmyer-meshkov", "turbulence")
+# The knobs each kind reads (field_values), beside kind, dims, blocks and seed.
+KNOBS = {"perlin": ("octaves", "frequency"),
+         "rayleigh-taylor": ("frequency", "amplitude", "width", "octaves"),
+         "richtmyer-meshkov": ("frequency", "amplitude", "thickness"),
+         "turbulence": ("frequency", "octaves", "stratification")}
+_FIELDS = ("kind", "dims", "blocks", "seed")
 _SLAB_VOXELS = 1 << 21           # voxels per generated slab (~300 MiB peak working memory)
 FORMAT_VERSION = 1
 
@@ -85,7 +94,12 @@ class DatasetSpec:
             if blocks[a] > dims[a] - 1:
                 raise DatasetError(f"dataset {name}: {blocks[a]} blocks along an axis of "
                                    f"{dims[a]} vertices")
-        params = {k: v for k, v in t.items() if k not in ("kind", "dims", "blocks", "seed")}
+        params = {k: v for k, v in t.items() if k not in _FIELDS}
+        # A typo (block, octave) would otherwise be a knob nothing reads.
+        bad = sorted(set(params) - set(KNOBS[kind]))
+        if bad:
+            raise DatasetError(f"dataset {name}: unknown field(s) {', '.join(bad)} (known for "
+                               f"{kind}: {', '.join(_FIELDS + KNOBS[kind])})")
         return DatasetSpec(name, kind, dims, seed, blocks, params)
 
     @property
@@ -209,7 +223,15 @@ def _toml_value(v) -> str:
         return json.dumps(v)                       # a TOML basic string
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):           # an inline table: [[light]] arrays come as lists of these
+        return "{" + ", ".join(f"{toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
     raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def toml_key(k: str) -> str:
+    """A key as TOML writes it: bare when it may be, else quoted (a dot in a
+    bare key would split it into two)."""
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
 
 
 def to_toml(table: dict) -> str:
@@ -302,6 +324,11 @@ def generate(root, spec: DatasetSpec, comm=None, width: int = 256, height: int =
     if rank == 0:
         d.mkdir(parents=True, exist_ok=True)
         (d / "manifest.json").unlink(missing_ok=True)
+        # The old set's block files go too: the reader globs NAME-b*.h5, so one
+        # left from a set of more blocks would overlap the new ones.
+        for old in d.glob(f"{spec.name}-b*.h5"):
+            if re.fullmatch(rf"{re.escape(spec.name)}-b\d+\.h5", old.name):
+                old.unlink()
     if comm is not None:
         comm.Barrier()
     written, error = 0, None

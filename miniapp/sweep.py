@@ -11,7 +11,7 @@ A sweep file is TOML:
     [scene]                 # overrides applied to every run (nested tables)
     [batch]                 # job scripts, with benchpark/ramble names:
     n_nodes, n_ranks_per_node, n_gpus (per rank), gpus_per_node, cores_per_node,
-    timeout, queue, account, pre_exec_cmds, srun_flags, job_name
+    timeout, queue, account, pre_exec_cmds, srun_flags, mpiexec_flags (PBS), job_name
     [figure9]               # images per shadow resolution against `exact`
     dataset, ranks, resolutions, crop
 
@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Callable
 
 from . import datasets as ds
-from .atomic import locked
+from .atomic import check_writable, locked
 from .errors import MiniappError
 
 SCHEDULERS = ("slurm", "lsf", "pbs", "flux")
@@ -51,10 +51,13 @@ CONFIG_COLUMNS = ("sweep", "config", "repeat", "resolution", "frames", "volume",
                   "stand_in", "pin_threads", "scene_overrides", "launcher", "host_peak_rss_bytes", "load_average")
 _SWEEP_KEYS = {"name", "ranks", "resolutions", "repeats", "frames", "datasets", "exchange",
                "traversal", "shading", "width", "height", "data_dir", "pin_threads",
-               "generate_ranks", "timeout"}
+               "generate_ranks"}
 _BATCH_KEYS = {"n_nodes", "n_ranks_per_node", "n_gpus", "gpus_per_node", "cores_per_node",
-               "timeout", "queue", "account", "pre_exec_cmds", "srun_flags", "job_name",
-               "generate_timeout"}
+               "timeout", "queue", "account", "pre_exec_cmds", "srun_flags", "mpiexec_flags",
+               "job_name", "generate_timeout"}
+# PBS's launcher, `mpiexec -n P FLAGS`: Cray PALS's flags unless [batch]
+# mpiexec_flags says otherwise ({ppn}: ranks per node, {depth}: cores per rank).
+_PBS_FLAGS = "--ppn {ppn} --depth {depth} --cpu-bind depth"
 _FIG9_KEYS = {"dataset", "ranks", "resolutions", "crop", "width", "height"}
 
 
@@ -67,14 +70,28 @@ class SweepError(MiniappError):
 def parse_override(text: str) -> tuple[list[str], object]:
     """``sweep.ranks=[1,2]`` -> (["sweep", "ranks"], [1, 2]); bare words are strings."""
     key, eq, raw = text.partition("=")
-    parts = key.strip().split(".")
-    if not eq or not all(p.strip() for p in parts):
+    parts = _key_parts(key) if eq else None
+    if not parts:
         raise SweepError(f"--set {text}: expected section.key=value")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()
-    return [p.strip() for p in parts], value
+    return parts, value
+
+
+def _key_parts(key: str) -> list[str] | None:
+    """A TOML dotted key's parts, quoted ones included (datasets."perlin.v2".dims
+    -> ["datasets", "perlin.v2", "dims"]); None if it is not one."""
+    try:
+        node = tomllib.loads(f"{key.strip()} = 0")
+    except tomllib.TOMLDecodeError:
+        return None
+    parts = []
+    while isinstance(node, dict) and len(node) == 1:
+        k, node = next(iter(node.items()))
+        parts.append(k)
+    return parts if parts and all(p.strip() for p in parts) else None
 
 
 def apply_overrides(table: dict, overrides) -> dict:
@@ -108,12 +125,14 @@ def _ints(v, what, lo=1) -> list[int]:
 
 
 def _flatten(table: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """(dotted key, value) of every leaf; a key that needs it is quoted, so
+    the dotted key reads back as the same parts."""
     out = []
     for k, v in table.items():
         if isinstance(v, dict):
-            out += _flatten(v, f"{prefix}{k}.")
+            out += _flatten(v, f"{prefix}{ds.toml_key(k)}.")
         else:
-            out.append((f"{prefix}{k}", v))
+            out.append((f"{prefix}{ds.toml_key(k)}", v))
     return out
 
 
@@ -217,11 +236,21 @@ def sweep_from_table(table: dict, where: str = "<sweep>", data_dir=None) -> Swee
     s = table.get("sweep")
     if not isinstance(s, dict):
         raise SweepError(f"{where}: no [sweep] table")
+    if "timeout" in s:          # the emitted jobs read [batch]'s; one here would be ignored
+        raise SweepError(f"{where}: [sweep] timeout is not a sweep field: the jobs' time limit "
+                         "is [batch] timeout (and [batch] generate_timeout)")
     for k, known in (("sweep", _SWEEP_KEYS), ("batch", _BATCH_KEYS), ("figure9", _FIG9_KEYS)):
         bad = set(table.get(k, {})) - known
         if bad:
             raise SweepError(f"{where}: [{k}] unknown field(s) {', '.join(sorted(bad))} "
                              f"(known: {', '.join(sorted(known))})")
+    flags = table.get("batch", {}).get("mpiexec_flags")
+    if flags is not None:
+        try:
+            str(flags).format(ppn=1, depth=1)
+        except (KeyError, IndexError, ValueError) as e:
+            raise SweepError(f"{where}: batch.mpiexec_flags {flags!r}: only {{ppn}} and {{depth}} "
+                             f"may be filled in ({type(e).__name__} {e})") from None
     name = str(s.get("name", Path(where).stem))
     dsets = table.get("datasets", {})
     names = [str(x) for x in _list(s.get("datasets"), "sweep.datasets")] or list(dsets)
@@ -343,8 +372,10 @@ def _locked(path: Path):
 
 def done_configs(out, sw: Sweep | None = None) -> set[str]:
     """The `config` values already in a sweep CSV. With `sw`, a configuration
-    held for other volume dims than the sweep's is an error (the key names the
-    data set, not its size)."""
+    held for other volume dims than the sweep's, or one of the sweep's held
+    with other [scene] overrides or pin_threads, is an error: the key names
+    the data set and the run's shape, not the data set's size or the scene,
+    so such a row would count as done for a study it does not belong to."""
     p = Path(out)
     if not p.exists() or p.stat().st_size == 0:
         return set()
@@ -354,20 +385,33 @@ def done_configs(out, sw: Sweep | None = None) -> set[str]:
             raise SweepError(f"{out}: not a sweep CSV (no config column); write to a new file")
         seen = {}
         for row in r:
-            seen.setdefault(row["config"], row.get("dims", ""))
+            seen.setdefault(row["config"], row)
     if sw is not None:
-        for key, dims in seen.items():
-            name = key.split(".P", 1)[0]
+        mine = {c.key for c in sw.configs()}
+        study = {"scene_overrides": ("[scene] overrides", " ".join(sw.scene_sets())),
+                 "pin_threads": ("pin_threads", str(sw.pin_threads or ""))}
+        for key, row in seen.items():
+            name, dims = key.split(".P", 1)[0], row.get("dims") or ""
             spec = sw.datasets.get(name)
             if spec is not None and dims and dims != "x".join(map(str, spec.dims)):
                 raise SweepError(f"{out}: holds {key} for a {dims} volume, but this sweep's "
                                  f"{name} is {'x'.join(map(str, spec.dims))}; write to a new file")
+            if key not in mine:
+                continue
+            for col, (what, want) in study.items():
+                have = row.get(col)
+                if have is not None and have != want:      # None: a CSV without the column
+                    raise SweepError(f"{out}: holds {key} run with {what} {have!r}; this "
+                                     f"sweep has {want!r}; write to a new file")
     return set(seen)
 
 
-def append_rows(out, rows: list[dict], columns_first=()) -> None:
+def append_rows(out, rows: list[dict], columns_first=(), unless_config: str | None = None) -> int:
     """Append rows to the sweep CSV, atomically; a new column widens the header
-    (old rows get it empty), so a renderer that adds columns later is taken as it is."""
+    (old rows get it empty), so a renderer that adds columns later is taken as it is.
+    With `unless_config`, nothing is appended when the CSV holds that
+    configuration already, checked under the lock (a second copy of a job
+    that ran at the same time adds nothing). Returns the rows appended."""
     out = Path(out)
     with _locked(out):
         old_rows, cols = [], list(columns_first)
@@ -376,6 +420,8 @@ def append_rows(out, rows: list[dict], columns_first=()) -> None:
                 r = csv.DictReader(f)
                 cols = list(r.fieldnames or [])
                 old_rows = list(r)
+        if unless_config is not None and any(r.get("config") == unless_config for r in old_rows):
+            return 0
         for row in rows:
             for k in row:
                 if k not in cols:
@@ -388,24 +434,34 @@ def append_rows(out, rows: list[dict], columns_first=()) -> None:
         tmp = out.with_name(out.name + f".tmp{os.getpid()}")
         tmp.write_text(buf.getvalue())
         os.replace(tmp, out)
+    return len(rows)
 
 
 def merge_raw(sw: Sweep, c: Config, raw: Path, out, launcher: str, peak_rss=None) -> int:
-    """Rows of one run's --timings CSV, with the configuration added, into `out`.
-    The `dataset` column becomes the sweep's data set name (the file pattern is
-    in `volume`). Returns the number of rows."""
+    """Rows of one run's --timings CSV, with the configuration added, into `out`,
+    unless `out` holds the configuration already (then 0). The `dataset`
+    column becomes the sweep's data set name (the file pattern is in
+    `volume`). Returns the number of rows appended."""
     with open(raw, newline="") as f:
         r = csv.DictReader(f)
         head = list(r.fieldnames or [])
         rows = list(r)
     if not rows:
         raise SweepError(f"{raw}: the run wrote no timing rows")
+    # One run records each (rank, frame, phase) once: more is two runs'
+    # rows in one file, which would count as one repeat.
+    seen = set()
+    for row in rows:
+        k = (row.get("rank"), row.get("frame"), row.get("phase"))
+        if k in seen:
+            raise SweepError(f"{raw}: holds more than one run's rows (rank {k[0]}, frame {k[1]}, "
+                             f"phase {k[2]} twice); not merging it into {out}")
+        seen.add(k)
     extra = config_columns(sw, c, launcher, peak_rss)
     for row in rows:
         row["dataset"] = c.dataset
         row.update(extra)
-    append_rows(out, rows, columns_first=head + list(CONFIG_COLUMNS))
-    return len(rows)
+    return append_rows(out, rows, columns_first=head + list(CONFIG_COLUMNS), unless_config=c.key)
 
 
 # ----------------------------------------------------------------------------- local runs
@@ -496,7 +552,7 @@ def run_local(sw: Sweep, out, launcher: str | None = None,
         rem = el / done_work * (total_work - done_work) if done_work else None
         if progress:
             progress(Progress(i, len(todo), c, el, rem, skipped))
-        raw = work / f"{c.key}.csv"
+        raw = work / f"{c.key}.{os.getpid()}.csv"      # this run's own: another runner's is another file
         raw.unlink(missing_ok=True)
         cmd = launcher_cmd(launcher, c.ranks) + render_args(sw, c, str(raw))
         rc, rss = _wait_rss(cmd, env, work / f"{c.key}.log")
@@ -505,6 +561,7 @@ def run_local(sw: Sweep, out, launcher: str | None = None,
                              f"{work / (c.key + '.log')}:\n{_tail(work / (c.key + '.log'))}")
         rows += merge_raw(sw, c, raw, out, shlex.join(launcher_cmd(launcher, c.ranks)), rss)
         raw.unlink()
+        Path(str(raw) + ".lock").unlink(missing_ok=True)      # the renderer's, for this file alone
         done_work += _weight(c)
     el = time.perf_counter() - t0
     if progress:
@@ -521,7 +578,9 @@ def _weight(c: Config) -> float:
 def run_figure9(sw: Sweep, out_dir, launcher: str | None = None,
                 progress: Callable[[Progress], None] | None = None) -> Path:
     """Images of [figure9]'s data set at each shadow resolution and with `exact`
-    (float32 .npy), and their timings, into out_dir; skips what is there."""
+    (float32 .npy), and their timings, into out_dir; skips an image that is
+    there with the same settings (its NAME.settings.json: the data set and
+    the renderer's arguments), re-renders one made with others."""
     if not sw.figure9:
         raise SweepError(f"{sw.path}: no [figure9] table")
     f9 = sw.figure9
@@ -533,20 +592,27 @@ def run_figure9(sw: Sweep, out_dir, launcher: str | None = None,
     t0 = time.perf_counter()
     for i, (shading, r) in enumerate(runs, 1):
         name = "exact" if r is None else f"shadow-{r}"
-        img = out / f"{name}.npy"
-        if img.exists():
+        img, stamp = out / f"{name}.npy", out / f"{name}.settings.json"
+        c = Config(f9["dataset"], f9["ranks"], r or 2, "allreduce", "block-walk", shading,
+                   f9["width"], f9["height"], 2, 1)
+        # What the image depends on; an image of other settings (size, [scene],
+        # data set) beside the others would be compared as if it were theirs.
+        settings = json.dumps({"dataset": sw.datasets[c.dataset].digest(), "ranks": c.ranks,
+                               "pin_threads": sw.pin_threads,
+                               "args": render_args(sw, c, "")[1:-2]}, indent=1)
+        if img.exists() and stamp.exists() and stamp.read_text() == settings:
             continue
         if progress:
             progress(Progress(i, len(runs), None, time.perf_counter() - t0, None,
                               what="figure9", note=name))
-        c = Config(f9["dataset"], f9["ranks"], r or 2, "allreduce", "block-walk", shading,
-                   f9["width"], f9["height"], 2, 1)
+        stamp.unlink(missing_ok=True)
         raw = out / f"{name}.timings.csv"
         raw.unlink(missing_ok=True)
         cmd = launcher_cmd(launcher, c.ranks) + render_args(sw, c, str(raw)) + ["--output", str(img)]
         rc, _ = _wait_rss(cmd, run_env(sw), out / f"{name}.log")
         if rc != 0 or not img.exists():
             raise SweepError(f"figure9 {name} failed (exit {rc}):\n{_tail(out / (name + '.log'))}")
+        stamp.write_text(settings)
     meta = {"dataset": f9["dataset"], "resolutions": f9["resolutions"], "crop": f9["crop"],
             "ranks": f9["ranks"], "kind": sw.datasets[f9["dataset"]].kind}
     (out / "figure9.json").write_text(json.dumps(meta, indent=1))
@@ -584,6 +650,12 @@ def _hms(minutes: int) -> str:
     return f"{minutes // 60:02d}:{minutes % 60:02d}:00"
 
 
+def _quoted(text: str) -> str:
+    """A directive's path argument: in double quotes where it has a space (sbatch,
+    bsub, qsub and flux read quoted directive arguments), else as it is."""
+    return f'"{text}"' if any(ch.isspace() for ch in text) else text
+
+
 def _header(sched: str, sw: Sweep, job: str, nodes: int, ranks: int, per_node: int,
             minutes: int, logdir: str) -> list[str]:
     b = sw.batch
@@ -593,7 +665,7 @@ def _header(sched: str, sw: Sweep, job: str, nodes: int, ranks: int, per_node: i
     if sched == "slurm":
         h = [f"#SBATCH --job-name={job}", f"#SBATCH --nodes={nodes}", f"#SBATCH --ntasks={ranks}",
              f"#SBATCH --ntasks-per-node={per_node}", f"#SBATCH --cpus-per-task={cpr}",
-             f"#SBATCH --time={_hms(minutes)}", f"#SBATCH --output={logdir}/{job}.%j.out"]
+             f"#SBATCH --time={_hms(minutes)}", f"#SBATCH --output={_quoted(f'{logdir}/{job}.%j.out')}"]
         if g:
             h.append(f"#SBATCH --gpus-per-task={g}")
         if q:
@@ -603,7 +675,7 @@ def _header(sched: str, sw: Sweep, job: str, nodes: int, ranks: int, per_node: i
         return h
     if sched == "lsf":
         h = [f"#BSUB -J {job}", f"#BSUB -nnodes {nodes}", f"#BSUB -W {minutes}",
-             f"#BSUB -o {logdir}/{job}.%J.out"]
+             f"#BSUB -o {_quoted(f'{logdir}/{job}.%J.out')}"]
         if q:
             h.append(f"#BSUB -q {q}")
         if acct:
@@ -614,7 +686,9 @@ def _header(sched: str, sw: Sweep, job: str, nodes: int, ranks: int, per_node: i
         if g:
             sel += f":ngpus={g * per_node}"
         h = [f"#PBS -N {job}", f"#PBS -l {sel}", f"#PBS -l walltime={_hms(minutes)}",
-             "#PBS -j oe", f"#PBS -o {logdir}/{job}.out"]
+             # A folder: PBS names the log JOBNAME.oSEQ in it, a file per job id
+             # (PBS fills no job id into a file name, so a resubmission would overwrite it).
+             "#PBS -j oe", f"#PBS -o {_quoted(f'{logdir}/')}"]
         if q:
             h.append(f"#PBS -q {q}")
         if acct:
@@ -622,7 +696,7 @@ def _header(sched: str, sw: Sweep, job: str, nodes: int, ranks: int, per_node: i
         return h
     if sched == "flux":
         h = [f"# flux: --job-name={job}", f"# flux: -N {nodes}", f"# flux: -n {ranks}",
-             f"# flux: -t {minutes}m", f"# flux: --output={logdir}/{job}.{{{{id}}}}.out"]
+             f"# flux: -t {minutes}m", f"# flux: --output={_quoted(f'{logdir}/{job}.{{{{id}}}}.out')}"]
         if g:
             h.append(f"# flux: -g {g}")
         if q:
@@ -643,7 +717,8 @@ def launch_line(sched: str, sw: Sweep, nodes: int, ranks: int, per_node: int) ->
     if sched == "lsf":          # one resource set per rank: 1 task, c cores, g GPUs
         return f"jsrun -n {ranks} -a 1 -c {cpr} -g {g} -r {per_node}"
     if sched == "pbs":
-        return f"mpiexec -n {ranks} --ppn {per_node} --depth {cpr} --cpu-bind depth"
+        flags = str(sw.batch.get("mpiexec_flags", _PBS_FLAGS)).format(ppn=per_node, depth=cpr)
+        return f"mpiexec -n {ranks} {flags}".strip()
     if sched == "flux":
         return f"flux run -N {nodes} -n {ranks}" + (f" -g {g}" if g else "") + f" -c {cpr}"
     raise SweepError(f"unknown scheduler {sched!r}")
@@ -673,6 +748,17 @@ def emit(sw: Sweep, scheduler: str, out_dir, csv_out=None, python: str | None = 
     out.mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(exist_ok=True)
     csv_out = Path(csv_out).absolute() if csv_out else out / f"{sw.name}.csv"
+    # The CSV every job appends to, checked now rather than in every job:
+    # a folder that takes files, and a sweep CSV of this study if it exists.
+    if not csv_out.parent.is_dir():
+        raise SweepError(f"--csv {csv_out}: folder {csv_out.parent} does not exist")
+    if csv_out.is_dir():
+        raise SweepError(f"--csv {csv_out}: is a folder")
+    try:
+        check_writable(csv_out)
+    except MiniappError as e:
+        raise SweepError(f"--csv {e}") from None
+    done_configs(csv_out, sw)
     py = python or sys.executable
     spec_copy = out / "sweep.toml"
     table = copy.deepcopy(sw.table)
@@ -720,22 +806,40 @@ def emit(sw: Sweep, scheduler: str, out_dir, csv_out=None, python: str | None = 
                 f"{per} per node); each is skipped when its rows are in $OUT"]
         for c in cs:
             manifest[c.key] = c.__dict__
-            args = render_args(sw, c, f"$RAW/{c.key}.csv", render="$RENDER")
-            argstr = " ".join(a if a.startswith("$") else shlex.quote(a) for a in args[1:])
-            argstr = argstr.replace(shlex.quote(f"$RAW/{c.key}.csv"), f"\"$RAW/{c.key}.csv\"")
-            body += [f"if ! \"$PY\" -m miniapp.drivers.sweep \"$SWEEP\" --is-done {c.key} -o \"$OUT\"; then",
-                     f"  rm -f \"$RAW/{c.key}.csv\"",
+            args = render_args(sw, c, _RAW_ARG, render="$RENDER")
+            argstr = " ".join('"$raw"' if a == _RAW_ARG else shlex.quote(a) for a in args[1:])
+            body += [f"raw=\"$RAW/{c.key}.$RUN_ID.csv\"",
+                     f"if ! is_done {c.key}; then",
+                     "  rm -f \"$raw\"",
                      f"  launch {P} {shlex.quote(native)} -- \"$RENDER\" {argstr}",
                      f"  \"$PY\" -m miniapp.drivers.sweep \"$SWEEP\" --collect {c.key} "
-                     f"--raw \"$RAW/{c.key}.csv\" --launcher {shlex.quote(native)} -o \"$OUT\"",
+                     f"--raw \"$raw\" --launcher {shlex.quote(native)} -o \"$OUT\"",
+                     "  rm -f \"$raw\" \"$raw.lock\"",        # this attempt's own: no one else locks it
                      "fi"]
         runs.append((dname, script(f"{job0}-{dname}-P{P}", nodes, P, per, minutes,
                                    [f"RENDER=${{RENDER:-{shlex.quote(_abs_bin('miniapp-render'))}}}",
-                                    f"RAW={shlex.quote(str(out / 'raw'))}", "mkdir -p \"$RAW\""]
+                                    f"RAW={shlex.quote(str(out / 'raw'))}", "mkdir -p \"$RAW\"",
+                                    # Each attempt renders into its own raw files (the
+                                    # scheduler's job id and this shell's PID): a second
+                                    # copy of this job running at the same time, or a
+                                    # resubmission, never appends to the first's.
+                                    _RUN_ID, _IS_DONE]
                                    + body)))
     (out / "configs.json").write_text(json.dumps(manifest, indent=1))
     written.append(_submit_all(scheduler, out, gens, runs))
     return written
+
+
+# --is-done: 0 done, 1 not done, 2 an error (a CSV of another study, say),
+# on which the job stops rather than render what it could not record.
+_IS_DONE = """is_done() {
+  local rc=0
+  "$PY" -m miniapp.drivers.sweep "$SWEEP" --is-done "$1" -o "$OUT" || rc=$?
+  if [ "$rc" -gt 1 ]; then echo "$1: miniapp-sweep --is-done failed (exit $rc); stopping" >&2; exit "$rc"; fi
+  return "$rc"
+}"""
+_RAW_ARG = "\0raw"          # render_args' --timings placeholder, written as "$raw"
+_RUN_ID = ('RUN_ID="${SLURM_JOB_ID:-${LSB_JOBID:-${PBS_JOBID:-${FLUX_JOB_ID:-local}}}}.$$"')
 
 
 def _abs_bin(name: str) -> str:
@@ -759,8 +863,9 @@ def _submit_all(sched: str, out: Path, gens: dict, runs: list) -> Path:
 
     def var(d):
         return "gen_" + "".join(ch if ch.isalnum() else "_" for ch in d)
-    lines += [first.format(v=var(d), job=p.name, stem=p.stem) for d, p in gens.items()]
-    lines += [then.format(v=var(d), job=p.name, stem=p.stem) for d, p in runs]
+    q = shlex.quote
+    lines += [first.format(v=var(d), job=q(p.name), stem=q(p.stem)) for d, p in gens.items()]
+    lines += [then.format(v=var(d), job=q(p.name), stem=q(p.stem)) for d, p in runs]
     p = out / "submit_all.sh"
     p.write_text("\n".join(lines) + "\n")
     p.chmod(0o755)
@@ -776,20 +881,20 @@ def _as_toml(table: dict) -> str:
         subs = {k: v for k, v in t.items() if isinstance(v, dict)}
         if scal or not subs:
             lines.append(f"[{name}]")
-            lines.extend(f"{json.dumps(k) if '.' in k else k} = {ds._toml_value(v)}" for k, v in scal.items())
+            lines.extend(f"{ds.toml_key(k)} = {ds._toml_value(v)}" for k, v in scal.items())
             lines.append("")
         for k, v in subs.items():
-            section(f"{name}.{k}", v)
+            section(f"{name}.{ds.toml_key(k)}", v)      # [datasets."perlin.v2"], not [datasets.perlin.v2]
     for k, v in table.items():
-        section(k, v)
+        section(ds.toml_key(k), v)
     return "\n".join(lines)
 
 
 def collect(sw: Sweep, key: str, raw, out, launcher: str = "") -> int:
-    """Merge one emitted job's raw --timings CSV for configuration `key` into out."""
+    """Merge one emitted job's raw --timings CSV for configuration `key` into out;
+    0 rows when out holds `key` already (checked under out's lock)."""
     cs = {c.key: c for c in sw.configs()}
     if key not in cs:
         raise SweepError(f"{key}: not a configuration of {sw.path}")
-    if key in done_configs(out):
-        return 0
+    done_configs(out, sw)          # refuses a CSV of another study (dims, [scene], pin_threads)
     return merge_raw(sw, cs[key], Path(raw), out, launcher)

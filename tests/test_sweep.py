@@ -143,6 +143,7 @@ def test_local_sweep_runs_then_resumes_with_nothing_to_do(tmp_path):
     assert re.search(r"\] 2/2 perlin\.P2\.R8\.", p.stderr), p.stderr      # progress line
     assert "elapsed" in p.stderr
     rows = list(csv.DictReader(open(out)))
+    assert not list(Path(str(out) + ".runs").glob("*.csv*"))     # no raw file or its lock left
     keys = {r["config"] for r in rows}
     assert keys == {"perlin.P1.R8.allreduce.all-domains.shadow.48x48.f2.rep1",
                     "perlin.P2.R8.allreduce.all-domains.shadow.48x48.f2.rep1"}
@@ -214,7 +215,7 @@ def test_emitted_scripts_for_the_paper_matrix(tmp_path, sched):
         launch = {"slurm": f"srun -N {nodes} -n {P} ", "lsf": f"jsrun -n {P} -a 1 -c 7 -g 1",
                   "pbs": f"mpiexec -n {P} --ppn 6", "flux": f"flux run -N {nodes} -n {P} -g 1"}[sched]
         assert launch in text
-        assert text.count("--is-done") == 4 * 3          # resolutions x repeats
+        assert text.count("if ! is_done ") == 4 * 3      # resolutions x repeats
         assert "module load gcc cuda python" in text
     sub = (tmp_path / sched / "submit_all.sh").read_text()
     assert sub.count("\n") >= 4 + 24
@@ -431,3 +432,251 @@ def test_resume_refuses_a_csv_of_other_dims(tmp_path):
     sw = S.load_sweep(LAPTOP, tiny(tmp_path, "datasets.perlin.dims=[32,32,32]"))
     with pytest.raises(S.SweepError, match="for a 40x40x40 volume"):
         S.run_local(sw, out, dry_run=True)
+
+
+# ----------------------------------------------------------------------------- concurrent job copies
+
+_FAKE_RENDER = """#!/usr/bin/env bash
+# miniapp-render's stand-in: one run's rows (2 ranks, 1 frame) appended to --timings
+while [ $# -gt 0 ]; do [ "$1" = --timings ] && t=$2; shift; done
+sleep 1
+[ -s "$t" ] || echo rank,frame,phase,seconds,dims >> "$t"
+for r in 0 1; do echo $r,0,total,0.5,40x40x40 >> "$t"; done
+touch "$t.lock"                 # as the renderer's append_csv leaves one
+"""
+
+
+def _fake_tools(tmp_path) -> dict:
+    render, launch = tmp_path / "fake-render", tmp_path / "fake-launch"
+    render.write_text(_FAKE_RENDER)
+    launch.write_text('#!/usr/bin/env bash\nshift 2\nexec "$@"\n')      # drops "-n N"
+    for p in (render, launch):
+        p.chmod(0o755)
+    return dict(os.environ, RENDER=str(render), MINIAPP_LAUNCH=str(launch),
+                PYTHONPATH=str(ROOT))
+
+
+def test_two_copies_of_a_run_job_at_once_add_one_run(tmp_path):
+    """submit_all.sh run twice (or a resubmission while the first runs): the
+    copies render into their own raw files, and the CSV gets one run's rows."""
+    sw, written = _emit(tmp_path, "slurm", LAPTOP, tiny(tmp_path, "sweep.ranks=[2]"))
+    run = next(p for p in written if p.name.endswith("-perlin-P2.sh"))
+    env = _fake_tools(tmp_path)
+    ps = [subprocess.Popen(["bash", str(run)], env=env, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True) for _ in range(2)]
+    logs = [p.communicate(timeout=120)[0] for p in ps]
+    assert [p.returncode for p in ps] == [0, 0], logs
+    rows = list(csv.DictReader(open(tmp_path / "slurm" / "laptop.csv")))
+    assert sorted(r["rank"] for r in rows) == ["0", "1"], logs     # one run, not two merged
+    assert not list((tmp_path / "slurm" / "raw").iterdir())         # each copy cleans up its own
+
+
+def test_collect_refuses_a_raw_file_of_two_runs_and_adds_a_done_config_once(tmp_path):
+    sw = S.load_sweep(LAPTOP, tiny(tmp_path, "sweep.ranks=[2]"))
+    key = sw.configs()[0].key
+    raw, out = tmp_path / "raw.csv", tmp_path / "out.csv"
+    raw.write_text("rank,frame,phase,seconds\n0,0,total,1\n1,0,total,1\n0,0,total,2\n1,0,total,2\n")
+    with pytest.raises(S.SweepError, match="more than one run"):
+        S.collect(sw, key, raw, out)
+    raw.write_text("rank,frame,phase,seconds\n0,0,total,1\n1,0,total,1\n")
+    assert S.collect(sw, key, raw, out) == 2
+    assert S.collect(sw, key, raw, out) == 0
+    assert len(list(csv.DictReader(open(out)))) == 2
+
+
+def test_resume_key_holds_dims_scene_and_pin_threads_on_the_batch_path_too(tmp_path, capsys):
+    """--is-done, --list and --collect (the emitted jobs' path) refuse a CSV
+    measured at other dims, and both paths refuse one of other [scene]
+    overrides or pin_threads, rather than count its rows as done."""
+    from miniapp.drivers import sweep as DS
+    sw = S.load_sweep(LAPTOP, tiny(tmp_path))
+    key = sw.configs()[0].key
+    out = tmp_path / "o.csv"
+    S.append_rows(out, [{"config": key, "dims": "40x40x40", "pin_threads": "1",
+                         "scene_overrides": "render.step=0.5"}])
+    assert key in S.done_configs(out, sw)
+    base = [str(LAPTOP), *sum((["--set", s] for s in tiny(tmp_path)), []), "-o", str(out)]
+    assert DS.main(base + ["--is-done", key]) == 0
+    for more, what in (("datasets.perlin.dims=[32,32,32]", "for a 40x40x40 volume"),
+                       ("scene.render.step=2.0", "overrides 'render.step=0.5'"),
+                       ("sweep.pin_threads=2", "pin_threads '1'")):
+        changed = S.load_sweep(LAPTOP, tiny(tmp_path, more))
+        with pytest.raises(S.SweepError, match=re.escape(what)):
+            S.run_local(changed, out, dry_run=True)
+        capsys.readouterr()
+        assert DS.main(base + ["--set", more, "--is-done", key]) != 0
+        assert DS.main(base + ["--set", more, "--list"]) != 0
+        assert what in capsys.readouterr().err
+        raw = tmp_path / "raw.csv"
+        raw.write_text("rank,frame,phase,seconds\n0,0,total,1\n")
+        with pytest.raises(S.SweepError, match=re.escape(what)):
+            S.collect(changed, key, raw, out)
+
+
+_FAKE_FIG9 = """#!{py}
+# mpiexec and miniapp-render's stand-in: drops "-n N RENDER", writes a blank
+# image of the asked size to --output and notes the call
+import sys, numpy as np
+a = sys.argv[4:]
+w = int(next(s for s in a if s.startswith("camera.width=")).split("=")[1])
+h = int(next(s for s in a if s.startswith("camera.height=")).split("=")[1])
+np.save(a[a.index("--output") + 1], np.zeros((h, w, 4), np.float32))
+open({log!r}, "a").write(a[a.index("--output") + 1] + "\\n")
+"""
+
+
+def test_figure9_reuses_an_image_only_for_the_same_settings(tmp_path):
+    log = tmp_path / "calls"
+    launch = tmp_path / "fake-launch"
+    launch.write_text(_FAKE_FIG9.format(py=sys.executable, log=str(log)))
+    launch.chmod(0o755)
+    sets = tiny(tmp_path, "datasets.perlin.dims=[8,8,8]", "figure9.resolutions=[4]",
+                "figure9.ranks=1", "figure9.width=16", "figure9.height=16")
+    sw = S.load_sweep(LAPTOP, sets)
+    D.generate(sw.data_dir, sw.datasets["perlin"])
+    out = tmp_path / "f9"
+
+    def renders(*more):
+        log.unlink(missing_ok=True)
+        S.run_figure9(S.load_sweep(LAPTOP, sets + list(more)), out, launcher=str(launch))
+        return sorted(Path(p).name for p in log.read_text().split()) if log.exists() else []
+    assert renders() == ["exact.npy", "shadow-4.npy"]
+    assert renders() == []                                        # the same settings: reused
+    assert renders("figure9.width=24") == ["exact.npy", "shadow-4.npy"]
+    assert np.load(out / "exact.npy").shape == (16, 24, 4)
+    assert renders("figure9.width=24", "scene.render.step=2.0") == ["exact.npy", "shadow-4.npy"]
+    assert renders("figure9.width=24", "scene.render.step=2.0", "figure9.resolutions=[4,8]") \
+        == ["shadow-8.npy"]
+
+
+@pytest.mark.parametrize("how", ["scontrol", "submit-dir"])
+def test_sweep_sh_finds_the_repository_from_slurms_spool_copy(tmp_path, how):
+    """Under sbatch, $0 is Slurm's copy in its spool folder: sweep.sh finds the
+    repository's .venv from the submitted script (scontrol) or SLURM_SUBMIT_DIR."""
+    repo, spool, tools = tmp_path / "repo", tmp_path / "spool" / "job7", tmp_path / "bin"
+    for d in (repo / "scaling", repo / ".venv" / "bin", spool, tools):
+        d.mkdir(parents=True)
+    text = (ROOT / "scaling" / "sweep.sh").read_text()
+    (repo / "scaling" / "sweep.sh").write_text(text)
+    (spool / "slurm_script").write_text(text)
+    render = repo / ".venv" / "bin" / "miniapp-render"
+    render.write_text(f'#!/usr/bin/env bash\necho "$@" >> {tmp_path}/calls\n')
+    launch = tools / "srun"
+    launch.write_text('#!/usr/bin/env bash\nshift 2\nexec "$@"\n')
+    for p in (render, launch):
+        p.chmod(0o755)
+    env = dict(os.environ, SLURM_JOB_ID="7", RANKS="1", RESOLUTIONS="8", EXCHANGES="allreduce",
+               PATH=f"{tools}:{os.environ['PATH']}")
+    if how == "scontrol":
+        sc = tools / "scontrol"
+        sc.write_text(f'#!/usr/bin/env bash\necho "   Command={repo}/scaling/sweep.sh"\n')
+        sc.chmod(0o755)
+        env["SLURM_SUBMIT_DIR"] = str(tmp_path)
+    else:
+        env["SLURM_SUBMIT_DIR"] = str(repo)
+    r = subprocess.run(["bash", str(spool / "slurm_script"), "scene.toml", "out.csv"],
+                       capture_output=True, text=True, env=env, cwd=tmp_path, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "calls").read_text().startswith("scene.toml --set shadow.resolution=[8,8,8]")
+
+
+def test_a_timeout_under_sweep_is_refused_naming_batch_timeout(tmp_path):
+    with pytest.raises(S.SweepError, match=re.escape("[batch] timeout")):
+        S.load_sweep(LAPTOP, tiny(tmp_path, 'sweep.timeout="04:00:00"'))
+    sw, written = _emit(tmp_path, "slurm", LAPTOP, tiny(tmp_path, 'batch.timeout="04:00:00"'))
+    assert all("#SBATCH --time=04:00:00" in p.read_text() for p in written if "-P" in p.name)
+
+
+def test_the_pbs_launchers_flags_are_a_batch_setting(tmp_path):
+    sw = S.load_sweep(PAPER)
+    assert S.launch_line("pbs", sw, 2, 8, 6) == "mpiexec -n 8 --ppn 6 --depth 7 --cpu-bind depth"
+    sw = S.load_sweep(PAPER, ['batch.mpiexec_flags="-ppn {ppn} -bind-to core"'])   # MPICH Hydra
+    assert S.launch_line("pbs", sw, 2, 8, 6) == "mpiexec -n 8 -ppn 6 -bind-to core"
+    assert "'mpiexec -n 8 -ppn 6 -bind-to core'" in (
+        S.emit(sw, "pbs", tmp_path / "pbs")[0].parent / "miniapp-paper-perlin-P8.sh").read_text()
+    with pytest.raises(S.SweepError, match="mpiexec_flags"):
+        S.load_sweep(PAPER, ['batch.mpiexec_flags="--ppn {nodes}"'])
+
+
+def test_is_done_errors_have_their_own_exit_status_and_stop_the_job(tmp_path, capsys):
+    from miniapp.drivers import sweep as DS
+    sets = tiny(tmp_path, "sweep.ranks=[2]")
+    sw = S.load_sweep(LAPTOP, sets)
+    key = sw.configs()[0].key
+    timings_only = tmp_path / "render-only.csv"          # a renderer's CSV, not a sweep's
+    timings_only.write_text("rank,frame,phase,seconds\n0,0,total,1\n")
+    base = [str(LAPTOP), *sum((["--set", s] for s in sets), [])]
+    assert DS.main(base + ["--is-done", key, "-o", str(tmp_path / "none.csv")]) == 1
+    assert DS.main(base + ["--is-done", key, "-o", str(timings_only)]) == 2      # error, not "no"
+    assert "not a sweep CSV" in capsys.readouterr().err
+    with pytest.raises(S.SweepError, match="not a sweep CSV"):       # --emit checks --csv first
+        S.emit(sw, "slurm", tmp_path / "jobs", csv_out=timings_only)
+    with pytest.raises(S.SweepError, match="does not exist"):
+        S.emit(sw, "slurm", tmp_path / "jobs", csv_out=tmp_path / "no" / "o.csv")
+    written = S.emit(sw, "slurm", tmp_path / "slurm")
+    run = next(p for p in written if p.name.endswith("-perlin-P2.sh"))
+    (tmp_path / "slurm" / "laptop.csv").write_text(timings_only.read_text())   # spoilt later
+    r = subprocess.run(["bash", str(run)], capture_output=True, text=True, env=_fake_tools(tmp_path),
+                       timeout=120)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "--is-done failed (exit 2); stopping" in r.stderr
+    assert not list((tmp_path / "slurm" / "raw").iterdir())          # nothing rendered
+
+
+def test_several_lights_in_a_sweeps_scene_reach_every_run_and_the_emitted_sweep(tmp_path):
+    from miniapp.scene import apply_overrides, scene_from_table
+    table = S.load_sweep(LAPTOP, tiny(tmp_path)).table
+    table["scene"]["light"] = [{"position": [0.0, 60.0, 0.0]}, {"direction": [0.0, -1.0, 0.0]}]
+    sw = S.sweep_from_table(table, str(LAPTOP))
+    assert "light=[{position = [0.0, 60.0, 0.0]}, {direction = [0.0, -1.0, 0.0]}]" in sw.scene_sets()
+    c = sw.configs()[0]
+    base = D.scene_table(sw.datasets["perlin"], "volume.h5", c.width, c.height)
+    scene = scene_from_table(apply_overrides(base, S.config_sets(sw, c)), tmp_path / "s.toml")
+    assert len(scene.lights) == 2
+    S.emit(sw, "slurm", tmp_path / "jobs")
+    again = S.load_sweep(tmp_path / "jobs" / "sweep.toml")
+    assert again.table["scene"]["light"] == table["scene"]["light"]
+
+
+def test_an_emit_folder_with_a_space_runs_and_its_directives_are_quoted(tmp_path):
+    import shlex
+    d = tmp_path / "my jobs"
+    sw = S.load_sweep(LAPTOP, tiny(tmp_path, "sweep.ranks=[2]"))
+    written = S.emit(sw, "slurm", d)
+    run = next(p for p in written if p.name.endswith("-perlin-P2.sh"))
+    r = subprocess.run(["bash", str(run)], capture_output=True, text=True, env=_fake_tools(tmp_path),
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert sorted(x["rank"] for x in csv.DictReader(open(d / "laptop.csv"))) == ["0", "1"]
+    for p in written[:-1]:                                          # submit_all.sh last
+        out = next(line for line in p.read_text().splitlines() if line.startswith("#SBATCH --output"))
+        assert shlex.split(out)[1] == f"--output={d}/logs/{p.stem}.%j.out"
+
+
+def test_a_data_set_name_with_a_dot_survives_the_emitted_sweep_and_the_overrides(tmp_path):
+    table = S.load_sweep(LAPTOP, tiny(tmp_path)).table
+    table["datasets"] = {"perlin.v2": {**table["datasets"]["perlin"], "dims": [8, 8, 8]}}
+    table["sweep"]["datasets"] = ["perlin.v2"]
+    del table["figure9"]
+    sw = S.sweep_from_table(table, str(LAPTOP))
+    S.emit(sw, "slurm", tmp_path / "jobs")
+    assert '[datasets."perlin.v2"]' in (tmp_path / "jobs" / "sweep.toml").read_text()
+    again = S.load_sweep(tmp_path / "jobs" / "sweep.toml")
+    assert again.datasets == sw.datasets and list(again.table["datasets"]) == ["perlin.v2"]
+    # what a --local run hands its generation child: the same data set back
+    assert S.parse_override('datasets."perlin.v2".dims=[8,8,8]') == (["datasets", "perlin.v2", "dims"],
+                                                                      [8, 8, 8])
+    child = S.sweep_from_table(S.apply_overrides(table, S._overrides_of(sw)), str(LAPTOP))
+    assert child.datasets == sw.datasets
+
+
+def test_each_scheduler_log_is_one_per_job_id(tmp_path):
+    """A resubmitted job writes a log of its own: Slurm %j, LSF %J, Flux {{id}},
+    PBS a folder (its JOBNAME.oSEQ files)."""
+    for sched, want in (("slurm", "%j"), ("lsf", "%J"), ("flux", "{{id}}"), ("pbs", "logs/")):
+        sw, written = _emit(tmp_path, sched, LAPTOP, tiny(tmp_path, "sweep.ranks=[1]"))
+        head = [line for line in written[0].read_text().splitlines()
+                if re.match(r"#SBATCH --output|#BSUB -o|#PBS -o|# flux: --output", line)]
+        assert len(head) == 1 and want in head[0], (sched, head)
+        if sched == "pbs":
+            assert head[0] == f"#PBS -o {tmp_path / sched / 'logs'}/"

@@ -6,7 +6,8 @@
     mpiexec -n 4 miniapp-sweep scaling/paper.toml --generate perlin   # one data set, in parallel
 
 --set section.key=VALUE overrides any field (TOML value, bare words are strings):
---set sweep.ranks=[1,2] --set datasets.perlin.dims=[64,64,64] --set batch.queue=debug.
+--set sweep.ranks=[1,2] --set datasets.perlin.dims=[64,64,64] --set batch.queue=debug;
+a key part with a dot is quoted as in TOML: --set 'datasets."perlin.v2".dims=[64,64,64]'.
 
 Thin: the work is in miniapp.sweep, miniapp.datasets and miniapp.model.
 """
@@ -17,6 +18,9 @@ import argparse
 import sys
 
 PROG = "miniapp-sweep"
+# --is-done's exit status: 0 done, 1 not done, this on an error (a job must
+# stop on it, not render a configuration it cannot record).
+IS_DONE_ERROR = 2
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -116,7 +120,7 @@ def _collect(args, S, sw) -> int:
 
 
 def _list(args, S, sw) -> int:
-    done = S.done_configs(args.output) if args.output else set()
+    done = S.done_configs(args.output, sw) if args.output else set()
     cs = sw.configs()
     for c in cs:
         print(f"{'done ' if c.key in done else 'todo '}{c.key}")
@@ -180,7 +184,9 @@ def main(argv=None) -> int:
             return _bench_mpi(args, S)
         sw = S.load_sweep(args.sweep, args.overrides, args.data_dir)
         if args.is_done:
-            return 0 if args.output and args.is_done in S.done_configs(args.output) else 1
+            if not args.output:
+                raise S.SweepError("--is-done needs -o OUT.csv")
+            return 0 if args.is_done in S.done_configs(args.output, sw) else 1
         for flag, action in (("model", _model), ("collect", _collect), ("list", _list),
                              ("emit", _emit), ("figure9", _figure9)):
             if getattr(args, flag):
@@ -188,10 +194,10 @@ def main(argv=None) -> int:
         return _local(args, S, sw)
     except MiniappError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 1
+        return IS_DONE_ERROR if args.is_done else 1
     except OSError as e:
         print(f"{PROG}: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
-        return 1
+        return IS_DONE_ERROR if args.is_done else 1
 
 
 if __name__ == "__main__":
