@@ -23,8 +23,8 @@ Choices made where MODEL.md is silent (each is also noted where it is used):
   per-axis trilinear weights is > 0 in float64.  A NaN with zero weight does
   not enter the sum at all.  A transparent sample has ``a' = 0`` (its colour
   is irrelevant).  The same holds for light samples.
-* ``transfer_function.range = None`` (auto) is ``(nanmin, nanmax)`` of the
-  volume.  A degenerate range (``smax == smin``, a constant field) maps
+* ``transfer_function.range = None`` (auto) is the min and max of the
+  volume's finite values (docs/model.md; +-Inf and NaN are left out).  A degenerate range (``smax == smin``, a constant field) maps
   ``s <= smin`` to ``u = 0`` and ``s > smin`` to ``u = 1``.
 * Phong: no clamping of the shaded colour (the spec has none, so specular can
   push a channel above 1 before premultiplying).  A zero or non-finite
@@ -170,6 +170,15 @@ class RefTF:
         return rgb, ap
 
 
+def finite_range(data) -> tuple[float, float]:
+    """The "auto" range: min and max of the finite values (docs/model.md);
+    (inf, -inf) where none is.  nanmin / nanmax took +-Inf in: one +Inf
+    vertex made the range (smin, inf) and the model's image blank."""
+    v = np.asarray(data, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return (float(v.min()), float(v.max())) if v.size else (math.inf, -math.inf)
+
+
 def resolve_tf(tf, field: "Field | None" = None) -> RefTF:
     """A RefTF from a scene TransferFunction (range None = auto from the field)."""
     if isinstance(tf, RefTF):
@@ -178,7 +187,7 @@ def resolve_tf(tf, field: "Field | None" = None) -> RefTF:
     if rng is None:
         if field is None:
             raise ValueError("range 'auto' needs the field")
-        rng = (float(np.nanmin(field.data)), float(np.nanmax(field.data)))
+        rng = finite_range(field.data)
     ud = tf.unit_distance
     if ud is None:
         if field is None:

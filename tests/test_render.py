@@ -33,7 +33,7 @@ def blob_volume(n=(20, 18, 22), seed=3):
 def kernel_render(device, scene, vol, origin=(0.0, 0.0, 0.0), spacing=(1.0, 1.0, 1.0)):
     """One-rank image from the OpenCL kernels (shadow volume first if asked)."""
     b = whole_block(vol, origin, spacing)
-    rng = scene.transfer_function.range or (float(np.nanmin(vol)), float(np.nanmax(vol)))
+    rng = scene.transfer_function.range or ref.finite_range(vol)
     r = OneBlock(device, scene, b, rng)
     if scene.render.shading == "shadow":
         r.shadow_local()
@@ -647,5 +647,30 @@ def test_view_rays_in_an_upper_face_keep_their_samples(device):
     img, _ = kernel_render(device, sc, vol, spacing=sp)
     want = ref.render(sc, vol, (0.0, 0.0, 0.0), sp)
     assert want[4, :, 3].min() > 0.9, "the model sees the face"
+    m = ref.metrics(img, want)
+    assert m["psnr"] >= PSNR_MIN and np.abs(img - want).max() <= MAX_ABS, m
+
+
+def test_auto_range_leaves_infinities_out_as_the_model_does():
+    """transfer_function.range = "auto" with a +Inf and a -Inf vertex: the
+    finite values' min and max (docs/model.md), in the app's pipeline
+    (InSitu on one rank: field_stats) and in the float64 model alike; the
+    model took the Inf in (nanmin / nanmax) and rendered nothing."""
+    from mpi4py import MPI
+    import miniapp
+    vol = blob_volume().astype(np.float32)
+    vol[5, 6, 7], vol[12, 3, 4] = np.inf, -np.inf
+    sc = scene_for("none", range=None)
+    table = {"transfer_function": {"range": "auto", "points": [list(p) for p in POINTS]},
+             "camera": {"position": [52.0, 35.0, 60.0], "look_at": [9.5, 8.5, 10.5],
+                        "up": [0.0, 1.0, 0.0], "fov": 32.0, "width": 40, "height": 36},
+             "render": {"shading": "none", "step": 0.5},
+             "light": {"position": [-15.0, 40.0, 5.0]}, "shadow": {"resolution": [12, 12, 12]}}
+    viz = miniapp.InSitu(MPI.COMM_WORLD, table)
+    img = viz.render(vol)
+    assert ref.finite_range(vol) == (float(np.nanmin(np.where(np.isfinite(vol), vol, np.nan))),
+                                     float(np.nanmax(np.where(np.isfinite(vol), vol, np.nan))))
+    want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    assert want[..., 3].max() > 0.3 and viz.nonfinite == 2
     m = ref.metrics(img, want)
     assert m["psnr"] >= PSNR_MIN and np.abs(img - want).max() <= MAX_ABS, m
