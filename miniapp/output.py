@@ -54,6 +54,12 @@ def write_image(path: str | Path, image: np.ndarray) -> Path:
             if suffix == ".exr":
                 spec.channelnames = ("R", "G", "B", "A")
                 spec.alpha_channel = 3
+            else:
+                # The bytes are MODEL.md 7's numbers (linear, clamped, x 255),
+                # with no colour-space chunk, as VTK's vtkPNGWriter writes
+                # them: OpenImageIO tags a PNG sRGB (sRGB, gAMA 1/2.2, cHRM)
+                # by default, which a colour-managed reader then decodes.
+                spec.attribute("oiio:ColorSpace", "Raw")
             out = oiio.ImageOutput.create(tmp)
             if out is None or not out.open(tmp, spec):
                 raise OSError(f"{path}: cannot write: {oiio.geterror()}")

@@ -394,3 +394,29 @@ def test_field_stats_count_and_finite_range(case):
     finite = sorted(x for x in vals if np.isfinite(x))
     want = (len(vals) - len(finite), (finite[0], finite[-1]) if finite else (np.inf, -np.inf))
     assert field_stats(MPI.COMM_SELF, block) == want
+
+
+def test_png_holds_the_linear_bytes_and_no_colour_space_chunk(tmp_path):
+    """The PNG's bytes are MODEL.md 7's (clamped, rounded half up, x 255)
+    and it carries no sRGB, gAMA, cHRM or iCCP chunk, as VTK's writer: with
+    OpenImageIO's default tags a colour-managed reader decoded byte 128 as
+    0.216 instead of 0.502."""
+    import struct
+    from miniapp.output import read_image, write_image
+    img = np.zeros((3, 4, 4), np.float32)
+    img[..., 0] = [[0.0, 0.5 / 255, 0.502, 1.2]] * 3
+    img[..., 1] = 0.25
+    img[..., 3] = 1.0
+    path = write_image(tmp_path / "x.png", img)
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    kinds, i = [], 8
+    while i < len(data):
+        n, kind = struct.unpack(">I4s", data[i:i + 8])
+        kinds.append(kind.decode())
+        i += 12 + n
+    assert kinds[0] == "IHDR" and kinds[-1] == "IEND" and "IDAT" in kinds
+    assert not {"sRGB", "gAMA", "cHRM", "iCCP"} & set(kinds), kinds
+    got = np.rint(read_image(path) * 255.0).astype(int)
+    assert got.shape == (3, 4, 3)
+    assert got[0, :, 0].tolist() == [0, 1, 128, 255] and (got[..., 1] == 64).all()
