@@ -25,10 +25,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .composite import compositor
+from .collective import agree  # noqa: F401  (re-exported: the drivers' and InSitu's)
 from .decomposition import Block, Decomposition, decompose
 from .device import Device, describe, open_device, pick_device
 from .device_block import DeviceBlock, DeviceLights
-from .errors import AgreedError, MiniappError
+from .errors import MiniappError
 from .output import check_output_path, write_image
 from .render import make_renderer, orbit_cameras, render_kernel
 from .scene import Camera, Scene
@@ -120,25 +121,6 @@ def run_columns(s: Scene, ranks: int, d: Decomposition, cl_device, dataset: str)
                                            kernel_for_key(device_key(describe(cl_device),
                                                                      cl_device.driver_version),
                                                           s.render.shading))}
-
-
-def agree(comm, fn, *args, **kwargs):
-    """Run fn on every rank; if it fails on any rank, raise on every rank the
-    first failing rank's message (so no rank waits forever in a collective)."""
-    import pyopencl as cl
-    err, out = None, None
-    try:
-        out = fn(*args, **kwargs)
-    except MiniappError as e:
-        err = str(e)
-    except (OSError, ValueError, MemoryError, cl.Error) as e:   # cl.Error: the device's
-        err = f"{type(e).__name__}: {e}"
-    with waiting():                              # for the slowest rank's fn
-        errs = comm.allgather(err)
-    for e in errs:
-        if e is not None:
-            raise AgreedError(e)
-    return out
 
 
 def run(scene: Scene, comm=None, options: RunOptions | None = None) -> RunResult:

@@ -748,17 +748,7 @@ def emit(sw: Sweep, scheduler: str, out_dir, csv_out=None, python: str | None = 
     out.mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(exist_ok=True)
     csv_out = Path(csv_out).absolute() if csv_out else out / f"{sw.name}.csv"
-    # The CSV every job appends to, checked now rather than in every job:
-    # a folder that takes files, and a sweep CSV of this study if it exists.
-    if not csv_out.parent.is_dir():
-        raise SweepError(f"--csv {csv_out}: folder {csv_out.parent} does not exist")
-    if csv_out.is_dir():
-        raise SweepError(f"--csv {csv_out}: is a folder")
-    try:
-        check_writable(csv_out)
-    except MiniappError as e:
-        raise SweepError(f"--csv {e}") from None
-    done_configs(csv_out, sw)
+    _check_emit_csv(csv_out, sw)
     py = python or sys.executable
     spec_copy = out / "sweep.toml"
     table = copy.deepcopy(sw.table)
@@ -806,16 +796,7 @@ def emit(sw: Sweep, scheduler: str, out_dir, csv_out=None, python: str | None = 
                 f"{per} per node); each is skipped when its rows are in $OUT"]
         for c in cs:
             manifest[c.key] = c.__dict__
-            args = render_args(sw, c, _RAW_ARG, render="$RENDER")
-            argstr = " ".join('"$raw"' if a == _RAW_ARG else shlex.quote(a) for a in args[1:])
-            body += [f"raw=\"$RAW/{c.key}.$RUN_ID.csv\"",
-                     f"if ! is_done {c.key}; then",
-                     "  rm -f \"$raw\"",
-                     f"  launch {P} {shlex.quote(native)} -- \"$RENDER\" {argstr}",
-                     f"  \"$PY\" -m miniapp.drivers.sweep \"$SWEEP\" --collect {c.key} "
-                     f"--raw \"$raw\" --launcher {shlex.quote(native)} -o \"$OUT\"",
-                     "  rm -f \"$raw\" \"$raw.lock\"",        # this attempt's own: no one else locks it
-                     "fi"]
+            body += _run_lines(sw, c, P, native)
         runs.append((dname, script(f"{job0}-{dname}-P{P}", nodes, P, per, minutes,
                                    [f"RENDER=${{RENDER:-{shlex.quote(_abs_bin('miniapp-render'))}}}",
                                     f"RAW={shlex.quote(str(out / 'raw'))}", "mkdir -p \"$RAW\"",
@@ -828,6 +809,36 @@ def emit(sw: Sweep, scheduler: str, out_dir, csv_out=None, python: str | None = 
     (out / "configs.json").write_text(json.dumps(manifest, indent=1))
     written.append(_submit_all(scheduler, out, gens, runs))
     return written
+
+
+def _check_emit_csv(csv_out: Path, sw: Sweep) -> None:
+    """The CSV every emitted job appends to, checked at --emit rather than in
+    every job: a folder that takes files, and a sweep CSV of this study if
+    it exists."""
+    if not csv_out.parent.is_dir():
+        raise SweepError(f"--csv {csv_out}: folder {csv_out.parent} does not exist")
+    if csv_out.is_dir():
+        raise SweepError(f"--csv {csv_out}: is a folder")
+    try:
+        check_writable(csv_out)
+    except MiniappError as e:
+        raise SweepError(f"--csv {e}") from None
+    done_configs(csv_out, sw)
+
+
+def _run_lines(sw: Sweep, c: Config, P: int, native: str) -> list[str]:
+    """A run job's lines for configuration c: skipped when its rows are in
+    $OUT, else rendered into this attempt's own raw file and collected."""
+    args = render_args(sw, c, _RAW_ARG, render="$RENDER")
+    argstr = " ".join('"$raw"' if a == _RAW_ARG else shlex.quote(a) for a in args[1:])
+    return [f"raw=\"$RAW/{c.key}.$RUN_ID.csv\"",
+            f"if ! is_done {c.key}; then",
+            "  rm -f \"$raw\"",
+            f"  launch {P} {shlex.quote(native)} -- \"$RENDER\" {argstr}",
+            f"  \"$PY\" -m miniapp.drivers.sweep \"$SWEEP\" --collect {c.key} "
+            f"--raw \"$raw\" --launcher {shlex.quote(native)} -o \"$OUT\"",
+            "  rm -f \"$raw\" \"$raw.lock\"",        # this attempt's own: no one else locks it
+            "fi"]
 
 
 # --is-done: 0 done, 1 not done, 2 an error (a CSV of another study, say),

@@ -51,7 +51,7 @@ class ShadowVolume:
     def compute(self, timer, guard: bool = False) -> None:
         """Local, face exchange, global: the grid then holds T (MODEL.md 6).
         `guard`: the local and global phases in pipeline.agree (InSitu)."""
-        from ..pipeline import agree
+        from ..collective import agree
 
         def local():
             if self.db.transparent:        # no light sample has opacity: T = 1, exactly
