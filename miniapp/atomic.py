@@ -28,6 +28,39 @@ def check_writable(path: str | Path) -> Path:
     return path
 
 
+def append_text(path: str | Path, text: str) -> None:
+    """Append `text` (whole CSV rows) to the file at `path`, under the
+    caller's lock (locked): one write, then fsync.  A study's CSV grows by
+    one run at a time to millions of rows, so rewriting it for every run
+    (atomic_path) cost time and memory in its size (4 s and 533 MB a run at
+    100 k rows).  A last line without its line end, a row cut short by a
+    writer killed in its write, is dropped first (the file cut back to its
+    last line end), so that no reader meets a row of missing fields."""
+    with open(path, "r+b") as f:
+        end = f.seek(0, os.SEEK_END)
+        keep = end
+        while keep > 0:                 # back to the last line end
+            start = max(0, keep - 65536)
+            f.seek(start)
+            chunk = f.read(keep - start)
+            cut = max(chunk.rfind(b"\n"), chunk.rfind(b"\r"))
+            if cut == len(chunk) - 1 and keep == end:
+                break                   # ends with its line end: nothing to drop
+            if cut >= 0:
+                keep = start + cut + 1
+                break
+            keep = start
+        data = text.encode()
+        if keep == 0 and end > 0:       # one line, no line end: the header; end it
+            keep, data = end, b"\r\n" + data
+        if keep != end:
+            f.truncate(keep)
+        f.seek(keep)
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
 @contextmanager
 def atomic_path(path: str | Path, suffix: str = ".tmp"):
     """Yield a temporary path beside `path`; on success it replaces `path`

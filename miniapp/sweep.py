@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Callable
 
 from . import datasets as ds
-from .atomic import check_writable, locked
+from .atomic import append_text, check_writable, locked
 from .errors import MiniappError
 
 SCHEDULERS = ("slurm", "lsf", "pbs", "flux")
@@ -379,13 +379,22 @@ def done_configs(out, sw: Sweep | None = None) -> set[str]:
     p = Path(out)
     if not p.exists() or p.stat().st_size == 0:
         return set()
+    # A plain reader and the columns by index: a study's CSV has millions
+    # of rows, and a dict a row cost this check 1.5 s at 100 k (every job's
+    # --is-done makes it).
     with open(p, newline="") as f:
-        r = csv.DictReader(f)
-        if "config" not in (r.fieldnames or []):
+        r = csv.reader(f)
+        header = next(r, [])
+        if "config" not in header:
             raise SweepError(f"{out}: not a sweep CSV (no config column); write to a new file")
-        seen = {}
+        at = {name: i for i, name in enumerate(header)}
+        ci = at["config"]
+        first = {}
         for row in r:
-            seen.setdefault(row["config"], row)
+            if len(row) > ci and row[ci] not in first:
+                first[row[ci]] = row
+    seen = {k: {c: (row[i] if i < len(row) else None) for c, i in at.items()}
+            for k, row in first.items()}
     if sw is not None:
         mine = {c.key for c in sw.configs()}
         study = {"scene_overrides": ("[scene] overrides", " ".join(sw.scene_sets())),
@@ -407,21 +416,37 @@ def done_configs(out, sw: Sweep | None = None) -> set[str]:
 
 
 def append_rows(out, rows: list[dict], columns_first=(), unless_config: str | None = None) -> int:
-    """Append rows to the sweep CSV, atomically; a new column widens the header
-    (old rows get it empty), so a renderer that adds columns later is taken as it is.
+    """Append rows to the sweep CSV under its lock: in place where its header
+    has every column (atomic.append_text), else rewritten atomically with the
+    header widened (old rows get the new columns empty), so a renderer that
+    adds columns later is taken as it is.
     With `unless_config`, nothing is appended when the CSV holds that
     configuration already, checked under the lock (a second copy of a job
     that ran at the same time adds nothing). Returns the rows appended."""
     out = Path(out)
     with _locked(out):
+        if out.exists() and out.stat().st_size:
+            with open(out, newline="") as f:
+                r = csv.reader(f)
+                header = next(r, [])
+                if unless_config is not None and "config" in header:
+                    ci = header.index("config")
+                    if any(len(row) > ci and row[ci] == unless_config for row in r):
+                        return 0
+            if all(k in header for row in rows for k in row):
+                # Every column there: the rows appended in place, not the
+                # CSV rewritten (4 s and 533 MB a run at 100 k rows).
+                buf = io.StringIO(newline="")
+                csv.DictWriter(buf, fieldnames=header, restval="",
+                               lineterminator="\n").writerows(rows)
+                append_text(out, buf.getvalue())
+                return len(rows)
         old_rows, cols = [], list(columns_first)
         if out.exists() and out.stat().st_size:
             with open(out, newline="") as f:
                 r = csv.DictReader(f)
                 cols = list(r.fieldnames or [])
                 old_rows = list(r)
-        if unless_config is not None and any(r.get("config") == unless_config for r in old_rows):
-            return 0
         for row in rows:
             for k in row:
                 if k not in cols:

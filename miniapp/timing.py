@@ -21,7 +21,7 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from .atomic import atomic_path, check_writable, locked
+from .atomic import append_text, atomic_path, check_writable, locked
 from .errors import OutputError
 from .registry import PHASES
 
@@ -244,10 +244,11 @@ def check_csv(path: str | Path) -> Path:
 
 
 def append_csv(path: str | Path, run: dict, rows: list[dict]) -> None:
-    """Append rows (with the run's parameters) to a CSV, atomically: the old
-    content plus the new rows go to a temporary file that replaces it, under
-    an exclusive lock (atomic.locked), so runs appending to one CSV at once
-    (a study's batch jobs) each keep their rows.
+    """Append rows (with the run's parameters) to a CSV under an exclusive
+    lock (atomic.locked), so runs appending to one CSV at once (a study's
+    batch jobs) each keep their rows: in place where the header has every
+    column (atomic.append_text), else by a rewrite to a temporary file that
+    replaces it.
 
     Where the existing header lacks some of the new columns, the file is
     rewritten with the union of the columns (the old ones in their order, the
@@ -260,6 +261,16 @@ def append_csv(path: str | Path, run: dict, rows: list[dict]) -> None:
 
 def _append_csv(path: Path, run: dict, rows: list[dict]) -> None:
     new = _new_columns(run, rows)
+    header = _csv_header(path)                    # as read, under the lock
+    if header is not None and all(c in header for c in new):
+        # The usual case, every column there: the rows appended in place
+        # (atomic.append_text), not the file rewritten.
+        buf = io.StringIO(newline="")
+        w = csv.DictWriter(buf, fieldnames=header, restval="")
+        for r in rows:
+            w.writerow({**run, **r})
+        append_text(path, buf.getvalue())
+        return
     old = ""
     if path.exists():
         with open(path, newline="") as f:      # as written: keep its line ends

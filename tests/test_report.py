@@ -309,6 +309,39 @@ def test_concurrent_appends_keep_every_row(tmp_path):
     assert not list(tmp_path.glob(".*.tmp"))
 
 
+def test_appends_go_in_place_and_a_new_column_rewrites(tmp_path):
+    """A run whose columns the CSV has is appended in place (the same file,
+    its bytes before untouched: a study's CSV is not rewritten for every run
+    it grows by); one with a new column rewrites it with the header widened;
+    a last line without its line end (a row cut short by a writer killed
+    mid-write) is dropped before the new rows, which read back whole."""
+    path = tmp_path / "t.csv"
+    params = run_params(8, 1, "allreduce")
+    append_csv(path, params, run_rows(1, 0, 8))
+    before, ino = path.read_bytes(), path.stat().st_ino
+    append_csv(path, params, run_rows(1, 1, 8))
+    assert path.stat().st_ino == ino and path.read_bytes().startswith(before)
+    header, rows = _header_and_rows(path)
+    assert len(rows) == 2 * len(run_rows(1, 0, 8))
+    append_csv(path, {**params, "site_note": "x"}, run_rows(1, 2, 8))     # a new column
+    header, rows = _header_and_rows(path)
+    assert header[-1] == "site_note" and path.stat().st_ino != ino
+    assert [r["site_note"] for r in rows].count("x") == len(run_rows(1, 2, 8))
+    with open(path, "ab") as f:                                        # cut mid-row
+        f.write(b"0,0,load")
+    n = len(rows)
+    append_csv(path, {**params, "site_note": "y"}, run_rows(1, 0, 8))
+    header, rows = _header_and_rows(path)
+    assert len(rows) == n + len(run_rows(1, 0, 8))
+    assert all(None not in r.values() for r in rows)
+    bare = tmp_path / "bare.csv"                # a header alone, no line end: kept
+    bare.write_text(",".join(header))
+    append_csv(bare, {**params, "site_note": "z"}, run_rows(1, 0, 8))
+    assert _header_and_rows(bare)[0] == header
+    assert len(_header_and_rows(bare)[1]) == len(run_rows(1, 0, 8))
+    assert [r["site_note"] for r in rows[-len(run_rows(1, 0, 8)):]] == ["y"] * len(run_rows(1, 0, 8))
+
+
 def test_phase_books_collective_waits_apart(monkeypatch):
     """A phase's time in timing.waiting() (pipeline.agree's allgather, the
     field statistics' allreduces) is its wait_seconds, the rest its seconds;
