@@ -57,9 +57,13 @@ from .volume.hdf5 import volume_files
 
 COLUMNS = ("scene", "dims", "ranks", "device", "shading", "shadow_resolution", "light_step",
            "shadow_seconds", "render_seconds", "total_seconds",
-           "rmse", "psnr", "ssim", "max_alpha_diff", "tf_table")
-# tf_table: the row's transfer_function.table (0: the exact function); files
-# written before it was a column are read as 0.
+           "rmse", "psnr", "ssim", "max_alpha_diff", "tf_table",
+           "shadow_method", "sweep_span", "sweep_step")
+# tf_table: the row's transfer_function.table (0: the exact function);
+# shadow_method, sweep_span, sweep_step: a shadow row's shadow.method and,
+# for the sweep, its span and step (empty elsewhere).  Files written before
+# a column was one read it as its default (LATER_COLUMNS).
+LATER_COLUMNS = {"tf_table": "0", "shadow_method": "", "sweep_span": "", "sweep_step": ""}
 RENDER_PHASES = FRAME_PHASES[:2]          # render, composite
 LUMA = (0.2125, 0.7154, 0.0721)
 CACHE_FORMAT = 1
@@ -139,19 +143,21 @@ def default_cache_dir() -> Path:
     return (Path(root) if root else Path.home() / ".cache" / "miniapp") / "exact"
 
 
-def kernel_sources() -> list:
-    """Every OpenCL source of the package (cl/*.cl, *.h), by name: the exact
-    render builds render.cl with common.h, and its skipping reads the
-    macrocells' kernel; any of them may change, so the key takes them all."""
-    cl_dir = resources.files("miniapp") / "cl"
-    return sorted((f for f in cl_dir.iterdir() if f.name.endswith((".cl", ".h"))),
-                  key=lambda f: f.name)
+def package_sources() -> list[Path]:
+    """The package's own sources, its Python (the compositor, the uploads,
+    the rays' set-up on the host) and its OpenCL (cl/*.cl, *.h: render.cl,
+    common.h, the macrocells' kernel that skipping reads): what renders the
+    exact image besides the scene and the device."""
+    root = Path(__file__).resolve().parent
+    return sorted([*root.rglob("*.py"), *(root / "cl").glob("*.cl"), *(root / "cl").glob("*.h")])
 
 
 def _kernel_hash() -> str:
     h = hashlib.sha256()
-    for f in kernel_sources():
-        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    root = Path(__file__).resolve().parent
+    for f in package_sources():
+        name = f.relative_to(root) if f.is_relative_to(root) else f.name
+        h.update(str(name).encode() + b"\0" + f.read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -160,8 +166,9 @@ def exact_cache_key(scene: Scene, ranks: int, device: str = "") -> str:
     shading exact; light.step is already the effective one; the shadow grid,
     exchange and traversal play no part), the rank count, the volume file's
     path, size and mtime (every file's, for a pattern of one file per
-    block), the kernels' sources and the device that renders it (`device`:
-    its description; another device rounds otherwise).  A 24-hex-digit key."""
+    block), the package's sources, Python and OpenCL (package_sources), and
+    the device that renders it (`device`: its description and driver
+    version; another device rounds otherwise).  A 24-hex-digit key."""
     ex = replace(reference(scene), shadow=ShadowSpec((2, 2, 2)))
     stamp = []
     for vol in volume_files(scene.volume.file) or [Path(scene.volume.file)]:
@@ -213,7 +220,8 @@ def exact_image(scene: Scene, comm=None, cache_dir=None, device: str | None = No
     # The device the root renders on (--device, else pick_device's choice):
     # an image made on another device is not this one's exact image.  Every
     # rank picks it, so a selector that matches nothing fails on each alike.
-    key = exact_cache_key(scene, comm.size, describe(pick_device(device)))
+    picked = pick_device(device or scene.device)       # as pipeline.plan picks it
+    key = exact_cache_key(scene, comm.size, f"{describe(picked)} driver {picked.driver_version}")
     npy, meta = cdir / f"{key}.npy", cdir / f"{key}.json"
     shape = (scene.camera.height, scene.camera.width, 4)
 
@@ -286,7 +294,11 @@ def _timed(scene: Scene, comm, repeat: int, device, warmup: bool = True):
         shadow_s.append(phase_seconds(result.records, SHADOW_PHASES))
         render_s.append(phase_seconds(result.records, RENDER_PHASES))
         image = result.image
-    return image, statistics.median(shadow_s), statistics.median(render_s), result
+    # The records are the root's: its medians are every rank's (sweep's rows,
+    # and cheapest on them, the same on every rank; rank 1 had zeros).
+    s_med, r_med = comm.bcast((statistics.median(shadow_s), statistics.median(render_s))
+                              if comm.rank == 0 else None, root=0)
+    return image, s_med, r_med, result
 
 
 def check_sweep_args(resolutions, light_steps, repeat) -> tuple[list, list]:
@@ -343,11 +355,16 @@ def sweep(scene: Scene, resolutions, light_steps, comm=None, repeat: int = 3,
         img, s_sec, r_sec, result = _timed(sc, comm, repeat, device, warmup)
         err = pipeline.agree(comm, lambda: image_error(img, ex.image) if me == 0 else None)
         err = comm.bcast(err, root=0)
+        sh = sc.shadow
+        method = sh.method if sc.render.shading == "shadow" else ""
         emit({**base, "device": result.device, "shading": sc.render.shading,
               "shadow_resolution": res_label(res) if res else "",
               "light_step": step if step is not None else "",
               "shadow_seconds": s_sec, "render_seconds": r_sec,
-              "total_seconds": s_sec + r_sec, "tf_table": table, **err})
+              "total_seconds": s_sec + r_sec, "tf_table": table, **err,
+              "shadow_method": method,
+              "sweep_span": sh.sweep_span if method == "sweep" else "",
+              "sweep_step": sh.sweep_step if method == "sweep" else ""})
 
     if context:
         if table:           # the table's own error: exact through it against exact
@@ -403,7 +420,7 @@ def write_csv(rows: Sequence[dict], path) -> Path:
 
 
 _NUMERIC = ("ranks", "light_step", "shadow_seconds", "render_seconds", "total_seconds",
-            "rmse", "psnr", "ssim", "max_alpha_diff", "tf_table")
+            "rmse", "psnr", "ssim", "max_alpha_diff", "tf_table", "sweep_span", "sweep_step")
 
 
 def read_csv(path) -> list[dict]:
@@ -413,14 +430,16 @@ def read_csv(path) -> list[dict]:
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
             names = list(reader.fieldnames or [])
-            if names not in (list(COLUMNS), list(COLUMNS[:-1])):
+            first = [c for c in COLUMNS if c not in LATER_COLUMNS]
+            if names[:len(first)] != first or not set(names[len(first):]) <= set(LATER_COLUMNS):
                 raise AccuracyError(f"{path}: not an accuracy CSV (columns {reader.fieldnames})")
             rows = []
             for r in reader:
-                r.setdefault("tf_table", "0")        # written before the column
+                for c, default in LATER_COLUMNS.items():     # written before the column
+                    r.setdefault(c, default)
                 for k in _NUMERIC:
                     if r[k] != "":
-                        r[k] = int(r[k]) if k in ("ranks", "tf_table") else float(r[k])
+                        r[k] = int(r[k]) if k in ("ranks", "tf_table", "sweep_span") else float(r[k])
                 rows.append(r)
     except OSError as e:
         raise AccuracyError(f"{path}: cannot read: {e.strerror or e}") from None

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import math
+import json
 import os
 import subprocess
 import sys
@@ -89,6 +90,8 @@ def test_csv_has_the_rows_and_columns(study):
     with open(out / "accuracy.csv", newline="") as f:
         header = next(csv.reader(f))
     assert header == list(acc.COLUMNS)
+    assert all(r["shadow_method"] == ("march" if r["shading"] == "shadow" else "")
+               and r["sweep_span"] == "" for r in rows)
     assert [r["shading"] for r in rows[:3]] == ["exact", "none", "phong"]
     shadow = [r for r in rows if r["shading"] == "shadow"]
     assert len(rows) == 3 + len(RES) * len(STEPS)
@@ -156,7 +159,8 @@ def test_exact_cache_follows_the_device_and_every_kernel_source(study, tmp_path,
     """An exact image made on one device is not another's (--device, or
     another machine's default sharing the cache): the key holds the picked
     device's description; and it hashes every OpenCL source, not only
-    render.cl and common.h (the exact render's skipping reads macrocells.cl)."""
+    render.cl and common.h (the exact render's skipping reads macrocells.cl),
+    and the package's Python (a compositor changed reused a stale exact)."""
     d = study[0]
     scene = load_scene(d / "small.toml")
     calls = []
@@ -175,8 +179,16 @@ def test_exact_cache_follows_the_device_and_every_kernel_source(study, tmp_path,
     other = acc.exact_image(scene, None, cache, warmup=False)
     assert not other.cached and len(calls) == 2
     assert len(list(cache.glob("*.npy"))) == 2
-    names = {f.name for f in acc.kernel_sources()}
-    assert {"common.h", "render.cl", "macrocells.cl", "shadow_local.cl"} <= names
+    names = {f.name for f in acc.package_sources()}
+    assert {"common.h", "render.cl", "macrocells.cl", "shadow_local.cl", "kernels.py",
+            "direct_send.py", "pipeline.py"} <= names
+    # a host-side source changed (the compositor, say): another key
+    src = tmp_path / "direct_send.py"
+    src.write_text("x = 1\n")
+    monkeypatch.setattr(acc, "package_sources", lambda: [src])
+    key = acc.exact_cache_key(scene, 1)
+    src.write_text("x = 2\n")
+    assert acc.exact_cache_key(scene, 1) != key
 
 
 @pytest.fixture
@@ -266,7 +278,7 @@ def test_table_error_is_reported_against_the_exact_function(study):
     # A file written before the column: read as the exact function.
     lines = path.read_text().splitlines()
     old = out / "old.csv"
-    old.write_text("\n".join(line.rsplit(",", 1)[0] for line in lines) + "\n")
+    old.write_text("\n".join(line.rsplit(",", 4)[0] for line in lines) + "\n")   # before tf_table
     assert [r["tf_table"] for r in acc.read_csv(old)] == [0] * len(rows)
 
 
@@ -384,3 +396,54 @@ def test_accuracy_under_mpi(study, tmp_path):
     rows = acc.read_csv(tmp_path / "o" / "accuracy.csv")
     assert [r["ranks"] for r in rows] == [2, 2, 2]
     assert rows[1]["rmse"] > rows[2]["rmse"] > 0
+
+
+
+@pytest.mark.mpi
+def test_sweep_rows_are_every_ranks(study, tmp_path):
+    """accuracy.sweep's rows, and cheapest on them, are the same on every
+    rank (the phase times are the root's records, broadcast): rank 1's
+    shadow rows had zero seconds and cheapest chose another resolution."""
+    d = study[0]
+    job = tmp_path / "rows.py"
+    job.write_text(
+        "import json, sys\n"
+        "from mpi4py import MPI\n"
+        "from miniapp import accuracy as acc\n"
+        "from miniapp.scene import load_scene\n"
+        "comm = MPI.COMM_WORLD\n"
+        "rows = acc.sweep(load_scene(sys.argv[1]), ['4', '8'], [1.0], comm, repeat=1,\n"
+        "                 cache_dir=sys.argv[2], context=False)\n"
+        "best = acc.cheapest(rows, 1.0)\n"
+        "mine = [[r['shadow_resolution'], r['shadow_seconds'], r['total_seconds']] for r in rows]\n"
+        "got = comm.gather([mine, best['shadow_resolution'] if best else None], root=0)\n"
+        "if comm.rank == 0:\n"
+        "    json.dump(got, open(sys.argv[3], 'w'))\n")
+    out = tmp_path / "rows.json"
+    p = subprocess.run([str(BIN / "mpiexec"), "-n", "2", sys.executable, str(job),
+                        str(d / "small.toml"), str(tmp_path / "c"), str(out)],
+                       capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr + p.stdout
+    (rows0, best0), (rows1, best1) = json.loads(out.read_text())
+    assert rows0 == rows1 and best0 == best1 and best0
+    assert all(r[1] > 0 for r in rows0[1:])                  # the shadow rows' own seconds
+
+
+def test_old_accuracy_csvs_read_with_the_later_columns_default(tmp_path):
+    """A CSV written before tf_table, or before shadow_method / sweep_span /
+    sweep_step, reads with their defaults; a current one keeps its values."""
+    row = {"scene": "s", "dims": "8x8x8", "ranks": 1, "device": "d", "shading": "shadow",
+           "shadow_resolution": "4x4x4", "light_step": 0.5, "shadow_seconds": 0.1,
+           "render_seconds": 0.2, "total_seconds": 0.3, "rmse": 0.01, "psnr": 40.0,
+           "ssim": 0.99, "max_alpha_diff": 0.0, "tf_table": 0, "shadow_method": "sweep",
+           "sweep_span": 3, "sweep_step": 3.0}
+    for upto in (14, 15, len(acc.COLUMNS)):
+        cols = acc.COLUMNS[:upto]
+        path = tmp_path / f"a{upto}.csv"
+        path.write_text(",".join(cols) + "\n" + ",".join(str(row[c]) for c in cols) + "\n")
+        (got,) = acc.read_csv(path)
+        assert got["tf_table"] == 0 and got["rmse"] == 0.01
+        if upto == len(acc.COLUMNS):
+            assert (got["shadow_method"], got["sweep_span"], got["sweep_step"]) == ("sweep", 3, 3.0)
+        else:
+            assert (got["shadow_method"], got["sweep_span"], got["sweep_step"]) == ("", "", "")
