@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -81,17 +82,25 @@ def test_sweep_with_the_table_near_exact_transmittance(device, light):
     assert np.abs(got["march"] - exact).max() <= 1e-4
 
 
-# sweep_span 4 on this small scene, where the march is nearly exact (58 and
-# 68 dB): measured 59.11 / 68.23 dB against the march's 58.65 / 68.67
-# (sweep_step 1: 58.99 / 68.06; the default span 3: 58.39 / 66.72, and
-# span 2 with step 1, the defaults before the ninth session: 57.17 / 63.61;
-# the smoothing shows at this level).
-@pytest.mark.parametrize("light", ["outside", "inside"])
-def test_sweep_image_within_1db_of_march(device, light):
-    """The issue's bar: sweep's PSNR against exact shading within 1 dB of march's."""
+# On this small scene, where the march is nearly exact (58 and 68 dB; a 16^3
+# grid over a 20 x 18 x 22 volume), measured against the march's 58.65 /
+# 68.67 dB: the default span 3 gives 58.39 / 66.72 dB, span 4 59.11 / 68.23
+# (sweep_step 1: 58.99 / 68.06; span 2 with step 1, the defaults before the
+# ninth session: 57.17 / 63.61).  So the default keeps the issue's 1 dB for
+# the light outside, and not for the light inside, where its smoothing shows
+# at this level (1.95 dB below; docs/performance.md 3, "where the sweep is
+# weak"); span 4 keeps it for both.  The bound of each case is its
+# measurement's, with 0.5 dB of room where it is not the issue's bar.
+@pytest.mark.parametrize("light,span,below", [("outside", 3, 1.0), ("inside", 3, 2.5),
+                                              ("outside", 4, 1.0), ("inside", 4, 1.0)])
+def test_sweep_image_within_1db_of_march(device, light, span, below):
+    """Sweep's PSNR against exact shading at most `below` dB under march's:
+    the issue's 1 dB for the default with the light outside and for span 4;
+    the default with the light inside the volume as measured."""
     vol = blob_volume()
     sc = scene_for("shadow", light=LIGHTS[light], resolution=(16, 16, 16))
-    sc = dataclasses.replace(sc, shadow=dataclasses.replace(sc.shadow, sweep_span=4))
+    assert sc.shadow.sweep_span == 3                       # the default
+    sc = dataclasses.replace(sc, shadow=dataclasses.replace(sc.shadow, sweep_span=span))
     want = ref.render(sc, vol, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), shading="exact")
     psnr = {}
     for method in ("march", "sweep"):
@@ -103,9 +112,9 @@ def test_sweep_image_within_1db_of_march(device, light):
         img[y:y + h, x:x + w] = part
         psnr[method] = ref.metrics(img, want)["psnr"]
     if os.environ.get("MINIAPP_MEASURE"):
-        print(light, psnr)
+        print(light, span, psnr)
     assert psnr["march"] >= 30.0, psnr
-    assert psnr["sweep"] >= psnr["march"] - 1.0, psnr
+    assert psnr["sweep"] >= psnr["march"] - below, psnr
 
 
 def test_default_sweep_within_1db_of_march_on_the_default_scene(device):
@@ -228,3 +237,29 @@ def test_sweep_step_spaces_the_segment_samples(device, sweep_step, kernel):
     assert np.abs(got - want).max() <= 3e-6       # measured 3.9e-7: float rounding
     other = 1.0 if sweep_step != 1.0 else 2.0
     assert np.abs(T[1:-1, span:-1, 1:-1] * (ratio(other) - ratio(sweep_step))).max() > 2e-4
+
+
+def test_the_sweeps_tables_are_its_local_phase_not_build(monkeypatch):
+    """The sweep's level tables (the vertices' order per light, the launch
+    runs) are its own work, booked in shadow.local as every sample of the
+    march is: made in build (SweepLocal.warm), 25-45 % of the sweep's local
+    phase was left out of its time.  A stand-in that takes 0.4 s to make
+    them shows where they are counted."""
+    import time as _time
+    from mpi4py import MPI
+    from miniapp import pipeline
+    from miniapp.scene import load_scene
+    from miniapp.shadow import local as L
+    real = L.sweep_levels
+
+    def slow(per):
+        _time.sleep(0.4)
+        return real(per)
+
+    monkeypatch.setattr(L, "sweep_levels", slow)
+    root = Path(__file__).resolve().parents[1]
+    sc = load_scene(root / "inputs" / "default.toml",
+                    ["shadow.method=sweep", "camera.width=16", "camera.height=16",
+                     "shadow.resolution=[8, 8, 8]"])
+    rows = {r["phase"]: r for r in pipeline.run(sc, MPI.COMM_WORLD).records if r["frame"] == 0}
+    assert rows["shadow.local"]["seconds"] >= 0.4 > rows["build"]["seconds"], rows

@@ -237,9 +237,13 @@ class SweepLocal:
             cl.enqueue_nd_range_kernel(q, k, (size,), (loc,), global_work_offset=((b + 1) << shift,))
 
     def warm(self, grid, grid_t) -> None:
-        """Compile for the launch shape now (build), and make the tables."""
-        order, level, _ = self._order(grid_t)[0]
-        self._launch(grid, grid_t, 0, order, level, self._runs([(0, 0, 0)]))
+        """Compile for the launch shape now (build): one launch of no vertex,
+        on stand-in tables.  The tables themselves are the sweep's work, made
+        in run (shadow.local): made here, they were booked as build, 25-45 %
+        of the sweep's local phase left out of its time (a review's measure,
+        32^3-96^3 grids), which the march has no part like."""
+        none = self.dev.buffer(np.zeros(1, np.int32))
+        self._launch(grid, grid_t, 0, none, none, self._runs([(0, 0, 0)]))
         self.dev.queue.finish()
 
     def run(self, grid, grid_t) -> None:
