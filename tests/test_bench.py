@@ -417,3 +417,22 @@ def test_bench_warms_up_before_every_run(monkeypatch, capsys):
     assert "each run after 0.01 s of --warm-up" in out
     with pytest.raises(SystemExit):
         bench.main([scene, "--warm-up", "-1"])
+
+
+def test_a_frames_total_is_its_wall_time_waits_included():
+    """miniapp-bench's first and later frame are the slowest rank's wall
+    time: a frame's total record holds its waits apart (wait_seconds), and
+    on P ranks the slowest rank's own seconds were short of the frame's
+    elapsed time (0.665 against 0.979 s in the review's case).  The phases'
+    own columns stay their work."""
+    from miniapp.drivers.bench import _slowest
+    rows = [dict(rank=0, frame=0, phase="total", seconds=0.665, wait_seconds=0.314),
+            dict(rank=1, frame=0, phase="total", seconds=0.35, wait_seconds=0.629),
+            dict(rank=0, frame=1, phase="total", seconds=0.2, wait_seconds=0.1),
+            dict(rank=1, frame=1, phase="total", seconds=0.25, wait_seconds=0.0),
+            dict(rank=0, frame=1, phase="render", seconds=0.15, wait_seconds=0.05),
+            dict(rank=1, frame=0, phase="shadow.local", seconds=0.3, wait_seconds=0.2)]
+    got = _slowest(rows, first_run=False)
+    assert got["first frame"] == pytest.approx(0.979)
+    assert got["later frame"] == pytest.approx(0.3)
+    assert got["render"] == pytest.approx(0.15) and got["shadow.local"] == pytest.approx(0.3)

@@ -110,7 +110,7 @@ def main(argv=None) -> int:
     except (MiniappError, OSError, ValueError) as e:
         return fail_run(comm, "miniapp-bench", e)
     if root:
-        _report(args, scene, table, names, rates, len(devices))
+        _report(args, scenes, table, names, rates, len(devices))
     return 0
 
 
@@ -165,14 +165,22 @@ def _slowest(records, first_run: bool) -> dict[str, float]:
                    "first frame (JIT)" if first_run else "first frame")
         if key == "build" and first_run:
             key = "build (JIT)"
-        slowest[key] = max(slowest.get(key, 0.0), r["seconds"])
+        # A frame's total is its wall time: with its waits (a rank waiting
+        # for another is not done sooner; the record keeps them apart, and
+        # on P ranks the slowest rank's own seconds were up to a third
+        # short of the frame's elapsed time).
+        wall = r["seconds"] + ((r.get("wait_seconds") or 0.0) if r["phase"] == "total" else 0.0)
+        slowest[key] = max(slowest.get(key, 0.0), wall)
     return slowest
 
 
-def _report(args, scene, table, names, rates, ndevices) -> None:
+def _report(args, scenes, table, names, rates, ndevices) -> None:
+    """The tables; each variant's rates against its own scene (its grid and
+    lights: variant 1's global/copy took variant 0's)."""
     from mpi4py import MPI
     import numpy as np
     import pyopencl
+    scene = scenes[0]
     print(f"ranks: {MPI.COMM_WORLD.size}; pyopencl {pyopencl.VERSION_TEXT}; numpy {np.__version__}; "
           f"MPI: {MPI.Get_library_version().splitlines()[0].strip()}")
     print(f"scene: {scene.path} ({scene.camera.width}x{scene.camera.height}, step "
@@ -203,7 +211,7 @@ def _report(args, scene, table, names, rates, ndevices) -> None:
                 row.append(f"{med[(d, mode, c)]:>19.4f}")
             print(f"{mode:<8}" + "".join(row))
         if rates:
-            _print_rates(rates[d], args.modes, med, d, scene)
+            _print_rates(rates[d], args.modes, med, d, scenes[d])
     if ndevices == 2:
         print("\nratio variant 0 / variant 1 (seconds; below 1: variant 0 is faster)")
         print(f"{'mode':<8}" + "".join(f"{c:>19}" for c in cols))
