@@ -19,7 +19,9 @@ the exact transfer function, `march`) and with the fast options (FAST:
 transfer_function.table = 1024, and shadow.method = "sweep" for `shadow`),
 each image's error stated against `exact`.
 
-Timed: the first frame (a new mapper on the data already in memory; the
+Timed: the first frame (a new mapper on the data already in memory, in a
+window whose GL context is made before the timing, as the miniapp's device
+is opened before its own; the
 miniapp's build, shadow volume, render and composite: its file read and any
 image write excluded) and, for the miniapp, the later frames.  Each image's
 error is against the miniapp's `exact` (RMSE and PSNR of premultiplied RGB
@@ -68,6 +70,17 @@ def vtk_frame(kind, scene, values, origin, spacing):
     import vtk
     from vtk.util import numpy_support
     cam_s, tf = scene.camera, scene.transfer_function
+    # The window and its GL context before the timing, as the miniapp's
+    # device is opened before its own (0.12-0.17 s of an empty window's
+    # first render, here); the volume, mapper, shaders and render after.
+    rw = vtk.vtkRenderWindow()
+    rw.SetOffScreenRendering(1)
+    rw.SetSize(cam_s.width, cam_s.height)
+    rw.SetAlphaBitPlanes(1)
+    blank = vtk.vtkRenderer()
+    rw.AddRenderer(blank)
+    rw.Render()
+    rw.RemoveRenderer(blank)
     t0 = time.perf_counter()
     img = vtk.vtkImageData()
     nz, ny, nx = values.shape
@@ -116,6 +129,9 @@ def vtk_frame(kind, scene, values, origin, spacing):
     light.SetPosition(*scene.lights[0].position)
     light.SetFocalPoint(*cam_s.look_at)
     light.SetConeAngle(180.0)
+    # MODEL.md 5's ambient term is tf_colour * ambient: VTK takes it from
+    # the light's ambient colour, black by default (the images lacked it).
+    light.SetAmbientColor(1.0, 1.0, 1.0)
     ren.AutomaticLightCreationOff()
     ren.AddLight(light)
     cam = ren.GetActiveCamera()
@@ -124,10 +140,6 @@ def vtk_frame(kind, scene, values, origin, spacing):
     cam.SetViewUp(*cam_s.up)
     cam.SetViewAngle(cam_s.fov)
     ren.ResetCameraClippingRange()
-    rw = vtk.vtkRenderWindow()
-    rw.SetOffScreenRendering(1)
-    rw.SetSize(cam_s.width, cam_s.height)
-    rw.SetAlphaBitPlanes(1)
     rw.AddRenderer(ren)
     rw.Render()
     px = vtk.vtkUnsignedCharArray()
@@ -194,8 +206,9 @@ def main(argv=None) -> int:
           f"shadow grid {scene.shadow.resolution}); VTK {vtk.vtkVersion.GetVTKVersion()}; "
           f"first frames, median of {args.runs}, alternating; seconds")
     print("(first run: the miniapp's programs built in it, PoCL's on-disk kernel cache as it "
-          "is; median: of all runs, later ones reuse the built programs; VTK: a new window, "
-          "mapper and shaders every run)")
+          "is; median: of all runs, later ones reuse the built programs; VTK: a new mapper and "
+          "shaders every run, in a window made before the timing; VTK's light with MODEL.md "
+          "5's ambient)")
     print(f"{'renderer':<32}{'first run s':>12}{'median s':>10}{'RMSE vs exact':>15}{'PSNR dB':>9}")
     for name, ts in times.items():
         err = metrics(images[name], exact) if exact is not None else (float("nan"),) * 2
