@@ -218,9 +218,9 @@ def exact_image(scene: Scene, comm=None, cache_dir=None, device: str | None = No
     use_cache = cache_dir is not False
     cdir = Path(cache_dir) if (use_cache and cache_dir is not None) else default_cache_dir()
     # The device the root renders on (--device, else pick_device's choice):
-    # an image made on another device is not this one's exact image.  Every
-    # rank picks it, so a selector that matches nothing fails on each alike.
-    picked = pick_device(device or scene.device)       # as pipeline.plan picks it
+    # an image made on another device is not this one's exact image.  In
+    # agree: a selector that matches nothing is one error, every rank's.
+    picked = pipeline.agree(comm, pick_device, device or scene.device)   # as plan picks it
     key = exact_cache_key(scene, comm.size, f"{describe(picked)} driver {picked.driver_version}")
     npy, meta = cdir / f"{key}.npy", cdir / f"{key}.json"
     shape = (scene.camera.height, scene.camera.width, 4)

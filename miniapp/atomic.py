@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -30,35 +31,28 @@ def check_writable(path: str | Path) -> Path:
 
 def append_text(path: str | Path, text: str) -> None:
     """Append `text` (whole CSV rows) to the file at `path`, under the
-    caller's lock (locked): one write, then fsync.  A study's CSV grows by
-    one run at a time to millions of rows, so rewriting it for every run
-    (atomic_path) cost time and memory in its size (4 s and 533 MB a run at
-    100 k rows).  A last line without its line end, a row cut short by a
-    writer killed in its write, is dropped first (the file cut back to its
-    last line end), so that no reader meets a row of missing fields."""
-    with open(path, "r+b") as f:
-        end = f.seek(0, os.SEEK_END)
-        keep = end
-        while keep > 0:                 # back to the last line end
-            start = max(0, keep - 65536)
-            f.seek(start)
-            chunk = f.read(keep - start)
-            cut = max(chunk.rfind(b"\n"), chunk.rfind(b"\r"))
-            if cut == len(chunk) - 1 and keep == end:
-                break                   # ends with its line end: nothing to drop
-            if cut >= 0:
-                keep = start + cut + 1
-                break
-            keep = start
-        data = text.encode()
-        if keep == 0 and end > 0:       # one line, no line end: the header; end it
-            keep, data = end, b"\r\n" + data
-        if keep != end:
-            f.truncate(keep)
-        f.seek(keep)
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
+    caller's lock (locked), atomically: the old bytes copied as they are
+    (no parsing) and the new rows after them go to a temporary file that
+    replaces it, so a reader sees the file before or after, and a writer
+    killed half way leaves it as it was (an append in place left a run's
+    rows half written, which a done check then counted).  A study's CSV
+    grows to millions of rows: parsing and writing it again for every run
+    cost 3.5 s and 456 MB a run at 100 k rows, the copy 0.05 s.  A last
+    line without its line end is ended first."""
+    path = Path(path)
+    with atomic_path(path) as tmp, open(tmp, "wb") as out:
+        last = b"\n"
+        if path.exists():
+            with open(path, "rb") as old:
+                shutil.copyfileobj(old, out, 1 << 20)
+                if old.tell() > 0:
+                    old.seek(-1, os.SEEK_END)
+                    last = old.read(1)
+        if last not in (b"\n", b"\r"):
+            out.write(b"\r\n")
+        out.write(text.encode())
+        out.flush()
+        os.fsync(out.fileno())
 
 
 @contextmanager

@@ -113,8 +113,8 @@ class InSitu:
             raise MiniappError(f"InSitu.render: values on some ranks but not on rank(s) "
                                f"{_ranks(none)}: hand every rank's block, or none")
         # A refused call keeps the data and scene it had (README): the
-        # state as it was, put back if the load, the change or the build
-        # fails (a refused transfer function or a constant first field
+        # state as it was, put back if the load, the change, the build or
+        # the frame fails (a refused transfer function or a constant first field
         # stayed, and every later call failed with it).
         kept = (copy.copy(state), self._table, self.nonfinite)
         try:
@@ -122,13 +122,13 @@ class InSitu:
                 self._load(timer, handed, values, t0, w0)
             self._commit(table, scene)
             state.prepare(timer)
+            scene = state.scene
+            image, _ = state.frames(timer, [scene.camera], (), time.perf_counter() - t0)
         except MiniappError:
             saved, self._table, self.nonfinite = kept
             state.__dict__.update(saved.__dict__)
             state.shadow_stale = True      # a grid a failed compute may have half written
             raise
-        scene = state.scene
-        image, _ = state.frames(timer, [scene.camera], (), time.perf_counter() - t0)
         timer.memory(state.dev.allocated_bytes - allocated0)
         self.run = run_columns(scene, comm.size, state.decomp, state.cl_device, self.name)
         self.timings = [{**self.run, **r} for rows in comm.allgather(timer.rows()) for r in rows]

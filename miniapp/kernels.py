@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from pyopencl import cltypes as ct
 
+from .errors import MiniappError
+
 VOLUME_T = np.dtype([("dim", ct.int4), ("off", ct.int4), ("own_lo", ct.int4),
                      ("own_hi", ct.int4), ("closed", ct.int4), ("origin", ct.float4),
                      ("inv_spacing", ct.float4)])
@@ -65,10 +67,18 @@ def tf_struct(n_points: int, tf_range, table: np.ndarray | None = None) -> np.nd
     """tf_t: u = (s - smin) / srange (MODEL.md 2; cl/common.h tf_u, by the
     float32 reciprocal and a correction); n the points, or the entries of
     `table` (tf_table's, flattened), and then its transparent start
-    (table_clear).  A width beyond float32 is float32's largest."""
+    (table_clear).  A width outside float32's normal numbers is refused."""
     smin, smax = tf_range
-    srange = (np.float32(min(smax - smin, float(np.finfo(np.float32).max))) if smax > smin
-              else np.float32(0.0))
+    f32 = np.finfo(np.float32)
+    width = smax - smin
+    if width > 0 and not float(f32.tiny) <= width <= float(f32.max):
+        # u is (s - smin) / width in float32 (cl/common.h TF_U): a width
+        # beyond float32's normal numbers has no float32 quotient to give
+        # (wider: s - smin overflows; narrower: 1 / width does).
+        raise MiniappError(f"transfer_function.range [{smin:g}, {smax:g}]: its width {width:g} "
+                           f"is outside float32's normal numbers ({float(f32.tiny):g} to "
+                           f"{float(f32.max):g}); the kernels compute u in float32")
+    srange = np.float32(width) if width > 0 else np.float32(0.0)
     inv = np.float32(1.0) / srange if srange > 0 else np.float32(0.0)
     return pack(TF_T, smin=np.float32(smin), inv_srange=inv, n=n_points,
                 table_clear=table_clear(table) if table is not None else np.float32(-1.0),

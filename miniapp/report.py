@@ -461,6 +461,7 @@ _MD_COLUMNS = {
     "image": ("image", lambda r: f"{r['width']}x{r['height']}"),
     "device": ("device", lambda r: r["device"]),
     "method": ("composite", lambda r: _method(r)),
+    "frames": ("frames", lambda r: str(r["frames"])),      # runs of another frame count
 }
 
 
@@ -482,7 +483,8 @@ def summary_markdown(rows: Sequence[dict], title: str | None = None) -> str:
                  "(median / max over ranks); the paper's N = 2(LW+WH+HL) values per rank "
                  "are 4N bytes (and 16N with the 3N vertex positions the paper's allreduce sends).")
     lines.append("")
-    more = _varying(rows, ("dims", "blocks", "traversal", "shading", "image", "device", "method"))
+    more = _varying(rows, ("dims", "blocks", "traversal", "shading", "image", "device", "method",
+                           "frames"))
     head = ("| dataset | res | ranks | exchange | " + "".join(f"{h} | " for h, _ in more)
             + "runs | local | exchange | global | shadow "
             "| render | composite | frame 0 total | render+composite | sent (median / max) | paper 4N |")
@@ -503,7 +505,7 @@ def summary_markdown(rows: Sequence[dict], title: str | None = None) -> str:
               "elapsed with waits (slowest), bytes sent + received and messages sent per rank "
               "(median / max over ranks).", ""]
     more = _varying(rows, ("dataset", "dims", "blocks", "exchange", "traversal", "shading",
-                           "device"))
+                           "device", "frames"))
     head = ("| " + "".join(f"{h} | " for h, _ in more) + "ranks | image | res | method "
             "| composite median / max | elapsed max "
             "| bytes (median / max) | messages (median / max) |")

@@ -415,10 +415,19 @@ def done_configs(out, sw: Sweep | None = None) -> set[str]:
     return set(seen)
 
 
+def _mentions(path: Path, text: str) -> bool:
+    """Whether the file's bytes hold `text` anywhere (a memory map's find:
+    no parse and no copy of a study's CSV for a configuration it lacks)."""
+    import mmap
+    with open(path, "rb") as f:
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+            return m.find(text.encode()) >= 0
+
+
 def append_rows(out, rows: list[dict], columns_first=(), unless_config: str | None = None) -> int:
-    """Append rows to the sweep CSV under its lock: in place where its header
-    has every column (atomic.append_text), else rewritten atomically with the
-    header widened (old rows get the new columns empty), so a renderer that
+    """Append rows to the sweep CSV under its lock, atomically: after its old
+    bytes where its header has every column (atomic.append_text), else
+    rewritten with the header widened (old rows get the new columns empty), so a renderer that
     adds columns later is taken as it is.
     With `unless_config`, nothing is appended when the CSV holds that
     configuration already, checked under the lock (a second copy of a job
@@ -429,13 +438,15 @@ def append_rows(out, rows: list[dict], columns_first=(), unless_config: str | No
             with open(out, newline="") as f:
                 r = csv.reader(f)
                 header = next(r, [])
-                if unless_config is not None and "config" in header:
+                if unless_config is not None and "config" in header \
+                        and _mentions(out, unless_config):   # then parse to be sure
                     ci = header.index("config")
                     if any(len(row) > ci and row[ci] == unless_config for row in r):
                         return 0
             if all(k in header for row in rows for k in row):
-                # Every column there: the rows appended in place, not the
-                # CSV rewritten (4 s and 533 MB a run at 100 k rows).
+                # Every column there: the old bytes copied and the rows
+                # after them (atomic.append_text), not the CSV parsed and
+                # written again (4 s and 533 MB a run at 100 k rows).
                 buf = io.StringIO(newline="")
                 csv.DictWriter(buf, fieldnames=header, restval="",
                                lineterminator="\n").writerows(rows)

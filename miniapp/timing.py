@@ -246,9 +246,9 @@ def check_csv(path: str | Path) -> Path:
 def append_csv(path: str | Path, run: dict, rows: list[dict]) -> None:
     """Append rows (with the run's parameters) to a CSV under an exclusive
     lock (atomic.locked), so runs appending to one CSV at once (a study's
-    batch jobs) each keep their rows: in place where the header has every
-    column (atomic.append_text), else by a rewrite to a temporary file that
-    replaces it.
+    batch jobs) each keep their rows, atomically (a temporary file that
+    replaces it): the old bytes copied and the rows after them where the
+    header has every column (atomic.append_text), else the file rewritten.
 
     Where the existing header lacks some of the new columns, the file is
     rewritten with the union of the columns (the old ones in their order, the
@@ -263,8 +263,8 @@ def _append_csv(path: Path, run: dict, rows: list[dict]) -> None:
     new = _new_columns(run, rows)
     header = _csv_header(path)                    # as read, under the lock
     if header is not None and all(c in header for c in new):
-        # The usual case, every column there: the rows appended in place
-        # (atomic.append_text), not the file rewritten.
+        # The usual case, every column there: the old bytes copied and the
+        # rows after them (atomic.append_text), not the file parsed again.
         buf = io.StringIO(newline="")
         w = csv.DictWriter(buf, fieldnames=header, restval="")
         for r in rows:

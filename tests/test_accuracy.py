@@ -447,3 +447,19 @@ def test_old_accuracy_csvs_read_with_the_later_columns_default(tmp_path):
             assert (got["shadow_method"], got["sweep_span"], got["sweep_step"]) == ("sweep", 3, 3.0)
         else:
             assert (got["shadow_method"], got["sweep_span"], got["sweep_step"]) == ("", "", "")
+
+
+@pytest.mark.mpi
+def test_a_device_no_rank_has_is_one_line_under_mpi(study, tmp_path):
+    """--device matching nothing, under mpiexec: every rank has the error,
+    so it is the root's one line and exit 1 (the exact cache key's device
+    pick ran outside agree, and each rank aborted the job with its own)."""
+    d = study[0]
+    p = subprocess.run([str(BIN / "mpiexec"), "-n", "2", str(BIN / "miniapp-accuracy"),
+                        str(d / "small.toml"), "--resolutions", "4", "--light-steps", "1",
+                        "--repeat", "1", "--no-cache", "--no-context", "--device", "nosuchdevice",
+                        "--out-dir", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=240)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 1 and len(lines) == 1, p.stderr
+    assert lines[0].startswith("miniapp-accuracy: error: ") and "nosuchdevice" in lines[0]

@@ -440,3 +440,32 @@ def test_a_failed_or_refused_call_is_every_ranks_and_keeps_the_state(tmp_path):
     assert r["table after"] == 0
     (r0, s0, w0), (r1, s1, w1) = sorted(r["load"])
     assert s1 >= 0.45 and w0 >= 0.4 and s0 < 0.3, r["load"]
+
+
+def test_a_call_whose_frame_fails_keeps_the_scene(monkeypatch):
+    """A camera change whose render fails on the device (a stand-in that
+    raises pyopencl's MemoryError above 32 pixels wide): the call is one
+    MiniappError and the scene keeps its camera, so the next call renders
+    the first image to the bit (the change used to stay, and every later
+    call failed with it)."""
+    import pyopencl as cl
+    from mpi4py import MPI
+    import miniapp
+    from miniapp.errors import MiniappError
+    from miniapp.render import Renderer
+    viz = miniapp.InSitu(MPI.COMM_WORLD, _small_table())
+    with h5py.File(ROOT / "inputs" / "perlin-64.h5", "r") as f:
+        values = f["/data"][...]
+    first = viz.render(values)
+    real = Renderer.render
+
+    def small_only(self, cam=None):
+        if cam is not None and cam.width > 40:
+            raise cl.MemoryError("clEnqueueNDRangeKernel failed: MEM_OBJECT_ALLOCATION_FAILURE")
+        return real(self, cam)
+
+    monkeypatch.setattr(Renderer, "render", small_only)
+    with pytest.raises(MiniappError, match="MemoryError"):
+        viz.render(camera={"width": 64})
+    assert viz.scene.camera.width == 40
+    assert _bits_equal(viz.render(), first)

@@ -674,3 +674,17 @@ def test_auto_range_leaves_infinities_out_as_the_model_does():
     assert want[..., 3].max() > 0.3 and viz.nonfinite == 2
     m = ref.metrics(img, want)
     assert m["psnr"] >= PSNR_MIN and np.abs(img - want).max() <= MAX_ABS, m
+
+
+@pytest.mark.parametrize("srange", [(-3e38, 3e38), (0.0, 1e-39)], ids=["too-wide", "too-narrow"])
+def test_a_range_outside_float32s_normal_widths_is_refused(srange):
+    """u = (s - smin) / (smax - smin) in float32 has no quotient to give for
+    a width beyond 3.4e38 (s - smin overflows: the clamp made s = 0 of
+    [-3e38, 3e38] u = 0.88, not 0.5) or below 1.2e-38 (1 / width overflows:
+    the other devices' fma form gave NaN): refused with the range."""
+    from miniapp.errors import MiniappError
+    from miniapp.kernels import tf_struct
+    with pytest.raises(MiniappError, match="transfer_function.range .*float32's normal"):
+        tf_struct(2, srange)
+    t = tf_struct(2, (-1e38, 1e38))                   # the widest a float32 holds: taken
+    assert t["srange"] == np.float32(2e38) and t["inv_srange"] > 0

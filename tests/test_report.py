@@ -120,6 +120,13 @@ def test_runs_of_another_frame_count_are_another_row(tmp_path):
         append_csv(path, run_params(8, 1, "allreduce"), run_rows(1, k, 8, frames))
     rows = R.summarize(R.load_timings([path]))
     assert sorted((r["frames"], r["runs"]) for r in rows) == [(2, 1), (4, 2)]
+    md = R.summary_markdown(rows)              # and summary.md tells the two rows apart
+    lines = md.splitlines()
+    table = [ln for ln in lines if ln.startswith("| synth.h5")]
+    assert len(table) == 2 and table[0] != table[1] and "| frames |" in md, md
+    composite = [ln for ln in lines[lines.index(next(x for x in lines if "| method |" in x)):]
+                 if ln.startswith("| ") and "---" not in ln][1:]
+    assert [ln.split(" | ")[0] for ln in composite] == ["| 2", "| 4"], md
 
 
 @pytest.mark.parametrize("res,P,x", CONFIGS)
@@ -309,37 +316,44 @@ def test_concurrent_appends_keep_every_row(tmp_path):
     assert not list(tmp_path.glob(".*.tmp"))
 
 
-def test_appends_go_in_place_and_a_new_column_rewrites(tmp_path):
-    """A run whose columns the CSV has is appended in place (the same file,
-    its bytes before untouched: a study's CSV is not rewritten for every run
-    it grows by); one with a new column rewrites it with the header widened;
-    a last line without its line end (a row cut short by a writer killed
-    mid-write) is dropped before the new rows, which read back whole."""
+def test_appends_keep_the_old_bytes_and_are_all_or_nothing(tmp_path, monkeypatch):
+    """A run whose columns the CSV has is added after the old bytes as they
+    are (no parse and rewrite of a study's millions of rows); one with a new
+    column rewrites it with the header widened; an append that fails half
+    way (a writer killed) leaves the file as it was and no temporary file,
+    so no reader or done check sees half a run."""
+    from miniapp import atomic
     path = tmp_path / "t.csv"
     params = run_params(8, 1, "allreduce")
+    n = len(run_rows(1, 0, 8))
     append_csv(path, params, run_rows(1, 0, 8))
-    before, ino = path.read_bytes(), path.stat().st_ino
+    before = path.read_bytes()
     append_csv(path, params, run_rows(1, 1, 8))
-    assert path.stat().st_ino == ino and path.read_bytes().startswith(before)
+    assert path.read_bytes().startswith(before)
     header, rows = _header_and_rows(path)
-    assert len(rows) == 2 * len(run_rows(1, 0, 8))
+    assert len(rows) == 2 * n
     append_csv(path, {**params, "site_note": "x"}, run_rows(1, 2, 8))     # a new column
     header, rows = _header_and_rows(path)
-    assert header[-1] == "site_note" and path.stat().st_ino != ino
-    assert [r["site_note"] for r in rows].count("x") == len(run_rows(1, 2, 8))
-    with open(path, "ab") as f:                                        # cut mid-row
-        f.write(b"0,0,load")
-    n = len(rows)
-    append_csv(path, {**params, "site_note": "y"}, run_rows(1, 0, 8))
-    header, rows = _header_and_rows(path)
-    assert len(rows) == n + len(run_rows(1, 0, 8))
-    assert all(None not in r.values() for r in rows)
-    bare = tmp_path / "bare.csv"                # a header alone, no line end: kept
+    assert header[-1] == "site_note" and [r["site_note"] for r in rows].count("x") == n
+    whole = path.read_bytes()
+    real = atomic.shutil.copyfileobj
+
+    def dies(src, dst, length=0):
+        real(src, dst, length)
+        dst.write(b"0,0,lo")
+        raise KeyboardInterrupt("killed")
+
+    monkeypatch.setattr(atomic.shutil, "copyfileobj", dies)
+    with pytest.raises(KeyboardInterrupt):
+        append_csv(path, {**params, "site_note": "y"}, run_rows(1, 0, 8))
+    assert path.read_bytes() == whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.csv", "t.csv.lock"]
+    monkeypatch.undo()
+    bare = tmp_path / "bare.csv"                # a header alone, no line end: ended
     bare.write_text(",".join(header))
     append_csv(bare, {**params, "site_note": "z"}, run_rows(1, 0, 8))
     assert _header_and_rows(bare)[0] == header
-    assert len(_header_and_rows(bare)[1]) == len(run_rows(1, 0, 8))
-    assert [r["site_note"] for r in rows[-len(run_rows(1, 0, 8)):]] == ["y"] * len(run_rows(1, 0, 8))
+    assert len(_header_and_rows(bare)[1]) == n
 
 
 def test_phase_books_collective_waits_apart(monkeypatch):

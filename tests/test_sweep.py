@@ -609,6 +609,10 @@ def test_is_done_errors_have_their_own_exit_status_and_stop_the_job(tmp_path, ca
     assert DS.main(base + ["--is-done", key, "-o", str(tmp_path / "none.csv")]) == 1
     assert DS.main(base + ["--is-done", key, "-o", str(timings_only)]) == 2      # error, not "no"
     assert "not a sweep CSV" in capsys.readouterr().err
+    binary = tmp_path / "binary.csv"                     # not text: an error too, no traceback
+    binary.write_bytes(b"config,\xff\xfe\x00\n")
+    assert DS.main(base + ["--is-done", key, "-o", str(binary)]) == 2
+    assert "UnicodeDecodeError" in capsys.readouterr().err
     with pytest.raises(S.SweepError, match="not a sweep CSV"):       # --emit checks --csv first
         S.emit(sw, "slurm", tmp_path / "jobs", csv_out=timings_only)
     with pytest.raises(S.SweepError, match="does not exist"):

@@ -15,6 +15,7 @@ Thin: the work is in miniapp.sweep, miniapp.datasets and miniapp.model.
 from __future__ import annotations
 
 import argparse
+import csv
 import sys
 
 PROG = "miniapp-sweep"
@@ -198,6 +199,14 @@ def main(argv=None) -> int:
     except OSError as e:
         print(f"{PROG}: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
         return IS_DONE_ERROR if args.is_done else 1
+    except (ValueError, csv.Error) as e:
+        # A CSV that is not text, or a field past the csv module's limit:
+        # for --is-done an error (the job stops), not "not done" (it used to
+        # render, and then fail to collect, with a traceback).
+        if not args.is_done:
+            raise
+        print(f"{PROG}: error: {args.output}: {type(e).__name__}: {e}", file=sys.stderr)
+        return IS_DONE_ERROR
 
 
 if __name__ == "__main__":
