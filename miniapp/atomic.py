@@ -37,8 +37,8 @@ def append_text(path: str | Path, text: str) -> None:
     killed half way leaves it as it was (an append in place left a run's
     rows half written, which a done check then counted).  A study's CSV
     grows to millions of rows: parsing and writing it again for every run
-    cost 3.5 s and 456 MB a run at 100 k rows, the copy 0.05 s.  A last
-    line without its line end is ended first."""
+    cost 3.5 s and 456 MB a run at 100 k rows (40 MB), the copy and its
+    fsync 0.09-0.15 s.  A last line without its line end is ended first."""
     path = Path(path)
     with atomic_path(path) as tmp, open(tmp, "wb") as out:
         last = b"\n"
