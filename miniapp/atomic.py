@@ -58,15 +58,32 @@ def append_text(path: str | Path, text: str) -> None:
 @contextmanager
 def atomic_path(path: str | Path, suffix: str = ".tmp"):
     """Yield a temporary path beside `path`; on success it replaces `path`
-    (mode 0666 & ~umask, not mkstemp's 0600), on any failure it is removed."""
+    (a symbolic link's target, not the link), on any failure it is removed.
+    The new file takes the old one's mode and, where this process may give
+    it, its owner and group (a study's CSV shared by a group stays
+    readable to it); a new path takes mode 0666 & ~umask, not mkstemp's
+    0600."""
     path = Path(path)
+    if path.is_symlink():
+        path = path.resolve()
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
         yield tmp
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
+        try:
+            st = os.stat(path)
+        except FileNotFoundError:
+            st = None
+        if st is None:
+            mask = os.umask(0)
+            os.umask(mask)
+            os.chmod(tmp, 0o666 & ~mask)
+        else:
+            os.chmod(tmp, st.st_mode & 0o7777)
+            try:
+                os.chown(tmp, st.st_uid, st.st_gid)
+            except OSError:                 # not ours to give: this user's file
+                pass
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -88,7 +105,12 @@ def locked(path: str | Path):
     """An exclusive lock for updating `path`: flock on `path`.lock beside it
     (kept, not removed: a lock file removed while another process waits on
     it would let a third lock a new one).  The target itself cannot be the
-    lock, since the update replaces it with a new file."""
+    lock, since the update replaces it with a new file.  A symbolic link's
+    target is locked, so writers through the link and through the target
+    share one lock."""
+    path = Path(path)
+    if path.is_symlink():
+        path = path.resolve()
     with open(str(path) + ".lock", "a") as lk:
         fcntl.flock(lk, fcntl.LOCK_EX)
         try:

@@ -419,9 +419,10 @@ def _mentions(path: Path, text: str) -> bool:
     """Whether the file's bytes hold `text` anywhere (a memory map's find:
     no parse and no copy of a study's CSV for a configuration it lacks)."""
     import mmap
+    forms = {text.encode(), text.replace('"', '""').encode()}   # as the csv writer quotes it
     with open(path, "rb") as f:
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
-            return m.find(text.encode()) >= 0
+            return any(m.find(b) >= 0 for b in forms)
 
 
 def append_rows(out, rows: list[dict], columns_first=(), unless_config: str | None = None) -> int:

@@ -559,3 +559,23 @@ def test_summary_md_rows_that_differ_only_in_an_unshown_column_are_told_apart(tm
     assert all(line.count("|") == head.count("|") for line in body)
     R.write_summary_csv(rows, tmp_path / "s.csv")
     assert list(R.read_summary_csv(tmp_path / "s.csv")[0]) == list(R.SUMMARY_COLUMNS)
+
+
+def test_an_append_keeps_a_links_target_and_the_files_mode(tmp_path):
+    """Appending through a symbolic link writes its target (the link stays a
+    link; a rename used to put a plain file in its place, and the target
+    stopped getting rows), and the CSV keeps its mode (a group-shared 0640
+    file became 0644, or 0600 under umask 077)."""
+    import os
+    params = run_params(8, 1, "allreduce")
+    n = len(run_rows(1, 0, 8))
+    (tmp_path / "shared").mkdir()
+    target = tmp_path / "shared" / "study.csv"
+    append_csv(target, params, run_rows(1, 0, 8))
+    os.chmod(target, 0o640)
+    link = tmp_path / "link.csv"
+    link.symlink_to(target)
+    append_csv(link, params, run_rows(1, 1, 8))
+    assert link.is_symlink() and len(_header_and_rows(target)[1]) == 2 * n
+    assert (target.stat().st_mode & 0o777) == 0o640
+    assert not list((tmp_path / "shared").glob(".*.tmp"))

@@ -684,3 +684,16 @@ def test_each_scheduler_log_is_one_per_job_id(tmp_path):
         assert len(head) == 1 and want in head[0], (sched, head)
         if sched == "pbs":
             assert head[0] == f"#PBS -o {tmp_path / sched / 'logs'}/"
+
+
+def test_append_rows_finds_a_held_key_that_the_csv_quotes(tmp_path):
+    """unless_config looks for the key in the CSV's bytes before it parses
+    them: a key with a double quote is written doubled ("my""set"), and was
+    missed, so the configuration was appended twice."""
+    out = tmp_path / "s.csv"
+    key = 'my"set.P1.R8.rep1'
+    row = {"config": key, "rank": 0, "seconds": 1.0}
+    assert S.append_rows(out, [row], unless_config=key) == 1
+    assert '"my""set' in out.read_text()
+    assert S.append_rows(out, [row], unless_config=key) == 0
+    assert S.append_rows(out, [{**row, "config": "other.P1"}], unless_config="other.P1") == 1
