@@ -38,8 +38,15 @@ def append_text(path: str | Path, text: str) -> None:
     rows half written, which a done check then counted).  A study's CSV
     grows to millions of rows: parsing and writing it again for every run
     cost 3.5 s and 456 MB a run at 100 k rows (40 MB), the copy and its
-    fsync 0.09-0.15 s.  A last line without its line end is ended first."""
+    fsync 0.09-0.15 s.  A last line without its line end is ended first;
+    the copies of killed writers before it are removed."""
     path = Path(path)
+    if path.is_symlink():
+        path = path.resolve()
+    # A temporary copy left by a writer killed before its rename: under the
+    # lock no live writer has one, so it is garbage of the CSV's size.
+    for stale in path.parent.glob(f".{path.name}.*.tmp"):
+        stale.unlink(missing_ok=True)
     with atomic_path(path) as tmp, open(tmp, "wb") as out:
         last = b"\n"
         if path.exists():

@@ -349,6 +349,10 @@ def test_appends_keep_the_old_bytes_and_are_all_or_nothing(tmp_path, monkeypatch
     assert path.read_bytes() == whole
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.csv", "t.csv.lock"]
     monkeypatch.undo()
+    stale = tmp_path / ".t.csv.abc123.tmp"      # a killed writer's copy (SIGKILL: no cleanup)
+    stale.write_bytes(whole)
+    append_csv(path, {**params, "site_note": "y"}, run_rows(1, 0, 8))
+    assert not stale.exists() and len(_header_and_rows(path)[1]) == 4 * n
     bare = tmp_path / "bare.csv"                # a header alone, no line end: ended
     bare.write_text(",".join(header))
     append_csv(bare, {**params, "site_note": "z"}, run_rows(1, 0, 8))
