@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Callable
 
 from . import datasets as ds
-from .atomic import append_text, check_writable, locked
+from .atomic import append_text, atomic_write, check_writable, locked
 from .errors import MiniappError
 
 SCHEDULERS = ("slurm", "lsf", "pbs", "flux")
@@ -468,9 +468,8 @@ def append_rows(out, rows: list[dict], columns_first=(), unless_config: str | No
         w.writeheader()
         w.writerows(old_rows)
         w.writerows(rows)
-        tmp = out.with_name(out.name + f".tmp{os.getpid()}")
-        tmp.write_text(buf.getvalue())
-        os.replace(tmp, out)
+        data = buf.getvalue().encode()
+        atomic_write(out, lambda f: f.write(data))     # as append_text: a link's target, its mode
     return len(rows)
 
 
