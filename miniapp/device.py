@@ -1,8 +1,9 @@
 """OpenCL devices, contexts and programs (built once per context, kernels kept).
 
 Device choice, first match wins: an explicit selection (``--device`` or the
-scene's ``[device] select``), then ``PYOPENCL_CTX``, then the embedded
-default, a PoCL CPU device, then any CPU, then the first device.  A
+scene's ``[device] select``), then ``PYOPENCL_CTX``, then a GPU, then the
+embedded default, a PoCL CPU device (of several, the first that compiles:
+compile_error), then any CPU, then the first device.  A
 selection is ``P:D`` (platform and device indices, as PYOPENCL_CTX), ``P``,
 or a case-insensitive substring of the platform or device name.
 """
@@ -70,7 +71,48 @@ def pick_device(select: str | None = None, node_rank: int = 0) -> cl.Device:
     pocl = [d for _, d in devs if "portable computing language" in d.platform.name.lower()
             and d.type & cl.device_type.CPU]
     cpus = pocl or [d for _, d in devs if d.type & cl.device_type.CPU]
-    return (cpus or [devs[0][1]])[0]
+    candidates = cpus or [devs[0][1]]
+    if len(candidates) > 1:
+        # Two PoCLs (the wheel's and a distribution's): the first that
+        # compiles.  The wheel's LLVM 14 builds nothing on CPUs newer than it
+        # knows (compile_error); with none that compiles, the first, whose
+        # build error says so.
+        for d in candidates:
+            if compile_error(d) is None:
+                return d
+    return candidates[0]
+
+
+PROBE_SOURCE = "__kernel void probe(__global float *a) { a[get_global_id(0)] = 1.0f; }"
+_compile_errors: dict = {}
+
+
+def compile_error(dev: cl.Device) -> str | None:
+    """None where `dev` builds a kernel, else the error (once per device
+    and process).  A PoCL whose LLVM does not know the host CPU builds
+    nothing: the PoCL wheel's LLVM 14 on an AMD Zen 5 says "unknown
+    target CPU 'generic'" (README, "Two commands")."""
+    key = (dev.platform.name, dev.platform.version, dev.name, dev.driver_version)
+    if key not in _compile_errors:
+        try:
+            cl.Program(cl.Context([dev]), PROBE_SOURCE).build()
+            _compile_errors[key] = None
+        except cl.Error as e:
+            _compile_errors[key] = with_remedy(str(e))
+    return _compile_errors[key]
+
+
+UNKNOWN_CPU_REMEDY = (
+    " (this PoCL's LLVM does not know the host CPU: the PoCL wheel's LLVM 14 predates "
+    "AMD Zen 5 and other newer CPUs; install a PoCL built with a newer LLVM, such as "
+    "Debian's: apt-get install pocl-opencl-icd, and the miniapp picks the PoCL that "
+    "compiles; README, \"Two commands\")")
+
+
+def with_remedy(message: str) -> str:
+    """A build error's message, with what to do where it is PoCL's
+    unknown target CPU."""
+    return message + (UNKNOWN_CPU_REMEDY if "unknown target CPU" in message else "")
 
 
 @dataclass
@@ -172,9 +214,9 @@ class Device:
         """buffer(array) for a kernel's __constant argument (the transfer
         function's points or tables, the lights).  OpenCL caps each such
         argument at CL_DEVICE_MAX_CONSTANT_BUFFER_SIZE, 64 KiB on many GPUs
-        (4096 table entries), 512 KiB on PoCL; a larger one fails at the
-        launch (or, on PoCL, passes unchecked), so it is refused here, with
-        `what` it holds."""
+        (4096 table entries), 512 KiB to 1 MiB on PoCL (by the machine's
+        memory); a larger one fails at the launch (or, on PoCL, passes
+        unchecked), so it is refused here, with `what` it holds."""
         nbytes = np.asarray(array).nbytes
         if nbytes > self.max_constant_bytes:
             raise DeviceError(
@@ -270,7 +312,8 @@ def _build_source(context, text: str, options: list, source: str, name: str) -> 
             return cl.Program(context, text).build(options=options)
         except cl.RuntimeError as e:
             if attempt == BUILD_TRIES - 1:
-                raise DeviceError(f"building cl/{source} failed on {name}: {e}") from None
+                raise DeviceError(f"building cl/{source} failed on {name}: "
+                                  f"{with_remedy(str(e))}") from None
             time.sleep(0.2 * (attempt + 1))
     raise AssertionError("unreachable")
 

@@ -39,6 +39,71 @@ def test_a_real_compile_error_is_raised_after_the_last_try(device, monkeypatch):
                  [], "bad.cl", device.name)
 
 
+UNKNOWN_CPU = ("clBuildProgram failed: BUILD_PROGRAM_FAILURE\n\nBuild on <device>:\n\n"
+               "error: unknown target CPU 'generic'")
+
+
+def _fake_cpu(platform: str, name: str):
+    from types import SimpleNamespace
+    return SimpleNamespace(type=cl.device_type.CPU, name=name,
+                           platform=SimpleNamespace(name=platform))
+
+
+def test_of_two_pocls_the_default_is_the_first_that_compiles(monkeypatch):
+    """The PoCL wheel's LLVM 14 compiles nothing on a CPU newer than it
+    knows (an AMD Zen 5 here); with a distribution's PoCL beside it, the
+    default is the one that compiles.  One PoCL alone is taken unprobed."""
+    wheel = _fake_cpu("Portable Computing Language", "pthread-AMD EPYC")
+    debian = _fake_cpu("Portable Computing Language", "pthread-skylake-avx512-AMD EPYC")
+    probed = []
+
+    def compile_error(d):
+        probed.append(d.name)
+        return UNKNOWN_CPU if d is wheel else None
+
+    monkeypatch.setattr(D, "compile_error", compile_error)
+    monkeypatch.delenv("PYOPENCL_CTX", raising=False)
+    monkeypatch.setattr(D, "list_devices", lambda: [("0:0", wheel), ("1:0", debian)])
+    assert D.pick_device() is debian and probed == [wheel.name, debian.name]
+    monkeypatch.setattr(D, "list_devices", lambda: [("0:0", debian), ("1:0", wheel)])
+    probed.clear()
+    assert D.pick_device() is debian and probed == [debian.name]
+    monkeypatch.setattr(D, "list_devices", lambda: [("0:0", wheel)])
+    probed.clear()
+    assert D.pick_device() is wheel and probed == []
+    # none compiles: the first, whose build then says why
+    monkeypatch.setattr(D, "compile_error", lambda d: UNKNOWN_CPU)
+    monkeypatch.setattr(D, "list_devices", lambda: [("0:0", wheel), ("1:0", debian)])
+    assert D.pick_device() is wheel
+
+
+def test_compile_error_is_none_where_the_device_compiles_and_says_why_elsewhere(device,
+                                                                               monkeypatch):
+    monkeypatch.setattr(D, "_compile_errors", {})
+    assert D.compile_error(device.device) is None
+    monkeypatch.setattr(D, "_compile_errors", {})
+
+    def unknown_cpu(self, *a, **kw):
+        raise cl.RuntimeError(UNKNOWN_CPU)
+
+    monkeypatch.setattr(cl.Program, "build", unknown_cpu)
+    err = D.compile_error(device.device)
+    assert "unknown target CPU 'generic'" in err and "apt-get install pocl-opencl-icd" in err
+
+
+def test_a_build_on_a_cpu_pocls_llvm_does_not_know_says_what_to_do(device, monkeypatch):
+    def unknown_cpu(self, *a, **kw):
+        raise cl.RuntimeError(UNKNOWN_CPU)
+
+    monkeypatch.setattr(cl.Program, "build", unknown_cpu)
+    monkeypatch.setattr(time, "sleep", lambda s: None)
+    with pytest.raises(DeviceError) as e:
+        D._build(device.context, TINY, [], "t.cl", device.name)
+    msg = str(e.value)
+    assert msg.startswith("building cl/t.cl failed on ") and "unknown target CPU" in msg
+    assert "newer LLVM" in msg and "apt-get install pocl-opencl-icd" in msg
+
+
 INPUTS = Path(__file__).resolve().parents[1] / "inputs"
 
 TINY = "__kernel void f(__global int *x) { x[0] = 7; }"

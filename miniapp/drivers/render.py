@@ -118,10 +118,11 @@ def main(argv=None) -> int:
 
     from miniapp.errors import MiniappError
     if args.list_devices:
-        from miniapp.device import describe, list_devices
+        from miniapp.device import compile_error, describe, list_devices
         if root:
             for key, dev in list_devices():
-                print(f"{key}  {describe(dev)}")
+                compiles = "" if compile_error(dev) is None else "  (compiles nothing here)"
+                print(f"{key}  {describe(dev)}{compiles}")
         return 0
     if args.scene is None:
         return fail("a scene file is required")
