@@ -13,6 +13,7 @@ import miniapp
 import miniapp.insitu as ins
 from miniapp.errors import MiniappError
 from miniapp.scene import read_table
+from miniapp.shadow import ShadowVolume
 
 comm = MPI.COMM_WORLD
 me = comm.rank
@@ -55,8 +56,24 @@ if me == 1:
 attempt("device")
 viz._state.renderer.render = real
 same_as_first("after device")
+# a device error in rank 1's read of its grids for the face exchange, in
+# a light change with shadows (rank 0 used to wait in the exchange forever)
+viz.change(render={"shading": "shadow"})
+shadowed = viz.render()
+real_read = ShadowVolume.read
+if me == 1:
+    def boom_read(*a, **k):
+        raise cl.RuntimeError("clEnqueueReadBuffer failed: OUT_OF_RESOURCES (injected)")
+    ShadowVolume.read = boom_read
+attempt("exchange", light={"position": [-12.0, 30.0, 5.0]})
+ShadowVolume.read = real_read
+again = viz.render()
+out["after exchange"] = bool(me != 0 or np.array_equal(again, shadowed))
+viz.change(render={"shading": "none"})
 # a change the build refuses: kept out of the scene
-attempt("table", transfer_function={"table": 1 << 16})
+# (4 x the entries of float4 the device's __constant buffer holds: its size
+# is the device's, 512 KiB to 1 MiB on PoCL by its memory)
+attempt("table", transfer_function={"table": viz._state.dev.max_constant_bytes // 4})
 out["table after"] = viz.scene.transfer_function.table
 same_as_first("after table")
 # new values the build refuses (a constant field with range "auto"): the old kept

@@ -415,8 +415,10 @@ def test_scene_file_with_a_light_list(tmp_path):
 def test_a_failed_or_refused_call_is_every_ranks_and_keeps_the_state(tmp_path):
     """On 2 ranks (tests/insitu_faults_job.py):
     - values numpy cannot shape on rank 1 only, and a device error in rank
-      1's render: one MiniappError on every rank (rank 0 used to wait in an
-      allgather, or in the composite, forever);
+      1's render, or in its read of the shadow grids for the face exchange:
+      one MiniappError on every rank (rank 0 used to wait in an allgather,
+      in the composite, or in the exchange, forever); the shadow volume
+      after the failed light change is the one before it;
     - a change the build refuses (a table too large for __constant memory),
       and new values it refuses (a constant field with range "auto"): the
       call fails, and the data and scene stay as they were (README): the
@@ -434,7 +436,7 @@ def test_a_failed_or_refused_call_is_every_ranks_and_keeps_the_state(tmp_path):
     p = mpirun(2, [sys.executable, HERE / "insitu_faults_job.py", scene, out], timeout=180)
     assert p.returncode == 0, p.stderr + p.stdout
     r = json.loads(out.read_text())
-    for case in ("ragged", "device", "table", "constant"):
+    for case in ("ragged", "device", "exchange", "table", "constant"):
         assert r[case] == ["AgreedError", "AgreedError"], (case, r[case])
         assert r[f"after {case}"], case
     assert r["table after"] == 0

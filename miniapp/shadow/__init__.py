@@ -50,7 +50,8 @@ class ShadowVolume:
 
     def compute(self, timer, guard: bool = False) -> None:
         """Local, face exchange, global: the grid then holds T (MODEL.md 6).
-        `guard`: the local and global phases in pipeline.agree (InSitu)."""
+        `guard`: the local phase, the grids' read for the exchange and the
+        global phase in pipeline.agree (InSitu)."""
         from ..collective import agree
 
         def local():
@@ -71,7 +72,10 @@ class ShadowVolume:
             timer.add("shadow.global", 0.0)
             return
         s = self.scene.shadow
-        ex = face_exchange(self.comm, self.decomp, self.read(), s.resolution,
+        # The grids' read in agree too: a device error in one rank's read
+        # left the others in the exchange's collectives forever.
+        local_grids = agree(self.comm, self.read) if guard else self.read()
+        ex = face_exchange(self.comm, self.decomp, local_grids, s.resolution,
                            self.scene.lights, s.exchange)
         timer.add("shadow.exchange", ex.seconds, wait_seconds=ex.wait_seconds,
                   bytes_sent=ex.bytes_sent, bytes_recv=ex.bytes_recv)
