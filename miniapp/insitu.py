@@ -30,7 +30,7 @@ import numpy as np
 from .decomposition import Decomposition, from_extents
 from .errors import MiniappError, SceneError
 from .pipeline import RenderState, agree, rank_device, run_columns
-from .scene import Scene, read_table, scene_from_table
+from .scene import Scene, TransferFunction, read_table, scene_from_table
 from .timing import PhaseTimer, waited, waiting
 from .volume.ghosts import check_owned, exchange_ghosts
 
@@ -51,7 +51,10 @@ class InSitu:
     same on every rank."""
 
     def __init__(self, comm, scene, *, device: str | None = None, name: str = "in situ"):
-        self.comm, self.name = comm, name
+        # A communicator of its own: the ghost planes' and the composite's
+        # messages never match the simulation's own (same ranks, same tags).
+        self.comm, self.name = comm.Dup(), name
+        comm = self.comm
         if isinstance(scene, dict):
             self._path, table = DICT_SCENE, copy.deepcopy(scene)
         else:
@@ -59,12 +62,28 @@ class InSitu:
             table = agree(comm, read_table, self._path)
         self._table = table
         scene = agree(comm, scene_from_table, self._table, self._path, volume=False)
+        if len(set(comm.allgather(scene.content_hash()))) > 1:
+            raise MiniappError("InSitu: the scene differs between ranks; hand every rank "
+                               "the same scene")
         cl_device = rank_device(comm, device or scene.device)
         self._state = RenderState(comm, scene, cl_device)
         self._state.guard = True           # a device error on one rank: every rank's
         self.timings: list[dict] = []      # the last render's rows (every rank's), as in the CSV
         self.run: dict = {}                # the last render's run columns
         self.nonfinite = 0                 # NaN/Inf among the last values handed over
+
+    def close(self) -> None:
+        """Free the communicator InSitu made for itself (collective, as
+        MPI_Comm_free); the object renders no more."""
+        if self.comm is not None:
+            self.comm.Free()
+            self.comm = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     @property
     def scene(self) -> Scene:
@@ -94,7 +113,7 @@ class InSitu:
         for later calls.  `light` may also be a list of light tables (the
         scene's [[light]] list: several lights).  Only what a change
         invalidates is rebuilt (pipeline.RenderState)."""
-        comm, state = self.comm, self._state
+        comm, state = self._open_comm(), self._state
         timer = PhaseTimer(comm.rank)
         t0, w0 = time.perf_counter(), waited()
         allocated0 = state.dev.allocated_bytes if state.dev else 0
@@ -103,7 +122,7 @@ class InSitu:
         # The extent in agree: values numpy cannot shape (ragged lists) on
         # one rank left the others in the allgather.
         mine = agree(comm, lambda: None if values is None else
-                     (_extent_of(values, extent), origin, spacing))
+                     (_extent_of(values, extent, comm.size), origin, spacing))
         with waiting():
             handed = comm.allgather(mine)
         if all(h is None for h in handed) and state.block is None:
@@ -117,22 +136,34 @@ class InSitu:
         # the frame fails (a refused transfer function or a constant first field
         # stayed, and every later call failed with it).
         kept = (copy.copy(state), self._table, self.nonfinite)
+        # Waits so far in no phase (the scene's and the extents' agreement):
+        # a call with values books them in `load`, which starts at t0.
+        unphased = 0.0 if values is not None else waited() - w0
+        state.unphased_waits = 0.0
         try:
             if values is not None:
                 self._load(timer, handed, values, t0, w0)
             self._commit(table, scene)
             state.prepare(timer)
             scene = state.scene
-            image, _ = state.frames(timer, [scene.camera], (), time.perf_counter() - t0)
+            image, _ = state.frames(timer, [scene.camera], (), time.perf_counter() - t0,
+                                    unphased + state.unphased_waits)
         except MiniappError:
+            begun = state.shadow_computes != kept[0].shadow_computes
             saved, self._table, self.nonfinite = kept
             state.__dict__.update(saved.__dict__)
-            state.shadow_stale = True      # a grid a failed compute may have half written
+            if begun:                      # a grid a failed compute may have half written
+                state.shadow_stale = True
             raise
         timer.memory(state.dev.allocated_bytes - allocated0)
         self.run = run_columns(scene, comm.size, state.decomp, state.cl_device, self.name)
         self.timings = [{**self.run, **r} for rows in comm.allgather(timer.rows()) for r in rows]
         return image if comm.rank == 0 else None
+
+    def _open_comm(self):
+        if self.comm is None:
+            raise MiniappError("InSitu: closed (close() freed its communicator)")
+        return self.comm
 
     def change(self, **sections) -> None:
         """Change sections of the scene for this and later renders, e.g.
@@ -144,8 +175,9 @@ class InSitu:
     def _agreed(self, **sections) -> tuple[dict, Scene]:
         """The changed table and its scene, checked and the same on every rank."""
         changed = {k: v for k, v in sections.items() if v is not None}
-        table, scene = agree(self.comm, self._changed_scene, changed)
-        if len(set(self.comm.allgather(scene.content_hash()))) > 1:
+        comm = self._open_comm()
+        table, scene = agree(comm, self._changed_scene, changed)
+        if len(set(comm.allgather(scene.content_hash()))) > 1:
             raise MiniappError("InSitu: the scene differs between ranks; make the same "
                                "change (camera, light, ...) on every rank")
         return table, scene
@@ -182,10 +214,16 @@ class InSitu:
             if sec not in CHANGEABLE:
                 raise SceneError(f"{self._path}: {sec}: not a section InSitu can change "
                                  f"(these can: {', '.join(CHANGEABLE)})")
-            if dataclasses.is_dataclass(change) and not isinstance(change, type):
-                change = dataclasses.asdict(change)
-            if sec == "light" and isinstance(change, list):
-                table[sec] = [_toml_ready(t) if isinstance(t, dict) else t for t in change]
+            if sec == "light" and _is_section(change) and isinstance(table.get(sec), list):
+                if len(table[sec]) != 1:
+                    raise SceneError(f"{self._path}: light: the scene has {len(table[sec])} "
+                                     "lights; change them with a list of lights")
+                change = [change]          # the scene's one light: its list of one
+            if _is_section(change):        # the scene's own section: the whole of it
+                table[sec] = _section_table(change)
+            elif sec == "light" and isinstance(change, (list, tuple)):
+                table[sec] = [_section_table(t) if _is_section(t) else
+                              _toml_ready(t) if isinstance(t, dict) else t for t in change]
             elif sec == "light" and isinstance(change, dict) and isinstance(table.get(sec), list):
                 if len(table[sec]) != 1:
                     raise SceneError(f"{self._path}: light: the scene has {len(table[sec])} "
@@ -199,6 +237,20 @@ class InSitu:
         return table
 
 
+def _is_section(v) -> bool:
+    return dataclasses.is_dataclass(v) and not isinstance(v, type)
+
+
+def _section_table(section) -> dict:
+    """A scene section (viz.scene.camera, a light of viz.scene.lights, ...)
+    as the table a scene file gives it: its unset fields (None) left out,
+    an "auto" range as "auto"."""
+    t = {k: v for k, v in dataclasses.asdict(section).items() if v is not None}
+    if isinstance(section, TransferFunction) and section.range is None:
+        t["range"] = "auto"
+    return _toml_ready(t)
+
+
 def _toml_ready(d: dict) -> dict:
     """Tuples and numpy values as the lists and numbers a TOML table holds."""
     def conv(v):
@@ -210,8 +262,11 @@ def _toml_ready(d: dict) -> dict:
     return {k: conv(v) for k, v in d.items()}
 
 
-def _extent_of(values, extent):
-    """The extent a rank hands over; None: the whole grid of `values`."""
+def _extent_of(values, extent, nranks: int):
+    """The extent a rank hands over; None: the whole grid of `values`, on one rank."""
+    if extent is None and nranks > 1:
+        raise MiniappError(f"InSitu.render: extent=None is the whole grid, for one rank; "
+                           f"on {nranks} ranks hand each rank's extent")
     if extent is not None:
         try:                    # something every rank can receive (allgather)
             return tuple(x.item() if isinstance(x, np.generic) else x for x in extent)

@@ -209,6 +209,8 @@ class RenderState:
         self.ranges = None                   # and their macrocell ranges (DeviceBlock.ranges)
         self.db = self.wdb = self.shadow = self.renderer = None
         self.shadow_stale = True
+        self.shadow_computes = 0             # computes begun (InSitu's rollback reads it)
+        self.unphased_waits = 0.0            # prepare's waits outside its phases
         self.built: tuple[str, ...] = ()
         # InSitu: each rank's own device work (render, the shadow volume's
         # local and global phases) in agree, so that an error there is every
@@ -269,8 +271,11 @@ class RenderState:
             with timer.phase("build"):
                 agree(comm, self._build, built)
         else:
+            w = waited()
             agree(comm, _check_image_fits, self.dev, self.scene.camera)
+            self.unphased_waits += waited() - w      # in no phase: the caller books it
         if self.shading == "shadow" and self.shadow_stale:
+            self.shadow_computes += 1                # a failed compute may leave it half written
             self.shadow.compute(timer, self.guard)
             self.shadow_stale = False
         self.built = tuple(built)
@@ -308,9 +313,12 @@ class RenderState:
                                           whole=self.wdb, lights=lights)
             built.append("renderer")
 
-    def frames(self, timer: PhaseTimer, cams, outputs=(), setup_seconds: float = 0.0):
+    def frames(self, timer: PhaseTimer, cams, outputs=(), setup_seconds: float = 0.0,
+               setup_waits: float = 0.0):
         """Render, composite and write one frame per camera (paper 3.3);
-        returns the root's last image and the files written."""
+        returns the root's last image and the files written.  Frame 0's
+        total holds `setup_seconds`, of which `setup_waits` were waits in
+        no phase's record."""
         comm = self.comm
         composite = compositor(self.scene.composite)
         image, written = None, []
@@ -330,14 +338,16 @@ class RenderState:
                     image = res.image
                 written += _write_frame(comm, outputs, image, f, f == len(cams) - 1)
             waits = sum(r.wait_seconds for r in timer.records if r.frame == f and r.phase != "total")
+            waits += setup_waits if f == 0 else 0.0
             total = time.perf_counter() - tf0 + (setup_seconds if f == 0 else 0.0)
             timer.add("total", total - waits, f, wait_seconds=waits)
         return image, written
 
 
 def field_stats(comm, block: Block) -> tuple[int, tuple[float, float]]:
-    """NaN/Inf count over all ranks, and the finite min and max over all
-    ranks (the transfer function's "auto" range; +-inf where none is finite)."""
+    """NaN/Inf count over the grid's vertices (each once), and the finite
+    min and max over all ranks (the transfer function's "auto" range;
+    +-inf where none is finite)."""
     from mpi4py import MPI
     own = block.owned_values()
     # min and max propagate NaN and reach +-Inf: both finite, every value
@@ -348,7 +358,11 @@ def field_stats(comm, block: Block) -> tuple[int, tuple[float, float]]:
         nonfinite = 0
     else:
         finite = np.isfinite(own)
-        nonfinite = int(own.size - np.count_nonzero(finite))
+        # Each vertex counted once over the ranks: the plane a block shares
+        # with its upper neighbour is counted there (it was counted on both).
+        alone = finite[tuple(slice(0, finite.shape[i] - int(block.hi[2 - i] < block.dims[2 - i] - 1))
+                             for i in range(3))]
+        nonfinite = int(alone.size - np.count_nonzero(alone))
         lo = float(own[finite].min()) if finite.any() else math.inf
         hi = float(own[finite].max()) if finite.any() else -math.inf
     with waiting():                              # for the other ranks' reads

@@ -1,6 +1,7 @@
 """mpiexec -n 2 python insitu_faults_job.py SCENE OUT.json: InSitu calls that
 fail on one rank, or are refused, then the calls after them (test_insitu)."""
 
+import copy
 import json
 import sys
 import time
@@ -29,13 +30,15 @@ out = {}
 
 
 def attempt(name, *args, **kw):
-    """Each rank's outcome of one call: "ok" or the error's class."""
+    """Each rank's outcome of one call: "ok" or the error's class (and its
+    message, in out[name + " says"])."""
     try:
         viz.render(*args, **kw)
-        got = "ok"
+        got, says = "ok", ""
     except MiniappError as e:
-        got = type(e).__name__
+        got, says = type(e).__name__, str(e)
     out[name] = comm.allgather(got)
+    out[name + " says"] = comm.allgather(says)
 
 
 def same_as_first(name):
@@ -69,7 +72,16 @@ attempt("exchange", light={"position": [-12.0, 30.0, 5.0]})
 ShadowVolume.read = real_read
 again = viz.render()
 out["after exchange"] = bool(me != 0 or np.array_equal(again, shadowed))
-viz.change(render={"shading": "none"})
+# values refused before any device work (a block one vertex short) keep the
+# shadow volume: the next camera-only call computes none (it recomputed it)
+attempt("short", vals[:, :, :-1], ext)
+cam0 = list(viz.scene.camera.position)
+viz.render(camera={"position": [31.0, 20.0, 40.0]})
+out["short built"] = list(viz.built)
+out["short phases"] = sorted({r["phase"] for r in viz.timings})
+viz.change(camera={"position": cam0}, render={"shading": "none"})
+# extent=None (the whole grid) on two ranks
+attempt("no extent", vals)
 # a change the build refuses: kept out of the scene
 # (4 x the entries of float4 the device's __constant buffer holds: its size
 # is the device's, 512 KiB to 1 MiB on PoCL by its memory)
@@ -90,6 +102,14 @@ if me == 1:
 viz.render(vals, ext)
 out["load"] = [[r["rank"], r["seconds"], r["wait_seconds"]] for r in viz.timings
                if r["phase"] == "load"]
+# scenes that differ between ranks from the start (the camera's fov)
+differ = copy.deepcopy(table)
+differ["camera"]["fov"] = 40.0 + me
+try:
+    miniapp.InSitu(comm, differ)
+    out["scenes differ"] = comm.allgather("ok")
+except MiniappError as e:
+    out["scenes differ"] = comm.allgather(str(e))
 flags = comm.gather({k: v for k, v in out.items() if k.startswith("after")}, root=0)
 if me == 0:
     out.update({k: all(f[k] for f in flags) for k in flags[0]})

@@ -22,6 +22,7 @@ one of miniapp-render itself, one of the example.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -424,6 +425,11 @@ def test_a_failed_or_refused_call_is_every_ranks_and_keeps_the_state(tmp_path):
       call fails, and the data and scene stay as they were (README): the
       next call renders the first image to the bit, the table back at 0
       (the refused change used to stay, and every later call failed);
+      values refused before any device work keep the shadow volume (the
+      next camera-only call recomputed it);
+    - extent=None on two ranks, and scenes that differ between the ranks
+      from the start: one clear line on every rank (they were said to
+      overlap, and every later call failed as "a change on one rank");
     - a slow rank's load is its own seconds; the other rank waits for it in
       wait_seconds (its load used to book the wait as work)."""
     scene = write_scene(tmp_path / "s.toml", "none.h5", position=(30.0, 20.0, 40.0),
@@ -440,8 +446,65 @@ def test_a_failed_or_refused_call_is_every_ranks_and_keeps_the_state(tmp_path):
         assert r[case] == ["AgreedError", "AgreedError"], (case, r[case])
         assert r[f"after {case}"], case
     assert r["table after"] == 0
+    assert r["short"] == ["AgreedError", "AgreedError"]
+    assert r["short built"] == [] and "shadow.local" not in r["short phases"], r["short phases"]
+    assert r["no extent"] == ["AgreedError", "AgreedError"]
+    assert all("extent=None is the whole grid, for one rank" in m for m in r["no extent says"])
+    assert all("the scene differs between ranks" in m for m in r["scenes differ"]), r
     (r0, s0, w0), (r1, s1, w1) = sorted(r["load"])
     assert s1 >= 0.45 and w0 >= 0.4 and s0 < 0.3, r["load"]
+
+
+def test_in_a_simulation_its_messages_nan_count_waits_and_close(tmp_path):
+    """On 2 ranks (tests/insitu_sim_job.py):
+    - InSitu talks on a communicator of its own: a message the simulation
+      has in flight (rank 0 to 1, tag 0) during a render arrives intact,
+      and the image is the same (the ghost exchange took it, and the image
+      was off by 0.04);
+    - a NaN on the plane two blocks share counts once (it counted twice);
+    - a camera-only call after a slow rank: the other rank's total is its
+      wait, not its work (it booked 0.5 s of waiting as work);
+    - after close() (here by `with`) a call says so."""
+    scene = write_scene(tmp_path / "s.toml", "none.h5", position=(30.0, 20.0, 40.0),
+                        look_at=(4.0, 4.0, 4.0), light=(-10.0, 30.0, 5.0), width=24,
+                        height=24, shading="phong")
+    text = scene.read_text()
+    scene.write_text(text.replace(f"origin = {toml_vec(ORIGIN)}", "origin = [0.0, 0.0, 0.0]")
+                     .replace(f"spacing = {toml_vec(SPACING)}", "spacing = [1.0, 1.0, 1.0]"))
+    out = tmp_path / "out.json"
+    p = mpirun(2, [sys.executable, HERE / "insitu_sim_job.py", scene, out], timeout=180)
+    assert p.returncode == 0, p.stderr + p.stdout
+    r0, r1 = json.loads(out.read_text())
+    assert r0["nonfinite"] == r1["nonfinite"] == 2
+    assert r1["message intact"] and r0["image"]
+    (_, s0, w0), (_, s1, w1) = sorted(r0["total"])
+    assert w0 >= 0.4 and s0 < 0.3, r0["total"]
+    assert "closed" in r0["closed"] and "closed" in r1["closed"], (r0["closed"], r1["closed"])
+
+
+def test_a_change_may_hand_back_the_scenes_own_sections():
+    """viz.change(light=viz.scene.lights[0]) and the like: a section of the
+    scene (a dataclass) is the whole section, its unset fields (None) left
+    out (they were handed on as None and refused), a list of lights too."""
+    from mpi4py import MPI
+    import miniapp
+    viz = miniapp.InSitu(MPI.COMM_WORLD, _small_table())
+    with h5py.File(ROOT / "inputs" / "perlin-64.h5", "r") as f:
+        values = f["/data"][...]
+    first = viz.render(values)
+    before = viz.scene
+    viz.change(camera=before.camera, light=before.lights[0],
+               transfer_function=before.transfer_function, render=before.render,
+               shadow=before.shadow, phong=before.phong)
+    assert viz.scene.content_hash() == before.content_hash()
+    viz.change(light=list(before.lights))
+    viz.change(light=[dataclasses.replace(before.lights[0], position=None,
+                                          direction=(0.0, -1.0, 0.0))])
+    assert viz.scene.lights[0].directional and viz.scene.lights[0].position is None
+    viz.change(light=before.lights[0])
+    assert viz.scene.content_hash() == before.content_hash()
+    assert np.array_equal(viz.render(), first)
+    viz.close()
 
 
 def test_a_call_whose_frame_fails_keeps_the_scene(monkeypatch):
