@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -52,31 +53,44 @@ def pick_device(select: str | None = None, node_rank: int = 0) -> cl.Device:
     if select is None:
         select = os.environ.get("PYOPENCL_CTX") or None
     if select is not None:
-        s = select.strip()
-        if ":" in s and all(x.strip().isdigit() for x in s.split(":", 1)):
-            hits = [d for key, d in devs if key == f"{int(s.split(':')[0])}:{int(s.split(':')[1])}"]
-        elif s.isdigit():
-            hits = [d for key, d in devs if key.split(":")[0] == s]
-        else:
-            low = s.lower()
-            hits = [d for _, d in devs if low in d.name.lower() or low in d.platform.name.lower()]
-        if not hits:
-            known = "; ".join(f"{k} {describe(d)}" for k, d in devs)
-            raise DeviceError(f"no OpenCL device matches {select!r} (devices: {known})")
-        return hits[node_rank % len(hits)]
+        hits = _matches(devs, select)
+        if all(d.type & cl.device_type.GPU for d in hits):
+            # Several GPUs on a node: each rank takes one by its rank within the node.
+            return hits[node_rank % len(hits)]
+        # CPU devices (two PoCLs on one CPU, say): the same on every rank.
+        return first_that_compiles(hits)
     gpus = [d for _, d in devs if d.type & cl.device_type.GPU]
     if gpus:
-        # Several GPUs on a node: each rank takes one by its rank within the node.
         return gpus[node_rank % len(gpus)]
     pocl = [d for _, d in devs if "portable computing language" in d.platform.name.lower()
             and d.type & cl.device_type.CPU]
-    cpus = pocl or [d for _, d in devs if d.type & cl.device_type.CPU]
-    candidates = cpus or [devs[0][1]]
+    cpus = pocl + [d for _, d in devs if d.type & cl.device_type.CPU and d not in pocl]
+    return first_that_compiles(cpus or [devs[0][1]])
+
+
+def _matches(devs: list, select: str) -> list:
+    """The devices a selection names: ``P:D``, ``P``, or a substring of the
+    device's or platform's name."""
+    s = select.strip()
+    if ":" in s and all(x.strip().isdigit() for x in s.split(":", 1)):
+        hits = [d for key, d in devs if key == f"{int(s.split(':')[0])}:{int(s.split(':')[1])}"]
+    elif s.isdigit():
+        hits = [d for key, d in devs if key.split(":")[0] == s]
+    else:
+        low = s.lower()
+        hits = [d for _, d in devs if low in d.name.lower() or low in d.platform.name.lower()]
+    if not hits:
+        known = "; ".join(f"{k} {describe(d)}" for k, d in devs)
+        raise DeviceError(f"no OpenCL device matches {select!r} (devices: {known})")
+    return hits
+
+
+def first_that_compiles(candidates: list) -> cl.Device:
+    """Of several devices (the PoCL wheel's and a distribution's PoCL, say)
+    the first that compiles: the wheel's LLVM 14 builds nothing on CPUs
+    newer than it knows (compile_error).  One alone is taken unprobed;
+    where none compiles, the first, whose build error says why."""
     if len(candidates) > 1:
-        # Two PoCLs (the wheel's and a distribution's): the first that
-        # compiles.  The wheel's LLVM 14 builds nothing on CPUs newer than it
-        # knows (compile_error); with none that compiles, the first, whose
-        # build error says so.
         for d in candidates:
             if compile_error(d) is None:
                 return d
@@ -85,6 +99,7 @@ def pick_device(select: str | None = None, node_rank: int = 0) -> cl.Device:
 
 PROBE_SOURCE = "__kernel void probe(__global float *a) { a[get_global_id(0)] = 1.0f; }"
 _compile_errors: dict = {}
+_probe_seconds = [0.0]
 
 
 def compile_error(dev: cl.Device) -> str | None:
@@ -94,25 +109,42 @@ def compile_error(dev: cl.Device) -> str | None:
     target CPU 'generic'" (README, "Two commands")."""
     key = (dev.platform.name, dev.platform.version, dev.name, dev.driver_version)
     if key not in _compile_errors:
+        t0 = time.perf_counter()
         try:
             cl.Program(cl.Context([dev]), PROBE_SOURCE).build()
             _compile_errors[key] = None
         except cl.Error as e:
-            _compile_errors[key] = with_remedy(str(e))
+            _compile_errors[key] = str(e) + UNKNOWN_CPU if UNKNOWN in str(e) else str(e)
+        _probe_seconds[0] += time.perf_counter() - t0
     return _compile_errors[key]
 
 
-UNKNOWN_CPU_REMEDY = (
-    " (this PoCL's LLVM does not know the host CPU: the PoCL wheel's LLVM 14 predates "
-    "AMD Zen 5 and other newer CPUs; install a PoCL built with a newer LLVM, such as "
-    "Debian's: apt-get install pocl-opencl-icd, and the miniapp picks the PoCL that "
-    "compiles; README, \"Two commands\")")
+def probe_seconds() -> float:
+    """This process's seconds in compile_error's probe builds so far: a
+    compilation, which the timings book in `build` (issue 8 item 0)."""
+    return _probe_seconds[0]
 
 
-def with_remedy(message: str) -> str:
-    """A build error's message, with what to do where it is PoCL's
-    unknown target CPU."""
-    return message + (UNKNOWN_CPU_REMEDY if "unknown target CPU" in message else "")
+UNKNOWN = "unknown target CPU"
+UNKNOWN_CPU = (" (this PoCL's LLVM does not know the host CPU: the PoCL wheel's LLVM 14 "
+               "predates AMD Zen 5 and other newer CPUs)")
+INSTALL_REMEDY = ("; install a PoCL built with a newer LLVM, such as Debian's: apt-get install "
+                  "pocl-opencl-icd, and the miniapp picks the PoCL that compiles (README, "
+                  "\"Two commands\")")
+
+
+def with_remedy(message: str, device: cl.Device | None = None) -> str:
+    """A build error's message on `device`, with what to do where it is
+    PoCL's unknown target CPU: select a device that compiles, where there
+    is one, else install one."""
+    if UNKNOWN not in message:
+        return message
+    others = [(k, d) for k, d in list_devices() if d != device and compile_error(d) is None]
+    if others:
+        k, d = others[0]
+        return (message + UNKNOWN_CPU + f"; {k} {describe(d)} compiles here: select it, or "
+                "leave --device, the scene's [device] select and PYOPENCL_CTX unset")
+    return message + UNKNOWN_CPU + INSTALL_REMEDY
 
 
 @dataclass
@@ -306,14 +338,13 @@ def _build_source(context, text: str, options: list, source: str, name: str) -> 
     log (pocl/pocl#1480; seen here once in a CI-like run of 8 ranks): a
     second try reads the entry the other wrote.  A real compile error fails
     every try and is raised with the compiler's message."""
-    import time
     for attempt in range(BUILD_TRIES):
         try:
             return cl.Program(context, text).build(options=options)
         except cl.RuntimeError as e:
-            if attempt == BUILD_TRIES - 1:
+            if attempt == BUILD_TRIES - 1 or UNKNOWN in str(e):    # the latter: every try's
                 raise DeviceError(f"building cl/{source} failed on {name}: "
-                                  f"{with_remedy(str(e))}") from None
+                                  f"{with_remedy(str(e), context.devices[0])}") from None
             time.sleep(0.2 * (attempt + 1))
     raise AssertionError("unreachable")
 

@@ -27,7 +27,7 @@ import numpy as np
 from .composite import compositor
 from .collective import agree  # noqa: F401  (re-exported: the drivers' and InSitu's)
 from .decomposition import Block, Decomposition, decompose
-from .device import Device, describe, open_device, pick_device
+from .device import Device, describe, open_device, pick_device, probe_seconds
 from .device_block import DeviceBlock, DeviceLights
 from .errors import MiniappError
 from .output import check_output_path, write_image
@@ -83,6 +83,7 @@ class Plan:
     t_start: float
     seconds: float                     # reading the metadata: booked to `load`
     wait_seconds: float = 0.0          # and its collectives' waits: `load`'s too
+    probe_seconds: float = 0.0         # the device choice's probe builds: `build`'s
 
     @property
     def shading(self) -> str:
@@ -132,7 +133,7 @@ def plan(scene: Scene, comm=None, options: RunOptions | None = None) -> Plan:
     from mpi4py import MPI
     comm = comm or MPI.COMM_WORLD
     opt = options or RunOptions()
-    t0, w0 = time.perf_counter(), waited()
+    t0, w0, p0 = time.perf_counter(), waited(), probe_seconds()
     agree(comm, lambda: [check_output_path(o) for o in opt.outputs] if comm.rank == 0 else None)
     source = agree(comm, open_source, scene.volume)
     info = source.info
@@ -141,9 +142,9 @@ def plan(scene: Scene, comm=None, options: RunOptions | None = None) -> Plan:
     decomp = agree(comm, decompose, info.dims, comm.size, origin, spacing, opt.blocks, ghost=1)
     agree(comm, _check_exact_fits, scene, comm.size, info.dims)
     cl_device = opt.opened.device if opt.opened else rank_device(comm, opt.device or scene.device)
-    waits = waited() - w0
+    waits, probed = waited() - w0, probe_seconds() - p0
     return Plan(scene, comm, opt, source, info, decomp, cl_device, t0,
-                time.perf_counter() - t0 - waits, waits)
+                time.perf_counter() - t0 - waits - probed, waits, probed)
 
 
 def execute(p: Plan) -> RunResult:
@@ -157,6 +158,7 @@ def execute(p: Plan) -> RunResult:
     timer.add("load", p.seconds + time.perf_counter() - t0 - waits,
               wait_seconds=p.wait_seconds + waits)
     state.prepare(timer)
+    timer.book("build", p.probe_seconds)    # a compilation, as the build's own
     shadow = state.shadow
     grids = comm.gather(shadow.read(), root=0) if shadow and p.options.keep_shadow else None
     cams = [c for c in orbit_cameras(p.scene.camera, p.options.frames)

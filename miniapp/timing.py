@@ -177,6 +177,16 @@ class PhaseTimer:
         self.records.append(rec)
         return rec
 
+    def book(self, phase: str, seconds: float, frame: int = 0) -> None:
+        """`seconds` more work in `phase` (frame `frame`): added to its
+        record, or a record of its own where it has none."""
+        if seconds:
+            rec = next((r for r in self.records if r.phase == phase and r.frame == frame), None)
+            if rec is None:
+                self.add(phase, seconds, frame)
+            else:
+                rec.seconds += float(seconds)
+
     @contextmanager
     def phase(self, name: str, frame: int = 0):
         rec = PhaseRecord(self.rank, frame, name)

@@ -52,9 +52,11 @@ def _fake_cpu(platform: str, name: str):
 def test_of_two_pocls_the_default_is_the_first_that_compiles(monkeypatch):
     """The PoCL wheel's LLVM 14 compiles nothing on a CPU newer than it
     knows (an AMD Zen 5 here); with a distribution's PoCL beside it, the
-    default is the one that compiles.  One PoCL alone is taken unprobed."""
+    default is the one that compiles.  One PoCL alone is taken unprobed;
+    another CPU runtime that compiles comes before a PoCL that does not."""
     wheel = _fake_cpu("Portable Computing Language", "pthread-AMD EPYC")
     debian = _fake_cpu("Portable Computing Language", "pthread-skylake-avx512-AMD EPYC")
+    intel = _fake_cpu("Intel(R) OpenCL", "AMD EPYC")
     probed = []
 
     def compile_error(d):
@@ -71,10 +73,34 @@ def test_of_two_pocls_the_default_is_the_first_that_compiles(monkeypatch):
     monkeypatch.setattr(D, "list_devices", lambda: [("0:0", wheel)])
     probed.clear()
     assert D.pick_device() is wheel and probed == []
+    monkeypatch.setattr(D, "list_devices", lambda: [("0:0", intel), ("1:0", wheel)])
+    assert D.pick_device() is intel
     # none compiles: the first, whose build then says why
     monkeypatch.setattr(D, "compile_error", lambda d: UNKNOWN_CPU)
     monkeypatch.setattr(D, "list_devices", lambda: [("0:0", wheel), ("1:0", debian)])
     assert D.pick_device() is wheel
+
+
+def test_a_selection_naming_two_cpu_devices_is_the_first_that_compiles_on_every_rank(
+        monkeypatch):
+    """--device portable (or PYOPENCL_CTX, [device] select) names both PoCLs:
+    every rank takes the one that compiles (rank 1 used to take the second
+    match, the wheel's, and fail); a selection of GPUs still spreads the
+    ranks of a node over them."""
+    wheel = _fake_cpu("Portable Computing Language", "pthread-AMD EPYC")
+    debian = _fake_cpu("Portable Computing Language", "pthread-skylake-avx512-AMD EPYC")
+    monkeypatch.setattr(D, "compile_error", lambda d: UNKNOWN_CPU if d is wheel else None)
+    monkeypatch.setattr(D, "list_devices", lambda: [("0:0", wheel), ("1:0", debian)])
+    for rank in range(4):
+        assert D.pick_device("portable", node_rank=rank) is debian
+        assert D.pick_device("EPYC", node_rank=rank) is debian
+    assert D.pick_device("0:0", node_rank=1) is wheel         # named alone: as named
+    from types import SimpleNamespace
+    gpus = [SimpleNamespace(type=cl.device_type.GPU, name=f"gpu{i}",
+                            platform=SimpleNamespace(name="NVIDIA CUDA")) for i in range(2)]
+    monkeypatch.setattr(D, "list_devices", lambda: [("0:0", gpus[0]), ("0:1", gpus[1])])
+    assert [D.pick_device("nvidia", node_rank=r).name for r in range(3)] == ["gpu0", "gpu1",
+                                                                           "gpu0"]
 
 
 def test_compile_error_is_none_where_the_device_compiles_and_says_why_elsewhere(device,
@@ -87,21 +113,58 @@ def test_compile_error_is_none_where_the_device_compiles_and_says_why_elsewhere(
         raise cl.RuntimeError(UNKNOWN_CPU)
 
     monkeypatch.setattr(cl.Program, "build", unknown_cpu)
+    t0 = D.probe_seconds()
     err = D.compile_error(device.device)
-    assert "unknown target CPU 'generic'" in err and "apt-get install pocl-opencl-icd" in err
+    assert "unknown target CPU 'generic'" in err and "does not know the host CPU" in err
+    assert D.probe_seconds() > t0
 
 
 def test_a_build_on_a_cpu_pocls_llvm_does_not_know_says_what_to_do(device, monkeypatch):
+    """Tried once (it fails every time), and the message says what to do:
+    select the device that compiles where there is one (an install would
+    not help), else install a PoCL with a newer LLVM."""
+    tries = []
+
     def unknown_cpu(self, *a, **kw):
+        tries.append(1)
         raise cl.RuntimeError(UNKNOWN_CPU)
 
     monkeypatch.setattr(cl.Program, "build", unknown_cpu)
     monkeypatch.setattr(time, "sleep", lambda s: None)
+    monkeypatch.setattr(D, "list_devices", lambda: [("0:0", device.device)])
     with pytest.raises(DeviceError) as e:
         D._build(device.context, TINY, [], "t.cl", device.name)
     msg = str(e.value)
     assert msg.startswith("building cl/t.cl failed on ") and "unknown target CPU" in msg
-    assert "newer LLVM" in msg and "apt-get install pocl-opencl-icd" in msg
+    assert "newer LLVM" in msg and "apt-get install pocl-opencl-icd" in msg and tries == [1]
+    other = _fake_cpu("Portable Computing Language", "pthread-skylake-avx512-AMD EPYC")
+    other.version = "OpenCL 3.0 PoCL"
+    monkeypatch.setattr(D, "list_devices", lambda: [("0:0", device.device), ("1:0", other)])
+    monkeypatch.setattr(D, "compile_error", lambda d: None)
+    with pytest.raises(DeviceError) as e:
+        D._build(device.context, TINY, [], "t.cl", device.name)
+    msg = str(e.value)
+    assert "1:0 pthread-skylake-avx512-AMD EPYC" in msg and "compiles here: select it" in msg
+    assert "apt-get" not in msg
+
+
+def test_the_device_choices_probe_is_booked_in_build_not_load(monkeypatch):
+    """The probe builds of pick_device are compilation: `build`'s (issue 8
+    item 0), not `load`'s (they were in load, 0.1-3.4 s on two PoCLs)."""
+    from miniapp import pipeline
+    from miniapp.scene import load_scene
+    real = pipeline.pick_device
+
+    def slow_probe(*a, **kw):
+        time.sleep(0.3)
+        D._probe_seconds[0] += 0.3
+        return real(*a, **kw)
+
+    monkeypatch.setattr(pipeline, "pick_device", slow_probe)
+    scene = load_scene(INPUTS / "default.toml", ["camera.width=16", "camera.height=16",
+                                                 "render.shading=none"])
+    rows = {r["phase"]: r for r in pipeline.run(scene).records}
+    assert rows["build"]["seconds"] >= 0.3 and rows["load"]["seconds"] < 0.25, rows
 
 
 INPUTS = Path(__file__).resolve().parents[1] / "inputs"

@@ -102,7 +102,7 @@ def main(argv=None) -> int:
                             if args.vs else [])
         scenes += [scene] * (len(devices) - len(scenes))
         if args.tune:
-            return _tune(comm, scene, devices[0])
+            return _tune(comm, scene, devices[0] or scene.device)
         table, names, opened = _measure(args, comm, scenes, devices)
         rates = None
         if not args.no_ceilings:
@@ -386,11 +386,10 @@ def _tune(comm, scene, select) -> int:
     medians of 3), and remember the fastest of each."""
     import time
     from miniapp import tuning
-    from miniapp.device import open_device
     from miniapp.render import make_renderer
     from miniapp.shadow import ShadowVolume
     from miniapp.timing import PhaseTimer
-    dev = open_device(select)
+    dev = _open(comm, select)                # the device a run would take
     d, db = _blocks(comm, scene, dev)
     sc = replace(scene, render=replace(scene.render, shading="shadow"),
                  shadow=replace(scene.shadow, method="march"))

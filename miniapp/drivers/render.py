@@ -122,7 +122,7 @@ def main(argv=None) -> int:
         if root:
             for key, dev in list_devices():
                 compiles = "" if compile_error(dev) is None else "  (compiles nothing here)"
-                print(f"{key}  {describe(dev)}{compiles}")
+                print(f"{key}  {describe(dev)}; {dev.platform.version.strip()}{compiles}")
         return 0
     if args.scene is None:
         return fail("a scene file is required")
