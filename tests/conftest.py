@@ -30,7 +30,7 @@ atexit.register(shutil.rmtree, _TMP, ignore_errors=True)
 def pytest_sessionstart(session):
     """No device that compiles (the PoCL wheel on a CPU its LLVM does not
     know, README "Two commands"): one message, not a thousand failures."""
-    from miniapp.device import compile_error, pick_device
+    from miniapp.device import INSTALL_REMEDY, UNKNOWN, compile_error, pick_device
     from miniapp.errors import DeviceError
     try:
         dev = pick_device(os.environ.get("MINIAPP_TEST_DEVICE"))
@@ -38,8 +38,9 @@ def pytest_sessionstart(session):
         pytest.exit(f"no OpenCL device for the tests: {e}", returncode=3)
     err = compile_error(dev)
     if err is not None:
-        pytest.exit(f"the tests' OpenCL device {dev.name.strip()} compiles nothing: {err}",
-                    returncode=3)
+        remedy = INSTALL_REMEDY if UNKNOWN in err else ""
+        pytest.exit(f"the tests' OpenCL device {dev.name.strip()} compiles nothing: {err}"
+                    f"{remedy}", returncode=3)
 
 
 @pytest.fixture(scope="session")
