@@ -1109,7 +1109,9 @@ def write_study_readme(out_dir, rows: Sequence[dict], files: Sequence[str], titl
                        stamp: dict, fig9: list[dict] | None = None, extra_md: str = "") -> Path:
     """README.md of a report folder: the figures with their numbers, stamped."""
     L = [f"# {title or 'Scaling study'}", "", stamp_markdown(stamp), ""]
-    caps = {"shadow_phases.png": "Figure 5's kind: shadow sub-phases against render + composite "
+    caps = {"composite.png": "Compositing against ranks: the composite phase's time and the "
+                             "bytes a rank moves, per method",
+            "shadow_phases.png": "Figure 5's kind: shadow sub-phases against render + composite "
                                  "per resolution x ranks, per data set",
             "scaling.png": "Figure 6's kind: frame time against ranks",
             "spread.png": "Medians over repeats with the min-max spread, and the ideal strong-scaling line",

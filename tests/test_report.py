@@ -583,3 +583,14 @@ def test_an_append_keeps_a_links_target_and_the_files_mode(tmp_path):
     assert link.is_symlink() and len(_header_and_rows(target)[1]) == 2 * n
     assert (target.stat().st_mode & 0o777) == 0o640
     assert not list((tmp_path / "shared").glob(".*.tmp"))
+
+
+def test_every_figure_of_a_study_readme_has_its_caption(synth, tmp_path):
+    """Each figure a report or study writes is headed by what it shows
+    (composite.png was headed by its file name)."""
+    rows = R.summarize(R.load_timings([synth]))
+    files = [f for f in R.REPORT_FILES if f.endswith(".png")] + ["spread.png", "figure9.png",
+                                                                 "speed_error.png"]
+    path = R.write_study_readme(tmp_path, rows, files, "t", R.machine_stamp())
+    heads = [line[3:] for line in path.read_text().splitlines() if line.startswith("## ")]
+    assert len(heads) >= len(files) and not any(h.endswith(".png") for h in heads), heads
