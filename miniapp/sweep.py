@@ -32,6 +32,7 @@ import itertools
 import json
 import math
 import os
+import re
 import shlex
 import subprocess
 import sys
@@ -695,6 +696,9 @@ def _quoted(text: str) -> str:
 def _header(sched: str, sw: Sweep, job: str, nodes: int, ranks: int, per_node: int,
             minutes: int, logdir: str) -> list[str]:
     b = sw.batch
+    # A job name as every scheduler takes it: no blank (an unquoted name with
+    # a space was cut at it, or broke the directive) nor shell character.
+    job = re.sub(r"[^A-Za-z0-9._+-]", "_", job)
     g = int(b.get("n_gpus", 0))
     cpr = _cpus_per_rank(sw, per_node)
     q, acct = b.get("queue"), b.get("account")

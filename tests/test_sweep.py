@@ -697,3 +697,16 @@ def test_append_rows_finds_a_held_key_that_the_csv_quotes(tmp_path):
     assert '"my""set' in out.read_text()
     assert S.append_rows(out, [row], unless_config=key) == 0
     assert S.append_rows(out, [{**row, "config": "other.P1"}], unless_config="other.P1") == 1
+
+
+@pytest.mark.parametrize("sched", ["slurm", "lsf", "pbs", "flux"])
+def test_a_job_name_with_a_blank_is_one_word_in_every_directive(tmp_path, sched):
+    """batch.job_name = "my study" (#BSUB -J my study-perlin-P2 was cut at
+    the blank, #PBS -N refused it): the directives' names have none."""
+    sw = S.load_sweep(LAPTOP, tiny(tmp_path, "sweep.ranks=[2]", 'batch.job_name="my study"'))
+    written = S.emit(sw, sched, tmp_path / "jobs")
+    flag = {"slurm": "#SBATCH --job-name=", "lsf": "#BSUB -J ", "pbs": "#PBS -N ",
+            "flux": "# flux: --job-name="}[sched]
+    names = [line[len(flag):] for p in written for line in p.read_text().splitlines()
+             if line.startswith(flag)]
+    assert names and all(n.startswith("my_study-") and " " not in n for n in names), names
