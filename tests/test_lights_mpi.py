@@ -250,6 +250,58 @@ def test_grazing_directional_light_keeps_the_lower_blocks_attenuation(grazing):
     assert worst <= 1.5 * GRAZING_MEASURED[2], worst
 
 
+# Directional lights whose rays lie in the plane between two blocks (y)
+# and graze a face of the volume (x hi), 1e-3 and 1e-4 off it: the upper
+# block's vertices on that plane and face see the upper block's own samples
+# (MODEL.md 3) only through its lower face, which exit-faces sends, while
+# its exit at t1 is the volume's face, which it does not; t1 is off by
+# ulp / 1e-3.  exit-faces used to drop that block's attenuation there (T = 1
+# where the exact T is 0.18-0.60; the image 38 dB against the 2-box model,
+# 28 dB at 1e-4; cl/shadow_global.cl domain_factor, on_closed_box).
+@pytest.fixture(scope="module")
+def grazing_face(tmp_path_factory):
+    root = tmp_path_factory.mktemp("grazing_face")
+    with h5py.File(root / "const.h5", "w") as f:
+        f["/data"] = np.full((CUBE[2], CUBE[1], CUBE[0]), 0.4)
+    scene = write_scene(root / "face.toml", "const.h5", position=(45.0, 14.75, 12.4),
+                        look_at=(9.0, 14.75, 12.4), light=(0.0, 0.0, 0.0), fov=40.0,
+                        width=40, height=40, res=(8, 8, 8))
+    text = scene.read_text()
+    scene.write_text(text[:text.index("[light]")]
+                     + "[[light]]\ndirection = [0.001, 0.0, -1.0]\n\n"
+                     + "[[light]]\ndirection = [0.0001, 0.0, -1.0]\n\n"
+                     + text[text.index("[shadow]"):])
+    cfg = [{"name": f"{ex}/{tr}", "blocks": [1, 2, 1],
+            "set": ['render.shading="shadow"', f'shadow.exchange="{ex}"', f'shadow.traversal="{tr}"']}
+           for ex, tr in (MODES[0], ("exit-faces", "all-domains"), MODES[2])]
+    path = root / "job.npz"
+    p = mpirun(2, [sys.executable, JOB, scene, "--out", path, "--configs", json.dumps(cfg)])
+    assert p.returncode == 0, p.stderr + p.stdout
+    return load_scene(scene), np.load(path)
+
+
+def test_exit_faces_keep_a_blocks_attenuation_for_light_grazing_the_volumes_face(grazing_face):
+    sc, z = grazing_face
+    vol = np.full((CUBE[2], CUBE[1], CUBE[0]), 0.4)
+    field = R.Field(vol, ORIGIN, SPACING)
+    d = decompose(CUBE, 2, ORIGIN, SPACING, blocks=(1, 2, 1))
+    for r in range(2):
+        lo, hi = d.bounds(r)
+        V = R.grid_vertices(sc.shadow.resolution, lo, hi)
+        for li, light in enumerate(sc.lights):
+            want = R.light_transmittance(field, sc.transfer_function, light, V)
+            assert float(want.min()) < 0.2                   # deep shadows
+            for name in ("allreduce/all-domains", "exit-faces/all-domains",
+                         "exit-faces/block-walk"):
+                g = z[f"{name}/grid{r}" + (f".{li}" if li else "")]
+                err = float(np.abs(g - want).max())     # measured 4.7e-4 (allreduce's
+                assert err < 1e-3, (name, r, li, err)   # grazing face), 1.1e-7 (exit-faces)
+    ideal = R.render(sc, vol, ORIGIN, SPACING, shading="shadow",
+                     shadow_boxes=[d.bounds(r) for r in range(2)])
+    for name in ("exit-faces/all-domains", "exit-faces/block-walk"):
+        assert R.metrics(z[f"{name}/image"], ideal)["psnr"] >= 40.0, name
+
+
 @pytest.fixture(scope="module")
 def on_a_plane(tmp_path_factory):
     """A point light on the plane between two blocks in float32, off it in

@@ -40,6 +40,13 @@ inline float face_value(__global const float *faces, int off, int4 sres, int axi
     return LERP(c0, c1, fv);
 }
 
+/* x in the closed box [lo, hi], within the slack of the plane tests below. */
+inline int on_closed_box(float3 x, float3 lo, float3 hi)
+{
+    float3 slack = 1e-6f * (fabs(lo) + fabs(hi) + (hi - lo));
+    return all(x >= lo - slack) && all(x <= hi + slack);
+}
+
 /* Domain d's factor for the segment light -> x (= light + dist dir): d's
  * local transmittance where the segment leaves d, read on that exit face;
  * 1.0f if the segment does not cross d over a positive length, or if no
@@ -82,7 +89,13 @@ inline float domain_factor(__global const float *bounds, __global const int *fac
             if (gap <= tol && gap < best) { best = gap; axis = a; off = o; }
         }
         if (axis >= 0) return face_value(faces, off, sres, axis, lo, hi, light + t1 * dir);
-        if (t1 < dist - tol) return 1.0f;
+        /* No sent face at t1 and t1 short of x: the segment leaves d before
+         * x, unless x is on d's closed box and t1 is the rounding of a
+         * grazing exit through a face on the volume's bound (exit-faces
+         * sends none; a light 1e-3 off that face, its rays in a plane of d:
+         * t1 moves by ulp(x) / 1e-3, and d's whole attenuation was dropped).
+         * Then x is decided in space, below. */
+        if (t1 < dist - tol && !on_closed_box(x, lo, hi)) return 1.0f;
     }
     /* The ray ends in d's closed box, so x (another block's vertex) is on
      * a face of d that the ray leaves d through: d's samples before x are
