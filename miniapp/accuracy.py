@@ -49,7 +49,7 @@ import numpy as np
 from . import pipeline
 from .atomic import atomic_write
 from .device import describe, pick_device
-from .errors import MiniappError
+from .errors import MiniappError, report_extra
 from .registry import FRAME_PHASES, SHADOW_PHASES
 from .scene import Scene, ShadowSpec
 from .scene import parse_resolution as scene_parse_resolution
@@ -84,6 +84,7 @@ def luminance(image: np.ndarray) -> np.ndarray:
 def image_error(image: np.ndarray, reference: np.ndarray) -> dict:
     """MODEL.md 7: rmse, psnr (dB), ssim and max_alpha_diff of a premultiplied
     RGBA image against the reference (both (h, w, 4))."""
+    report_extra("skimage")
     from skimage.metrics import (mean_squared_error, peak_signal_noise_ratio,
                                  structural_similarity)
     img = np.asarray(image, dtype=np.float64)
@@ -524,6 +525,7 @@ def plot(rows: Sequence[dict], path, title: str | None = None) -> Path:
     """accuracy.png: (left) total time against RMSE, one line per light step,
     points labelled by shadow resolution, `exact`'s time as a line and
     `none` / `phong` as single points; (right) RMSE against resolution."""
+    report_extra("matplotlib")
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

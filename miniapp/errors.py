@@ -29,3 +29,15 @@ class DecompositionError(MiniappError):
 class OutputError(MiniappError, ValueError):
     """An output or timings path that cannot be written as asked (checked
     before the run, so that no render is lost to it)."""
+
+
+def report_extra(module: str) -> None:
+    """`module` of the `report` extra (matplotlib, scikit-image) is importable,
+    else one MiniappError that says how to install it (it was a traceback)."""
+    import importlib.util
+    top = module.split(".")[0]
+    if importlib.util.find_spec(top) is None:
+        package = {"skimage": "scikit-image"}.get(top, top)
+        raise MiniappError(f"{package} is not installed: miniapp-accuracy's metrics and the "
+                           f"figures of miniapp-accuracy, miniapp-report and miniapp-sweep "
+                           f"--model need the report extra (pip install -e '.[report]')")

@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import MiniappError
+from .errors import MiniappError, report_extra
 
 # Published interconnect figures (assumptions, not measurements).
 NETWORKS = {
@@ -539,6 +539,7 @@ def _stops_lines(pred, paper_sweep) -> list[str]:
 
 
 def _plot_model(val, pred, paper_sweep, path, fit_max_ranks) -> Path:
+    report_extra("matplotlib")
     import matplotlib
     matplotlib.use("Agg")
     from matplotlib.figure import Figure

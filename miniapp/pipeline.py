@@ -115,7 +115,8 @@ def run_columns(s: Scene, ranks: int, d: Decomposition, cl_device, dataset: str)
             "sweep_step": s.shadow.sweep_step if sweep else 0.0,
             "tf_table": s.transfer_function.table,
             "skip_empty": int(s.render.skip_empty),
-            "skip_hidden": int(s.shadow.skip_hidden),
+            "skip_hidden": int(s.shadow.skip_hidden and s.render.shading == "shadow"
+                               and s.shadow.method == "march"),
             "termination": s.render.termination,
             "render_kernel": render_kernel(s, cl_device,
                                            max(int(np.prod(b.held)) for b in d.blocks),

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 from .atomic import atomic_write
-from .errors import MiniappError
+from .errors import MiniappError, report_extra
 from .scene import parse_resolution as scene_parse_resolution
 from . import timing
 from .registry import COMPOSITORS, EXCHANGE_MODES, FRAME_PHASES, SETUP_PHASES, SHADOW_PHASES
@@ -536,6 +536,7 @@ EXCHANGE_STYLE = {"allreduce": ("#c44e52", "o", ""), "allgather": ("#4c72b0", "s
 
 
 def _figure(w, h):
+    report_extra("matplotlib")
     import matplotlib
     matplotlib.use("Agg")
     from matplotlib.figure import Figure

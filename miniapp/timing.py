@@ -66,16 +66,17 @@ COLUMNS: dict[str, Column] = {
     "lights": Column("run", int, "the scene's lights (`[light]` or `[[light]]` tables)",
                      default=1),
     "shadow_method": Column("run", str, "`shadow.method`, march or sweep; empty unless "
-                            "shading is shadow (absent: not recorded)", default=""),
+                            "shading is shadow", default=""),
     "sweep_span": Column("run", int, "`shadow.sweep_span`; 0 unless shading is shadow with "
-                         "the sweep (absent: not recorded)", default=0),
+                         "the sweep", default=0),
     "sweep_step": Column("run", float, "`shadow.sweep_step`; 0 unless shading is shadow with "
-                         "the sweep (absent: not recorded; a sweep before it sampled at 1)",
+                         "the sweep (a sweep of a CSV without the column sampled at 1)",
                          default=0.0),
     "tf_table": Column("run", int, "`transfer_function.table`: 0 the exact function, N a "
                        "table of N entries", default=0),
     "skip_empty": Column("run", int, "`render.skip_empty`, 1 or 0", default=1),
-    "skip_hidden": Column("run", int, "`shadow.skip_hidden`, 1 or 0 (march only)", default=0),
+    "skip_hidden": Column("run", int, "`shadow.skip_hidden`, 1 or 0; 1 only where it acts "
+                          "(shading shadow with the march)", default=0),
     "termination": Column("run", float, "`render.termination`, the transmittance a ray "
                           "stops below", default=1e-6),
     "render_kernel": Column("run", str, "the render kernel that ran: `ray` (one ray per work "

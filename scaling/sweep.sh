@@ -9,8 +9,8 @@
 # .venv/bin) is MINIAPP_ROOT when set, else the folder of the script as
 # submitted (scontrol show job), else SLURM_SUBMIT_DIR when it holds .venv.
 # Environment: RANKS (default "1 2 4 8"), RESOLUTIONS ("32 64 128 256"),
-# EXCHANGES ("allreduce allgather exit-faces"), FRAMES (frames per run, the
-# shadow volume reused: 3), RUNS (runs per configuration, for medians: 1),
+# EXCHANGES ("allreduce allgather exit-faces"), FRAMES (frames per run, passed
+# as --repeat: the same camera each frame, the shadow volume reused: 3), RUNS (runs per configuration, for medians: 1),
 # LAUNCH (srun when SLURM_JOB_ID is set, else mpiexec from the virtual
 # environment), RENDER (miniapp-render of the virtual environment).
 #SBATCH --job-name=miniapp-sweep

@@ -125,3 +125,24 @@ def test_skip_hidden_one_rank_same_image_fewer_rays(device):
     done = ~np.isnan(grid)
     np.testing.assert_array_equal(grid[done], full[done])
     assert 0.0 < local.needed_fraction < 0.9 and np.isclose(done.mean(), local.needed_fraction)
+
+
+def test_skip_hidden_is_recorded_only_where_it_acts(device):
+    """The CSV's skip_hidden column is 1 only for shadow shading with the
+    march (it read 1 for a sweep, which ignores it, so runs of the same
+    work were not repeats of one another)."""
+    from miniapp.decomposition import decompose
+    from miniapp.pipeline import run_columns
+    from miniapp.scene import load_scene
+    from pathlib import Path
+    sc = load_scene(Path(__file__).resolve().parents[1] / "inputs" / "default.toml")
+    d = decompose((8, 8, 8), 1, (0, 0, 0), (1, 1, 1))
+    got = {}
+    for shading in ("shadow", "none"):
+        for method in ("march", "sweep"):
+            s = dataclasses.replace(sc, render=dataclasses.replace(sc.render, shading=shading),
+                                    shadow=dataclasses.replace(sc.shadow, method=method,
+                                                               skip_hidden=True))
+            got[shading, method] = run_columns(s, 1, d, device.device, "x")["skip_hidden"]
+    assert got == {("shadow", "march"): 1, ("shadow", "sweep"): 0, ("none", "march"): 0,
+                   ("none", "sweep"): 0}

@@ -594,3 +594,24 @@ def test_every_figure_of_a_study_readme_has_its_caption(synth, tmp_path):
     path = R.write_study_readme(tmp_path, rows, files, "t", R.machine_stamp())
     heads = [line[3:] for line in path.read_text().splitlines() if line.startswith("## ")]
     assert len(heads) >= len(files) and not any(h.endswith(".png") for h in heads), heads
+
+
+def test_without_the_report_extra_the_tools_say_how_to_install_it(synth, tmp_path, capsys,
+                                                                  monkeypatch):
+    """matplotlib or scikit-image absent (the main job's install lacks the
+    `report` extra): one line that names the extra (it was a traceback)."""
+    import importlib.util
+    from miniapp import accuracy as A
+    from miniapp.drivers import report as D
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name in ("matplotlib", "skimage") else
+                        real(name, *a))
+    assert D.main([str(synth), "-o", str(tmp_path / "r")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "matplotlib is not installed" in err
+    assert "pip install -e '.[report]'" in err
+    import numpy as np
+    img = np.zeros((4, 4, 4))
+    with pytest.raises(R.MiniappError, match=r"scikit-image is not installed.*\[report\]"):
+        A.image_error(img, img)

@@ -3,8 +3,8 @@
     miniapp-accuracy inputs/default.toml --resolutions 8 16 32 64 --light-steps 0.5 1 2
     mpiexec -n 4 miniapp-accuracy inputs/neghip.toml --max-rmse 0.01
 
-Renders `exact` once (cached by the scene's content, the rank count and the
-volume file), then `shadow` for every (resolution, light step) pair, and
+Renders `exact` once (cached by the scene's content, the rank count, the
+volume file, the kernels and the device), then `shadow` for every (resolution, light step) pair, and
 `none` / `phong` for context (and, with transfer_function.table = N, `exact`
 through the table: the table's own error; the reference is always the exact
 function); writes accuracy.csv and accuracy.png to
