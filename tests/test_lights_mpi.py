@@ -302,6 +302,55 @@ def test_exit_faces_keep_a_blocks_attenuation_for_light_grazing_the_volumes_face
         assert R.metrics(z[f"{name}/image"], ideal)["psnr"] >= 40.0, name
 
 
+# A directional light 1e-4 off the plane between two blocks (z), crossing
+# into the upper block there: float32 puts the last sample of a ray that
+# ends on the plane (1e-7 short of it in float64) on the plane, so it is the
+# upper block's (MODEL.md 3).  Every exchange and traversal dropped it for
+# the lower block's copies of those vertices (T 0.035 off the exact at 24
+# of them, the image 0.018 off the 2-box model; allreduce/all-domains kept
+# it by the chance of an ill-conditioned t0 at x = lo only).  A vertex on a
+# block's closed box now reads that block's local T at it, which holds
+# exactly the samples the block owns (cl/shadow_global.cl domain_factor,
+# the blocks ahead of x in the walk), and exit-faces sends the entry faces
+# of a plane a light grazes (exchange.GRAZING).
+@pytest.fixture(scope="module")
+def grazing_entry(tmp_path_factory):
+    root = tmp_path_factory.mktemp("grazing_entry")
+    with h5py.File(root / "const.h5", "w") as f:
+        f["/data"] = np.full((CUBE[2], CUBE[1], CUBE[0]), 0.4)
+    scene = write_scene(root / "entry.toml", "const.h5", position=(-30.0, 14.75, 12.4),
+                        look_at=(9.0, 14.75, 12.4), light=(0.0, 0.0, 0.0), fov=40.0,
+                        width=40, height=40, res=(6, 6, 6))
+    text = scene.read_text()
+    scene.write_text(text[:text.index("[light]")] + "[light]\ndirection = [0.0, -1.0, 0.0001]\n\n"
+                     + text[text.index("[shadow]"):])
+    cfg = [{"name": f"{ex}/{tr}", "blocks": [1, 1, 2],
+            "set": ['render.shading="shadow"', f'shadow.exchange="{ex}"', f'shadow.traversal="{tr}"']}
+           for ex, tr in MODES]
+    path = root / "job.npz"
+    p = mpirun(2, [sys.executable, JOB, scene, "--out", path, "--configs", json.dumps(cfg)])
+    assert p.returncode == 0, p.stderr + p.stdout
+    return load_scene(scene), np.load(path)
+
+
+def test_a_light_grazing_into_a_block_keeps_its_samples_on_the_plane(grazing_entry):
+    sc, z = grazing_entry
+    vol = np.full((CUBE[2], CUBE[1], CUBE[0]), 0.4)
+    field = R.Field(vol, ORIGIN, SPACING)
+    d = decompose(CUBE, 2, ORIGIN, SPACING, blocks=(1, 1, 2))
+    ideal = R.render(sc, vol, ORIGIN, SPACING, shading="shadow",
+                     shadow_boxes=[d.bounds(r) for r in range(2)])
+    for ex, tr in MODES:
+        name = f"{ex}/{tr}"
+        for r in range(2):
+            lo, hi = d.bounds(r)
+            want = R.light_transmittance(field, sc.transfer_function, sc.lights[0],
+                                         R.grid_vertices(sc.shadow.resolution, lo, hi))
+            err = float(np.abs(z[f"{name}/grid{r}"] - want).max())
+            assert err < 1e-5, (name, r, err)                     # measured 1.7e-8
+        assert float(np.abs(z[f"{name}/image"] - ideal).max()) < 1e-5, name
+
+
 @pytest.fixture(scope="module")
 def on_a_plane(tmp_path_factory):
     """A point light on the plane between two blocks in float32, off it in

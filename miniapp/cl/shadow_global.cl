@@ -64,14 +64,34 @@ inline float domain_factor(__global const float *bounds, __global const int *fac
                            float3 light, float3 dir, float dist, float3 x)
 {
     float3 lo = vload3(0, bounds + 6 * d), hi = vload3(0, bounds + 6 * d + 3);
+    float oo[3] = {light.x, light.y, light.z}, dd[3] = {dir.x, dir.y, dir.z};
+    float ll[3] = {lo.x, lo.y, lo.z}, hh[3] = {hi.x, hi.y, hi.z};
+    float xx[3] = {x.x, x.y, x.z};
+    /* x on d's closed box (then a vertex of d's shadow grid too: neighbouring
+     * domains' face vertices coincide to the bit): d's samples before x are
+     * d's local T at x, whatever the ray's direction.  d marched this very
+     * ray (light_ray of the same x) over exactly the samples it owns, and
+     * they form one run ending at x (d is convex).  Read it at x on any sent
+     * face of d whose plane holds x.  This includes a ray that enters d at x:
+     * where it grazes d's entry face (|dir[a]| = 1e-4), float32 puts its last
+     * samples before x (1e-7 off the plane in float64) on the face, and they
+     * are d's (MODEL.md 3); the ill-conditioned t0 then decided by rounding
+     * whether d's factor (one sample's 1 - a') was kept (docs/numerics.md 5).
+     * With no such face sent (exit-faces), the geometry below decides. */
+    if (on_closed_box(x, lo, hi))
+        for (int a = 0; a < 3; ++a)
+            for (int s = 0; s < 2; ++s) {
+                float plane = s ? hh[a] : ll[a];
+                if (!(fabs(xx[a] - plane) <= 1e-6f * (fabs(plane) + (hh[a] - ll[a])))) continue;
+                int o = face_off[6 * d + 2 * a + s];
+                if (o >= 0) return face_value(faces, o, sres, a, lo, hi, x);
+            }
     float t0, t1;
     if (!clip_ray(light, dir, lo, hi, &t0, &t1)) return 1.0f;
     float a0 = fmax(t0, 0.0f), a1 = fmin(t1, dist);
     if (!(a1 > a0)) return 1.0f;
     /* Rounding slack on the t's (a few ulps of the distances involved). */
     float tol = 1e-5f * (dist + length(hi - lo));
-    float oo[3] = {light.x, light.y, light.z}, dd[3] = {dir.x, dir.y, dir.z};
-    float ll[3] = {lo.x, lo.y, lo.z}, hh[3] = {hi.x, hi.y, hi.z};
     if (t1 <= dist + tol) {
         /* The exit axis: the slab whose far plane is reached at t1.  Through
          * an edge or a corner several are (up to rounding), and their faces
@@ -104,7 +124,6 @@ inline float domain_factor(__global const float *bounds, __global const int *fac
      * with the rounding of the light ray's start, far past tol (for a
      * directional light 1e-4 off a block face, t1 about 1e-2 past dist, and
      * a whole domain's attenuation was dropped: docs/numerics.md 5). */
-    float xx[3] = {x.x, x.y, x.z};
     for (int a = 0; a < 3; ++a) {
         if (fabs(dd[a]) < FLT_MIN) continue;
         int s = dd[a] > 0.0f;
@@ -154,6 +173,25 @@ inline float global_factor(__global const float *bounds, __global const int *fac
     if (shifted)
         T *= domain_factor(bounds, face_off, faces, sres, rank_of[c[0] + nb[0] * (c[1] + nb[1] * c[2])],
                            o, dir, dist, x);
+    /* The blocks ahead of x whose closed box holds x (x on a plane of this
+     * block that the ray crosses into them at x): the walk back never visits
+     * them, but float32 can put the ray's last samples before x on their
+     * entry face (a grazing ray), and those are theirs (domain_factor reads
+     * their local T at x: 1 where they hold none). */
+    int ahead[3];
+    for (int a = 0; a < 3; ++a) {
+        ahead[a] = 0;
+        if (fabs(bd[a]) < FLT_MIN) continue;
+        if (bd[a] < 0.0f && c[a] + 1 < nb[a] && xo[a] == planes[poff[a] + c[a] + 1]) ahead[a] = 1;
+        if (bd[a] > 0.0f && c[a] > 0 && xo[a] == planes[poff[a] + c[a]]) ahead[a] = -1;
+    }
+    for (int m = 1; m < 8 && T > 0.0f; ++m) {
+        if (((m & 1) && !ahead[0]) || ((m & 2) && !ahead[1]) || ((m & 4) && !ahead[2])) continue;
+        int e0 = c[0] + ((m & 1) ? ahead[0] : 0), e1 = c[1] + ((m & 2) ? ahead[1] : 0),
+            e2 = c[2] + ((m & 4) ? ahead[2] : 0);
+        T *= domain_factor(bounds, face_off, faces, sres, rank_of[e0 + nb[0] * (e1 + nb[1] * e2)],
+                           o, dir, dist, x);
+    }
     for (int guard = 0; guard < nb[0] + nb[1] + nb[2] + 3 && T > 0.0f; ++guard) {
         float texit = INFINITY;
         for (int a = 0; a < 3; ++a) {

@@ -41,6 +41,12 @@ def face_sizes(res) -> list[int]:
     return [W * H, W * H, L * H, L * H, L * W, L * W]
 
 
+# Below this |d[a]|, a sample that float32 rounds onto a block plane lies
+# further than the global phase's t slack (1e-5 of the ray's length) before
+# the vertex on that plane: past a tie.  Steeper lights send exit faces only.
+GRAZING = 1e-2
+
+
 def exit_faces(decomp: Decomposition, rank: int, light) -> list[int]:
     """Faces of `rank`'s domain through which `light` (a scene Light) can
     leave towards another domain, none on the volume's own bound.
@@ -70,6 +76,13 @@ def exit_faces(decomp: Decomposition, rank: int, light) -> list[int]:
     for a in range(3):
         if light.directional:
             down, up = light.direction[a] <= 0, light.direction[a] > 0
+            # A light grazing the plane (0 < |d[a]| < GRAZING) enters the
+            # block there too: float32 puts the last samples of a ray that
+            # ends on the plane, 1e-7 short of it, on the face, and they are
+            # this block's (MODEL.md 3); the other block's vertices on the
+            # plane read them on this face (shadow_global.cl domain_factor).
+            if 0 < abs(light.direction[a]) < GRAZING:
+                down = up = True
         else:
             down, up = p[a] >= lo[a] - slack[a], p[a] < hi[a] + slack[a]
         if b.lo[a] > 0 and down:
