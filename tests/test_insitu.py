@@ -413,6 +413,21 @@ def test_scene_file_with_a_light_list(tmp_path):
     assert len(miniapp.InSitu(MPI.COMM_WORLD, tmp_path / "two.toml").scene.lights) == 2
 
 
+def _two_rank_job(tmp_path, job: str, shading: str):
+    """tests/JOB on 2 ranks with a small scene (origin 0, spacing 1, 24^2,
+    `shading`; the job drops its [volume]): the JSON it writes."""
+    scene = write_scene(tmp_path / "s.toml", "none.h5", position=(30.0, 20.0, 40.0),
+                        look_at=(4.0, 4.0, 4.0), light=(-10.0, 30.0, 5.0), width=24,
+                        height=24, shading=shading)
+    text = scene.read_text()
+    scene.write_text(text.replace(f"origin = {toml_vec(ORIGIN)}", "origin = [0.0, 0.0, 0.0]")
+                     .replace(f"spacing = {toml_vec(SPACING)}", "spacing = [1.0, 1.0, 1.0]"))
+    out = tmp_path / "out.json"
+    p = mpirun(2, [sys.executable, HERE / job, scene, out], timeout=180)
+    assert p.returncode == 0, p.stderr + p.stdout
+    return json.loads(out.read_text())
+
+
 def test_a_failed_or_refused_call_is_every_ranks_and_keeps_the_state(tmp_path):
     """On 2 ranks (tests/insitu_faults_job.py):
     - values numpy cannot shape on rank 1 only, and a device error in rank
@@ -432,16 +447,7 @@ def test_a_failed_or_refused_call_is_every_ranks_and_keeps_the_state(tmp_path):
       overlap, and every later call failed as "a change on one rank");
     - a slow rank's load is its own seconds; the other rank waits for it in
       wait_seconds (its load used to book the wait as work)."""
-    scene = write_scene(tmp_path / "s.toml", "none.h5", position=(30.0, 20.0, 40.0),
-                        look_at=(4.0, 4.0, 4.0), light=(-10.0, 30.0, 5.0), width=24,
-                        height=24)
-    text = scene.read_text()
-    scene.write_text(text.replace(f"origin = {toml_vec(ORIGIN)}", "origin = [0.0, 0.0, 0.0]")
-                     .replace(f"spacing = {toml_vec(SPACING)}", "spacing = [1.0, 1.0, 1.0]"))
-    out = tmp_path / "out.json"
-    p = mpirun(2, [sys.executable, HERE / "insitu_faults_job.py", scene, out], timeout=180)
-    assert p.returncode == 0, p.stderr + p.stdout
-    r = json.loads(out.read_text())
+    r = _two_rank_job(tmp_path, "insitu_faults_job.py", "none")
     for case in ("ragged", "device", "exchange", "table", "constant"):
         assert r[case] == ["AgreedError", "AgreedError"], (case, r[case])
         assert r[f"after {case}"], case
@@ -465,16 +471,7 @@ def test_in_a_simulation_its_messages_nan_count_waits_and_close(tmp_path):
     - a camera-only call after a slow rank: the other rank's total is its
       wait, not its work (it booked 0.5 s of waiting as work);
     - after close() (here by `with`) a call says so."""
-    scene = write_scene(tmp_path / "s.toml", "none.h5", position=(30.0, 20.0, 40.0),
-                        look_at=(4.0, 4.0, 4.0), light=(-10.0, 30.0, 5.0), width=24,
-                        height=24, shading="phong")
-    text = scene.read_text()
-    scene.write_text(text.replace(f"origin = {toml_vec(ORIGIN)}", "origin = [0.0, 0.0, 0.0]")
-                     .replace(f"spacing = {toml_vec(SPACING)}", "spacing = [1.0, 1.0, 1.0]"))
-    out = tmp_path / "out.json"
-    p = mpirun(2, [sys.executable, HERE / "insitu_sim_job.py", scene, out], timeout=180)
-    assert p.returncode == 0, p.stderr + p.stdout
-    r0, r1 = json.loads(out.read_text())
+    r0, r1 = _two_rank_job(tmp_path, "insitu_sim_job.py", "phong")
     assert r0["nonfinite"] == r1["nonfinite"] == 2
     assert r1["message intact"] and r0["image"]
     (_, s0, w0), (_, s1, w1) = sorted(r0["total"])

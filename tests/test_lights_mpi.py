@@ -258,26 +258,32 @@ def test_grazing_directional_light_keeps_the_lower_blocks_attenuation(grazing):
 # ulp / 1e-3.  exit-faces used to drop that block's attenuation there (T = 1
 # where the exact T is 0.18-0.60; the image 38 dB against the 2-box model,
 # 28 dB at 1e-4; cl/shadow_global.cl domain_factor, on_closed_box).
-@pytest.fixture(scope="module")
-def grazing_face(tmp_path_factory):
-    root = tmp_path_factory.mktemp("grazing_face")
+def _constant_volume_job(root, position, lights_toml, blocks, res, modes):
+    """2 ranks over a constant 0.4 volume, directional lights `lights_toml`,
+    one run per (exchange, traversal) in `modes`: the scene and the job's npz."""
     with h5py.File(root / "const.h5", "w") as f:
         f["/data"] = np.full((CUBE[2], CUBE[1], CUBE[0]), 0.4)
-    scene = write_scene(root / "face.toml", "const.h5", position=(45.0, 14.75, 12.4),
+    scene = write_scene(root / "scene.toml", "const.h5", position=position,
                         look_at=(9.0, 14.75, 12.4), light=(0.0, 0.0, 0.0), fov=40.0,
-                        width=40, height=40, res=(8, 8, 8))
+                        width=40, height=40, res=res)
     text = scene.read_text()
-    scene.write_text(text[:text.index("[light]")]
-                     + "[[light]]\ndirection = [0.001, 0.0, -1.0]\n\n"
-                     + "[[light]]\ndirection = [0.0001, 0.0, -1.0]\n\n"
-                     + text[text.index("[shadow]"):])
-    cfg = [{"name": f"{ex}/{tr}", "blocks": [1, 2, 1],
+    scene.write_text(text[:text.index("[light]")] + lights_toml + text[text.index("[shadow]"):])
+    cfg = [{"name": f"{ex}/{tr}", "blocks": list(blocks),
             "set": ['render.shading="shadow"', f'shadow.exchange="{ex}"', f'shadow.traversal="{tr}"']}
-           for ex, tr in (MODES[0], ("exit-faces", "all-domains"), MODES[2])]
+           for ex, tr in modes]
     path = root / "job.npz"
     p = mpirun(2, [sys.executable, JOB, scene, "--out", path, "--configs", json.dumps(cfg)])
     assert p.returncode == 0, p.stderr + p.stdout
     return load_scene(scene), np.load(path)
+
+
+@pytest.fixture(scope="module")
+def grazing_face(tmp_path_factory):
+    return _constant_volume_job(tmp_path_factory.mktemp("grazing_face"), (45.0, 14.75, 12.4),
+                                "[[light]]\ndirection = [0.001, 0.0, -1.0]\n\n"
+                                "[[light]]\ndirection = [0.0001, 0.0, -1.0]\n\n",
+                                (1, 2, 1), (8, 8, 8),
+                                (MODES[0], ("exit-faces", "all-domains"), MODES[2]))
 
 
 def test_exit_faces_keep_a_blocks_attenuation_for_light_grazing_the_volumes_face(grazing_face):
@@ -315,22 +321,9 @@ def test_exit_faces_keep_a_blocks_attenuation_for_light_grazing_the_volumes_face
 # of a plane a light grazes (exchange.GRAZING).
 @pytest.fixture(scope="module")
 def grazing_entry(tmp_path_factory):
-    root = tmp_path_factory.mktemp("grazing_entry")
-    with h5py.File(root / "const.h5", "w") as f:
-        f["/data"] = np.full((CUBE[2], CUBE[1], CUBE[0]), 0.4)
-    scene = write_scene(root / "entry.toml", "const.h5", position=(-30.0, 14.75, 12.4),
-                        look_at=(9.0, 14.75, 12.4), light=(0.0, 0.0, 0.0), fov=40.0,
-                        width=40, height=40, res=(6, 6, 6))
-    text = scene.read_text()
-    scene.write_text(text[:text.index("[light]")] + "[light]\ndirection = [0.0, -1.0, 0.0001]\n\n"
-                     + text[text.index("[shadow]"):])
-    cfg = [{"name": f"{ex}/{tr}", "blocks": [1, 1, 2],
-            "set": ['render.shading="shadow"', f'shadow.exchange="{ex}"', f'shadow.traversal="{tr}"']}
-           for ex, tr in MODES]
-    path = root / "job.npz"
-    p = mpirun(2, [sys.executable, JOB, scene, "--out", path, "--configs", json.dumps(cfg)])
-    assert p.returncode == 0, p.stderr + p.stdout
-    return load_scene(scene), np.load(path)
+    return _constant_volume_job(tmp_path_factory.mktemp("grazing_entry"), (-30.0, 14.75, 12.4),
+                                "[light]\ndirection = [0.0, -1.0, 0.0001]\n\n", (1, 1, 2),
+                                (6, 6, 6), MODES)
 
 
 def test_a_light_grazing_into_a_block_keeps_its_samples_on_the_plane(grazing_entry):
