@@ -29,7 +29,7 @@ from .collective import agree  # noqa: F401  (re-exported: the drivers' and InSi
 from .decomposition import Block, Decomposition, decompose
 from .device import Device, describe, open_device, pick_device, probe_seconds
 from .device_block import DeviceBlock, DeviceLights
-from .errors import MiniappError
+from .errors import MiniappError, SceneError
 from .output import check_output_path, write_image
 from .render import make_renderer, orbit_cameras, render_kernel
 from .scene import Camera, Scene
@@ -275,7 +275,7 @@ class RenderState:
                 agree(comm, self._build, built)
         else:
             w = waited()
-            agree(comm, _check_image_fits, self.dev, self.scene.camera)
+            agree(comm, _check_frame, self.dev, self.scene, self.decomp)
             self.unphased_waits += waited() - w      # in no phase: the caller books it
         if self.shading == "shadow" and self.shadow_stale:
             self.shadow_computes += 1                # a failed compute may leave it half written
@@ -293,7 +293,7 @@ class RenderState:
         s = self.scene
         if self.dev is None:
             self.dev = open_device(device=self.cl_device)
-        _check_image_fits(self.dev, s.camera)
+        _check_frame(self.dev, s, self.decomp)
         tf_range = self.tf_range()
         if self.db is None:
             built.append("block" if self.vol is None else "occupancy")
@@ -414,6 +414,42 @@ def _check_exact_fits(scene: Scene, ranks: int, dims) -> None:
         raise MiniappError(f"exact shading on {ranks} ranks needs the whole volume "
                            f"({nbytes / 2**20:.0f} MiB) on every rank, more than "
                            f"{EXACT_WHOLE_LIMIT / 2**20:.0f} MiB; use shading = \"shadow\" or one rank")
+
+
+# A ray's sample index k is a float32 (exact below 2^24) and its count an int
+# (cl/render.cl, cl/common.h): a step that many times shorter than the ray
+# took no sample at all (an empty image, or no shadow), silently.
+MAX_RAY_SAMPLES = 1 << 24
+
+
+def _check_frame(dev: Device, scene: Scene, decomp: Decomposition) -> None:
+    _check_image_fits(dev, scene.camera)
+    _check_sample_counts(scene, decomp)
+
+
+def _check_sample_counts(scene: Scene, decomp: Decomposition) -> None:
+    """The longest view ray (the eye to the volume's farthest corner) and
+    light ray (a point light's to that corner, a directional light's the
+    volume's diagonal) take fewer than MAX_RAY_SAMPLES samples."""
+    import itertools
+    lo = np.asarray(decomp.origin, dtype=np.float64)
+    hi = lo + (np.asarray(decomp.dims, dtype=np.float64) - 1) * np.asarray(decomp.spacing)
+    corners = np.array(list(itertools.product(*zip(lo, hi))))
+
+    def farthest(p) -> float:
+        return float(np.max(np.linalg.norm(corners - np.asarray(p, dtype=np.float64), axis=1)))
+
+    rays = [("render.step", scene.render.step, farthest(scene.camera.position))]
+    for i, light in enumerate(scene.lights):
+        name = "light.step" if len(scene.lights) == 1 else f"light[{i}].step"
+        length = (farthest(light.position) if light.position is not None
+                  else float(np.linalg.norm(hi - lo)))
+        rays.append((name, light.step, length))
+    for name, step, length in rays:
+        if length / step >= MAX_RAY_SAMPLES:
+            raise SceneError(f"{scene.path}: {name} = {step:g} takes {length / step:.3g} samples "
+                             f"along the longest ray ({length:g} long), at most "
+                             f"{MAX_RAY_SAMPLES} (2^24): make it larger")
 
 
 def _check_image_fits(dev: Device, cam: Camera) -> None:

@@ -345,7 +345,9 @@ def _camera(c: _Checker, v: dict) -> Camera:
     cross = (f[1] * u[2] - f[2] * u[1], f[2] * u[0] - f[0] * u[2], f[0] * u[1] - f[1] * u[0])
     if math.hypot(*cross) <= 1e-9:
         raise c.fail("camera.up", "is parallel to the view direction (look_at - position)")
-    return Camera(**v)
+    # Stored normalised (as a light's direction): the camera frame's cross
+    # products of 1e-200 or 1e160 underflowed to NaN or overflowed.
+    return Camera(**{**v, "up": tuple(u)})
 
 
 def _render(c: _Checker, v: dict) -> RenderSpec:

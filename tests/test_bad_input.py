@@ -123,6 +123,37 @@ def test_exact_whole_volume_limit_is_for_exact_on_several_ranks():
         _check_exact_fits(exact, 2, over)
 
 
+@pytest.mark.parametrize("key, shading, field", [("render.step", "none", "render.step"),
+                                                 ("light.step", "exact", "light.step"),
+                                                 ("light.step", "shadow", "light.step")])
+def test_a_step_too_short_for_a_float32_ray_is_refused(key, shading, field):
+    """2^24 samples or more along the longest ray: refused in one line (a
+    view step of 1e-9 rendered an empty image and a light step of 1e-9 no
+    shadow, silently: the sample counts overflowed an int)."""
+    from miniapp.errors import MiniappError
+    from miniapp.pipeline import MAX_RAY_SAMPLES, run
+    from miniapp.scene import load_scene
+    small = ["camera.width=8", "camera.height=8", f"render.shading=\"{shading}\""]
+    with pytest.raises(MiniappError, match=rf"{field} = 1e-09 takes .* samples along the "
+                                           rf"longest ray .* at most {MAX_RAY_SAMPLES}"):
+        run(load_scene(DEFAULT, small + [f"{key}=1e-9"]))
+    run(load_scene(DEFAULT, small + [f"{key}=0.5"]))             # as shipped: renders
+
+
+def test_a_camera_up_of_any_finite_size_is_the_same_camera():
+    """camera.up is stored normalised (docs/model.md: directions of any
+    finite size): up = 1e-200 failed with "cannot convert float NaN", 1e160
+    rendered another image (its cross products under- and overflowed)."""
+    from miniapp.pipeline import run
+    from miniapp.scene import load_scene
+    small = ["camera.width=16", "camera.height=16", "render.shading=\"none\""]
+    ref = run(load_scene(DEFAULT, small + ["camera.up=[1.0, 1.0, 0.0]"])).image
+    for up in ("[1e-200, 1e-200, 0.0]", "[1e160, 1e160, 0.0]"):
+        sc = load_scene(DEFAULT, small + [f"camera.up={up}"])
+        assert sc.camera.up == pytest.approx((2 ** -0.5, 2 ** -0.5, 0.0), rel=1e-15)
+        assert float(np.abs(run(sc).image - ref).max()) <= 1e-6, up
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("what", ["output", "timings"])
 def test_write_failure_at_the_end_fails_every_rank(tmp_path, what):
