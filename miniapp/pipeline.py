@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -206,6 +207,12 @@ class RenderState:
         self.dev: Device | None = opened
         self.allocated0 = opened.allocated_bytes if opened else 0
         self.decomp: Decomposition | None = None
+        # The device's world is the volume's frame: every position less the
+        # volume's origin, in float64 (docs/numerics.md 5: float32 world
+        # coordinates 1e7 from 0 lost whole cells).  `block`, `whole` and
+        # `vdecomp` are in it; `decomp` and `scene` are the caller's.
+        self.frame = (0.0, 0.0, 0.0)
+        self.vdecomp: Decomposition | None = None
         self.block = self.whole = None
         self.data_range: tuple[float, float] | None = None   # finite min, max over all ranks
         self.vol = None                      # the values on the device (DeviceBlock.vol)
@@ -225,7 +232,9 @@ class RenderState:
         """New values (and, for `exact` on P ranks, the whole volume, else
         gathered when first needed); returns the NaN/Inf count over all ranks."""
         nonfinite, self.data_range = field_stats(self.comm, block)
-        self.decomp, self.block, self.whole = decomp, block, whole
+        self.decomp, self.frame = decomp, tuple(float(o) for o in decomp.origin)
+        self.vdecomp = _decomp_in_frame(decomp)
+        self.block, self.whole = _block_in_frame(block), _block_in_frame(whole)
         self.vol = self.ranges = self.db = self.wdb = self.shadow = self.renderer = None
         self.shadow_stale = True
         return nonfinite
@@ -269,7 +278,7 @@ class RenderState:
         if self.shading == "exact" and comm.size > 1 and self.whole is None:
             agree(comm, _check_exact_fits, self.scene, comm.size, self.decomp.dims)
             with timer.phase("load"):            # exact's light marches: the whole volume
-                self.whole, self.wdb = gather_whole(comm, self.decomp, self.block), None
+                self.whole, self.wdb = gather_whole(comm, self.vdecomp, self.block), None
         if self._missing():
             with timer.phase("build"):
                 agree(comm, self._build, built)
@@ -290,10 +299,10 @@ class RenderState:
 
     def _build(self, built: list) -> None:
         """The device, the block on it, the shadow volume's and the renderer's kernels."""
-        s = self.scene
+        s = _scene_in_frame(self.scene, self.frame)
         if self.dev is None:
             self.dev = open_device(device=self.cl_device)
-        _check_frame(self.dev, s, self.decomp)
+        _check_frame(self.dev, s, self.vdecomp)
         tf_range = self.tf_range()
         if self.db is None:
             built.append("block" if self.vol is None else "occupancy")
@@ -308,7 +317,7 @@ class RenderState:
         # whatever is rebuilt (the shadow volume and the renderer read them).
         lights = DeviceLights.upload(self.dev, s.lights, self.db)
         if self.shading == "shadow" and self.shadow is None:
-            self.shadow = ShadowVolume(self.dev, self.db, s, self.decomp, self.comm, lights)
+            self.shadow = ShadowVolume(self.dev, self.db, s, self.vdecomp, self.comm, lights)
             self.shadow_stale = True
             built.append("shadow")
         if self.renderer is None:
@@ -328,8 +337,9 @@ class RenderState:
         for f, cam in enumerate(cams):
             tf0 = time.perf_counter()
             with timer.phase("render", f):
-                rect, partial = (agree(comm, self.renderer.render, cam) if self.guard
-                                 else self.renderer.render(cam))
+                vcam = _camera_in_frame(cam, self.frame)
+                rect, partial = (agree(comm, self.renderer.render, vcam) if self.guard
+                                 else self.renderer.render(vcam))
             with timer.phase("composite", f) as rec:
                 order = self.decomp.visibility_order(cam.position)
                 res = composite(comm, rect, partial, order, cam.width, cam.height)
@@ -345,6 +355,35 @@ class RenderState:
             total = time.perf_counter() - tf0 + (setup_seconds if f == 0 else 0.0)
             timer.add("total", total - waits, f, wait_seconds=waits)
         return image, written
+
+
+def _in_frame(p, frame) -> tuple[float, float, float]:
+    return tuple(float(a) - float(f) for a, f in zip(p, frame))
+
+
+def _block_in_frame(block: Block | None) -> Block | None:
+    """The block in its volume's frame (origin 0; the same vertices)."""
+    return None if block is None else dataclasses.replace(block, origin=(0.0, 0.0, 0.0))
+
+
+def _decomp_in_frame(decomp: Decomposition) -> Decomposition:
+    return dataclasses.replace(decomp, origin=(0.0, 0.0, 0.0),
+                               blocks=tuple(_block_in_frame(b) for b in decomp.blocks))
+
+
+def _camera_in_frame(cam: Camera, frame) -> Camera:
+    return dataclasses.replace(cam, position=_in_frame(cam.position, frame),
+                               look_at=_in_frame(cam.look_at, frame))
+
+
+def _scene_in_frame(scene: Scene, frame) -> Scene:
+    """The scene's camera and point lights in the volume's frame (less its
+    origin, in float64); directions are the same in it."""
+    lights = tuple(light if light.position is None else
+                   dataclasses.replace(light, position=_in_frame(light.position, frame))
+                   for light in scene.lights)
+    return dataclasses.replace(scene, camera=_camera_in_frame(scene.camera, frame),
+                               lights=lights)
 
 
 def field_stats(comm, block: Block) -> tuple[int, tuple[float, float]]:

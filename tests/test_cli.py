@@ -220,14 +220,3 @@ def test_an_unwritable_timings_or_output_folder_is_refused_before_the_run(tmp_pa
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"miniapp-render: error: {ro / name}: folder {ro} is not writable"]
 
-
-def test_a_volume_far_from_the_origin_gets_a_note():
-    """Its float32 world coordinates lose precision (docs/numerics.md 5): a
-    note from |origin| / min(spacing) >= 1e5, none for the default scene."""
-    p = run_cli(DEFAULT, *SMALL)
-    assert p.returncode == 0 and "spacings from 0" not in p.stdout, p.stdout
-    p = run_cli(DEFAULT, *SMALL, "--set", "volume.origin=[1e6, 0.0, 0.0]",
-                "--set", "camera.position=[1000160.0, 90.0, 170.0]",
-                "--set", "camera.look_at=[1000031.5, 31.5, 31.5]")
-    assert p.returncode == 0, p.stderr
-    assert "note: the volume's origin is 1e+06 spacings from 0" in p.stdout, p.stdout

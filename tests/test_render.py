@@ -688,3 +688,31 @@ def test_a_range_outside_float32s_normal_widths_is_refused(srange):
         tf_struct(2, srange)
     t = tf_struct(2, (-1e38, 1e38))                   # the widest a float32 holds: taken
     assert t["srange"] == np.float32(2e38) and t["inv_srange"] > 0
+
+
+@pytest.mark.parametrize("shading", ["none", "shadow", "exact", "phong"])
+def test_a_volume_far_from_the_origin_renders_as_at_the_origin(tmp_path, shading):
+    """The device's world is the volume's frame (pipeline.RenderState): a
+    volume at 1e7 with its camera and light moved with it renders the image
+    it renders at 0 (float32 world coordinates lost whole cells there: 28
+    dB against the float64 model)."""
+    import h5py
+    from miniapp.pipeline import RunOptions, run
+    from miniapp.scene import load_scene
+    vol = blob_volume((16, 15, 17))
+    with h5py.File(tmp_path / "v.h5", "w") as f:
+        f["/data"] = vol
+    from pathlib import Path
+    base = Path(__file__).resolve().parents[1] / "inputs" / "default.toml"
+    common = ['volume.file="v.h5"', "camera.width=24", "camera.height=24",
+              f'render.shading="{shading}"', "shadow.resolution=[8, 8, 8]"]
+    images = []
+    for o in (0.0, 1e7):
+        sc = load_scene(base, common + [f"volume.origin=[{o}, {o}, {o}]",
+                                        f"camera.position=[{o + 40}, {o + 30}, {o + 45}]",
+                                        f"camera.look_at=[{o + 7.5}, {o + 7}, {o + 8}]",
+                                        f"light.position=[{o - 20}, {o + 40}, {o + 5}]"])
+        sc = dataclasses.replace(sc, volume=dataclasses.replace(sc.volume, file=tmp_path / "v.h5"))
+        images.append(run(sc).image)
+    assert images[0][..., 3].max() > 0.3
+    assert float(np.abs(images[1] - images[0]).max()) <= 1e-6

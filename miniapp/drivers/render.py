@@ -64,16 +64,6 @@ def fail_run(comm, prog: str, e: Exception) -> int:
     return 1
 
 
-# From here on (|origin| / min(spacing)) the float32 world coordinates cost
-# a volume of spacing 1 more than 1e-2 of a cell (docs/numerics.md 5).
-FAR_ORIGIN = 1e5
-
-
-def far_origin(decomp) -> float:
-    """The volume's origin's distance from 0, in its smallest spacing."""
-    return max(abs(o) for o in decomp.origin) / min(decomp.spacing)
-
-
 def banner(planned) -> list[str]:
     """The run's inputs, printed before it starts (XSBench's habit)."""
     d, s = planned.describe(), planned.scene
@@ -170,11 +160,6 @@ def main(argv=None) -> int:
         if result.nonfinite:
             print(f"note: {result.nonfinite} NaN/Inf values in the volume "
                   "(NaN is transparent, +-Inf clamp to the range's ends)")
-        far = far_origin(planned.decomp)
-        if far >= FAR_ORIGIN:
-            print(f"note: the volume's origin is {far:.3g} spacings from 0: the kernels' "
-                  "float32 world coordinates lose about that many x 6e-8 of a cell "
-                  "(docs/numerics.md 5); an origin near 0 renders exactly")
         for line in summarize(result, result.records):
             print(line)
         tot = {r["phase"]: 0.0 for r in result.records}
