@@ -60,6 +60,10 @@ def fail_run(comm, prog: str, e: Exception) -> int:
         return 1
     print(f"{prog}: error on rank {comm.rank}: {e}", file=sys.stderr)
     sys.stderr.flush()
+    # A moment for the launcher to forward the line before the abort kills
+    # the job (under load the line was lost: seen once in a full suite).
+    import time
+    time.sleep(0.5)
     comm.Abort(1)
     return 1
 
