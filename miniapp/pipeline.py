@@ -18,9 +18,9 @@ in a collective.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
-import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
