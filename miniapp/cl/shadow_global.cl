@@ -40,6 +40,13 @@ inline float face_value(__global const float *faces, int off, int4 sres, int axi
     return LERP(c0, c1, fv);
 }
 
+/* Coordinate xa on the plane of a domain's face (the domain [lo, hi] on
+ * that axis), within the slack of its float32 rounding. */
+inline int on_face_plane(float xa, float plane, float lo, float hi)
+{
+    return fabs(xa - plane) <= 1e-6f * (fabs(plane) + (hi - lo));
+}
+
 /* x in the closed box [lo, hi], within the slack of the plane tests below. */
 inline int on_closed_box(float3 x, float3 lo, float3 hi)
 {
@@ -82,7 +89,7 @@ inline float domain_factor(__global const float *bounds, __global const int *fac
         for (int a = 0; a < 3; ++a)
             for (int s = 0; s < 2; ++s) {
                 float plane = s ? hh[a] : ll[a];
-                if (!(fabs(xx[a] - plane) <= 1e-6f * (fabs(plane) + (hh[a] - ll[a])))) continue;
+                if (!on_face_plane(xx[a], plane, ll[a], hh[a])) continue;
                 int o = face_off[6 * d + 2 * a + s];
                 if (o >= 0) return face_value(faces, o, sres, a, lo, hi, x);
             }
@@ -128,7 +135,7 @@ inline float domain_factor(__global const float *bounds, __global const int *fac
         if (fabs(dd[a]) < FLT_MIN) continue;
         int s = dd[a] > 0.0f;
         float plane = s ? hh[a] : ll[a];
-        if (!(fabs(xx[a] - plane) <= 1e-6f * (fabs(plane) + (hh[a] - ll[a])))) continue;
+        if (!on_face_plane(xx[a], plane, ll[a], hh[a])) continue;
         int o = face_off[6 * d + 2 * a + s];
         if (o >= 0) return face_value(faces, o, sres, a, lo, hi, x);
     }
